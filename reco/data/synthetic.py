@@ -1,0 +1,741 @@
+"""The synthetic roadside world: the project's embedded data.
+
+A site is a fixed pole-camera installation over a road layout. Its ground (asphalt, lane markings,
+stop lines, crosswalks, curbs, sidewalks, verges) is painted once as an orthographic texture, then every
+frame warps it into the camera with the exact ground-plane homography of the *true* pose. Vertical
+structures (building faces with windows, poles) and traffic (cars, vans, trucks, buses, pedestrians,
+cyclists) are shaded cuboids drawn far to near. The same painter pass writes an object-id buffer, from
+which occlusion is measured exactly; 2D boxes are the enclosing rectangles of the projected 3D corners
+(clipped to the image), truncation the fraction of that rectangle outside the image.
+
+Perturbations are calibration errors: the image is rendered at ``apply_offset(T_nominal, offset_true)``
+while the sample keeps ``T_nominal`` (see the conventions in the README).
+
+Everything is a deterministic function of (site, seed, time): traffic positions are closed-form in time.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import zlib
+from dataclasses import dataclass, field, replace
+from typing import Iterator
+
+import cv2
+import numpy as np
+import torch
+
+from reco import geometry
+from reco.boxes import box_corners
+from reco.sample import Sample
+
+__all__ = [
+    "Site",
+    "SITES",
+    "site_with_overrides",
+    "random_site",
+    "SyntheticWorld",
+    "intrinsics_for",
+]
+
+FULL_SIZE = (1920, 1080)
+_LANE_WIDTH_M = 3.5
+_TEXTURE_CELL_M = 0.06
+_TEXTURE_X_M = (-5.0, 160.0)
+
+
+# ----------------------------------------------------------------------------- sites
+
+
+@dataclass(frozen=True)
+class Site:
+    """A roadside installation: the pole camera and the road layout under it.
+
+    Angles in degrees, lengths in metres, focal length in pixels at 1920x1080. The ego frame is the
+    project's: origin on the ground below the camera, x along the camera's heading, y left, z up.
+    """
+
+    name: str
+    height_m: float = 6.0
+    depression_deg: float = 12.0
+    yaw_deg: float = 0.0  # heading of the camera relative to the road axis (the road runs along ego x when 0)
+    roll_deg: float = 0.0
+    focal_px: float = 2000.0
+    layout: str = "intersection"  # intersection | straight | t-junction
+    lanes_per_direction: int = 2
+    road_offset_m: float = 0.0  # lateral position of the road centre line (ego y)
+    cross_road_x_m: float = 45.0  # distance to the cross road (intersection, t-junction)
+    median_m: float = 0.0
+    buildings: bool = True
+    traffic_per_lane: float = 6.0  # mean vehicles per lane over the 180 m in view
+    pedestrians: int = 6
+    cyclists: int = 2
+    sun_azimuth_deg: float = 135.0
+    sun_elevation_deg: float = 40.0
+    brightness: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.height_m <= 40.0:
+            raise ValueError(f"site {self.name!r}: height_m {self.height_m} outside [1, 40] m")
+        if not -10.0 <= self.depression_deg <= 60.0:
+            raise ValueError(f"site {self.name!r}: depression_deg {self.depression_deg} outside [-10, 60]")
+        if self.focal_px <= 0:
+            raise ValueError(f"site {self.name!r}: focal_px must be positive")
+        if self.layout not in ("intersection", "straight", "t-junction"):
+            raise ValueError(f"site {self.name!r}: unknown layout {self.layout!r}")
+
+    @property
+    def road_half_width_m(self) -> float:
+        return self.lanes_per_direction * _LANE_WIDTH_M + self.median_m / 2
+
+
+SITES: dict[str, Site] = {
+    s.name: s
+    for s in (
+        Site("intersection-a", height_m=6.5, depression_deg=12.0, layout="intersection", lanes_per_direction=2,
+             road_offset_m=-2.0, cross_road_x_m=48.0, sun_azimuth_deg=140.0),
+        Site("intersection-b", height_m=5.0, depression_deg=16.0, layout="intersection", lanes_per_direction=1,
+             road_offset_m=1.5, cross_road_x_m=32.0, traffic_per_lane=5.0, pedestrians=10, sun_azimuth_deg=60.0,
+             brightness=0.9),
+        Site("highway-c", height_m=8.0, depression_deg=8.0, layout="straight", lanes_per_direction=3,
+             median_m=3.0, road_offset_m=-4.0, buildings=False, traffic_per_lane=7.0, pedestrians=0, cyclists=0,
+             sun_azimuth_deg=220.0, sun_elevation_deg=30.0),
+        Site("junction-d", height_m=4.5, depression_deg=19.0, layout="t-junction", lanes_per_direction=1,
+             road_offset_m=0.5, cross_road_x_m=26.0, traffic_per_lane=4.5, pedestrians=8, sun_azimuth_deg=300.0,
+             brightness=1.1),
+        Site("boulevard-e", height_m=7.0, depression_deg=10.0, layout="intersection", lanes_per_direction=3,
+             median_m=4.0, road_offset_m=3.0, cross_road_x_m=70.0, traffic_per_lane=5.5, sun_azimuth_deg=20.0,
+             sun_elevation_deg=55.0),
+    )
+}
+
+
+def site_with_overrides(name: str, overrides: dict) -> Site:
+    """A bundled site with some fields replaced (the scenario file's ``[site]`` table)."""
+    if name not in SITES:
+        raise ValueError(f"unknown site {name!r}; bundled sites: {', '.join(SITES)}")
+    known = set(Site.__dataclass_fields__) - {"name"}
+    unknown = set(overrides) - known
+    if unknown:
+        raise ValueError(f"unknown site key(s) {sorted(unknown)}; known: {sorted(known)}")
+    return replace(SITES[name], **overrides)
+
+
+def random_site(rng: np.random.Generator, name: str = "random") -> Site:
+    """A plausible random installation (training diversity): 4-8 m high, 6-20 deg down, varied layouts."""
+    layout = str(rng.choice(["intersection", "straight", "t-junction"], p=[0.5, 0.25, 0.25]))
+    lanes = int(rng.integers(1, 4))
+    return Site(
+        name=name,
+        height_m=float(rng.uniform(4.0, 8.0)),
+        depression_deg=float(rng.uniform(6.0, 20.0)),
+        yaw_deg=float(rng.normal(0.0, 2.0)),
+        roll_deg=float(rng.normal(0.0, 0.5)),
+        focal_px=float(rng.uniform(1700.0, 2300.0)),
+        layout=layout,
+        lanes_per_direction=lanes,
+        road_offset_m=float(rng.uniform(-5.0, 5.0)),
+        cross_road_x_m=float(rng.uniform(25.0, 75.0)),
+        median_m=float(rng.choice([0.0, 0.0, 2.0, 4.0])),
+        buildings=bool(rng.random() < 0.75),
+        traffic_per_lane=float(rng.uniform(3.0, 9.0)),
+        pedestrians=int(rng.integers(0, 12)),
+        cyclists=int(rng.integers(0, 4)),
+        sun_azimuth_deg=float(rng.uniform(0.0, 360.0)),
+        sun_elevation_deg=float(rng.uniform(20.0, 65.0)),
+        brightness=float(rng.uniform(0.75, 1.2)),
+    )
+
+
+def intrinsics_for(site: Site, image_size: tuple[int, int]) -> np.ndarray:
+    """(3, 3) intrinsics at ``image_size`` (width, height): the 1920x1080 camera scaled to fit, principal point centred."""
+    width, height = image_size
+    scale = width / FULL_SIZE[0]
+    f = site.focal_px * scale
+    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+def _nominal_T(site: Site) -> np.ndarray:
+    return geometry.nominal_extrinsic(
+        site.height_m, math.radians(site.depression_deg), math.radians(site.yaw_deg), math.radians(site.roll_deg)
+    ).numpy()
+
+
+def _site_rng(site: Site, salt: str) -> np.random.Generator:
+    return np.random.default_rng(zlib.crc32(f"{site!r}/{salt}".encode()))
+
+
+# ----------------------------------------------------------------------------- ground texture
+
+
+@dataclass(frozen=True)
+class _Texture:
+    image: np.ndarray  # (rows, cols, 3) uint8 RGB; row 0 is the far edge, col 0 the left edge
+    x_far_m: float
+    y_left_m: float
+    cell_m: float
+
+    def ground_from_texture(self) -> np.ndarray:
+        """3x3 map from texture pixel (col, row, 1) to ego ground (x, y, 1)."""
+        c = self.cell_m
+        return np.array([[0.0, -c, self.x_far_m - 0.5 * c], [-c, 0.0, self.y_left_m - 0.5 * c], [0.0, 0.0, 1.0]])
+
+
+@functools.lru_cache(maxsize=16)
+def _ground_texture(site: Site) -> _Texture:
+    rng = _site_rng(site, "texture")
+    x0, x1 = _TEXTURE_X_M
+    y_half = 60.0
+    cell = _TEXTURE_CELL_M
+    rows, cols = int((x1 - x0) / cell), int(2 * y_half / cell)
+    tex = _Texture(np.zeros((rows, cols, 3), np.uint8), x1, y_half, cell)
+
+    def px(x_m: float, y_m: float) -> tuple[int, int]:  # ego (x, y) -> texture (col, row)
+        return int(round((y_half - y_m) / cell)), int(round((x1 - x_m) / cell))
+
+    def rect(img, xa, xb, ya, yb, color):
+        (ca, ra), (cb, rb) = px(xa, ya), px(xb, yb)
+        cv2.rectangle(img, (min(ca, cb), min(ra, rb)), (max(ca, cb), max(ra, rb)), color, -1)
+
+    # Verge: grass and dirt, low-frequency colour variation.
+    grass = np.array([72, 98, 52], np.float32) * site.brightness
+    base = np.empty((rows, cols, 3), np.float32)
+    base[:] = grass
+    low = cv2.resize(rng.normal(0, 1, (rows // 60 + 2, cols // 60 + 2)).astype(np.float32), (cols, rows))
+    base += low[..., None] * np.array([10, 12, 6], np.float32)
+    img = base
+
+    yc, half = site.road_offset_m, site.road_half_width_m
+    sidewalk = 3.0
+    concrete = tuple(float(v) * site.brightness for v in (150, 148, 142))
+    asphalt = tuple(float(v) * site.brightness for v in (68, 68, 72))
+    white = tuple(float(v) * site.brightness for v in (225, 225, 220))
+    yellow = tuple(float(v) * site.brightness for v in (215, 180, 60))
+    curb = tuple(float(v) * site.brightness for v in (185, 182, 175))
+
+    # Main road along x, sidewalks both sides.
+    rect(img, x0, x1, yc - half - sidewalk, yc + half + sidewalk, concrete)
+    rect(img, x0, x1, yc - half, yc + half, asphalt)
+    cross = site.layout in ("intersection", "t-junction")
+    xc = site.cross_road_x_m
+    cross_half = max(1, site.lanes_per_direction - 1) * _LANE_WIDTH_M + _LANE_WIDTH_M
+    if cross:
+        y_far_left = y_half if site.layout == "intersection" else yc + half + sidewalk
+        rect(img, xc - cross_half - sidewalk, xc + cross_half + sidewalk, -y_half, y_far_left, concrete)
+        rect(img, xc - cross_half, xc + cross_half, -y_half, y_far_left, asphalt)
+        rect(img, xc - cross_half, xc + cross_half, yc - half, yc + half, asphalt)
+
+    # Asphalt grain (fine) and patches (coarse).
+    road_mask = (np.abs(img - np.array(asphalt, np.float32)).sum(-1) < 1.0)
+    grain = rng.normal(0, 7.0, (rows, cols)).astype(np.float32)
+    patches = cv2.resize(rng.normal(0, 1, (rows // 25 + 2, cols // 25 + 2)).astype(np.float32), (cols, rows)) * 6
+    img += (np.where(road_mask, grain + patches, grain * 0.6))[..., None]
+
+    def in_junction(x_m: float) -> bool:
+        return cross and abs(x_m - xc) < cross_half + 0.5
+
+    # Curbs along the road edges (skip the cross road mouth).
+    for side in (-1, 1):
+        y_edge = yc + side * half
+        for xa in np.arange(x0, x1, 1.0):
+            if in_junction(xa + 0.5) and (site.layout == "intersection" or side < 0):
+                continue
+            rect(img, xa, xa + 1.0, y_edge - 0.12, y_edge + 0.12, curb)
+
+    # Lane markings: dashed lane lines, solid centre line (double yellow or median edges), edge lines.
+    dash, gap = 3.0, 6.0
+    for direction in (-1, 1):
+        for lane in range(1, site.lanes_per_direction):
+            y_line = yc + direction * (site.median_m / 2 + lane * _LANE_WIDTH_M)
+            for xa in np.arange(x0, x1, dash + gap):
+                if not in_junction(xa + dash / 2):
+                    rect(img, xa, xa + dash, y_line - 0.08, y_line + 0.08, white)
+        y_edge = yc + direction * (half - 0.3)
+        for xa in np.arange(x0, x1, 2.0):
+            if not in_junction(xa + 1.0):
+                rect(img, xa, xa + 2.0, y_edge - 0.08, y_edge + 0.08, white)
+    if site.median_m > 0:
+        rect(img, x0, x1, yc - site.median_m / 2, yc + site.median_m / 2, concrete)
+    else:
+        for xa in np.arange(x0, x1, 2.0):
+            if not in_junction(xa + 1.0):
+                rect(img, xa, xa + 2.0, yc - 0.2, yc - 0.08, yellow)
+                rect(img, xa, xa + 2.0, yc + 0.08, yc + 0.2, yellow)
+
+    if cross:
+        # Stop lines across the approaching lanes, zebra crosswalks on both sides of the junction.
+        for x_edge, sign in ((xc - cross_half, -1), (xc + cross_half, 1)):
+            x_stop = x_edge + sign * 4.5
+            y_a, y_b = (yc - half, yc) if sign < 0 else (yc, yc + half)
+            rect(img, x_stop - 0.25, x_stop + 0.25, y_a, y_b, white)
+            for y_s in np.arange(yc - half + 0.3, yc + half - 0.3, 1.0):
+                rect(img, x_edge + sign * 1.0, x_edge + sign * 3.8, y_s, y_s + 0.5, white)
+        # Cross road centre line.
+        y_far_left = y_half if site.layout == "intersection" else yc - half
+        for ya in np.arange(-y_half, y_half, 2.0):
+            if abs(ya + 1.0 - yc) < half + 0.5 or (site.layout == "t-junction" and ya > yc):
+                continue
+            rect(img, xc - 0.14, xc + 0.14, ya, ya + 2.0, white)
+        del y_far_left
+
+    tex_img = np.clip(img, 0, 255).astype(np.uint8)
+    tex_img = cv2.GaussianBlur(tex_img, (3, 3), 0.6)  # anti-alias the painted edges
+    return replace(tex, image=tex_img)
+
+
+# ----------------------------------------------------------------------------- static structures and traffic
+
+
+@dataclass(frozen=True)
+class _Cuboid:
+    center: np.ndarray  # (3,) ego, metres (box centre)
+    size_wlh: tuple[float, float, float]  # w (across), l (along heading), h
+    yaw: float
+    color: tuple[float, float, float]
+    object_index: int = -1  # index into the frame's annotations; -1 for static structure
+    windows: bool = False
+    corners: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "corners", box_corners(np.array([[*self.center, self.size_wlh[0], self.size_wlh[2], self.size_wlh[1], self.yaw]]))[0])
+
+
+_CLASS_SPECS = {
+    # name: (annotation class, (w, l, h) mean, spread, speed m/s)
+    "car": ("Car", (1.85, 4.5, 1.5), (0.1, 0.4, 0.1), 11.0),
+    "van": ("Car", (2.0, 5.2, 2.1), (0.1, 0.3, 0.15), 10.0),
+    "truck": ("Car", (2.5, 9.0, 3.4), (0.1, 1.5, 0.3), 8.5),
+    "bus": ("Car", (2.55, 12.0, 3.2), (0.05, 0.5, 0.1), 8.0),
+    "pedestrian": ("Pedestrian", (0.6, 0.6, 1.72), (0.08, 0.08, 0.1), 1.3),
+    "cyclist": ("Cyclist", (0.65, 1.8, 1.7), (0.05, 0.1, 0.08), 4.5),
+}
+
+_VEHICLE_COLORS = [(200, 200, 205), (30, 30, 35), (140, 140, 150), (160, 25, 30), (25, 50, 120), (235, 235, 235),
+                   (90, 95, 100), (200, 170, 40), (40, 90, 60), (120, 70, 40)]
+
+
+@dataclass(frozen=True)
+class _Agent:
+    kind: str
+    size_wlh: tuple[float, float, float]
+    color: tuple[float, float, float]
+    path_start: np.ndarray  # (2,) where the path starts
+    path_dir: np.ndarray  # (2,) unit heading
+    path_length_m: float
+    phase_m: float  # position along the path at t = 0
+    speed_mps: float
+    conflict_priority: int  # lower wins when footprints overlap (main road before cross road)
+
+
+def _lane_centres(site: Site) -> list[tuple[float, int]]:
+    """(y of the lane centre, +1 for traffic moving away from the camera, -1 towards)."""
+    lanes = []
+    for k in range(site.lanes_per_direction):
+        offset = site.median_m / 2 + (k + 0.5) * _LANE_WIDTH_M
+        lanes.append((site.road_offset_m + offset, -1))  # left side drives towards the camera (right-hand traffic)
+        lanes.append((site.road_offset_m - offset, +1))
+    return lanes
+
+
+@functools.lru_cache(maxsize=64)
+def _agents(site: Site, seed: int) -> tuple[_Agent, ...]:
+    rng = _site_rng(site, f"traffic/{seed}")
+    agents: list[_Agent] = []
+    x0, x1 = -8.0, 170.0
+    vehicle_kinds, vehicle_p = ["car", "van", "truck", "bus"], [0.72, 0.14, 0.09, 0.05]
+
+    def vehicle(kind: str) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        _, mean, spread, _ = _CLASS_SPECS[kind]
+        size = tuple(float(max(0.3, m + s * rng.normal())) for m, s in zip(mean, spread))
+        color = _VEHICLE_COLORS[int(rng.integers(len(_VEHICLE_COLORS)))]
+        return size, tuple(float(c) for c in color)
+
+    def add_lane(start: np.ndarray, direction: np.ndarray, length: float, count: float, priority: int) -> None:
+        n = max(1, int(rng.poisson(count * length / 160.0)))
+        speed = float(rng.uniform(0.7, 1.15))
+        loop = length + 30.0
+        position = float(rng.uniform(0, loop))
+        for _ in range(n):
+            kind = str(rng.choice(vehicle_kinds, p=vehicle_p))
+            size, color = vehicle(kind)
+            # One speed per lane: spacing never changes, so vehicles in a lane never overlap.
+            agents.append(_Agent(kind, size, color, start, direction, loop, position, speed * 10.0, priority))
+            position += size[1] + float(rng.uniform(6.0, 30.0))
+
+    for y_lane, direction in _lane_centres(site):
+        start = np.array([x0 if direction > 0 else x1, y_lane])
+        add_lane(start, np.array([float(direction), 0.0]), x1 - x0, site.traffic_per_lane, 0)
+    if site.layout in ("intersection", "t-junction"):
+        xc = site.cross_road_x_m
+        for k, sign in ((0, 1), (0, -1)):
+            x_lane = xc - sign * (_LANE_WIDTH_M / 2 + k * _LANE_WIDTH_M)
+            y_far = 60.0 if site.layout == "intersection" else site.road_offset_m
+            start = np.array([x_lane, -60.0 if sign > 0 else y_far])
+            length = y_far + 60.0
+            add_lane(start, np.array([0.0, float(sign)]), length, site.traffic_per_lane * 0.6, 1)
+    # Pedestrians along the sidewalks and over the crosswalks; cyclists near the road edge.
+    for _ in range(site.pedestrians):
+        kind = "pedestrian"
+        size, _ = vehicle(kind)
+        color = tuple(float(c) for c in rng.integers(30, 220, 3))
+        side = float(rng.choice([-1, 1]))
+        y_walk = site.road_offset_m + side * (site.road_half_width_m + 1.5 + rng.uniform(-0.6, 0.6))
+        direction = float(rng.choice([-1, 1]))
+        start = np.array([x0 if direction > 0 else x1, y_walk])
+        agents.append(_Agent(kind, size, color, start, np.array([direction, 0.0]), x1 - x0 + 20,
+                             float(rng.uniform(0, x1 - x0)), float(rng.uniform(0.9, 1.6)), 2))
+    for _ in range(site.cyclists):
+        size, _ = vehicle("cyclist")
+        color = tuple(float(c) for c in rng.integers(30, 220, 3))
+        y_lane, direction = _lane_centres(site)[int(rng.integers(2)) % len(_lane_centres(site))]
+        y_bike = site.road_offset_m + np.sign(y_lane - site.road_offset_m) * (site.road_half_width_m - 0.9)
+        start = np.array([x0 if direction > 0 else x1, y_bike])
+        agents.append(_Agent("cyclist", size, color, start, np.array([float(direction), 0.0]), x1 - x0 + 20,
+                             float(rng.uniform(0, x1 - x0)), float(rng.uniform(3.5, 6.0)), 2))
+    return tuple(agents)
+
+
+@functools.lru_cache(maxsize=16)
+def _structures(site: Site) -> tuple[_Cuboid, ...]:
+    """Static vertical structure: building faces behind the sidewalks and street-light poles."""
+    rng = _site_rng(site, "structures")
+    out: list[_Cuboid] = []
+    yc, half = site.road_offset_m, site.road_half_width_m
+    cross = site.layout in ("intersection", "t-junction")
+    xc = site.cross_road_x_m
+    keep_clear = (xc - 14.0, xc + 14.0)
+    if site.buildings:
+        for side in (-1, 1):
+            x = 8.0 + float(rng.uniform(0, 6))
+            while x < 170.0:
+                length = float(rng.uniform(12, 30))
+                centre_x = x + length / 2
+                blocked = cross and (keep_clear[0] - length / 2 < centre_x < keep_clear[1] + length / 2)
+                if site.layout == "t-junction" and side < 0:
+                    blocked = False
+                if not blocked:
+                    depth = float(rng.uniform(8, 16))
+                    height = float(rng.uniform(7, 24))
+                    y_face = yc + side * (half + 3.0 + float(rng.uniform(1.0, 5.0)))
+                    centre = np.array([centre_x, y_face + side * depth / 2, height / 2])
+                    tone = float(rng.uniform(110, 200))
+                    tint = rng.uniform(-20, 20, 3)
+                    color = tuple(float(np.clip(tone + t, 40, 240)) * site.brightness for t in tint)
+                    out.append(_Cuboid(centre, (depth, length, height), 0.0, color, windows=True))
+                x += length + float(rng.uniform(2, 10))
+    for side in (-1, 1):
+        for x in np.arange(10.0 + rng.uniform(0, 10), 160.0, float(rng.uniform(25, 40))):
+            if cross and abs(x - xc) < 8:
+                continue
+            y = yc + side * (half + 0.8)
+            pole_h = float(rng.uniform(7, 10))
+            out.append(_Cuboid(np.array([x, y, pole_h / 2]), (0.25, 0.25, pole_h), 0.0, (95.0, 98.0, 100.0)))
+            arm = 2.0
+            out.append(_Cuboid(np.array([x, y - side * arm / 2, pole_h - 0.1]), (arm, 0.18, 0.15), 0.0,
+                               (95.0, 98.0, 100.0)))
+    return tuple(out)
+
+
+def _traffic(site: Site, seed: int, time_s: float) -> list[tuple[str, np.ndarray, tuple, tuple[float, float, float]]]:
+    """Objects at ``time_s``: (kind, centre (3,), (w, l, h), colour) and their heading in the centre's 4th slot."""
+    placed = []
+    for agent in _agents(site, seed):
+        s = (agent.phase_m + agent.speed_mps * time_s) % agent.path_length_m
+        if s > agent.path_length_m - 30.0 + 1e-9 and agent.kind not in ("pedestrian", "cyclist"):
+            continue  # in the hidden part of the loop
+        xy = agent.path_start + s * agent.path_dir
+        w, l, h = agent.size_wlh
+        yaw = math.atan2(agent.path_dir[1], agent.path_dir[0])
+        if agent.kind == "pedestrian":
+            yaw += 0.3 * math.sin(0.7 * time_s + agent.phase_m)  # people do not walk on rails
+        placed.append((agent, np.array([xy[0], xy[1], h / 2]), yaw))
+    # Cross-road traffic yields to main-road traffic: drop footprints that would overlap (rare; no signals here).
+    placed.sort(key=lambda p: p[0].conflict_priority)
+    kept: list = []
+    for agent, centre, yaw in placed:
+        radius = 0.5 * math.hypot(agent.size_wlh[0], agent.size_wlh[1])
+        if any(np.hypot(*(centre[:2] - c[:2])) < radius + 0.5 * math.hypot(a.size_wlh[0], a.size_wlh[1]) + 0.3
+               for a, c, _ in kept):
+            continue
+        kept.append((agent, centre, yaw))
+    return kept
+
+
+# ----------------------------------------------------------------------------- rasterisation
+
+
+_FACES = (  # corner indices, outward normal index into the list below
+    (4, 5, 6, 7),  # top
+    (0, 1, 5, 4),  # front (+l)
+    (1, 2, 6, 5),  # right (-w)
+    (2, 3, 7, 6),  # back
+    (3, 0, 4, 7),  # left (+w)
+)
+
+
+def _clip_near(points_cam: np.ndarray, near: float = 0.2) -> np.ndarray:
+    """Clip a polygon (N, 3) in camera coordinates to z >= near (Sutherland-Hodgman, one plane)."""
+    out = []
+    n = len(points_cam)
+    for i in range(n):
+        a, b = points_cam[i], points_cam[(i + 1) % n]
+        a_in, b_in = a[2] >= near, b[2] >= near
+        if a_in:
+            out.append(a)
+        if a_in != b_in:
+            t = (near - a[2]) / (b[2] - a[2])
+            out.append(a + t * (b - a))
+    return np.array(out) if out else np.zeros((0, 3))
+
+
+class _Camera:
+    def __init__(self, K: np.ndarray, T: np.ndarray):
+        self.K, self.T = K, T
+        self.R, self.t = T[:3, :3], T[:3, 3]
+        self.center = -self.R.T @ self.t
+
+    def to_cam(self, pts: np.ndarray) -> np.ndarray:
+        return pts @ self.R.T + self.t
+
+    def pix(self, pts_cam: np.ndarray) -> np.ndarray:
+        uvw = pts_cam @ self.K.T
+        return uvw[:, :2] / uvw[:, 2:3]
+
+
+_SUBPIXEL_BITS = 4
+
+
+def _fill(img: np.ndarray, pix: np.ndarray, color) -> None:
+    scaled = pix * (1 << _SUBPIXEL_BITS)
+    if np.abs(scaled).max() > (1 << 26):  # far outside the image (near-plane clipped): keep int32 safe
+        scaled = np.clip(scaled, -(1 << 26), 1 << 26)
+    pts = np.round(scaled).astype(np.int32)
+    cv2.fillConvexPoly(img, pts, color, lineType=cv2.LINE_8, shift=_SUBPIXEL_BITS)
+
+
+# ----------------------------------------------------------------------------- the world
+
+
+@dataclass
+class SyntheticWorld:
+    """Renders frames of one site at a given size.
+
+    Args:
+        site: a bundled site name (``SITES``) or a :class:`Site`.
+        image_size: ``(width, height)`` pixels of the rendered images.
+        seed: traffic seed; frames are deterministic in (site, seed, time).
+        camera: camera name written into the samples.
+    """
+
+    site: Site | str = "intersection-a"
+    image_size: tuple[int, int] = (480, 272)
+    seed: int = 0
+    camera: str = "cam0"
+    _noise: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.site, str):
+            if self.site not in SITES:
+                raise ValueError(f"unknown site {self.site!r}; bundled sites: {', '.join(SITES)}")
+            self.site = SITES[self.site]
+        width, height = self.image_size
+        if width < 16 or height < 16:
+            raise ValueError(f"image_size {self.image_size} is too small (at least 16x16)")
+        self.image_size = (int(width), int(height))
+        self.K = intrinsics_for(self.site, self.image_size)
+        self.T_nominal = _nominal_T(self.site)
+        noise_rng = np.random.default_rng(self.seed + 7919)
+        self._noise = noise_rng.normal(0, 3.0, (height + 64, width + 64, 1)).astype(np.float32)
+
+    # ------------------------------------------------------------------ public
+
+    def render(self, time_s: float = 0.0, offset_true: np.ndarray | None = None, sample_id: str = "") -> Sample:
+        """The frame at ``time_s`` seen from the nominal pose moved by ``offset_true`` (radians / metres)."""
+        offset = np.zeros(6) if offset_true is None else np.asarray(offset_true, np.float64).reshape(6)
+        if not np.all(np.isfinite(offset)):
+            raise ValueError(f"offset_true must be finite, got {offset}")
+        T_true = geometry.apply_offset(torch.from_numpy(self.T_nominal), torch.from_numpy(offset)).numpy()
+        cam = _Camera(self.K, T_true)
+        image = self._render_background(cam)
+        objects = _traffic(self.site, self.seed, time_s)
+        id_buffer = np.zeros(image.shape[:2], np.int32)
+        self._draw_cuboids(image, id_buffer, cam, objects, time_s)
+        self._add_sensor_noise(image, time_s)
+        annotations = self._annotate(cam, objects, id_buffer)
+        return Sample(
+            image=image,
+            K=self.K.copy(),
+            T_nominal=self.T_nominal.copy(),
+            offset_true=offset,
+            timestamp_s=float(time_s),
+            camera=self.camera,
+            sample_id=sample_id or f"{self.site.name}/{self.seed}/{time_s:.3f}",
+            **annotations,
+        )
+
+    def frames(self, fps: float, duration_s: float) -> Iterator[Sample]:
+        """Unperturbed frames at ``fps`` over ``duration_s``."""
+        for i in range(int(round(duration_s * fps))):
+            yield self.render(i / fps)
+
+    # ------------------------------------------------------------------ background
+
+    def _render_background(self, cam: _Camera) -> np.ndarray:
+        width, height = self.image_size
+        tex = _ground_texture(self.site)
+        ground_to_img = cam.K @ np.stack([cam.R[:, 0], cam.R[:, 1], cam.t], axis=1)
+        H = ground_to_img @ tex.ground_from_texture()
+        haze = np.array([178, 186, 196], np.float32) * self.site.brightness
+        ground = cv2.warpPerspective(tex.image, H, (width, height), flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_CONSTANT, borderValue=tuple(float(v) for v in haze * 0.8))
+        # Per-pixel ray: the ego z component of the (unnormalised) ray K^-1 [u, v, 1] is linear in (u, v);
+        # it tells which pixels see the sky and how far away the ground is (for haze).
+        k_inv = np.linalg.inv(cam.K)
+        a, b, c = cam.R.T[2] @ k_inv
+        u = (np.arange(width, dtype=np.float32) + 0.5) * np.float32(a)
+        v = (np.arange(height, dtype=np.float32) + 0.5) * np.float32(b) + np.float32(c)
+        dz = v[:, None] + u[None, :]
+        ray_norm = np.float32(np.linalg.norm(k_inv @ np.array([width / 2, height / 2, 1.0])))
+        sky = dz >= -1e-4
+        distance = np.float32(cam.center[2]) * ray_norm / np.maximum(-dz, np.float32(1e-4))
+        fog = 1.0 - np.exp(-distance / np.float32(450.0))
+        img = ground.astype(np.float32)
+        img += fog[..., None] * (haze - img)
+        if sky.any():
+            elevation = np.clip(dz / ray_norm * 4.0, 0, 1)[..., None]
+            zenith = np.array([95, 140, 205], np.float32) * self.site.brightness
+            img = np.where(sky[..., None], haze + (zenith - haze) * elevation, img)
+        return np.clip(img, 0, 255).astype(np.uint8)
+
+    # ------------------------------------------------------------------ cuboids
+
+    def _sun(self) -> np.ndarray:
+        az, el = math.radians(self.site.sun_azimuth_deg), math.radians(self.site.sun_elevation_deg)
+        return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+    def _vehicle_cuboids(self, objects) -> list[_Cuboid]:
+        cuboids = []
+        for index, (agent, centre, yaw) in enumerate(objects):
+            w, l, h = agent.size_wlh
+            if agent.kind in ("car", "van"):
+                # Body and cabin: the silhouette a detector sees, inside the annotated box.
+                body_h = h * 0.55
+                cuboids.append(_Cuboid(np.array([centre[0], centre[1], body_h / 2]), (w, l, body_h), yaw,
+                                       agent.color, index))
+                cabin_l = l * (0.55 if agent.kind == "car" else 0.8)
+                shift = -0.08 * l
+                cab_centre = np.array([centre[0] + shift * math.cos(yaw), centre[1] + shift * math.sin(yaw),
+                                       body_h + (h - body_h) / 2])
+                glass = tuple(0.55 * c + 20 for c in agent.color)
+                cuboids.append(_Cuboid(cab_centre, (w * 0.92, cabin_l, h - body_h), yaw, glass, index))
+            else:
+                cuboids.append(_Cuboid(centre, agent.size_wlh, yaw, agent.color, index))
+        return cuboids
+
+    def _draw_cuboids(self, image, id_buffer, cam: _Camera, objects, time_s: float) -> None:
+        """Painter's algorithm over all visible faces (far to near), vectorised up to the fill calls."""
+        cuboids = list(_structures(self.site)) + self._vehicle_cuboids(objects)
+        if not cuboids:
+            return
+        corners = np.stack([c.corners for c in cuboids])  # (N, 8, 3)
+        quads = corners[:, np.array(_FACES)]  # (N, 5, 4, 3)
+        face_centres = quads.mean(axis=2)
+        centres = np.stack([c.center for c in cuboids])[:, None, :]
+        normals = face_centres - centres
+        normals /= np.linalg.norm(normals, axis=-1, keepdims=True) + 1e-12
+        to_camera = cam.center - face_centres
+        visible = (normals * to_camera).sum(-1) > 0  # back-face culling
+        distance = np.linalg.norm(to_camera, axis=-1)
+        shade = 0.45 + 0.6 * np.clip(normals @ self._sun(), 0, None)  # (N, 5)
+        colors = np.array([c.color for c in cuboids])[:, None, :] * shade[..., None]
+        quads_cam = cam.to_cam(quads.reshape(-1, 3)).reshape(quads.shape)
+        cuboid_idx, face_idx = np.nonzero(visible)
+        order = np.argsort(-distance[cuboid_idx, face_idx], kind="stable")
+        for k in order:
+            i, j = cuboid_idx[k], face_idx[k]
+            poly_cam = quads_cam[i, j]
+            if (poly_cam[:, 2] < 0.2).any():
+                poly_cam = _clip_near(poly_cam)
+                if len(poly_cam) < 3:
+                    continue
+            pix = cam.pix(poly_cam)
+            color = tuple(float(min(255.0, ch)) for ch in colors[i, j])
+            _fill(image, pix, color)
+            _fill(id_buffer, pix, cuboids[i].object_index + 1)
+            if cuboids[i].windows and j != 0:
+                self._draw_windows(image, cam, quads[i, j], color)
+
+    def _draw_windows(self, image, cam: _Camera, quad: np.ndarray, wall_color) -> None:
+        """A grid of dark windows on a vertical building face (strong straight-line cues), in one fill call."""
+        bottom_a, bottom_b, top_b = quad[0], quad[1], quad[2]
+        along, up = bottom_b - bottom_a, top_b - bottom_b
+        width_m, height_m = np.linalg.norm(along), np.linalg.norm(up)
+        if width_m < 3 or height_m < 3 or np.linalg.norm(quad.mean(0) - cam.center) > 140:
+            return
+        along_u, up_u = along / width_m, up / height_m
+        floors = np.arange(1.0, height_m - 1.5, 3.2)
+        cols = np.arange(1.0, width_m - 1.5, 2.6)
+        origins = bottom_a + cols[None, :, None] * along_u + floors[:, None, None] * up_u  # (F, C, 3)
+        offsets = np.stack([np.zeros(3), along_u * 1.4, along_u * 1.4 + up_u * 1.6, up_u * 1.6])  # (4, 3)
+        windows = (origins.reshape(-1, 1, 3) + offsets[None]).reshape(-1, 3)
+        windows_cam = cam.to_cam(windows).reshape(-1, 4, 3)
+        in_front = (windows_cam[..., 2] > 0.2).all(axis=1)  # windows crossing the near plane are dropped
+        if not in_front.any():
+            return
+        pix = cam.pix(windows_cam[in_front].reshape(-1, 3)).reshape(-1, 4, 2)
+        pts = np.round(pix * (1 << _SUBPIXEL_BITS)).astype(np.int32)
+        cv2.fillPoly(image, list(pts), tuple(0.35 * c for c in wall_color), lineType=cv2.LINE_8, shift=_SUBPIXEL_BITS)
+
+    def _add_sensor_noise(self, image: np.ndarray, time_s: float) -> None:
+        height, width = image.shape[:2]
+        shift = int(time_s * 997) % 64
+        noise = self._noise[shift:shift + height, (shift * 7) % 64:(shift * 7) % 64 + width]
+        out = image.astype(np.int16) + noise.astype(np.int16)
+        np.clip(out, 0, 255, out=out)
+        image[:] = out.astype(np.uint8)
+
+    # ------------------------------------------------------------------ annotations
+
+    def _annotate(self, cam: _Camera, objects, id_buffer: np.ndarray) -> dict:
+        width, height = self.image_size
+        counts = np.bincount(id_buffer.ravel(), minlength=len(objects) + 1)
+        boxes_3d, classes, boxes_2d, trunc, occl = [], [], [], [], []
+        image_rect = np.array([[0, 0], [width, 0], [width, height], [0, height]], np.float32)
+        for index, (agent, centre, yaw) in enumerate(objects):
+            w, l, h = agent.size_wlh
+            corners = box_corners(np.array([[*centre, w, h, l, yaw]]))[0]
+            corners_cam = cam.to_cam(corners)
+            if (corners_cam[:, 2] <= 0.5).any():
+                continue  # partly behind the camera: not annotated, as in the data sets
+            pix = cam.pix(corners_cam)
+            x_min, y_min = pix.min(0)
+            x_max, y_max = pix.max(0)
+            full_area = (x_max - x_min) * (y_max - y_min)
+            cx_min, cy_min = max(x_min, 0.0), max(y_min, 0.0)
+            cx_max, cy_max = min(x_max, float(width)), min(y_max, float(height))
+            if cx_max - cx_min < 1 or cy_max - cy_min < 1:
+                continue  # outside the image
+            inside_area = (cx_max - cx_min) * (cy_max - cy_min)
+            truncation = 1.0 - inside_area / max(full_area, 1e-9)
+            hull = cv2.convexHull(pix.astype(np.float32))
+            area_in_image, _ = cv2.intersectConvexConvex(hull, image_rect)
+            visible = counts[index + 1]
+            if area_in_image < 1.0 or visible == 0:
+                continue  # fully hidden
+            visible_fraction = min(1.0, visible / area_in_image)
+            occluded = 1.0 - visible_fraction
+            level = 0 if occluded < 0.1 else (1 if occluded <= 0.5 else 2)
+            w, l, h = agent.size_wlh
+            boxes_3d.append([centre[0], centre[1], centre[2], w, h, l, yaw])
+            classes.append(_CLASS_SPECS[agent.kind][0])
+            boxes_2d.append([cx_min, cy_min, cx_max, cy_max])
+            trunc.append(truncation)
+            occl.append(level)
+        return {
+            "boxes_3d": np.array(boxes_3d, np.float64).reshape(-1, 7),
+            "classes": np.array(classes, dtype=object),
+            "boxes_2d": np.array(boxes_2d, np.float64).reshape(-1, 4),
+            "truncation": np.array(trunc, np.float64),
+            "occlusion": np.array(occl, np.int64),
+        }
