@@ -33,6 +33,7 @@ __all__ = [
     "rotation_to_euler",
     "apply_offset",
     "relative_offset",
+    "remove_offset",
     "invert_extrinsic",
     "camera_center",
     "project",
@@ -170,6 +171,23 @@ def apply_offset(T: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
     center = camera_center(T)
     r_d = offset_to_rotation(offset)
     return _compose_pose(r_d @ rot_cam_to_ego, center + offset[..., 3:])
+
+
+def remove_offset(T_moved: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+    """Undo :func:`apply_offset`: the extrinsic ``T`` with ``apply_offset(T, offset) == T_moved``.
+
+    A calibration error of ``offset`` hands a model ``remove_offset(T_true, offset)`` for an image taken at
+    ``T_true``; the model should then predict ``offset``.
+
+    Args:
+        T_moved: (..., 4, 4) ego->camera extrinsics.
+        offset: (..., 6) radians / metres, broadcastable against ``T_moved``.
+    """
+    _check_last_dims("T_moved", T_moved, (4, 4))
+    _check_last_dims("offset", offset, (6,))
+    rot_cam_to_ego = T_moved[..., :3, :3].transpose(-1, -2)
+    r_d = offset_to_rotation(offset)
+    return _compose_pose(r_d.transpose(-1, -2) @ rot_cam_to_ego, camera_center(T_moved) - offset[..., 3:])
 
 
 def relative_offset(T_from: torch.Tensor, T_to: torch.Tensor) -> torch.Tensor:

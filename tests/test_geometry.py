@@ -188,3 +188,10 @@ def test_display_units_round_trip():
     shown = g.offset_to_display(d)
     assert shown[2].item() == pytest.approx(1.0) and shown[5].item() == pytest.approx(0.3)
     assert torch.allclose(g.offset_from_display(shown), d)
+
+
+def test_remove_offset_undoes_apply_offset():
+    T = pole()
+    d = offset(roll=0.02, pitch=-0.01, yaw=0.04, tx=0.3, ty=-0.2, tz=0.5).expand(4, 6)
+    assert torch.allclose(g.remove_offset(g.apply_offset(T, d), d), T.expand(4, 4, 4), atol=1e-12)
+    assert torch.allclose(g.apply_offset(g.remove_offset(T, d), d), T.expand(4, 4, 4), atol=1e-12)

@@ -59,7 +59,9 @@ class Site:
     name: str
     height_m: float = 6.0
     depression_deg: float = 12.0
-    yaw_deg: float = 0.0  # heading of the camera relative to the road axis (the road runs along ego x when 0)
+    # Heading of the camera relative to the road axis. Keep 0 for the project's ego frame (x = the camera's
+    # heading); a non-zero value makes ego x the road axis instead (useful to test a misaligned frame).
+    yaw_deg: float = 0.0
     roll_deg: float = 0.0
     focal_px: float = 2000.0
     layout: str = "intersection"  # intersection | straight | t-junction
@@ -130,7 +132,6 @@ def random_site(rng: np.random.Generator, name: str = "random") -> Site:
         name=name,
         height_m=float(rng.uniform(4.0, 8.0)),
         depression_deg=float(rng.uniform(6.0, 20.0)),
-        yaw_deg=float(rng.normal(0.0, 2.0)),
         roll_deg=float(rng.normal(0.0, 0.5)),
         focal_px=float(rng.uniform(1700.0, 2300.0)),
         layout=layout,

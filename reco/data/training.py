@@ -1,0 +1,168 @@
+"""Training and validation frames for the model, and the calibration-error batches drawn from them.
+
+Synthetic frames are rendered once into an in-memory cache (saved beside the run so a resumed run does not
+render again) at the network's input size. Each frame's image is taken at a slightly jittered true pose
+around its site; every time a frame is drawn, a fresh calibration error ``d`` is sampled and the model is
+handed ``remove_offset(T_true, d)``: the image stays, only the extrinsic changes, and the target is ``d``.
+Sites mix the bundled installations with random ones, so the network must read the pose from the image
+rather than memorise one site.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from reco import geometry
+from reco.data.synthetic import SITES, SyntheticWorld, random_site
+from reco.model.config import DataConfig, PerturbConfig
+from reco.perturb import calibration_error, sample_offsets
+from reco.sample import Sample
+
+__all__ = ["FrameCache", "render_synthetic_frames", "load_or_render", "Batch", "make_batch", "resize_sample"]
+
+_FRAMES_PER_RANDOM_SITE = 10
+_BUNDLED_SHARE = 0.3
+
+
+@dataclass
+class FrameCache:
+    """Frames at the network size: images (N, H, W, 3) uint8, K (N, 3, 3), T_true (N, 4, 4) and annotations."""
+
+    images: np.ndarray
+    K: np.ndarray
+    T_true: np.ndarray
+    boxes_3d: list[np.ndarray]
+    classes: list[np.ndarray]
+    boxes_2d: list[np.ndarray]
+    truncation: list[np.ndarray]
+    occlusion: list[np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def save(self, path: Path) -> None:
+        tmp = path.with_suffix(".tmp.npz")
+        counts = np.array([len(b) for b in self.boxes_3d])
+        np.savez(tmp, images=self.images, K=self.K, T_true=self.T_true, counts=counts,
+                 boxes_3d=np.concatenate(self.boxes_3d + [np.zeros((0, 7))]),
+                 classes=np.concatenate([c.astype(str) for c in self.classes] + [np.zeros(0, str)]),
+                 boxes_2d=np.concatenate(self.boxes_2d + [np.zeros((0, 4))]),
+                 truncation=np.concatenate(self.truncation + [np.zeros(0)]),
+                 occlusion=np.concatenate(self.occlusion + [np.zeros(0, np.int64)]))
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: Path) -> "FrameCache":
+        with np.load(path, allow_pickle=False) as z:
+            splits = np.cumsum(z["counts"])[:-1]
+            return cls(z["images"], z["K"], z["T_true"], np.split(z["boxes_3d"], splits),
+                       [c.astype(object) for c in np.split(z["classes"], splits)], np.split(z["boxes_2d"], splits),
+                       np.split(z["truncation"], splits), np.split(z["occlusion"], splits))
+
+    @classmethod
+    def from_samples(cls, samples: list[Sample], T_true: list[np.ndarray]) -> "FrameCache":
+        return cls(np.stack([s.image for s in samples]), np.stack([s.K for s in samples]), np.stack(T_true),
+                   [s.boxes_3d for s in samples], [s.classes for s in samples], [s.boxes_2d for s in samples],
+                   [s.truncation for s in samples], [s.occlusion for s in samples])
+
+
+def _site_for(index: int, seed: int, sites: str):
+    if sites == "bundled":
+        names = list(SITES)
+        return SITES[names[index % len(names)]]
+    if sites not in ("random", "mixed"):
+        names = [n.strip() for n in sites.split(",")]
+        unknown = [n for n in names if n not in SITES]
+        if unknown:
+            raise ValueError(f"data.sites: unknown site(s) {unknown}; bundled: {', '.join(SITES)}")
+        return SITES[names[index % len(names)]]
+    group = index // _FRAMES_PER_RANDOM_SITE
+    if sites == "mixed" and (group * 0.618034) % 1.0 < _BUNDLED_SHARE:
+        names = list(SITES)
+        return SITES[names[group % len(names)]]
+    return random_site(np.random.default_rng((seed, group)), name=f"random-{seed}-{group}")
+
+
+def render_synthetic_frames(cfg: DataConfig, count: int, image_size: tuple[int, int], seed: int,
+                            progress: Callable[[int, int], None] | None = None) -> FrameCache:
+    """``count`` frames of the synthetic world at ``image_size`` with true-pose jitter (see module doc)."""
+    rng = np.random.default_rng((seed, 1))
+    samples, poses = [], []
+    world = None
+    for i in range(count):
+        site = _site_for(i, seed, cfg.sites)
+        traffic_seed = int(seed * 100_003 + i // _FRAMES_PER_RANDOM_SITE)
+        if world is None or world.site != site or world.seed != traffic_seed:
+            world = SyntheticWorld(site, image_size=image_size, seed=traffic_seed)
+        jitter = np.concatenate([np.radians(rng.normal(0, cfg.pose_jitter_deg, 3)), rng.normal(0, cfg.pose_jitter_m, 3)])
+        sample = world.render(float(rng.uniform(0, 600)), jitter)
+        samples.append(sample)
+        poses.append(geometry.apply_offset(torch.from_numpy(sample.T_nominal), torch.from_numpy(jitter)).numpy())
+        if progress:
+            progress(i + 1, count)
+    return FrameCache.from_samples(samples, poses)
+
+
+def load_or_render(path: Path, cfg: DataConfig, count: int, image_size, seed: int, progress=None) -> FrameCache:
+    if path.exists():
+        cache = FrameCache.load(path)
+        if len(cache) == count and cache.images.shape[2] == image_size[0] and cache.images.shape[1] == image_size[1]:
+            return cache
+    cache = render_synthetic_frames(cfg, count, image_size, seed, progress)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cache.save(path)
+    return cache
+
+
+def resize_sample(sample: Sample, image_size: tuple[int, int]) -> Sample:
+    """The sample at another image size (K, 2D boxes scaled with it); used for data-set frames."""
+    import cv2
+
+    width, height = image_size
+    sx, sy = width / sample.image.shape[1], height / sample.image.shape[0]
+    if math.isclose(sx, 1.0) and math.isclose(sy, 1.0):
+        return sample
+    scale = np.diag([sx, sy, 1.0])
+    image = cv2.resize(sample.image, (width, height), interpolation=cv2.INTER_AREA)
+    return Sample(image=image, K=scale @ sample.K, T_nominal=sample.T_nominal, boxes_3d=sample.boxes_3d,
+                  classes=sample.classes, boxes_2d=sample.boxes_2d * np.array([sx, sy, sx, sy]),
+                  truncation=sample.truncation, occlusion=sample.occlusion, offset_true=sample.offset_true,
+                  timestamp_s=sample.timestamp_s, camera=sample.camera, sample_id=sample.sample_id)
+
+
+@dataclass
+class Batch:
+    images: torch.Tensor  # (B, H, W, 3) uint8
+    K: torch.Tensor  # (B, 3, 3)
+    T_given: torch.Tensor  # (B, 4, 4) the (wrong) calibration handed to the model
+    offset_true: torch.Tensor  # (B, 6) rad/m: what the model should predict
+    boxes_3d: list[np.ndarray]
+    classes: list[np.ndarray]
+    boxes_2d: list[np.ndarray]
+    truncation: list[np.ndarray]
+    occlusion: list[np.ndarray]
+
+
+def make_batch(cache: FrameCache, indices: np.ndarray, perturb: PerturbConfig, rng: np.random.Generator,
+               offsets: np.ndarray | None = None) -> Batch:
+    """A batch with a fresh calibration error per frame (or the given ``offsets`` (B, 6) rad/m)."""
+    indices = np.asarray(indices)
+    d = sample_offsets(rng, perturb, len(indices)) if offsets is None else np.asarray(offsets, np.float64)
+    T_given = calibration_error(cache.T_true[indices], d)
+    return Batch(
+        images=torch.from_numpy(cache.images[indices]),
+        K=torch.from_numpy(cache.K[indices]).float(),
+        T_given=torch.from_numpy(T_given).float(),
+        offset_true=torch.from_numpy(d).float(),
+        boxes_3d=[cache.boxes_3d[i] for i in indices],
+        classes=[cache.classes[i] for i in indices],
+        boxes_2d=[cache.boxes_2d[i] for i in indices],
+        truncation=[cache.truncation[i] for i in indices],
+        occlusion=[cache.occlusion[i] for i in indices],
+    )

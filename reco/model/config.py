@@ -1,0 +1,159 @@
+"""Small, typed configuration of the model, its data and its training, read from TOML files.
+
+Bundled configs live in ``reco/configs/`` (``cpu-default``, ``tiny``, ``paper-r50``); a user passes a
+name or a path. Every field has a default, so a config file only says what differs.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+__all__ = ["ModelConfig", "DataConfig", "PerturbConfig", "TrainConfig", "Config", "load_config", "config_from_dict",
+           "bundled_configs"]
+
+VARIANTS = ("none", "global", "hard", "soft")
+
+
+@dataclass
+class ModelConfig:
+    backbone_depth: int = 18
+    backbone_width: float = 0.5
+    feature_channels: int = 64  # H_I, the aggregated image feature map (stride 8)
+    bev_channels: int = 32
+    image_size: tuple[int, int] = (480, 272)  # (width, height) the network sees
+    bev_x_m: tuple[float, float] = (0.0, 102.4)
+    bev_y_m: tuple[float, float] = (-51.2, 51.2)
+    bev_cell_m: float = 0.8
+    sample_heights_m: tuple[float, ...] = (0.3, 0.9, 1.6, 2.6)
+    regions: int = 2  # k: k-1 boundaries
+    boundary_priors_m: tuple[float, ...] = (20.0,)  # one per boundary (20, 40, ... in the paper)
+    boundary_range_m: float = 10.0  # b = prior + range * tanh(U_b Z)
+    tau_m: float = 0.5
+    variant: str = "soft"  # none | global | hard | soft
+    latent_dim: int = 256
+    pose_grid: tuple[int, int] = (6, 10)  # (rows, cols) of the position-sensitive pooled map
+    # Output scale of the pose head per axis (rad, rad, rad, m, m, m): the head predicts O(1) numbers.
+    pose_scale: tuple[float, ...] = (0.035, 0.035, 0.05, 0.5, 0.5, 1.0)
+    classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
+    bev_encoder_layers: int = 3
+    max_detections: int = 100
+    score_threshold: float = 0.1
+    nms_iou: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"model.variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.regions < 1:
+            raise ValueError("model.regions must be at least 1")
+        if self.variant == "global":
+            self.regions = 1
+        if len(self.boundary_priors_m) < self.regions - 1:
+            step = 20.0
+            self.boundary_priors_m = tuple(step * (i + 1) for i in range(self.regions - 1))
+        self.boundary_priors_m = tuple(self.boundary_priors_m[: self.regions - 1])
+        if len(self.pose_scale) != 6:
+            raise ValueError("model.pose_scale needs 6 numbers (roll, pitch, yaw rad; tx, ty, tz m)")
+        if self.tau_m <= 0:
+            raise ValueError("model.tau_m must be positive")
+
+
+@dataclass
+class PerturbConfig:
+    """Calibration-error distribution per axis: N(mean, sigma) mixed with U(-uniform, uniform).
+
+    Degrees for roll/pitch/yaw, metres for tx/ty/tz. ``uniform_fraction`` of the draws are uniform.
+    """
+
+    mean: dict[str, float] = field(default_factory=dict)
+    sigma: dict[str, float] = field(default_factory=dict)
+    uniform: dict[str, float] = field(default_factory=dict)
+    uniform_fraction: float = 0.5
+
+
+@dataclass
+class DataConfig:
+    source: str = "synthetic"  # synthetic | dair:/path | rope3d:/path
+    train_frames: int = 4000
+    val_frames: int = 400
+    sites: str = "random"  # random | bundled | a comma-separated list of site names
+    pose_jitter_deg: float = 1.0  # true pose spread of the rendered images around the site (rotations)
+    pose_jitter_m: float = 0.2
+    seed: int = 0
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 20000
+    batch_size: int = 8
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 200
+    lambda_rep: float = 0.1
+    lambda_offset: float = 1.0  # direct offset loss (0 = the paper's configuration)
+    lambda_boundary: float = 0.0
+    checkpoint_every: int = 250
+    log_every: int = 25
+    threads: int = 2
+    seed: int = 0
+    perturb: PerturbConfig = field(default_factory=PerturbConfig)
+
+
+@dataclass
+class Config:
+    name: str = "custom"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _build(cls, values: dict[str, Any], where: str):
+    known = {f.name: f for f in fields(cls)}
+    unknown = set(values) - set(known)
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+    kwargs = {}
+    for name, value in values.items():
+        default = getattr(cls(), name) if name in known else None
+        if is_dataclass(default):
+            kwargs[name] = _build(type(default), value, f"{where}.{name}")
+        elif isinstance(default, tuple):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def config_from_dict(values: dict[str, Any], where: str = "config") -> Config:
+    """A :class:`Config` from nested plain values (a TOML document or a checkpoint's stored config)."""
+    return _build(Config, values, where)
+
+
+def bundled_configs() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("reco.configs").iterdir() if p.name.endswith(".toml"))
+
+
+def load_config(name_or_path: str | Path) -> Config:
+    """A bundled config by name (``cpu-default``, ``tiny``, ``paper-r50``) or a TOML file by path."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise ValueError(f"{path}: config file not found")
+        text, where = path.read_text(), str(path)
+    else:
+        bundled = resources.files("reco.configs") / f"{name_or_path}.toml"
+        if not bundled.is_file():
+            raise ValueError(f"unknown config {name_or_path!r}; bundled: {', '.join(bundled_configs())}")
+        text, where = bundled.read_text(), f"config {name_or_path}"
+    try:
+        values = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{where}: not valid TOML ({exc})") from None
+    values.setdefault("name", path.stem if path.suffix == ".toml" else str(name_or_path))
+    return config_from_dict(values, where)

@@ -1,0 +1,159 @@
+"""CenterPoint-style dense BEV detection: class heatmaps and per-cell box regression.
+
+Regression channels per cell: ``dx, dy`` (centre inside the cell, in cells), ``z`` (m), ``log w, log h,
+log l`` (m), ``sin yaw, cos yaw``. Targets are Gaussian peaks at the cells holding box centres; the loss
+is the Gaussian focal loss of CornerNet/CenterPoint plus L1 at the peaks. Decoding keeps 3x3 local maxima,
+takes the top scores and removes overlaps with an exact rotated-BEV-IoU NMS.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from reco.evaluation.iou import rotated_bev_iou
+
+__all__ = ["CenterHead", "build_targets", "focal_loss", "decode_detections", "REG_CHANNELS"]
+
+REG_CHANNELS = 8
+
+
+def _conv(in_ch: int, out_ch: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(in_ch, out_ch, 3, padding=1, bias=False), nn.BatchNorm2d(out_ch), nn.ReLU(inplace=True))
+
+
+class CenterHead(nn.Module):
+    def __init__(self, in_channels: int, num_classes: int, mid_channels: int = 32):
+        super().__init__()
+        self.shared = _conv(in_channels, mid_channels)
+        self.heatmap = nn.Sequential(_conv(mid_channels, mid_channels), nn.Conv2d(mid_channels, num_classes, 1))
+        self.regression = nn.Sequential(_conv(mid_channels, mid_channels), nn.Conv2d(mid_channels, REG_CHANNELS, 1))
+        nn.init.constant_(self.heatmap[-1].bias, -2.19)  # prior probability 0.1, as in CenterNet
+
+    def forward(self, bev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.shared(bev)
+        return self.heatmap(x), self.regression(x)
+
+
+def _gaussian_radius(length_cells: float, width_cells: float, min_overlap: float = 0.1) -> float:
+    """CenterNet's radius such that a box displaced within it keeps IoU >= min_overlap with the truth."""
+    h, w = length_cells, width_cells
+    b1, c1 = h + w, w * h * (1 - min_overlap) / (1 + min_overlap)
+    r1 = (b1 + math.sqrt(b1**2 - 4 * c1)) / 2
+    b2, c2 = 2 * (h + w), (1 - min_overlap) * w * h
+    r2 = (b2 + math.sqrt(b2**2 - 16 * c2)) / 2
+    a3, b3, c3 = 4 * min_overlap, -2 * min_overlap * (h + w), (min_overlap - 1) * w * h
+    r3 = (b3 + math.sqrt(b3**2 - 4 * a3 * c3)) / 2
+    return min(r1, r2, r3)
+
+
+def build_targets(boxes_list, classes_list, class_names, bev_x_m, bev_y_m, cell_m, bev_shape, max_objects=128):
+    """Dense targets for a batch.
+
+    Args:
+        boxes_list: per sample (N_i, 7) numpy boxes in the ego frame. classes_list: per sample (N_i,) names.
+
+    Returns:
+        dict of tensors: heatmap (B, C, Hb, Wb), index (B, M) flat cell index, regression (B, M, 8), mask (B, M).
+    """
+    hb, wb = bev_shape
+    b = len(boxes_list)
+    heat = np.zeros((b, len(class_names), hb, wb), np.float32)
+    index = np.zeros((b, max_objects), np.int64)
+    reg = np.zeros((b, max_objects, REG_CHANNELS), np.float32)
+    mask = np.zeros((b, max_objects), np.float32)
+    lookup = {c: i for i, c in enumerate(class_names)}
+    rows = np.arange(hb)[:, None]
+    cols = np.arange(wb)[None, :]
+    for s, (boxes, classes) in enumerate(zip(boxes_list, classes_list)):
+        m = 0
+        for box, cls in zip(boxes, classes):
+            if cls not in lookup or m >= max_objects:
+                continue
+            x, y, z, w, h, l, yaw = box
+            fx, fy = (x - bev_x_m[0]) / cell_m, (y - bev_y_m[0]) / cell_m
+            i, j = int(math.floor(fx)), int(math.floor(fy))
+            if not (0 <= i < hb and 0 <= j < wb):
+                continue
+            radius = max(1.0, _gaussian_radius(l / cell_m, w / cell_m))
+            sigma = (2 * radius + 1) / 6
+            r = int(math.ceil(radius))
+            i0, i1, j0, j1 = max(0, i - r), min(hb, i + r + 1), max(0, j - r), min(wb, j + r + 1)
+            g = np.exp(-((rows[i0:i1] - i) ** 2 + (cols[:, j0:j1] - j) ** 2) / (2 * sigma**2))
+            c = lookup[cls]
+            np.maximum(heat[s, c, i0:i1, j0:j1], g, out=heat[s, c, i0:i1, j0:j1])
+            index[s, m] = i * wb + j
+            reg[s, m] = [fx - i, fy - j, z, math.log(w), math.log(h), math.log(l), math.sin(yaw), math.cos(yaw)]
+            mask[s, m] = 1.0
+            m += 1
+    return {"heatmap": torch.from_numpy(heat), "index": torch.from_numpy(index), "regression": torch.from_numpy(reg),
+            "mask": torch.from_numpy(mask)}
+
+
+def focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, beta: float = 4.0) -> torch.Tensor:
+    """Gaussian focal loss (CornerNet), normalised by the number of peaks."""
+    prob = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
+    pos = target.eq(1).float()
+    neg = 1.0 - pos
+    pos_loss = -torch.log(prob) * (1 - prob) ** alpha * pos
+    neg_loss = -torch.log(1 - prob) * prob**alpha * (1 - target) ** beta * neg
+    return (pos_loss.sum() + neg_loss.sum()) / pos.sum().clamp(min=1.0)
+
+
+def regression_loss(regression: torch.Tensor, targets: dict) -> torch.Tensor:
+    """L1 between predicted and target regression at the centre cells."""
+    b, ch = regression.shape[:2]
+    flat = regression.view(b, ch, -1).transpose(1, 2)  # (B, cells, 8)
+    pred = flat.gather(1, targets["index"][..., None].expand(-1, -1, ch))
+    mask = targets["mask"][..., None]
+    return (F.l1_loss(pred, targets["regression"], reduction="none") * mask).sum() / (mask.sum() * ch).clamp(min=1.0)
+
+
+def _nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
+    order = np.argsort(-scores)
+    keep = []
+    if len(order) == 0:
+        return np.zeros(0, np.int64)
+    iou = rotated_bev_iou(boxes[order], boxes[order])
+    suppressed = np.zeros(len(order), bool)
+    for a in range(len(order)):
+        if suppressed[a]:
+            continue
+        keep.append(order[a])
+        suppressed |= iou[a] > iou_threshold
+    return np.array(keep, np.int64)
+
+
+def decode_detections(heatmap: torch.Tensor, regression: torch.Tensor, class_names, bev_x_m, bev_y_m, cell_m,
+                      max_detections: int = 100, score_threshold: float = 0.1, nms_iou: float = 0.1) -> list[dict]:
+    """Per sample: ``boxes_3d`` (N, 7) ego frame, ``scores`` (N,), ``classes`` (N,) names."""
+    b, c, hb, wb = heatmap.shape
+    prob = torch.sigmoid(heatmap)
+    peaks = prob * (F.max_pool2d(prob, 3, 1, 1) == prob)
+    scores, flat = peaks.view(b, -1).topk(min(max_detections, c * hb * wb))
+    out = []
+    for s in range(b):
+        keep = scores[s] >= score_threshold
+        idx = flat[s][keep]
+        cls = (idx // (hb * wb)).numpy()
+        cell = idx % (hb * wb)
+        i, j = (cell // wb).float(), (cell % wb).float()
+        reg = regression[s].view(REG_CHANNELS, -1)[:, cell]
+        x = bev_x_m[0] + (i + reg[0]) * cell_m
+        y = bev_y_m[0] + (j + reg[1]) * cell_m
+        size = torch.exp(reg[3:6].clamp(-5, 5))
+        yaw = torch.atan2(reg[6], reg[7])
+        boxes = torch.stack([x, y, reg[2], size[0], size[1], size[2], yaw], 1).numpy().astype(np.float64)
+        sc = scores[s][keep].numpy().astype(np.float64)
+        kept = []
+        for k in np.unique(cls):
+            members = np.nonzero(cls == k)[0]
+            kept.extend(members[_nms(boxes[members], sc[members], nms_iou)])
+        kept = np.array(sorted(kept, key=lambda q: -sc[q]), np.int64)
+        out.append({"boxes_3d": boxes[kept].reshape(-1, 7), "scores": sc[kept],
+                    "classes": np.array([class_names[q] for q in cls[kept]], dtype=object)})
+    return out
