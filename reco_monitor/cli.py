@@ -105,5 +105,86 @@ def bench_render_cmd(size: str, frames: int) -> None:
     click.echo(f"{'mean':<16} {mean:>9.1f}")
 
 
+def _preset_names() -> list[str]:
+    from reco_monitor.scenario import list_presets
+
+    return list_presets()
+
+
+@main.command()
+@click.option("--scenario", "scenario_path", type=click.Path(dir_okay=False), help="Scenario TOML file.")
+@click.option("--preset", type=click.Choice(_preset_names()), help="A bundled scenario instead of a file.")
+@click.option("-o", "--out", "out_path", required=True, type=click.Path(dir_okay=False), help="Output .mcap log.")
+@click.option("--encoding", type=click.Choice(["protobuf", "json", "ros2"]), default="protobuf", show_default=True,
+              help="Message encoding: Foxglove protobuf schemas, Foxglove JSON, or ROS 2 CDR.")
+@click.option("--compression", type=click.Choice(["zstd", "lz4", "none"]), default="zstd", show_default=True,
+              help="MCAP chunk compression.")
+@click.option("--jpeg-quality", type=click.IntRange(1, 100), default=80, show_default=True, help="JPEG quality.")
+@click.option("--image-format", type=click.Choice(["jpeg", "png"]), default="jpeg", show_default=True)
+@click.option("--image-size", default=None, help="Override the scenario's image size, WIDTHxHEIGHT.")
+@click.option("--duration", "duration_s", type=float, default=None, help="Override the scenario's duration, seconds.")
+@click.option("--seed", type=int, default=None, help="Override the scenario's seed.")
+@click.option("--republish", "republish_s", type=float, default=10.0, show_default=True,
+              help="Republish calibration and transforms every this many seconds (0: only at start and changes).")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+def simulate(scenario_path: str | None, preset: str | None, out_path: str, encoding: str, compression: str,
+             jpeg_quality: int, image_format: str, image_size: str | None, duration_s: float | None,
+             seed: int | None, republish_s: float, quiet: bool) -> None:
+    """Render a scenario of scripted calibration faults into an MCAP log with ground truth.
+
+    Images are rendered at the true (perturbed) pose; the calibration and transform topics carry the
+    nominal calibration, as a real roadside unit would. Ground truth (true offset per frame, episode
+    labels, 3D boxes) goes on /ground_truth/<camera>/... topics; the scenario is stored in the metadata.
+    Presets: calm, jitter, drift-yaw, drift-z, remount-step, mixed, two-cameras.
+    """
+    import sys
+
+    from tqdm import tqdm
+
+    from reco_monitor.scenario import ScenarioError, load_preset, load_scenario
+    from reco_monitor.simulate import simulate as run_simulation
+
+    if (scenario_path is None) == (preset is None):
+        raise UserError("give exactly one of --scenario FILE or --preset NAME")
+    try:
+        scenario = load_scenario(scenario_path) if scenario_path else load_preset(preset)
+        if image_size or duration_s is not None or seed is not None:
+            scenario = scenario.with_overrides(image_size=parse_size(image_size) if image_size else None,
+                                               duration_s=duration_s, seed=seed)
+    except ScenarioError as exc:
+        raise UserError(str(exc)) from None
+    bar = tqdm(total=scenario.n_frames, unit="frame", disable=quiet, file=sys.stderr, desc=scenario.name)
+
+    def progress(done: int, total: int) -> None:
+        bar.update(done - bar.n)
+
+    try:
+        result = run_simulation(scenario, out_path, encoding=encoding, compression=compression,
+                                jpeg_quality=jpeg_quality, image_format=image_format,
+                                republish_s=republish_s if republish_s > 0 else None, progress=progress)
+    except OSError as exc:
+        raise UserError(f"{out_path}: cannot write: {exc.strerror or exc}") from None
+    finally:
+        bar.close()
+    cams = ", ".join(result.cameras)
+    click.echo(f"wrote {result.path}: {len(result.cameras)} camera(s) ({cams}), {result.frames_per_camera} frames "
+               f"each over {scenario.duration_s:g} s, {result.size_bytes / 1e6:.2f} MB ({encoding}, {compression})")
+
+
+@main.command()
+@click.argument("log", type=click.Path(dir_okay=False))
+def info(log: str) -> None:
+    """Describe an MCAP log: cameras, topics (schema, message count), duration, image size and format,
+    calibration (camera height above ground, depression angle), ground truth. Uses the MCAP summary when
+    there is one and says when it had to scan the file."""
+    from reco_monitor.logs import LogError, open_log
+
+    try:
+        reader = open_log(log)
+    except LogError as exc:
+        raise UserError(str(exc)) from None
+    click.echo(reader.describe())
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -1,0 +1,184 @@
+"""Scenario -> synthetic world -> MCAP log with ground truth (the ``reco-monitor simulate`` command).
+
+For every frame of every camera the image is rendered at the *true* pose (the scenario's perturbations
+and noise applied to the nominal pose) while the calibration and transform topics carry the calibration
+the unit believes in, as a real roadside unit would. What is written, at each frame time ``t``:
+
+1. at ``t = 0`` the intrinsics of each camera and the nominal extrinsics (latched); again whenever the
+   scenario recalibrates a camera, and every ``republish_s`` seconds (default 10 s, as recorders that
+   republish latched topics do; ``None`` disables it);
+2. the JPEG (or PNG) image of each camera;
+3. the ground truth of each camera: the true offset from the calibration in force (degrees / metres) with
+   the episodes in progress, and the 3D boxes of the traffic.
+
+Log times start at :data:`BASE_TIME_NS` (fixed, so the output is byte-for-byte deterministic for a given
+scenario, seed and options). The scenario TOML is stored in the metadata record ``scenario``
+(key ``toml``), and every camera's episode list in the record ``episodes`` (one JSON list per camera).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+import torch
+
+from reco.geometry import apply_offset, relative_offset
+from reco_monitor import __version__
+from reco_monitor.logs.writer import COMPRESSIONS, ENCODINGS, LogWriter
+from reco_monitor.scenario import Scenario
+
+__all__ = ["BASE_TIME_NS", "SimulationResult", "simulate", "encode_image"]
+
+#: Log time of the first frame: 2026-01-01T00:00:00Z.
+BASE_TIME_NS = 1_767_225_600 * 1_000_000_000
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """What :func:`simulate` wrote: the file, its size in bytes, cameras and frames per camera."""
+
+    path: Path
+    scenario: Scenario
+    encoding: str
+    compression: str
+    cameras: tuple[str, ...]
+    frames_per_camera: int
+    size_bytes: int
+    messages: int
+
+
+def encode_image(rgb: np.ndarray, image_format: str = "jpeg", jpeg_quality: int = 80) -> bytes:
+    """Compress an (H, W, 3) uint8 RGB image to JPEG (quality 1-100) or PNG bytes."""
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    if image_format == "jpeg":
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    elif image_format == "png":
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    else:
+        raise ValueError(f"image_format must be 'jpeg' or 'png', got {image_format!r}")
+    if not ok:
+        raise RuntimeError(f"OpenCV could not encode a {rgb.shape} image as {image_format}")
+    return buf.tobytes()
+
+
+def _default_world_factory(camera, image_size: tuple[int, int]):
+    from reco.data.synthetic import SyntheticWorld
+
+    return SyntheticWorld(site=camera.make_site(), image_size=image_size, seed=camera.seed, camera=camera.name)
+
+
+def simulate(
+    scenario: Scenario,
+    out_path: str | os.PathLike,
+    *,
+    encoding: str = "protobuf",
+    compression: str = "zstd",
+    jpeg_quality: int = 80,
+    image_format: str = "jpeg",
+    republish_s: float | None = 10.0,
+    chunk_duration_s: float = 1.0,
+    progress: Callable[[int, int], None] | None = None,
+    world_factory: Callable[[Any, tuple[int, int]], Any] | None = None,
+) -> SimulationResult:
+    """Render a scenario into an MCAP log.
+
+    Args:
+        scenario: a parsed scenario (:func:`reco_monitor.scenario.load_scenario` / ``load_preset``).
+        out_path: the ``.mcap`` to write; written to ``<out>.part`` first and renamed when complete.
+        encoding: "protobuf" (Foxglove schemas), "json" or "ros2" (CDR).
+        compression: chunk compression "zstd", "lz4" or "none".
+        jpeg_quality: 1-100.  image_format: "jpeg" or "png".
+        republish_s: republish calibration and transforms this often (seconds of log time); None: only at
+            the start and at recalibrations.
+        chunk_duration_s: log time per chunk (what a truncated file loses at most).
+        progress: called as ``progress(frames_done, frames_total)`` after every frame time (all cameras).
+        world_factory: ``(CameraScenario, (width, height)) -> world`` with ``K``, ``T_nominal`` and
+            ``render(time_s, offset_true)``; default the synthetic world of ``reco.data.synthetic``.
+
+    Returns:
+        a :class:`SimulationResult`.
+    """
+    if encoding not in ENCODINGS:
+        raise ValueError(f"unknown encoding {encoding!r}; use one of {', '.join(ENCODINGS)}")
+    if compression not in COMPRESSIONS:
+        raise ValueError(f"unknown compression {compression!r}; use one of {', '.join(COMPRESSIONS)}")
+    if not 1 <= int(jpeg_quality) <= 100:
+        raise ValueError(f"jpeg_quality must be in 1..100, got {jpeg_quality}")
+    if republish_s is not None and republish_s <= 0:
+        raise ValueError(f"republish_s must be positive or None, got {republish_s}")
+    factory = world_factory or _default_world_factory
+    out = Path(out_path)
+    part = out.with_name(out.name + ".part")
+    n = scenario.n_frames
+    times_ns = [BASE_TIME_NS + int(round(i * 1e9 / scenario.fps)) for i in range(n)]
+    cams = []
+    for cam in scenario.cameras:
+        world = factory(cam, scenario.image_size)
+        timeline = scenario.timeline(cam)
+        T0 = torch.from_numpy(np.asarray(world.T_nominal, dtype=np.float64))
+        cams.append((cam, world, timeline, T0, set(timeline.nominal_changes())))
+    republish_every = None if republish_s is None else max(1, int(round(republish_s * scenario.fps)))
+
+    try:
+        messages = _write(scenario, part, cams, times_ns, encoding, compression, jpeg_quality, image_format,
+                          republish_every, chunk_duration_s, progress)
+    except BaseException:
+        part.unlink(missing_ok=True)  # no half-written log left behind (Ctrl-C included)
+        raise
+    os.replace(part, out)
+    return SimulationResult(out, scenario, encoding, compression, tuple(c.name for c in scenario.cameras), n,
+                            out.stat().st_size, messages)
+
+
+def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], encoding: str, compression: str,
+           jpeg_quality: int, image_format: str, republish_every: int | None, chunk_duration_s: float,
+           progress: Callable[[int, int], None] | None) -> int:
+    n = len(times_ns)
+    with LogWriter(part, encoding=encoding, compression=compression, chunk_duration_s=chunk_duration_s) as writer:
+        writer.add_metadata("scenario", {"toml": scenario.text, "name": scenario.name, "source": scenario.source,
+                                         "seed": str(scenario.seed)})
+        writer.add_metadata("episodes", {cam.name: json.dumps([e.to_dict() for e in cam.episodes()])
+                                         for cam in scenario.cameras})
+        writer.add_metadata("reco-monitor", {
+            "generator": "reco-monitor simulate", "version": __version__, "encoding": encoding,
+            "image_format": image_format, "jpeg_quality": str(int(jpeg_quality)), "fps": repr(float(scenario.fps)),
+            "image_size": f"{scenario.image_size[0]}x{scenario.image_size[1]}",
+            "republish_every_frames": "none" if republish_every is None else str(republish_every),
+        })
+        for cam, world, _, T0, _ in cams:
+            width, height = scenario.image_size
+            writer.add_camera(cam.name, width, height, np.asarray(world.K), T0.numpy())
+        for i in range(n):
+            t_ns = times_ns[i]
+            t_s = i / scenario.fps
+            republish = i == 0 or (republish_every is not None and i % republish_every == 0)
+            nominal_now = {}
+            for cam, world, timeline, T0, changes in cams:
+                if republish or i in changes:
+                    nominal_now[cam.name] = apply_offset(T0, torch.from_numpy(timeline.nominal_rad_m(i))).numpy()
+                    writer.write_calibration(t_ns, cam.name)
+            if nominal_now:  # one transforms message for every camera due
+                writer.write_transform(t_ns, list(nominal_now), T_nominal=nominal_now)
+            for cam, world, timeline, T0, _ in cams:
+                offset_render = timeline.offset_rad_m(i)
+                sample = world.render(t_s, offset_render)
+                writer.write_image(cam.name, t_ns, encode_image(sample.image, image_format, jpeg_quality), image_format)
+                nominal = timeline.nominal_rad_m(i)
+                if np.any(nominal != 0):
+                    # After a recalibration the truth is measured from the new calibration.
+                    T_nom = apply_offset(T0, torch.from_numpy(nominal))
+                    T_true = apply_offset(T0, torch.from_numpy(offset_render))
+                    offset_true = relative_offset(T_nom, T_true).numpy()
+                else:
+                    offset_true = offset_render
+                writer.write_ground_truth(cam.name, t_ns, offset_true, timeline.episodes_at(i), boxes=sample,
+                                          frame_index=i, t_s=t_s)
+            if progress is not None:
+                progress(i + 1, n)
+        return writer.messages_written
