@@ -66,5 +66,88 @@ def train(config_name: str, run_dir: str | None, fresh: bool, max_minutes: float
     click.echo(f"{state} at step {result['step']} in {result['seconds'] / 60:.1f} min: {out}")
 
 
+def _floats(value: str) -> list[float]:
+    try:
+        return [float(v) for v in value.split(",") if v.strip()]
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated numbers, got {value!r}") from None
+
+
+@main.command()
+@click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
+              help="Checkpoint file (default: the bundled default model).")
+@click.option("--variant", type=click.Choice(["none", "global", "hard", "soft"]), multiple=True,
+              help="Compensation variant(s) to evaluate (default: the checkpoint's). Repeat for several.")
+@click.option("--data", "data_spec", default="synthetic:val", show_default=True,
+              help="synthetic:val, dair:/path/to/DAIR-V2X-I or rope3d:/path/to/Rope3D.")
+@click.option("--perturb", default="yaw", show_default=True,
+              help="Axis with the calibration error (roll, pitch, yaw, tx, ty, tz), 'pitch-roll' (the paper's "
+                   "N(1, 1.67) deg on both) or 'none'.")
+@click.option("--mean", "means", default="0", show_default=True, help="Comma-separated mean shifts (deg or m).")
+@click.option("--sigma", default=0.5, show_default=True, help="Spread of the calibration error (deg or m).")
+@click.option("--limit", type=int, default=None, help="Evaluate only the first N frames.")
+@click.option("--batch-size", default=8, show_default=True)
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), default=None, help="Write results.json here.")
+def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch_size, out_path) -> None:
+    """AP|R40 (3D IoU; easy/moderate/hard), offset error and frames/s per perturbation setting."""
+    import sys
+
+    import torch
+    from tqdm import tqdm
+
+    from reco.evaluate import Setting, evaluate as run_evaluation, frames_from_source, validation_frames
+    from reco.geometry import AXES
+    from reco.model.checkpoint import CheckpointError, load_model
+
+    if perturb not in (*AXES, "pitch-roll", "none"):
+        raise UserError(f"--perturb {perturb!r}: use one of {', '.join(AXES)}, pitch-roll or none")
+    try:
+        model, cfg, _ = load_model(checkpoint)
+    except CheckpointError as exc:
+        raise UserError(str(exc)) from None
+    torch.set_num_threads(cfg.train.threads)
+    interactive = sys.stderr.isatty()
+    if data_spec == "synthetic:val":
+        bar = tqdm(desc="render val", unit="frame", disable=not interactive)
+
+        def on_render(done, total):
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+        frames = validation_frames(cfg, count=limit, progress=on_render)
+        bar.close()
+    else:
+        try:
+            frames = frames_from_source(data_spec, cfg, limit)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+    settings = [Setting(perturb, m, sigma) for m in (_floats(means) if perturb not in ("pitch-roll", "none") else [1.0])]
+    results = []
+    for v in (variant or (cfg.model.variant,)):
+        bar = tqdm(desc=f"evaluate {v}", unit="frame", disable=not interactive)
+
+        def on_eval(done, total):
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+        results += run_evaluation(model, cfg, frames, settings, v, batch_size, progress=on_eval)
+        bar.close()
+    click.echo(f"{'variant':<8} {'perturb':<10} {'mean':>5} {'sigma':>5} | {'Car AP3D e/m/h':>20} | "
+               f"{'yaw err near/far (deg)':>22} | {'tz err near/far (m)':>20} | {'fps':>5}")
+    for r in results:
+        car = r["ap"].get("Car", {})
+        ap = "/".join(f"{car.get(d, float('nan')):.1f}" for d in ("easy", "moderate", "hard"))
+        yaw = f"{r['offset_error']['near']['yaw_deg']['median']:.3f}/{r['offset_error']['far']['yaw_deg']['median']:.3f}"
+        tz = f"{r['offset_error']['near']['tz_m']['median']:.3f}/{r['offset_error']['far']['tz_m']['median']:.3f}"
+        click.echo(f"{r['variant']:<8} {r['perturb']:<10} {r['mean']:>5.1f} {r['sigma']:>5.2f} | {ap:>20} | "
+                   f"{yaw:>22} | {tz:>20} | {r['fps']:>5.1f}")
+    if out_path:
+        payload = {"checkpoint": str(checkpoint or "default"), "data": data_spec, "settings": results}
+        Path(out_path).write_text(json.dumps(payload, indent=2))
+        click.echo(f"wrote {out_path}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -1,0 +1,132 @@
+"""Evaluation with the paper's protocol: AP|R40 per perturbation setting, offset estimation error, frames/s.
+
+A setting draws one calibration error per frame, N(mean, sigma) on one axis (degrees or metres), or the
+paper's pitch/roll setting (both N(1, 1.67) degrees). The image stays; the model gets the wrong extrinsic.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from reco.data.training import FrameCache, load_or_render, make_batch, resize_sample
+from reco.evaluation.kitti import evaluate_detections
+from reco.geometry import AXES, AXIS_UNITS
+from reco.model.config import Config, PerturbConfig
+from reco.model.reco import RECO
+from reco.perturb import PAPER_PITCH_ROLL, paper_setting
+
+__all__ = ["Setting", "evaluate", "validation_frames", "frames_from_source", "predict"]
+
+_DEG = 180.0 / math.pi
+
+
+@dataclass(frozen=True)
+class Setting:
+    perturb: str  # an axis name, "pitch-roll", or "none"
+    mean: float
+    sigma: float
+
+    def spec(self) -> PerturbConfig:
+        if self.perturb == "pitch-roll":
+            return PAPER_PITCH_ROLL
+        if self.perturb == "none":
+            return PerturbConfig()
+        return paper_setting(self.perturb, self.mean, self.sigma)
+
+
+def validation_frames(cfg: Config, count: int | None = None, cache_dir: Path | None = None,
+                      progress: Callable[[int, int], None] | None = None) -> FrameCache:
+    """The synthetic validation split: the training recipe with a disjoint seed (new traffic, new random sites)."""
+    count = count or cfg.data.val_frames
+    size = tuple(cfg.model.image_size)
+    seed = cfg.data.seed + 1000
+    cache_dir = Path(cache_dir or Path.home() / ".cache" / "reco-monitor")
+    name = f"val-{cfg.data.sites}-{seed}-{count}-{size[0]}x{size[1]}-{cfg.data.pose_jitter_deg}-{cfg.data.pose_jitter_m}.npz"
+    return load_or_render(cache_dir / name, cfg.data, count, size, seed, progress)
+
+
+def frames_from_source(source: str, cfg: Config, limit: int | None = None) -> FrameCache:
+    """Frames of a public data set (``dair:/root`` or ``rope3d:/root``) at the network size; its calibration is the truth."""
+    kind, _, root = source.partition(":")
+    if kind == "dair":
+        from reco.data.dair import DairV2XI
+
+        dataset = DairV2XI(root)
+    elif kind == "rope3d":
+        from reco.data.rope3d import Rope3D
+
+        dataset = Rope3D(root)
+    else:
+        raise ValueError(f"unknown data source {source!r}; use synthetic:val, dair:/path or rope3d:/path")
+    samples = [resize_sample(dataset[i], tuple(cfg.model.image_size)) for i in range(min(len(dataset), limit or len(dataset)))]
+    return FrameCache.from_samples(samples, [s.T_nominal for s in samples])
+
+
+@torch.inference_mode()
+def predict(model: RECO, images_uint8: torch.Tensor, K: torch.Tensor, T: torch.Tensor, variant: str | None = None):
+    """Detections (list of dicts), offsets (B, k, 6) rad/m and boundaries (B, k-1) m for one batch."""
+    out = model(model.preprocess(images_uint8), K, T, variant)
+    return model.decode(out), out.offsets.float(), out.boundaries.float()
+
+
+def _offset_errors(estimates: np.ndarray, truth: np.ndarray) -> dict:
+    """estimates (N, k, 6), truth (N, 6) rad/m -> {near|far: {yaw_deg: {median, p90}}} in degrees / metres."""
+    regions = {"near": estimates[:, 0], "far": estimates[:, -1]}
+    out = {}
+    for name, est in regions.items():
+        err = np.abs(est - truth)
+        entry = {}
+        for i, axis in enumerate(AXES):
+            e = err[:, i] * (_DEG if AXIS_UNITS[axis] == "deg" else 1.0)
+            entry[f"{axis}_{AXIS_UNITS[axis]}"] = {"median": float(np.median(e)), "p90": float(np.percentile(e, 90))}
+        out[name] = entry
+    return out
+
+
+def evaluate(model: RECO, cfg: Config, frames: FrameCache, settings: list[Setting], variant: str | None = None,
+             batch_size: int = 8, seed: int = 0, progress: Callable[[int, int], None] | None = None) -> list[dict]:
+    """One result dict per setting (the ``settings`` entries of results.json)."""
+    variant = variant or cfg.model.variant
+    model.eval()
+    results = []
+    total = len(settings) * len(frames)
+    done = 0
+    for index, setting in enumerate(settings):
+        rng = np.random.default_rng((seed, index))
+        pairs, estimates, truths = [], [], []
+        elapsed = 0.0
+        for start in range(0, len(frames), batch_size):
+            idx = np.arange(start, min(start + batch_size, len(frames)))
+            batch = make_batch(frames, idx, setting.spec(), rng)
+            t0 = time.perf_counter()
+            detections, offsets, _ = predict(model, batch.images, batch.K, batch.T_given, variant)
+            elapsed += time.perf_counter() - t0
+            for j, det in enumerate(detections):
+                gt = {"boxes_3d": batch.boxes_3d[j], "classes": batch.classes[j], "boxes_2d": batch.boxes_2d[j],
+                      "truncation": batch.truncation[j], "occlusion": batch.occlusion[j]}
+                pairs.append((gt, det))
+            estimates.append(offsets.numpy())
+            truths.append(batch.offset_true.numpy())
+            done += len(idx)
+            if progress:
+                progress(done, total)
+        est = np.concatenate(estimates).astype(np.float64)
+        if variant == "none":
+            est = np.zeros_like(est)
+        elif variant == "global":
+            est = est[:, :1]
+        ap = evaluate_detections(pairs, classes=tuple(cfg.model.classes))
+        results.append({
+            "perturb": setting.perturb, "mean": setting.mean, "sigma": setting.sigma, "variant": variant,
+            "frames": len(frames), "ap": ap,
+            "offset_error": _offset_errors(est, np.concatenate(truths).astype(np.float64)),
+            "fps": len(frames) / elapsed if elapsed > 0 else float("nan"),
+        })
+    return results
