@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 
 from reco_monitor import __version__
@@ -184,6 +186,229 @@ def info(log: str) -> None:
     except LogError as exc:
         raise UserError(str(exc)) from None
     click.echo(reader.describe())
+
+
+
+# Exit status of `replay --fail-on-alert` when a camera needs recalibration (1: bad input, 2: usage error).
+EXIT_RECALIBRATE = 3
+
+
+def _default_out_dir(log: Path, out: str | None, several: bool) -> Path:
+    """One folder per log: --out itself for one log, --out/<log name> for several, else ./<log name>.monitor."""
+    if out is None:
+        return Path(f"{log.stem}.monitor")
+    return Path(out) / log.stem if several else Path(out)
+
+
+def _print_summary(summary: dict) -> None:
+    from reco.geometry import AXES, AXIS_UNITS
+
+    names = [f"{a}_{AXIS_UNITS[a]}" for a in AXES]
+    click.echo(f"{'camera':<10} {'frames':>7} {'ok':>6} {'skip':>5}  {'verdict':<8} {'onset_s':>7}  "
+               + " ".join(f"{n:>14}" for n in names))
+    for name, cam in summary["cameras"].items():
+        onset = "" if cam.get("onset_s") is None else f"{cam['onset_s']:.1f}"
+        level = cam.get("persistent_offset", {})
+        sigma = cam.get("persistent_offset_sigma", {})
+        cells = []
+        for n in names:
+            if n in level and level[n] != 0.0:
+                cells.append(f"{level[n]:+.2f}±{sigma.get(n, float('nan')):.2f}")
+            else:
+                cells.append("-")
+        click.echo(f"{name:<10} {cam['frames_total']:>7} {cam['frames_processed']:>6} {cam['frames_skipped']:>5}  "
+                   f"{cam['verdict']:<8} {onset:>7}  " + " ".join(f"{c:>14}" for c in cells))
+        rms = cam.get("jitter_rms")
+        if rms:
+            click.echo(f"{'':<10} jitter RMS: " + ", ".join(f"{n} {v:.2f}" for n, v in rms.items()))
+        if cam.get("skipped_by_reason"):
+            click.echo(f"{'':<10} skipped: " + ", ".join(f"{k} {v}" for k, v in cam["skipped_by_reason"].items()))
+
+
+@main.command()
+@click.argument("logs", nargs=-1, type=click.Path(), required=False)
+@click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
+              help="Model checkpoint (default: the bundled model, reco/checkpoints/default.pt).")
+@click.option("--camera", default=None, help="Only this camera (name / frame id).")
+@click.option("--topic", default=None, help="Only the camera of this image topic.")
+@click.option("--start", "start_s", type=float, default=None, help="Start, seconds from the log start.")
+@click.option("--end", "end_s", type=float, default=None, help="End, seconds from the log start.")
+@click.option("--out", "out", type=click.Path(file_okay=False), default=None,
+              help="Output folder (several logs: one subfolder per log). Default: ./<log name>.monitor")
+@click.option("--overwrite", is_flag=True, help="Replace results already in the output folder.")
+@click.option("--rrd", "rrd_path", type=click.Path(dir_okay=False), default=None,
+              help="Rerun recording file (default: recording.rrd in the output folder).")
+@click.option("--spawn", is_flag=True, help="Stream to a spawned Rerun viewer (falls back to a file without one).")
+@click.option("--connect", "connect_url", default=None, help="Stream to a running viewer, e.g. "
+              "rerun+http://127.0.0.1:9876/proxy")
+@click.option("--serve", is_flag=True, help="Serve the Rerun web viewer while replaying.")
+@click.option("--no-rerun", is_flag=True, help="No Rerun recording at all.")
+@click.option("--maps-every", type=click.IntRange(0), default=10, show_default=True,
+              help="Log the BEV displacement maps every N frames per camera (0: never).")
+@click.option("--reference-s", type=float, default=None,
+              help="Reference window in seconds from the start (default: the first minute, or a quarter of a "
+                   "log shorter than four minutes).")
+@click.option("--reference", "reference_path", type=click.Path(dir_okay=False), default=None,
+              help="Take each camera's reference level from an earlier run's summary.json instead.")
+@click.option("--tolerance-m", type=float, default=0.3, show_default=True,
+              help="Tolerance: metres of ground displacement at --range-m, converted per axis.")
+@click.option("--range-m", type=float, default=50.0, show_default=True, help="Working range for the tolerance.")
+@click.option("--hold-s", type=float, default=5.0, show_default=True,
+              help="A shift is persistent once it stays beyond tolerance this long.")
+@click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True)
+@click.option("--threads", type=click.IntRange(1), default=None, help="Torch threads (default: the checkpoint's).")
+@click.option("--score", is_flag=True, help="Score against the log's ground truth (simulated logs) too.")
+@click.option("--fail-on-alert", is_flag=True,
+              help=f"Exit with status {EXIT_RECALIBRATE} when any camera needs recalibration.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, rrd_path, spawn, connect_url, serve,
+           no_rerun, maps_every, reference_s, reference_path, tolerance_m, range_m, hold_s, batch_size, threads,
+           score, fail_on_alert, quiet) -> None:
+    """Replay MCAP logs through RECO and report each camera's calibration health.
+
+    Per camera: healthy, jitter (transient shaking that returns to nominal) or drift (a persistent shift
+    that needs recalibration, with the corrected extrinsic). With no LOGS, replays the bundled recordings.
+    Writes estimates.parquet, tracks.parquet, episodes.csv, alerts.jsonl, summary.json, corrected
+    calibrations and a Rerun recording into the output folder. Exit status: 0 when it ran (healthy or
+    not), 1 for bad input, 3 with --fail-on-alert when a camera needs recalibration.
+    """
+    import json
+    import sys
+
+    from tqdm import tqdm
+
+    from reco.model.checkpoint import CheckpointError
+    from reco_monitor.logs import LogError, open_log
+    from reco_monitor.monitor import MonitorOptions, monitor_log
+    from reco_monitor.outputs import has_results, write_outputs
+    from reco_monitor.replay import ReplayOptions, load_replay_model
+    from reco_monitor.rerun_log import RerunLogger, RerunSink
+    from reco_monitor.tracking import TrackerConfig
+
+    paths = [Path(p) for p in logs] or _bundled_recordings()
+    if not paths:
+        raise UserError("no logs given and no bundled recordings found")
+    for p in paths:
+        if not p.exists():
+            raise UserError(f"{p}: no such file")
+        if p.is_dir():
+            raise UserError(f"{p}: is a folder; give the .mcap files in it")
+    if sum([spawn, connect_url is not None, serve, no_rerun, rrd_path is not None]) > 1:
+        raise UserError("give at most one of --rrd, --spawn, --connect, --serve, --no-rerun")
+    if rrd_path and len(paths) > 1:
+        raise UserError("--rrd names one file; with several logs each recording goes into its log's folder")
+    several = len(paths) > 1
+    out_dirs = [_default_out_dir(p, out, several) for p in paths]
+    for d in out_dirs:
+        if has_results(d) and not overwrite:
+            raise UserError(f"{d}: already holds results; use --overwrite or another --out")
+    reference = None
+    if reference_path:
+        try:
+            earlier = json.loads(Path(reference_path).read_text())
+            reference = {name: cam["reference"] for name, cam in earlier["cameras"].items() if "reference" in cam}
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise UserError(f"{reference_path}: not a reco-monitor summary.json ({exc})") from None
+    try:
+        model = load_replay_model(Path(checkpoint) if checkpoint else None, threads=threads)
+    except CheckpointError as exc:
+        raise UserError(str(exc)) from None
+    options = MonitorOptions(
+        ReplayOptions(camera=camera, topic=topic, start_s=start_s, end_s=end_s, batch_size=batch_size),
+        TrackerConfig(hold_s=hold_s, displacement_m=tolerance_m, range_m=range_m),
+        reference_s=reference_s, reference=reference, maps_every=maps_every)
+    interactive = sys.stderr.isatty() and not quiet
+    any_drift = False
+    for path, out_dir in zip(paths, out_dirs):
+        try:
+            reader = open_log(path, camera, topic, start_s, end_s)
+        except LogError as exc:
+            raise UserError(str(exc)) from None
+        logger = None
+        if not no_rerun:
+            if spawn:
+                sink = RerunSink("spawn", path=out_dir / "recording.rrd")
+            elif connect_url:
+                sink = RerunSink("connect", url=connect_url, path=out_dir / "recording.rrd")
+            elif serve:
+                sink = RerunSink("serve", path=out_dir / "recording.rrd")
+            else:
+                sink = RerunSink("rrd", path=Path(rrd_path) if rrd_path else out_dir / "recording.rrd")
+            out_dir.mkdir(parents=True, exist_ok=True)
+            logger = RerunLogger(sink, recording_id=path.stem)
+        bar = tqdm(desc=path.name, unit="frame", disable=not interactive, file=sys.stderr)
+        last_echo = [0.0]
+
+        def on_progress(done: int, total: int | None) -> None:
+            import time
+
+            if interactive:
+                bar.total = total
+                bar.n = done
+                bar.refresh()
+            elif not quiet and time.monotonic() - last_echo[0] > 10:
+                last_echo[0] = time.monotonic()
+                click.echo(f"{path.name}: {done}/{total or '?'} frames", err=True)
+
+        try:
+            result = monitor_log(reader, model, options, logger, on_progress)
+        except LogError as exc:
+            raise UserError(str(exc)) from None
+        finally:
+            bar.close()
+            if logger is not None:
+                logger.close()
+        summary = write_outputs(result, out_dir)
+        fps = summary.get("frames_per_s") or float("nan")
+        click.echo(f"{path}: {summary['duration_s']:.1f} s, {fps:.1f} frames/s -> {out_dir}")
+        for warning in summary["warnings"]:
+            click.echo(f"warning: {warning}", err=True)
+        _print_summary(summary)
+        for cam, files in summary.get("corrected_calibrations", {}).items():
+            click.echo(f"{cam}: needs recalibration; corrected extrinsic in {out_dir / files['json']} and "
+                       f"{out_dir / files['mcap']}")
+        any_drift = any_drift or bool(summary.get("corrected_calibrations"))
+        if score:
+            if not summary["has_ground_truth"]:
+                click.echo(f"{path}: no ground truth to score against", err=True)
+            else:
+                _score_dir(out_dir)
+    if fail_on_alert and any_drift:
+        sys.exit(EXIT_RECALIBRATE)
+
+
+def _bundled_recordings() -> list[Path]:
+    from reco_monitor.paths import bundled_recordings
+
+    return bundled_recordings()
+
+
+def _score_dir(out_dir: Path) -> None:
+    import json
+
+    from reco_monitor.outputs import atomic_write
+    from reco_monitor.scoring import format_score, load_run_dir, score_run
+
+    try:
+        estimates, episodes, truth, durations = load_run_dir(out_dir)
+    except (OSError, ValueError, KeyError) as exc:
+        raise UserError(f"{out_dir}: not a finished replay with ground truth ({exc})") from None
+    result = score_run(estimates, episodes, truth, durations)
+    atomic_write(out_dir / "score.json", lambda p: p.write_text(json.dumps(result, indent=2)))
+    click.echo(format_score(result))
+    click.echo(f"wrote {out_dir / 'score.json'}")
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(file_okay=False))
+def score(run_dir: str) -> None:
+    """Score a replay's output folder against the log's ground truth (simulated logs).
+
+    Offset error per axis and region (median, p90) and event metrics as in change-point benchmarks: a
+    detected episode is a hit when its onset lies within 5 s of a true onset of the same kind on the same
+    axis; precision, recall, F1, detection delay, false alarms per hour. Writes score.json.
+    """
+    _score_dir(Path(run_dir))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,320 @@
+"""One monitoring run over one log: model -> per-camera drift trackers -> Rerun -> result tables.
+
+:func:`monitor_log` is what ``reco-monitor replay`` runs for each log. It streams the frames through the
+model (:mod:`reco_monitor.replay`), feeds every camera's :class:`~reco_monitor.tracking.DriftTracker`,
+streams images, detections, offsets, displacement maps and events to an optional
+:class:`~reco_monitor.rerun_log.RerunLogger`, and returns a :class:`MonitorResult` that
+:mod:`reco_monitor.outputs` writes to disk.
+
+A calibration that changes mid-log is a real recalibration: that camera's tracker is finished and a new one
+starts with a fresh reference (a new *segment*); the summary lists the changes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+import torch
+
+from reco.geometry import AXES, AXIS_UNITS, apply_offset, offset_from_display
+from reco.model.reco import RECO
+from reco_monitor.displacement import DisplacementGrid, displacement_maps, gate_profile
+from reco_monitor.logs.reader import LogFrame, LogReader
+from reco_monitor.replay import DISPLAY_NAMES, FrameResult, LogRun, ReplayOptions, replay_frames
+from reco_monitor.tracking import DriftTracker, TrackedEpisode, TrackerConfig, tolerances_from_geometry
+
+__all__ = ["MonitorOptions", "CameraSegment", "MonitorResult", "monitor_log", "reference_seconds"]
+
+#: The reference window never exceeds this (the "first healthy minute").
+REFERENCE_MAX_S = 60.0
+
+
+@dataclass
+class MonitorOptions:
+    replay: ReplayOptions = field(default_factory=ReplayOptions)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    reference_s: float | None = None  # None: min(60 s, a quarter of the log), see reference_seconds
+    reference: dict[str, dict] | None = None  # camera -> DriftTracker.reference_level() of an earlier run
+    maps_every: int = 10  # displacement maps to Rerun every N frames per camera (0: never)
+
+
+def reference_seconds(duration_s: float, requested_s: float | None = None) -> float:
+    """The reference window: the first minute of the log, or a quarter of a log shorter than four minutes.
+
+    A short log (the bundled ones are 20-40 s) cannot spare a whole minute of reference before its faults.
+    """
+    if requested_s is not None:
+        return float(requested_s)
+    return float(min(REFERENCE_MAX_S, max(duration_s / 4.0, 1.0)))
+
+
+@dataclass
+class CameraSegment:
+    """One calibration of one camera and the tracker that watched it."""
+
+    camera: str
+    start_s: float
+    K: np.ndarray
+    T_nominal: np.ndarray
+    image_size: tuple[int, int]
+    tolerances: dict[str, float]
+    tracker: DriftTracker
+    end_s: float | None = None
+
+    def corrected_extrinsic(self) -> np.ndarray:
+        """The ego -> camera extrinsic that the persistent offsets support: the nominal one moved by them."""
+        level, _ = self.tracker.persistent_offset()
+        offset = offset_from_display(torch.from_numpy(np.asarray(level, dtype=np.float64)))
+        return apply_offset(torch.from_numpy(self.T_nominal), offset).numpy()
+
+
+@dataclass
+class MonitorResult:
+    log: Path
+    run: LogRun
+    segments: dict[str, list[CameraSegment]]
+    truth_episodes: pd.DataFrame
+    regions: int
+    reference_s: float
+    rerun_warnings: list[str] = field(default_factory=list)
+
+    @property
+    def cameras(self) -> list[str]:
+        return list(self.run.cameras)
+
+    def current(self, camera: str) -> CameraSegment | None:
+        segs = self.segments.get(camera) or []
+        return segs[-1] if segs else None
+
+    def verdict(self, camera: str) -> str:
+        """healthy | jitter | drift (drift when the camera's current calibration needs a recalibration)."""
+        seg = self.current(camera)
+        return "healthy" if seg is None else seg.tracker.verdict()
+
+    def needs_recalibration(self) -> list[str]:
+        return [c for c in self.cameras if self.verdict(c) == "drift"]
+
+    def episodes_frame(self) -> pd.DataFrame:
+        rows = []
+        for camera, segs in self.segments.items():
+            for seg in segs:
+                for ep in seg.tracker.episodes:
+                    rows.append({"camera": camera, "kind": ep.kind, "axis": ep.axis, "region": ep.region,
+                                 "start_s": ep.start_s, "end_s": ep.end_s, "peak": ep.peak, "level": ep.level,
+                                 "confidence": ep.confidence, "confirmed_s": ep.confirmed_s,
+                                 "unit": AXIS_UNITS[ep.axis]})
+        columns = ["camera", "kind", "axis", "region", "start_s", "end_s", "peak", "level", "confidence",
+                   "confirmed_s", "unit"]
+        frame = pd.DataFrame.from_records(rows, columns=columns)
+        return frame.sort_values(["camera", "start_s", "axis"], kind="stable").reset_index(drop=True)
+
+    def tracks_frame(self) -> pd.DataFrame:
+        parts = []
+        for camera, segs in self.segments.items():
+            for seg in segs:
+                t = seg.tracker.tracks()
+                if len(t):
+                    t.insert(0, "camera", camera)
+                    parts.append(t)
+        if not parts:
+            return pd.DataFrame(columns=["camera", "t_s", "axis", "region", "value", "level", "transient",
+                                         "reference"])
+        return pd.concat(parts, ignore_index=True)
+
+    def alerts(self) -> list[dict]:
+        """Every alert in time order; a recalibrate alert carries the corrected extrinsic (4x4, ego -> camera)."""
+        out = []
+        for camera, segs in self.segments.items():
+            for seg in segs:
+                corrected = seg.corrected_extrinsic()
+                for a in seg.tracker.alerts:
+                    item = {"t_s": a.t_s, "camera": camera, "severity": a.severity, "axis": a.axis,
+                            "magnitude": a.magnitude, "unit": a.unit, "message": a.message}
+                    if a.severity == "recalibrate":
+                        item["corrected_extrinsic"] = corrected.tolist()
+                    out.append(item)
+        return sorted(out, key=lambda a: (a["t_s"], a["camera"]))
+
+
+def _truth_episode_rows(camera: str, frame: LogFrame, seen: set) -> list[dict]:
+    rows = []
+    for ep in frame.episodes:
+        key = (camera, ep.kind, ep.axis, ep.start_s, ep.source)
+        if key not in seen:
+            seen.add(key)
+            rows.append({"camera": camera, "kind": ep.kind, "axis": ep.axis, "start_s": ep.start_s,
+                         "end_s": ep.end_s, "source": ep.source, "amplitude": ep.amplitude})
+    return rows
+
+
+class _Monitor:
+    """The per-frame callback of a run: trackers, truth episodes and Rerun."""
+
+    def __init__(self, model: RECO, options: MonitorOptions, reader: LogReader, rerun, reference_s: float):
+        self.model = model
+        self.options = options
+        self.rerun = rerun
+        self.reference_s = reference_s
+        self.segments: dict[str, list[CameraSegment]] = {}
+        self.truth_rows: list[dict] = []
+        self._truth_seen: set = set()
+        self._alerts_sent: dict[int, int] = {}
+        self._frames_logged: dict[str, int] = {}
+        self.variant = options.replay.variant or model.cfg.variant
+        self.grid = DisplacementGrid()
+        self._gate_ranges = np.linspace(0.0, float(model.cfg.bev_x_m[1]), 141)
+
+    def _segment(self, result: FrameResult, frame: LogFrame) -> CameraSegment:
+        segs = self.segments.setdefault(result.camera, [])
+        seg = segs[-1] if segs else None
+        if seg is not None and np.allclose(seg.T_nominal, frame.T_nominal, atol=1e-9) and \
+                np.allclose(seg.K, frame.K, atol=1e-9):
+            return seg
+        if seg is not None:  # a recalibration: the old reference no longer applies
+            seg.tracker.finish(result.t_s)
+            seg.end_s = result.t_s
+            if self.rerun is not None:
+                self.rerun.log_event(result.camera, result.t_s, "WARN",
+                                     f"calibration changed at {result.t_s:.1f} s: tracking restarts with a new "
+                                     "reference")
+        tolerances = tolerances_from_geometry(frame.K, frame.T_nominal, frame.image_size,
+                                              self.options.tracker.displacement_m, self.options.tracker.range_m)
+        tolerances.update(self.options.tracker.tolerance_overrides)
+        cfg = self.options.tracker
+        reference = None
+        if not segs and self.options.reference:  # an earlier run's reference applies to the first calibration
+            reference = self.options.reference.get(result.camera)
+        cfg = type(cfg)(**{**cfg.__dict__, "reference_s": self.reference_s})
+        tracker = DriftTracker(cfg, tolerances, reference)
+        seg = CameraSegment(result.camera, result.t_s, frame.K.copy(), frame.T_nominal.copy(), frame.image_size,
+                            tolerances, tracker)
+        segs.append(seg)
+        if self.rerun is not None:
+            self.rerun.log_camera(result.camera, frame.K, frame.T_nominal, frame.image_size)
+        return seg
+
+    def __call__(self, result: FrameResult, frame: LogFrame) -> None:
+        if frame.truth is not None:
+            self.truth_rows += _truth_episode_rows(result.camera, frame, self._truth_seen)
+        if result.status != "ok":
+            if self.rerun is not None:
+                self.rerun.log_event(result.camera, result.t_s, "WARN", f"frame {result.frame} skipped: "
+                                     f"{result.status}")
+            return
+        seg = self._segment(result, frame)
+        tracker = seg.tracker
+        tracker.update(result.t_s, result.near, result.far)
+        if self.rerun is None:
+            return
+        current = tracker.current_level()
+        level = None if current is None else current["both"]
+        truth_boxes = None
+        if frame.truth is not None and frame.truth.boxes is not None:
+            truth_boxes = frame.truth.boxes.get("boxes_3d")
+        self.rerun.log_frame(result.camera, result.frame, result.t_s, frame.data,
+                             "image/png" if frame.format == "png" else "image/jpeg", frame.K, frame.T_nominal,
+                             frame.image_size, result.near, result.far, result.boundaries_m, result.detections,
+                             result.truth, truth_boxes, level)
+        n = self._frames_logged.get(result.camera, 0)
+        self._frames_logged[result.camera] = n + 1
+        if self.options.maps_every and n % self.options.maps_every == 0:
+            maps = displacement_maps(frame.K, frame.T_nominal, frame.image_size, result.near, result.far,
+                                     result.boundaries_m, self.model.cfg.tau_m, self.variant, result.truth,
+                                     self.grid)
+            self.rerun.log_maps(result.camera, result.frame, result.t_s, maps, self.grid)
+            weights = gate_profile(result.boundaries_m, self.model.cfg.tau_m, self.variant, self._gate_ranges)
+            self.rerun.log_gate_profile(result.camera, result.frame, result.t_s, self._gate_ranges, weights)
+        sent = self._alerts_sent.get(id(tracker), 0)
+        for alert in tracker.alerts[sent:]:
+            level_name = "ERROR" if alert.severity == "recalibrate" else "WARN"
+            self.rerun.log_event(result.camera, alert.t_s, level_name, f"{alert.severity}: {alert.message}")
+        self._alerts_sent[id(tracker)] = len(tracker.alerts)
+
+    def finish(self, duration_s: float) -> None:
+        for camera, segs in self.segments.items():
+            if segs:
+                seg = segs[-1]
+                seg.tracker.finish(duration_s)
+                if self.rerun is not None:
+                    sent = self._alerts_sent.get(id(seg.tracker), 0)
+                    for alert in seg.tracker.alerts[sent:]:
+                        self.rerun.log_event(camera, alert.t_s, "ERROR" if alert.severity == "recalibrate"
+                                             else "WARN", f"{alert.severity}: {alert.message}")
+                    for ep in seg.tracker.episodes:
+                        end = "ongoing" if ep.end_s is None else f"{ep.end_s:.1f} s"
+                        self.rerun.log_event(camera, ep.start_s, "WARN" if ep.kind == "persistent" else "INFO",
+                                             f"{ep.kind} episode on {ep.axis} ({ep.region}): {ep.start_s:.1f} s .. "
+                                             f"{end}, peak {ep.peak:.2f} {AXIS_UNITS[ep.axis]}, level "
+                                             f"{ep.level:+.2f} {AXIS_UNITS[ep.axis]}")
+
+
+def monitor_log(
+    reader: LogReader,
+    model: RECO,
+    options: MonitorOptions,
+    rerun=None,
+    on_progress: Callable[[int, int | None], None] | None = None,
+) -> MonitorResult:
+    """Replay one opened log through ``model`` and the drift trackers; ``rerun`` is an optional RerunLogger."""
+    reference_s = reference_seconds(reader.duration_s, options.reference_s)
+    monitor = _Monitor(model, options, reader, rerun, reference_s)
+    if rerun is not None:
+        rerun.send_blueprint([c.name for c in reader.cameras])
+    run = replay_frames(reader, model, options.replay, monitor, on_progress)
+    monitor.finish(max(run.duration_s, max((r.t_s for r in run.rows), default=0.0)))
+    truth = pd.DataFrame.from_records(monitor.truth_rows, columns=["camera", "kind", "axis", "start_s", "end_s",
+                                                                   "source", "amplitude"])
+    return MonitorResult(Path(reader.path), run, monitor.segments, truth, int(model.cfg.regions), reference_s,
+                         list(getattr(rerun, "warnings", []) or []))
+
+
+def summary_dict(result: MonitorResult) -> dict:
+    """summary.json: per camera frame counts, verdict, jitter RMS, persistent offsets with uncertainty, onset."""
+    run = result.run
+    cameras = {}
+    for name, cam in run.cameras.items():
+        seg = result.current(name)
+        entry: dict = {
+            "frames_total": cam.frames_total,
+            "frames_processed": cam.frames_processed,
+            "frames_skipped": sum(cam.skipped.values()),
+            "skipped_by_reason": dict(sorted(cam.skipped.items())),
+            "duration_s": run.duration_s,
+            "verdict": result.verdict(name),
+            "calibration_changes_s": cam.calibration_changes,
+            "reference_s": result.reference_s,
+        }
+        if seg is not None:
+            level, sigma = seg.tracker.persistent_offset()
+            rms = seg.tracker.jitter_rms()
+            persistent = [e for e in seg.tracker.episodes if e.kind == "persistent"]
+            onset = min((e.start_s for e in persistent), default=None)
+            entry.update({
+                "jitter_rms": {n: float(v) for n, v in zip(DISPLAY_NAMES, rms)},
+                "persistent_offset": {n: float(v) for n, v in zip(DISPLAY_NAMES, level)},
+                "persistent_offset_sigma": {n: float(v) for n, v in zip(DISPLAY_NAMES, sigma)},
+                "onset_s": onset,
+                "drift_axes": sorted({e.axis for e in persistent}, key=AXES.index),
+                "transient_episodes": sum(e.kind == "transient" for e in seg.tracker.episodes),
+                "tolerances": {f"{a}_{AXIS_UNITS[a]}": float(seg.tolerances[a]) for a in AXES},
+                "nominal_extrinsic": seg.T_nominal.tolist(),
+                "reference": seg.tracker.reference_level(),
+            })
+            if entry["verdict"] == "drift":
+                entry["corrected_extrinsic"] = seg.corrected_extrinsic().tolist()
+        cameras[name] = entry
+    return {
+        "log": str(result.log),
+        "duration_s": run.duration_s,
+        "seconds": run.seconds,
+        "frames_per_s": (sum(c.frames_total for c in run.cameras.values()) / run.seconds) if run.seconds else None,
+        "model_frames_per_s": None if math.isnan(run.model_fps) else run.model_fps,
+        "warnings": run.warnings + result.rerun_warnings,
+        "has_ground_truth": run.has_ground_truth,
+        "cameras": cameras,
+    }

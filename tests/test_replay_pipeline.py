@@ -1,0 +1,164 @@
+"""The replay pipeline end to end on small simulated logs: outputs, accounting, Rerun, CLI behaviour.
+
+These tests use a tiny untrained model so they are fast; what they protect is the plumbing (every frame
+accounted for, every file written, the recording readable), not accuracy (see test_replay_accuracy.py).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from click.testing import CliRunner
+
+from reco.model.checkpoint import save_checkpoint
+from reco.model.config import load_config
+from reco.model.reco import RECO
+from reco_monitor.cli import EXIT_RECALIBRATE, main
+from reco_monitor.logs import open_log
+from reco_monitor.monitor import MonitorOptions, monitor_log, reference_seconds
+from reco_monitor.outputs import write_outputs
+from reco_monitor.replay import ReplayOptions
+from reco_monitor.scenario import parse_scenario
+from reco_monitor.simulate import simulate
+
+
+TWO_CAMERAS = """
+duration_s = 6
+fps = 5
+seed = 11
+site = "intersection-b"
+image_size = [320, 180]
+[[camera]]
+name = "cam0"
+[[camera.perturbation]]
+kind = "ramp"
+axis = "pitch"
+start_s = 1.0
+end_s = 3.0
+amplitude = 0.8
+[[camera]]
+name = "cam1"
+site = { name = "intersection-b", yaw_deg = -20.0 }
+[[camera.perturbation]]
+kind = "jitter"
+axis = "yaw"
+start_s = 2.0
+duration_s = 2.0
+amplitude = 1.2
+frequency_hz = 2.0
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    cfg = load_config("tiny")
+    model = RECO(cfg.model).eval()
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    save_checkpoint(path, model, cfg, half=True)
+    return path
+
+
+@pytest.fixture(scope="module")
+def two_camera_log(tmp_path_factory):
+    scenario = parse_scenario(TWO_CAMERAS, "two-small.toml")
+    path = tmp_path_factory.mktemp("logs") / "two.mcap"
+    simulate(scenario, path, jpeg_quality=70)
+    return path
+
+
+def test_reference_window_is_the_first_minute_or_a_quarter_of_a_short_log():
+    assert reference_seconds(3600.0) == 60.0
+    assert reference_seconds(40.0) == 10.0
+    assert reference_seconds(40.0, requested_s=5.0) == 5.0
+
+
+def test_every_frame_is_accounted_for_and_every_file_is_written(tiny_checkpoint, two_camera_log, tmp_path):
+    from reco_monitor.replay import load_replay_model
+
+    model = load_replay_model(tiny_checkpoint, threads=1)
+    reader = open_log(two_camera_log)
+    result = monitor_log(reader, model, MonitorOptions(ReplayOptions(batch_size=4)))
+    summary = write_outputs(result, tmp_path)
+    frames_in_log = {c.name: c.image_count for c in reader.cameras}
+    for name, cam in summary["cameras"].items():
+        assert cam["frames_processed"] + cam["frames_skipped"] == cam["frames_total"] == frames_in_log[name]
+        assert cam["verdict"] in ("healthy", "jitter", "drift")
+    for name in ("estimates.parquet", "detections.parquet", "tracks.parquet", "episodes.csv", "alerts.jsonl",
+                 "ground_truth_episodes.csv", "summary.json"):
+        assert (tmp_path / name).exists(), name
+    estimates = pd.read_parquet(tmp_path / "estimates.parquet")
+    assert len(estimates) == sum(frames_in_log.values())
+    for prefix in ("near", "far", "true"):
+        for column in ("roll_deg", "pitch_deg", "yaw_deg", "tx_m", "ty_m", "tz_m"):
+            assert f"{prefix}_{column}" in estimates.columns
+    assert {"camera", "frame", "t_s", "status", "boundary_m", "detections"} <= set(estimates.columns)
+    assert (estimates["status"] == "ok").all()
+    assert np.isfinite(estimates["boundary_m"]).all()
+    truth = pd.read_csv(tmp_path / "ground_truth_episodes.csv")
+    assert set(truth["camera"]) == {"cam0", "cam1"}  # two-cameras: a pitch ramp on cam0, a yaw burst on cam1
+    tracks = pd.read_parquet(tmp_path / "tracks.parquet")
+    assert {"camera", "t_s", "axis", "region", "level", "transient"} <= set(tracks.columns)
+
+
+def test_cli_replay_writes_a_readable_rerun_recording(tiny_checkpoint, two_camera_log, tmp_path):
+    from rerun.chunk import RrdReader
+
+    out = tmp_path / "run"
+    result = CliRunner().invoke(main, ["replay", str(two_camera_log), "--checkpoint", str(tiny_checkpoint),
+                                       "--out", str(out), "--maps-every", "5", "-q", "--threads", "1"])
+    assert result.exit_code == 0, result.output
+    assert "cam0" in result.output and "cam1" in result.output
+    rrd = out / "recording.rrd"
+    assert rrd.exists()
+    paths: dict[str, int] = {}
+    for chunk in RrdReader(rrd).stream():
+        paths[chunk.entity_path] = paths.get(chunk.entity_path, 0) + chunk.num_rows
+    frames = {c.name: c.image_count for c in open_log(two_camera_log).cameras}
+    for cam in ("cam0", "cam1"):
+        assert f"/cameras/{cam}/image" in paths
+        for region in ("near", "far", "truth"):
+            series = f"/cameras/{cam}/offsets/{region}/yaw_deg"
+            assert paths.get(series, 0) >= frames[cam], series
+        assert any(p.startswith(f"/cameras/{cam}/bev/") for p in paths)
+
+
+def test_existing_results_are_not_overwritten_without_the_flag(tiny_checkpoint, two_camera_log, tmp_path):
+    args = ["replay", str(two_camera_log), "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "r"),
+            "--no-rerun", "-q", "--threads", "1", "--camera", "cam1"]
+    assert CliRunner().invoke(main, args).exit_code == 0
+    again = CliRunner().invoke(main, args)
+    assert again.exit_code == 1 and "already holds results" in again.output
+    assert CliRunner().invoke(main, args + ["--overwrite"]).exit_code == 0
+
+
+def test_bad_input_gives_a_one_line_error(tmp_path, tiny_checkpoint):
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"definitely not an mcap file")
+    for args, needle in (([str(tmp_path / "missing.mcap")], "no such file"),
+                         ([str(garbage), "--out", str(tmp_path / "g")], "garbage.mcap"),
+                         ([str(tmp_path)], "is a folder")):
+        result = CliRunner().invoke(main, ["replay", *args, "--checkpoint", str(tiny_checkpoint), "-q"])
+        assert result.exit_code == 1, result.output
+        assert needle in result.output
+        assert "Traceback" not in result.output
+
+
+def test_fail_on_alert_exit_status_is_documented():
+    assert EXIT_RECALIBRATE == 3
+    help_text = CliRunner().invoke(main, ["replay", "--help"]).output
+    assert "--fail-on-alert" in help_text and "3" in help_text
+
+
+def test_score_command_reads_a_finished_run(tiny_checkpoint, two_camera_log, tmp_path):
+    out = tmp_path / "s"
+    assert CliRunner().invoke(main, ["replay", str(two_camera_log), "--checkpoint", str(tiny_checkpoint),
+                                     "--out", str(out), "--no-rerun", "-q", "--threads", "1"]).exit_code == 0
+    result = CliRunner().invoke(main, ["score", str(out)])
+    assert result.exit_code == 0, result.output
+    score = json.loads((out / "score.json").read_text())
+    assert "persistent" in json.dumps(score) and "transient" in json.dumps(score)

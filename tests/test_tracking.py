@@ -1,0 +1,226 @@
+"""Drift tracker: persistent drift vs transient jitter on synthetic per-frame offsets (display units)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from reco.geometry import AXES, nominal_extrinsic
+from reco_monitor.tracking import (
+    DriftTracker,
+    TrackedEpisode,
+    TrackerAlert,
+    TrackerConfig,
+    tolerances_from_geometry,
+)
+
+FPS = 10.0
+NOISE_SD = np.array([0.2, 0.2, 0.2, 0.05, 0.05, 0.05])  # deg, deg, deg, m, m, m
+YAW, PITCH, TZ = AXES.index("yaw"), AXES.index("pitch"), AXES.index("tz")
+
+
+def typical_pole() -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """A pole camera 6 m high looking 12 deg down, fx = 500 px at 480 x 272."""
+    K = np.array([[500.0, 0.0, 240.0], [0.0, 500.0, 136.0], [0.0, 0.0, 1.0]])
+    return K, nominal_extrinsic(6.0, math.radians(12.0)).numpy(), (480, 272)
+
+
+@pytest.fixture(scope="module")
+def tolerances() -> dict[str, float]:
+    return tolerances_from_geometry(*typical_pole())
+
+
+def noisy_series(duration_s: float, seed: int, outlier_rate: float = 0.01):
+    """Constant per-region bias + Gaussian noise + occasional outliers (3-8 sd), at 10 fps."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(duration_s * FPS)) / FPS
+    out = []
+    for _ in ("near", "far"):
+        bias = rng.normal(0.0, 1.0, 6) * np.array([0.5, 0.5, 0.5, 0.1, 0.1, 0.1])
+        x = bias + rng.normal(0.0, 1.0, (len(t), 6)) * NOISE_SD
+        hit = rng.random(x.shape) < outlier_rate
+        x[hit] += rng.choice([-1.0, 1.0], hit.sum()) * rng.uniform(3.0, 8.0, hit.sum()) * np.broadcast_to(NOISE_SD, x.shape)[hit]
+        out.append(x)
+    return t, out[0], out[1]
+
+
+def damped_jitter(t: np.ndarray, start_s: float, duration_s: float, peak: float, frequency_hz: float) -> np.ndarray:
+    """The simulator's jitter: a damped oscillation back to exactly 0 at start + duration, peak |value| = peak."""
+    tau = t - start_s
+    k = math.log(20.0) / duration_s
+    env = (np.exp(-k * tau) - math.exp(-k * duration_s)) / (1.0 - math.exp(-k * duration_s))
+    y = np.where((tau >= 0) & (tau <= duration_s), env * np.sin(2 * math.pi * frequency_hz * tau), 0.0)
+    return peak * y / np.abs(y).max()
+
+
+def add(near, far, axis: int, values: np.ndarray) -> None:
+    near[:, axis] += values
+    far[:, axis] += values
+
+
+def only(episodes: list[TrackedEpisode], kind: str) -> list[TrackedEpisode]:
+    return [e for e in episodes if e.kind == kind]
+
+
+def severities(alerts: list[TrackerAlert], severity: str) -> list[TrackerAlert]:
+    return [a for a in alerts if a.severity == severity]
+
+
+# ----------------------------------------------------------------------------- tolerances
+
+
+def test_tolerances_from_geometry_typical_pole(tolerances):
+    assert set(tolerances) == set(AXES)
+    assert tolerances["yaw"] == pytest.approx(0.34, abs=0.02)  # 0.3 m / 50 m in degrees
+    for axis, value in tolerances.items():
+        assert math.isfinite(value) and value > 0, axis
+    assert 0.05 <= tolerances["pitch"] <= 2.0 and 0.05 <= tolerances["roll"] <= 2.0
+    assert 0.02 <= tolerances["tz"] <= 1.0
+    # a height change of 1 m moves the ground at 50 m by ~50/6 m: tolerance ~0.036 m
+    assert tolerances["tz"] == pytest.approx(0.3 * 6.0 / 50.0, rel=0.2)
+
+
+def test_tolerances_scale_with_range_and_overrides():
+    near = tolerances_from_geometry(*typical_pole(), range_m=25.0)
+    far = tolerances_from_geometry(*typical_pole(), range_m=50.0)
+    assert near["yaw"] > far["yaw"]
+    over = tolerances_from_geometry(*typical_pole(), overrides={"yaw": 0.5})
+    assert over["yaw"] == 0.5
+    tracker = DriftTracker(TrackerConfig(tolerance_overrides={"tz": 0.1}), far)
+    assert tracker.tolerances["tz"] == 0.1 and tracker.tolerances["yaw"] == far["yaw"]
+
+
+# ----------------------------------------------------------------------------- persistent drift
+
+
+def test_yaw_ramp_is_persistent_with_early_onset_and_accurate_level(tolerances):
+    t, near, far = noisy_series(40.0, seed=1)
+    add(near, far, YAW, 1.0 * np.clip((t - 10.0) / 20.0, 0.0, 1.0))  # +1 deg from 10 s to 30 s
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+
+    persistent = only(tracker.episodes, "persistent")
+    assert [(e.axis, e.region) for e in persistent] == [("yaw", "both")]
+    ep = persistent[0]
+    assert abs(ep.start_s - 10.0) <= 5.0
+    assert ep.confirmed_s is not None and ep.confirmed_s > ep.start_s
+    assert ep.end_s is None
+    assert ep.level == pytest.approx(1.0, abs=0.15)
+    assert len(severities(tracker.alerts, "recalibrate")) == 1
+    offset, sigma = tracker.persistent_offset()
+    assert offset[YAW] == pytest.approx(1.0, abs=0.15)
+    assert np.count_nonzero(offset) == 1 and 0 < sigma[YAW] < 0.1
+    assert tracker.verdict() == "drift"
+
+
+@pytest.mark.parametrize("axis, amount, tol", [("yaw", 1.0, 0.15), ("tz", -0.3, 0.08)])
+def test_step_is_persistent(tolerances, axis, amount, tol):
+    t, near, far = noisy_series(60.0, seed=2)
+    i = AXES.index(axis)
+    add(near, far, i, np.where(t >= 20.0, amount, 0.0))
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+
+    persistent = only(tracker.episodes, "persistent")
+    assert [e.axis for e in persistent] == [axis]
+    assert abs(persistent[0].start_s - 20.0) <= 5.0
+    assert persistent[0].level == pytest.approx(amount, abs=tol)
+    recal = severities(tracker.alerts, "recalibrate")
+    assert len(recal) == 1 and recal[0].axis == axis and recal[0].unit == ("deg" if axis == "yaw" else "m")
+    # the step is not also a transient
+    assert not [e for e in only(tracker.episodes, "transient") if e.axis == axis]
+    times = [a.t_s for a in tracker.alerts]
+    assert times == sorted(times)
+
+
+def test_explicit_reference_from_an_earlier_run(tolerances):
+    t, near, far = noisy_series(60.0, seed=3)
+    first = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=20.0), tolerances)
+    reference = first.reference_level()
+    # a later log of the same camera that starts already moved by +0.8 deg yaw
+    t2, near2, far2 = noisy_series(30.0, seed=4)
+    near2[:] = near2 - near2.mean(axis=0) + near.mean(axis=0)  # same site bias as the first run
+    far2[:] = far2 - far2.mean(axis=0) + far.mean(axis=0)
+    add(near2, far2, YAW, np.full(len(t2), 0.8))
+    later = DriftTracker.fit(t2, near2, far2, TrackerConfig(reference_s=20.0), tolerances, reference=reference)
+    persistent = only(later.episodes, "persistent")
+    assert [e.axis for e in persistent] == ["yaw"]
+    assert persistent[0].level == pytest.approx(0.8, abs=0.15)
+
+
+# ----------------------------------------------------------------------------- transient jitter
+
+BURSTS = [  # start_s, axis, peak (display units), frequency_hz
+    (15.0, "yaw", 2.0, 2.0), (25.0, "pitch", 1.5, 3.0), (35.0, "yaw", 1.2, 1.5), (45.0, "tz", 0.3, 2.0),
+    (55.0, "pitch", 2.0, 2.0), (65.0, "ty", 0.8, 2.0), (75.0, "yaw", 1.5, 2.5), (85.0, "tx", 0.8, 2.0),
+    (95.0, "tz", 0.4, 3.0), (105.0, "pitch", 1.2, 1.5),
+]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_jitter_bursts_are_transient(tolerances, seed):
+    t, near, far = noisy_series(120.0, seed=seed)
+    for start, axis, peak, freq in BURSTS:
+        add(near, far, AXES.index(axis), damped_jitter(t, start, 3.0, peak, freq))
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+
+    assert only(tracker.episodes, "persistent") == []
+    assert severities(tracker.alerts, "recalibrate") == []
+    transients = only(tracker.episodes, "transient")
+    found = sum(any(e.axis == axis and abs(e.start_s - start) <= 3.0 for e in transients)
+                for start, axis, _, _ in BURSTS)
+    assert found / len(BURSTS) >= 0.9
+    for e in transients:
+        assert e.end_s is not None and e.end_s >= e.start_s and e.confirmed_s is None
+        assert abs(e.level) < 0.2 * (1.0 if e.axis in ("roll", "pitch", "yaw") else 0.25)
+    assert tracker.verdict() == "jitter"
+    assert tracker.jitter_rms()[YAW] > tracker.jitter_rms()[AXES.index("roll")]
+    np.testing.assert_array_equal(tracker.persistent_offset()[0], np.zeros(6))
+
+
+# ----------------------------------------------------------------------------- calm, NaN, API
+
+
+def test_calm_series_gives_nothing(tolerances):
+    t, near, far = noisy_series(300.0, seed=5)
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(), tolerances)
+    assert tracker.episodes == []
+    assert tracker.alerts == []
+    assert tracker.verdict() == "healthy"
+    offset, _ = tracker.persistent_offset()
+    np.testing.assert_array_equal(offset, np.zeros(6))
+    noise = tracker.noise_sigma()  # near and far estimates match the simulated noise
+    np.testing.assert_allclose(noise[:2], np.broadcast_to(NOISE_SD, (2, 6)), rtol=0.25)
+
+
+def test_nan_frames_are_tolerated(tolerances):
+    t, near, far = noisy_series(60.0, seed=6)
+    rng = np.random.default_rng(0)
+    near[rng.random(len(t)) < 0.2] = np.nan  # whole frames skipped in one region
+    far[rng.random(len(t)) < 0.1, YAW] = np.nan  # single components missing
+    near[300:330] = np.nan  # a 3 s gap in near
+    far[300:330] = np.nan  # ... and in far
+    add(near, far, YAW, np.where(t >= 20.0, 1.0, 0.0))
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+    persistent = only(tracker.episodes, "persistent")
+    assert [e.axis for e in persistent] == ["yaw"]
+    assert persistent[0].level == pytest.approx(1.0, abs=0.15)
+    tracks = tracker.tracks()
+    assert len(tracks) == len(t) * 6 * 3
+    assert set(tracks.columns) >= {"t_s", "axis", "region", "value", "level", "transient", "reference"}
+    assert set(tracks["region"]) == {"near", "far", "both"}
+
+
+def test_update_api_and_reference_roundtrip(tolerances):
+    t, near, far = noisy_series(20.0, seed=7)
+    tracker = DriftTracker(TrackerConfig(reference_s=5.0), tolerances)
+    for i in range(len(t)):
+        tracker.update(float(t[i]), near[i], far[i])
+    tracker.finish(float(t[-1]))
+    ref = tracker.reference_level()
+    assert set(ref) >= {"near", "far"} and set(ref["near"]) == set(AXES)
+    np.testing.assert_allclose([ref["near"][a] for a in AXES], np.median(near[:50], axis=0), atol=0.1)
+    with pytest.raises(RuntimeError):
+        tracker.update(100.0, near[0], far[0])
+    with pytest.raises(ValueError):
+        DriftTracker(TrackerConfig(), {"yaw": 0.3})  # tolerances for every axis are required
