@@ -71,13 +71,18 @@ def train(cfg: Config, run_dir: Path, resume: bool = True, on_progress: Callable
     if cache is None:
         if cfg.data.source != "synthetic":
             raise ValueError(f"data.source {cfg.data.source!r}: only 'synthetic' training is wired in this version")
+        if cfg.data.pose_spread not in ("jitter", "perturb"):
+            raise ValueError(f"data.pose_spread must be 'jitter' or 'perturb', got {cfg.data.pose_spread!r}")
+        spread = cfg.train.perturb if cfg.data.pose_spread == "perturb" else None
         cache = load_or_render(run_dir / "train_frames.npz", cfg.data, cfg.data.train_frames,
-                               tuple(cfg.model.image_size), cfg.data.seed, on_render)
+                               tuple(cfg.model.image_size), cfg.data.seed, on_render, spread)
     model = RECO(cfg.model).to(memory_format=torch.channels_last)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     rng = np.random.default_rng(cfg.train.seed)
     step = 0
     last = run_dir / "last.pt"
+    if cfg.train.init_from and not (resume and last.exists()):
+        model.load_state_dict(load_checkpoint(Path(cfg.train.init_from))["state_dict"])
     if resume and last.exists():
         payload = load_checkpoint(last)
         model.load_state_dict(payload["state_dict"])
@@ -95,7 +100,8 @@ def train(cfg: Config, run_dir: Path, resume: bool = True, on_progress: Callable
             for group in optimizer.param_groups:
                 group["lr"] = _lr_at(step, cfg)
             indices = rng.integers(0, len(cache), cfg.train.batch_size)
-            batch = make_batch(cache, indices, cfg.train.perturb, rng)
+            batch = make_batch(cache, indices, cfg.train.perturb, rng, given=cfg.train.given,
+                               given_scale=cfg.train.given_scale)
             losses = compute_losses(model, cfg, batch)
             optimizer.zero_grad(set_to_none=True)
             losses["total"].backward()

@@ -278,11 +278,11 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, rrd_
     from tqdm import tqdm
 
     from reco.model.checkpoint import CheckpointError
-    from reco_monitor.logs import LogError, open_log
-    from reco_monitor.monitor import MonitorOptions, monitor_log
-    from reco_monitor.outputs import has_results, write_outputs
+    from reco_monitor.logs import LogError
+    from reco_monitor.monitor import MonitorOptions
+    from reco_monitor.outputs import has_results, replay_to_dir
     from reco_monitor.replay import ReplayOptions, load_replay_model
-    from reco_monitor.rerun_log import RerunLogger, RerunSink
+    from reco_monitor.rerun_log import RerunSink
     from reco_monitor.tracking import TrackerConfig
 
     paths = [Path(p) for p in logs] or _bundled_recordings()
@@ -320,22 +320,17 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, rrd_
     interactive = sys.stderr.isatty() and not quiet
     any_drift = False
     for path, out_dir in zip(paths, out_dirs):
-        try:
-            reader = open_log(path, camera, topic, start_s, end_s)
-        except LogError as exc:
-            raise UserError(str(exc)) from None
-        logger = None
+        sink = None
         if not no_rerun:
+            rrd = Path(rrd_path) if rrd_path else out_dir / "recording.rrd"
             if spawn:
-                sink = RerunSink("spawn", path=out_dir / "recording.rrd")
+                sink = RerunSink("spawn", path=rrd)
             elif connect_url:
-                sink = RerunSink("connect", url=connect_url, path=out_dir / "recording.rrd")
+                sink = RerunSink("connect", url=connect_url, path=rrd)
             elif serve:
-                sink = RerunSink("serve", path=out_dir / "recording.rrd")
+                sink = RerunSink("serve", path=rrd)
             else:
-                sink = RerunSink("rrd", path=Path(rrd_path) if rrd_path else out_dir / "recording.rrd")
-            out_dir.mkdir(parents=True, exist_ok=True)
-            logger = RerunLogger(sink, recording_id=path.stem)
+                sink = RerunSink("rrd", path=rrd)
         bar = tqdm(desc=path.name, unit="frame", disable=not interactive, file=sys.stderr)
         last_echo = [0.0]
 
@@ -351,14 +346,11 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, rrd_
                 click.echo(f"{path.name}: {done}/{total or '?'} frames", err=True)
 
         try:
-            result = monitor_log(reader, model, options, logger, on_progress)
+            summary = replay_to_dir(path, out_dir, model, options, sink, path.stem, on_progress)
         except LogError as exc:
             raise UserError(str(exc)) from None
         finally:
             bar.close()
-            if logger is not None:
-                logger.close()
-        summary = write_outputs(result, out_dir)
         fps = summary.get("frames_per_s") or float("nan")
         click.echo(f"{path}: {summary['duration_s']:.1f} s, {fps:.1f} frames/s -> {out_dir}")
         for warning in summary["warnings"]:

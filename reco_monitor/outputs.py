@@ -96,3 +96,31 @@ def write_outputs(result: MonitorResult, out_dir: Path) -> dict:
     summary["alerts"] = len(alerts)
     atomic_write(out_dir / SUMMARY_FILE, _text(json.dumps(summary, indent=2)))
     return summary
+
+
+def replay_to_dir(log: Path, out_dir: Path, model, options, rerun_sink=None, recording_id: str | None = None,
+                  on_progress: Callable[[int, int | None], None] | None = None) -> dict:
+    """One log, start to finish: open it, monitor it (streaming to ``rerun_sink`` when given), write the results.
+
+    Returns the summary dictionary (``summary.json``). Raises :class:`~reco_monitor.logs.LogError` for a log
+    that cannot be read at all. This is what ``reco-monitor replay`` and ``reco-monitor fleet`` run per log.
+    """
+    from reco_monitor.logs import open_log
+    from reco_monitor.monitor import monitor_log
+    from reco_monitor.rerun_log import RerunLogger
+
+    r = options.replay
+    reader = open_log(log, r.camera, r.topic, r.start_s, r.end_s)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    logger = None
+    if rerun_sink is not None:
+        logger = RerunLogger(rerun_sink, recording_id=recording_id or Path(log).stem, outputs_dir=out_dir)
+    try:
+        result = monitor_log(reader, model, options, logger, on_progress)
+    finally:
+        if logger is not None:
+            logger.close()
+    if logger is not None:
+        result.rerun_warnings = list(logger.warnings)
+    return write_outputs(result, out_dir)

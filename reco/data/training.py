@@ -1,9 +1,18 @@
 """Training and validation frames for the model, and the calibration-error batches drawn from them.
 
 Synthetic frames are rendered once into an in-memory cache (saved beside the run so a resumed run does not
-render again) at the network's input size. Each frame's image is taken at a slightly jittered true pose
-around its site; every time a frame is drawn, a fresh calibration error ``d`` is sampled and the model is
-handed ``remove_offset(T_true, d)``: the image stays, only the extrinsic changes, and the target is ``d``.
+render again) at the network's input size. Each frame's image is taken at a true pose ``T_true`` around its
+site's nominal ``T_site``. Two ways to hand the model a calibration (``make_batch``'s ``given``):
+
+* ``"error"`` (the paper's protocol, used by evaluation): a fresh calibration error ``d`` is sampled and the
+  model is handed ``remove_offset(T_true, d)``: the image stays, only the extrinsic changes, the target is ``d``.
+* ``"independent"`` (training the monitor's model): the calibration ``apply_offset(T_site, c)`` is drawn
+  independently of the image pose, and the target is the offset from it to ``T_true``. When the image pose
+  spread is narrow, the "error" protocol lets a network read ``d`` off the given extrinsic alone (the true
+  poses cluster around the site's), which a monitor with one fixed calibration cannot use: its image moves,
+  its calibration does not. Rendering with a wide pose spread and an independent calibration closes that
+  shortcut: the target can only be met by reading the pose from the image.
+
 Sites mix the bundled installations with random ones, so the network must read the pose from the image
 rather than memorise one site.
 """
@@ -32,7 +41,8 @@ _BUNDLED_SHARE = 0.3
 
 @dataclass
 class FrameCache:
-    """Frames at the network size: images (N, H, W, 3) uint8, K (N, 3, 3), T_true (N, 4, 4) and annotations."""
+    """Frames at the network size: images (N, H, W, 3) uint8, K (N, 3, 3), T_true (N, 4, 4) (the pose the image
+    was taken at), annotations, and T_site (N, 4, 4) (the site's nominal calibration; T_true when unknown)."""
 
     images: np.ndarray
     K: np.ndarray
@@ -42,6 +52,11 @@ class FrameCache:
     boxes_2d: list[np.ndarray]
     truncation: list[np.ndarray]
     occlusion: list[np.ndarray]
+    T_site: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.T_site is None:
+            self.T_site = self.T_true
 
     def __len__(self) -> int:
         return len(self.images)
@@ -49,7 +64,7 @@ class FrameCache:
     def save(self, path: Path) -> None:
         tmp = path.with_suffix(".tmp.npz")
         counts = np.array([len(b) for b in self.boxes_3d])
-        np.savez(tmp, images=self.images, K=self.K, T_true=self.T_true, counts=counts,
+        np.savez(tmp, images=self.images, K=self.K, T_true=self.T_true, T_site=self.T_site, counts=counts,
                  boxes_3d=np.concatenate(self.boxes_3d + [np.zeros((0, 7))]),
                  classes=np.concatenate([c.astype(str) for c in self.classes] + [np.zeros(0, str)]),
                  boxes_2d=np.concatenate(self.boxes_2d + [np.zeros((0, 4))]),
@@ -63,13 +78,15 @@ class FrameCache:
             splits = np.cumsum(z["counts"])[:-1]
             return cls(z["images"], z["K"], z["T_true"], np.split(z["boxes_3d"], splits),
                        [c.astype(object) for c in np.split(z["classes"], splits)], np.split(z["boxes_2d"], splits),
-                       np.split(z["truncation"], splits), np.split(z["occlusion"], splits))
+                       np.split(z["truncation"], splits), np.split(z["occlusion"], splits),
+                       z["T_site"] if "T_site" in z.files else None)
 
     @classmethod
     def from_samples(cls, samples: list[Sample], T_true: list[np.ndarray]) -> "FrameCache":
         return cls(np.stack([s.image for s in samples]), np.stack([s.K for s in samples]), np.stack(T_true),
                    [s.boxes_3d for s in samples], [s.classes for s in samples], [s.boxes_2d for s in samples],
-                   [s.truncation for s in samples], [s.occlusion for s in samples])
+                   [s.truncation for s in samples], [s.occlusion for s in samples],
+                   np.stack([s.T_nominal for s in samples]))
 
 
 def _site_for(index: int, seed: int, sites: str):
@@ -90,8 +107,12 @@ def _site_for(index: int, seed: int, sites: str):
 
 
 def render_synthetic_frames(cfg: DataConfig, count: int, image_size: tuple[int, int], seed: int,
-                            progress: Callable[[int, int], None] | None = None) -> FrameCache:
-    """``count`` frames of the synthetic world at ``image_size`` with true-pose jitter (see module doc)."""
+                            progress: Callable[[int, int], None] | None = None,
+                            pose_spread: PerturbConfig | None = None) -> FrameCache:
+    """``count`` frames of the synthetic world at ``image_size`` with true-pose jitter (see module doc).
+
+    The true pose is drawn from ``pose_spread`` when given, else N(0, ``cfg.pose_jitter_deg/_m``) per axis.
+    """
     rng = np.random.default_rng((seed, 1))
     samples, poses = [], []
     world = None
@@ -100,7 +121,11 @@ def render_synthetic_frames(cfg: DataConfig, count: int, image_size: tuple[int, 
         traffic_seed = int(seed * 100_003 + i // _FRAMES_PER_RANDOM_SITE)
         if world is None or world.site != site or world.seed != traffic_seed:
             world = SyntheticWorld(site, image_size=image_size, seed=traffic_seed)
-        jitter = np.concatenate([np.radians(rng.normal(0, cfg.pose_jitter_deg, 3)), rng.normal(0, cfg.pose_jitter_m, 3)])
+        if pose_spread is not None:
+            jitter = sample_offsets(rng, pose_spread, 1)[0]
+        else:
+            jitter = np.concatenate([np.radians(rng.normal(0, cfg.pose_jitter_deg, 3)),
+                                     rng.normal(0, cfg.pose_jitter_m, 3)])
         sample = world.render(float(rng.uniform(0, 600)), jitter)
         samples.append(sample)
         poses.append(geometry.apply_offset(torch.from_numpy(sample.T_nominal), torch.from_numpy(jitter)).numpy())
@@ -109,12 +134,14 @@ def render_synthetic_frames(cfg: DataConfig, count: int, image_size: tuple[int, 
     return FrameCache.from_samples(samples, poses)
 
 
-def load_or_render(path: Path, cfg: DataConfig, count: int, image_size, seed: int, progress=None) -> FrameCache:
+def load_or_render(path: Path, cfg: DataConfig, count: int, image_size, seed: int, progress=None,
+                   pose_spread: PerturbConfig | None = None) -> FrameCache:
+    """The cached frames at ``path`` if they match, else render them (and save them there)."""
     if path.exists():
         cache = FrameCache.load(path)
         if len(cache) == count and cache.images.shape[2] == image_size[0] and cache.images.shape[1] == image_size[1]:
             return cache
-    cache = render_synthetic_frames(cfg, count, image_size, seed, progress)
+    cache = render_synthetic_frames(cfg, count, image_size, seed, progress, pose_spread)
     path.parent.mkdir(parents=True, exist_ok=True)
     cache.save(path)
     return cache
@@ -150,11 +177,24 @@ class Batch:
 
 
 def make_batch(cache: FrameCache, indices: np.ndarray, perturb: PerturbConfig, rng: np.random.Generator,
-               offsets: np.ndarray | None = None) -> Batch:
-    """A batch with a fresh calibration error per frame (or the given ``offsets`` (B, 6) rad/m)."""
+               offsets: np.ndarray | None = None, given: str = "error", given_scale: float = 1.0) -> Batch:
+    """A batch with a fresh calibration per frame (see the module doc for ``given``).
+
+    ``"error"``: calibration error ``d`` ~ ``perturb`` (or the given ``offsets`` (B, 6) rad/m), target ``d``.
+    ``"independent"``: calibration ``apply_offset(T_site, c)``, ``c`` ~ ``perturb`` scaled by ``given_scale``,
+    target the offset from it to ``T_true``.
+    """
     indices = np.asarray(indices)
-    d = sample_offsets(rng, perturb, len(indices)) if offsets is None else np.asarray(offsets, np.float64)
-    T_given = calibration_error(cache.T_true[indices], d)
+    if given == "independent":
+        c = sample_offsets(rng, perturb, len(indices)) * given_scale
+        T_given = geometry.apply_offset(torch.from_numpy(cache.T_site[indices]).double(),
+                                        torch.from_numpy(c)).numpy()
+        d = geometry.relative_offset(torch.from_numpy(T_given), torch.from_numpy(cache.T_true[indices]).double()).numpy()
+    elif given == "error":
+        d = sample_offsets(rng, perturb, len(indices)) if offsets is None else np.asarray(offsets, np.float64)
+        T_given = calibration_error(cache.T_true[indices], d)
+    else:
+        raise ValueError(f"given must be 'error' or 'independent', got {given!r}")
     return Batch(
         images=torch.from_numpy(cache.images[indices]),
         K=torch.from_numpy(cache.K[indices]).float(),

@@ -82,6 +82,9 @@ class DataConfig:
     sites: str = "random"  # random | bundled | a comma-separated list of site names
     pose_jitter_deg: float = 1.0  # true pose spread of the rendered images around the site (rotations)
     pose_jitter_m: float = 0.2
+    # "jitter": true poses N(0, pose_jitter_*) around the site; "perturb": drawn from train.perturb (wide), so
+    # that the image, not the handed calibration, tells the pose (see reco.data.training).
+    pose_spread: str = "jitter"
     seed: int = 0
 
 
@@ -95,6 +98,11 @@ class TrainConfig:
     lambda_rep: float = 0.1
     lambda_offset: float = 1.0  # direct offset loss (0 = the paper's configuration)
     lambda_boundary: float = 0.0
+    # "error": the calibration handed to the model is the true pose minus a sampled error (the paper);
+    # "independent": drawn around the site's nominal independently of the image pose (see reco.data.training).
+    given: str = "error"
+    given_scale: float = 1.0  # spread of the independent calibration, relative to train.perturb
+    init_from: str = ""  # start from this checkpoint's weights (fresh optimizer and schedule)
     checkpoint_every: int = 250
     log_every: int = 25
     threads: int = 2
