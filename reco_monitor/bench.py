@@ -29,3 +29,156 @@ def bench_render(image_size: tuple[int, int], frames: int = 100, seed: int = 0) 
         elapsed = time.perf_counter() - start
         rows.append({"site": name, "frames": frames, "fps": frames / elapsed, "objects_per_frame": objects / frames})
     return rows
+
+
+# ----------------------------------------------------------------------------- replay benchmarks
+
+BENCH_SCENARIO = """
+name = "bench"
+description = "Benchmark log: traffic, per-frame vibration, a yaw ramp."
+duration_s = {duration_s}
+fps = 10
+seed = 21
+site = "intersection-a"
+image_size = [{width}, {height}]
+[[perturbation]]
+kind = "ramp"
+axis = "yaw"
+start_s = {ramp_start}
+end_s = {ramp_end}
+amplitude = 1.0
+[noise]
+axes = ["pitch", "yaw", "tz"]
+sigma = [0.02, 0.02, 0.003]
+"""
+
+
+def bench_log(folder, duration_s: float, image_size: tuple[int, int], progress=None):
+    """A cached simulated log for the benchmarks (made once, reused)."""
+    from pathlib import Path
+
+    from reco_monitor.scenario import parse_scenario
+    from reco_monitor.simulate import simulate
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"bench-{int(duration_s)}s-{image_size[0]}x{image_size[1]}.mcap"
+    if not path.exists():
+        text = BENCH_SCENARIO.format(duration_s=duration_s, width=image_size[0], height=image_size[1],
+                                     ramp_start=duration_s * 0.4, ramp_end=duration_s * 0.6)
+        tmp = path.with_suffix(".tmp.mcap")
+        simulate(parse_scenario(text, "bench.toml"), tmp, progress=progress)
+        tmp.replace(path)
+    return path
+
+
+def _decoded_batches(log, model, batch_size: int):
+    """Every frame of ``log`` decoded and resized to the network input, as (images, K, T) batches."""
+    import numpy as np
+
+    from reco_monitor.logs import open_log
+    from reco_monitor.replay import frame_batches
+
+    reader = open_log(log)
+    batches = []
+    for batch in frame_batches(reader.iter_frames(), tuple(model.cfg.image_size), batch_size, 4):
+        ready = [p for p in batch if p.status == "ok"]
+        batches.append((torch.from_numpy(np.stack([p.image for p in ready])),
+                        torch.from_numpy(np.stack([p.K for p in ready])).float(),
+                        torch.from_numpy(np.stack([p.frame.T_nominal for p in ready])).float()))
+    return batches
+
+
+def _forward_seconds(model, batches, variant: str) -> float:
+    start = time.perf_counter()
+    with torch.inference_mode():
+        for images, K, T in batches:
+            out = model(model.preprocess(images), K, T, variant)
+            model.decode(out)
+    return time.perf_counter() - start
+
+
+def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, work_dir=None) -> dict:
+    """Model forward alone vs the full replay on the same frames, soft vs none, and the tracker's cost.
+
+    Forward passes of the two variants are interleaved ``repeats`` times and the fastest of each is kept,
+    so that a noisy machine still gives meaningful ratios.
+    """
+    import tempfile
+    from pathlib import Path
+
+    import numpy as np
+    import pandas as pd
+
+    from reco_monitor.monitor import MonitorOptions
+    from reco_monitor.outputs import replay_to_dir
+    from reco_monitor.replay import ReplayOptions, load_replay_model
+    from reco_monitor.rerun_log import RerunSink
+    from reco_monitor.tracking import DriftTracker, TrackerConfig
+
+    model = load_replay_model(checkpoint)
+    batches = _decoded_batches(log, model, batch_size)
+    frames = sum(len(b[0]) for b in batches)
+    _forward_seconds(model, batches[:2], "soft")  # warm-up
+    soft, none = [], []
+    for _ in range(repeats):
+        soft.append(_forward_seconds(model, batches, "soft"))
+        none.append(_forward_seconds(model, batches, "none"))
+    work = Path(work_dir or tempfile.mkdtemp(prefix="reco-bench-"))
+    options = MonitorOptions(ReplayOptions(batch_size=batch_size))
+    replay_s = []
+    for i in range(repeats):
+        out = work / f"replay-{i}"
+        start = time.perf_counter()
+        summary = replay_to_dir(Path(log), out, model, options, RerunSink("rrd", path=out / "recording.rrd"))
+        replay_s.append(time.perf_counter() - start)
+    estimates = pd.read_parquet(work / "replay-0" / "estimates.parquet")
+    near = estimates[[c for c in estimates.columns if c.startswith("near_")]].to_numpy()
+    far = estimates[[c for c in estimates.columns if c.startswith("far_")]].to_numpy()
+    tol = {a: 0.3 for a in ("roll", "pitch", "yaw", "tx", "ty", "tz")}
+    start = time.perf_counter()
+    DriftTracker.fit(estimates["t_s"].to_numpy(), near, far, TrackerConfig(reference_s=10.0), tol)
+    tracker_s = time.perf_counter() - start
+    model_ms = 1000 * min(soft) / frames
+    return {
+        "log": str(log), "frames": frames, "machine": machine_description(),
+        "forward_soft_fps": frames / min(soft), "forward_none_fps": frames / min(none),
+        "soft_over_none": min(soft) / min(none),
+        "replay_fps": frames / min(replay_s), "replay_over_forward": min(replay_s) / min(soft),
+        "tracker_ms_per_frame": 1000 * tracker_s / len(estimates), "model_ms_per_frame": model_ms,
+        "tracker_over_model": (1000 * tracker_s / len(estimates)) / model_ms,
+        "frames_accounted": all(c["frames_processed"] + c["frames_skipped"] == c["frames_total"]
+                                for c in summary["cameras"].values()),
+        "rrd_mb": float(np.round((work / "replay-0" / "recording.rrd").stat().st_size / 1e6, 2)),
+    }
+
+
+def peak_memory_mb(log, checkpoint=None, extra_args=()) -> dict:
+    """Peak resident memory of a whole ``reco-monitor replay`` of ``log`` in a fresh process (MB)."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+
+    out = tempfile.mkdtemp(prefix="reco-bench-mem-")
+    args = ["replay", str(log), "--out", out, "-q", *extra_args]
+    if checkpoint:
+        args += ["--checkpoint", str(checkpoint)]
+    code = ("import json, resource, sys\n"
+            "from reco_monitor.cli import main\n"
+            "try:\n"
+            f"    main({args!r}, standalone_mode=False)\n"
+            "finally:\n"
+            "    print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, flush=True)\n")
+    start = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    seconds = time.perf_counter() - start
+    peak = [line for line in proc.stdout.splitlines() if line.startswith("PEAK")]
+    if proc.returncode != 0 or not peak:
+        raise RuntimeError(f"replay of {log} failed: {proc.stderr.strip().splitlines()[-1:]}")
+    summary = json.loads((__import__("pathlib").Path(out) / "summary.json").read_text())
+    accounted = all(c["frames_processed"] + c["frames_skipped"] == c["frames_total"]
+                    for c in summary["cameras"].values())
+    frames = sum(c["frames_total"] for c in summary["cameras"].values())
+    return {"log": str(log), "peak_mb": int(peak[-1].split()[1]) / 1024, "seconds": seconds, "frames": frames,
+            "frames_accounted": accounted}

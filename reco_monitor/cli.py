@@ -107,6 +107,87 @@ def bench_render_cmd(size: str, frames: int) -> None:
     click.echo(f"{'mean':<16} {mean:>9.1f}")
 
 
+@bench.command("replay")
+@click.option("--checkpoint", type=click.Path(dir_okay=False), default=None, help="Default: the bundled model.")
+@click.option("--size", default="1920x1080", show_default=True, help="Image size of the benchmark log.")
+@click.option("--duration", "duration_s", default=60.0, show_default=True, help="Benchmark log length, seconds.")
+@click.option("--memory/--no-memory", default=True, show_default=True,
+              help="Also measure peak memory of whole replays of a 1-minute and a 10-minute log (480x272).")
+@click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None,
+              help="Where the simulated benchmark logs are kept (default: ~/.cache/reco-monitor/bench).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Also write the figures here.")
+def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path) -> None:
+    """Replay speed and memory, as ratios measured in one run.
+
+    Model forward alone vs the full replay on the same frames (goal <= 1.2), soft vs none forward time
+    (goal <= 1.05), replay frames/s (goal >= 25 for 1920x1080 JPEG on 2 cores), tracker cost per frame, and
+    peak memory of a 1-minute vs a 10-minute log (goal: within 10 %).
+    """
+    import json
+    import sys
+
+    from tqdm import tqdm
+
+    from reco_monitor.bench import bench_log, bench_replay, machine_description, peak_memory_mb
+
+    folder = Path(cache_dir or Path.home() / ".cache" / "reco-monitor" / "bench")
+
+    def make(duration: float, image_size: tuple[int, int]) -> Path:
+        bar = tqdm(desc=f"simulate {duration:g} s {image_size[0]}x{image_size[1]}", unit="frame",
+                   disable=not sys.stderr.isatty())
+
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+        try:
+            return bench_log(folder, duration, image_size, progress)
+        finally:
+            bar.close()
+
+    log = make(duration_s, parse_size(size))
+    figures = bench_replay(log, Path(checkpoint) if checkpoint else None)
+    click.echo(f"replay benchmark on {log.name} ({figures['frames']} frames), {machine_description()}")
+    rows = [("model forward, soft (frames/s)", f"{figures['forward_soft_fps']:.1f}", ""),
+            ("model forward, none (frames/s)", f"{figures['forward_none_fps']:.1f}", ""),
+            ("soft / none forward time", f"{figures['soft_over_none']:.3f}", "<= 1.05"),
+            ("full replay (frames/s)", f"{figures['replay_fps']:.1f}", ">= 25"),
+            ("replay / forward time", f"{figures['replay_over_forward']:.3f}", "<= 1.2"),
+            ("tracker (ms/frame)", f"{figures['tracker_ms_per_frame']:.3f}", ""),
+            ("tracker / model time", f"{figures['tracker_over_model']:.4f}", "negligible"),
+            ("every frame accounted for", str(figures["frames_accounted"]), "True")]
+    if memory:
+        short = peak_memory_mb(make(60.0, (480, 272)), checkpoint)
+        long = peak_memory_mb(make(600.0, (480, 272)), checkpoint)
+        figures["memory"] = {"1min": short, "10min": long, "ratio": long["peak_mb"] / short["peak_mb"]}
+        rows += [("peak memory, 1-min log (MB)", f"{short['peak_mb']:.0f}", ""),
+                 ("peak memory, 10-min log (MB)", f"{long['peak_mb']:.0f}", ""),
+                 ("10-min / 1-min peak memory", f"{figures['memory']['ratio']:.3f}", "<= 1.10")]
+    for name, value, goal in rows:
+        click.echo(f"  {name:<34} {value:>10}   {goal}")
+    if json_path:
+        Path(json_path).write_text(json.dumps(figures, indent=2))
+
+
+@bench.command("soak")
+@click.option("--checkpoint", type=click.Path(dir_okay=False), default=None, help="Default: the bundled model.")
+@click.option("--minutes", default=30.0, show_default=True, help="Length of the simulated log.")
+@click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None)
+def bench_soak_cmd(checkpoint, minutes, cache_dir) -> None:
+    """A long simulated log (480x272) replayed end to end: peak memory vs a 1-minute log, every frame accounted."""
+    from reco_monitor.bench import bench_log, peak_memory_mb
+
+    folder = Path(cache_dir or Path.home() / ".cache" / "reco-monitor" / "bench")
+    short = peak_memory_mb(bench_log(folder, 60.0, (480, 272)), checkpoint)
+    long = peak_memory_mb(bench_log(folder, minutes * 60.0, (480, 272)), checkpoint)
+    click.echo(f"  1-min log: {short['frames']} frames in {short['seconds']:.0f} s, peak {short['peak_mb']:.0f} MB, "
+               f"accounted {short['frames_accounted']}")
+    click.echo(f"  {minutes:g}-min log: {long['frames']} frames in {long['seconds']:.0f} s, peak {long['peak_mb']:.0f} MB, "
+               f"accounted {long['frames_accounted']}")
+    click.echo(f"  peak memory ratio {long['peak_mb'] / short['peak_mb']:.3f} (goal <= 1.10)")
+
+
 def _preset_names() -> list[str]:
     from reco_monitor.scenario import list_presets
 
@@ -236,6 +317,8 @@ def _print_summary(summary: dict) -> None:
 @click.option("--out", "out", type=click.Path(file_okay=False), default=None,
               help="Output folder (several logs: one subfolder per log). Default: ./<log name>.monitor")
 @click.option("--overwrite", is_flag=True, help="Replace results already in the output folder.")
+@click.option("--resume", is_flag=True,
+              help="Continue an interrupted run in the same output folder (finished logs are skipped).")
 @click.option("--rrd", "rrd_path", type=click.Path(dir_okay=False), default=None,
               help="Rerun recording file (default: recording.rrd in the output folder).")
 @click.option("--spawn", is_flag=True, help="Stream to a spawned Rerun viewer (falls back to a file without one).")
@@ -261,7 +344,7 @@ def _print_summary(summary: dict) -> None:
 @click.option("--fail-on-alert", is_flag=True,
               help=f"Exit with status {EXIT_RECALIBRATE} when any camera needs recalibration.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
-def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, rrd_path, spawn, connect_url, serve,
+def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resume, rrd_path, spawn, connect_url, serve,
            no_rerun, maps_every, reference_s, reference_path, tolerance_m, range_m, hold_s, batch_size, threads,
            score, fail_on_alert, quiet) -> None:
     """Replay MCAP logs through RECO and report each camera's calibration health.
@@ -280,7 +363,7 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, rrd_
     from reco.model.checkpoint import CheckpointError
     from reco_monitor.logs import LogError
     from reco_monitor.monitor import MonitorOptions
-    from reco_monitor.outputs import has_results, replay_to_dir
+    from reco_monitor.outputs import has_results, is_incomplete, replay_to_dir
     from reco_monitor.replay import ReplayOptions, load_replay_model
     from reco_monitor.rerun_log import RerunSink
     from reco_monitor.tracking import TrackerConfig
@@ -299,9 +382,17 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, rrd_
         raise UserError("--rrd names one file; with several logs each recording goes into its log's folder")
     several = len(paths) > 1
     out_dirs = [_default_out_dir(p, out, several) for p in paths]
+    if resume and overwrite:
+        raise UserError("give --resume or --overwrite, not both")
+    finished = set()
     for d in out_dirs:
-        if has_results(d) and not overwrite:
-            raise UserError(f"{d}: already holds results; use --overwrite or another --out")
+        if d.exists() and not d.is_dir():
+            raise UserError(f"{d}: exists and is not a folder")
+        if resume and has_results(d) and not is_incomplete(d):
+            finished.add(d)
+        elif has_results(d) and not (overwrite or (resume and is_incomplete(d))):
+            hint = "--resume to continue it" if is_incomplete(d) else "--overwrite or another --out"
+            raise UserError(f"{d}: already holds {'an interrupted run' if is_incomplete(d) else 'results'}; use {hint}")
     reference = None
     if reference_path:
         try:
@@ -319,7 +410,16 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, rrd_
         reference_s=reference_s, reference=reference, maps_every=maps_every)
     interactive = sys.stderr.isatty() and not quiet
     any_drift = False
+    import signal
+
+    def on_sigterm(signum, frame):  # a polite kill: same path as Ctrl-C, nothing half-written
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_sigterm)
     for path, out_dir in zip(paths, out_dirs):
+        if out_dir in finished:
+            click.echo(f"{path}: already finished in {out_dir}, skipped")
+            continue
         sink = None
         if not no_rerun:
             rrd = Path(rrd_path) if rrd_path else out_dir / "recording.rrd"
@@ -346,9 +446,14 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, rrd_
                 click.echo(f"{path.name}: {done}/{total or '?'} frames", err=True)
 
         try:
-            summary = replay_to_dir(path, out_dir, model, options, sink, path.stem, on_progress)
+            summary = replay_to_dir(path, out_dir, model, options, sink, path.stem, on_progress,
+                                    resume=resume and is_incomplete(out_dir))
         except LogError as exc:
             raise UserError(str(exc)) from None
+        except KeyboardInterrupt:
+            click.echo(f"\ninterrupted: {out_dir} is marked incomplete (INCOMPLETE.json); run the same command "
+                       "with --resume to continue", err=True)
+            sys.exit(130)
         finally:
             bar.close()
         fps = summary.get("frames_per_s") or float("nan")

@@ -259,13 +259,18 @@ def monitor_log(
     options: MonitorOptions,
     rerun=None,
     on_progress: Callable[[int, int | None], None] | None = None,
+    precomputed: dict | None = None,
+    rows: list | None = None,
 ) -> MonitorResult:
-    """Replay one opened log through ``model`` and the drift trackers; ``rerun`` is an optional RerunLogger."""
+    """Replay one opened log through ``model`` and the drift trackers; ``rerun`` is an optional RerunLogger.
+
+    ``precomputed`` and ``rows``: see :func:`reco_monitor.replay.replay_frames` (resuming interrupted runs).
+    """
     reference_s = reference_seconds(reader.duration_s, options.reference_s)
     monitor = _Monitor(model, options, reader, rerun, reference_s)
     if rerun is not None:
         rerun.send_blueprint([c.name for c in reader.cameras])
-    run = replay_frames(reader, model, options.replay, monitor, on_progress)
+    run = replay_frames(reader, model, options.replay, monitor, on_progress, precomputed, rows)
     monitor.finish(max(run.duration_s, max((r.t_s for r in run.rows), default=0.0)))
     truth = pd.DataFrame.from_records(monitor.truth_rows, columns=["camera", "kind", "axis", "start_s", "end_s",
                                                                    "source", "amplitude"])

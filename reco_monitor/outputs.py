@@ -19,17 +19,78 @@ import numpy as np
 
 from reco_monitor.monitor import MonitorResult, summary_dict
 
-__all__ = ["write_outputs", "atomic_write", "RESULT_FILES", "SUMMARY_FILE", "has_results"]
+__all__ = ["write_outputs", "atomic_write", "RESULT_FILES", "SUMMARY_FILE", "INCOMPLETE_FILE", "has_results",
+           "is_incomplete", "replay_to_dir", "save_partial", "load_partial"]
 
 SUMMARY_FILE = "summary.json"
+#: Present while a run is in progress or after it was interrupted: the folder's results are not finished.
+INCOMPLETE_FILE = "INCOMPLETE.json"
+PARTIAL_FILE = "partial_results.parquet"
+_PARTIAL_EVERY = 500  # frames between saves of the partial results (a SIGKILL loses at most this many)
 RESULT_FILES = ("estimates.parquet", "detections.parquet", "tracks.parquet", "episodes.csv", "alerts.jsonl",
                 "ground_truth_episodes.csv", SUMMARY_FILE)
 
 
 def has_results(out_dir: Path) -> bool:
-    """Whether ``out_dir`` already holds results of a run (any of its files)."""
+    """Whether ``out_dir`` already holds results of a run, finished or not."""
     out_dir = Path(out_dir)
-    return out_dir.is_dir() and any((out_dir / name).exists() for name in RESULT_FILES)
+    return out_dir.is_dir() and any((out_dir / name).exists() for name in (*RESULT_FILES, INCOMPLETE_FILE))
+
+
+def is_incomplete(out_dir: Path) -> bool:
+    """Whether ``out_dir`` holds an interrupted (or still running) run."""
+    return (Path(out_dir) / INCOMPLETE_FILE).exists()
+
+
+def save_partial(out_dir: Path, rows: list) -> None:
+    """The per-frame results so far (everything the model computed), so that ``--resume`` can skip them."""
+    import pandas as pd
+
+    def opt(values):
+        return None if values is None else np.asarray(values, dtype=np.float64).tolist()
+
+    records = []
+    for r in list(rows):
+        det = r.detections
+        records.append({
+            "camera": r.camera, "frame": r.frame, "t_s": r.t_s, "status": r.status,
+            "near": opt(r.near), "far": opt(r.far), "boundaries_m": opt(r.boundaries_m), "truth": opt(r.truth),
+            "det_boxes": None if det is None else np.asarray(det["boxes_3d"], np.float64).reshape(-1).tolist(),
+            "det_scores": None if det is None else np.asarray(det["scores"], np.float64).tolist(),
+            "det_classes": None if det is None else [str(c) for c in det["classes"]],
+            "det_dtype": None if det is None else str(np.asarray(det["boxes_3d"]).dtype),
+        })
+    frame = pd.DataFrame.from_records(records, columns=["camera", "frame", "t_s", "status", "near", "far",
+                                                        "boundaries_m", "truth", "det_boxes", "det_scores",
+                                                        "det_classes", "det_dtype"])
+    atomic_write(Path(out_dir) / PARTIAL_FILE, lambda p: frame.to_parquet(p, index=False))
+
+
+def load_partial(out_dir: Path) -> dict:
+    """(camera, frame index) -> FrameResult of an interrupted run's saved partial results (empty if none)."""
+    import pandas as pd
+
+    from reco_monitor.replay import FrameResult
+
+    path = Path(out_dir) / PARTIAL_FILE
+    if not path.exists():
+        return {}
+    out = {}
+
+    def arr(values):
+        return None if values is None else np.asarray(values, dtype=np.float64)
+
+    for rec in pd.read_parquet(path).to_dict("records"):
+        det = None
+        if rec["det_scores"] is not None:
+            dtype = np.dtype(rec["det_dtype"])
+            det = {"boxes_3d": np.asarray(rec["det_boxes"], np.float64).astype(dtype).reshape(-1, 7),
+                   "scores": np.asarray(rec["det_scores"], np.float64).astype(dtype),
+                   "classes": np.array(list(rec["det_classes"]), dtype=object)}
+        result = FrameResult(rec["camera"], int(rec["frame"]), float(rec["t_s"]), rec["status"], arr(rec["near"]),
+                             arr(rec["far"]), arr(rec["boundaries_m"]), det, arr(rec["truth"]))
+        out[(result.camera, result.frame)] = result
+    return out
 
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
@@ -99,12 +160,17 @@ def write_outputs(result: MonitorResult, out_dir: Path) -> dict:
 
 
 def replay_to_dir(log: Path, out_dir: Path, model, options, rerun_sink=None, recording_id: str | None = None,
-                  on_progress: Callable[[int, int | None], None] | None = None) -> dict:
+                  on_progress: Callable[[int, int | None], None] | None = None, resume: bool = False) -> dict:
     """One log, start to finish: open it, monitor it (streaming to ``rerun_sink`` when given), write the results.
 
+    While it runs, and after an interruption (KeyboardInterrupt, or SIGTERM turned into one by the CLI), the
+    folder holds ``INCOMPLETE.json`` (what was processed) and the per-frame results so far; ``resume=True``
+    continues from them without recomputing those frames, and gives the same outputs as an uninterrupted run.
     Returns the summary dictionary (``summary.json``). Raises :class:`~reco_monitor.logs.LogError` for a log
     that cannot be read at all. This is what ``reco-monitor replay`` and ``reco-monitor fleet`` run per log.
     """
+    import datetime
+
     from reco_monitor.logs import open_log
     from reco_monitor.monitor import monitor_log
     from reco_monitor.rerun_log import RerunLogger
@@ -113,14 +179,41 @@ def replay_to_dir(log: Path, out_dir: Path, model, options, rerun_sink=None, rec
     reader = open_log(log, r.camera, r.topic, r.start_s, r.end_s)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    precomputed = load_partial(out_dir) if resume else {}
+    if not resume:
+        (out_dir / PARTIAL_FILE).unlink(missing_ok=True)
+    marker = {"log": str(log), "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+              "frames_done": len(precomputed), "interrupted": False,
+              "note": "this folder's results are not finished; run the same replay with --resume to continue"}
+    atomic_write(out_dir / INCOMPLETE_FILE, _text(json.dumps(marker, indent=2)))
+    for stale in (SUMMARY_FILE,):  # a finished-looking file must not survive beside an unfinished run
+        (out_dir / stale).unlink(missing_ok=True)
+    rows: list = []
+    saved = [0]
+
+    def progress(done: int, total: int | None) -> None:
+        if done - saved[0] >= _PARTIAL_EVERY:
+            save_partial(out_dir, rows)
+            saved[0] = done
+        if on_progress is not None:
+            on_progress(done, total)
+
     logger = None
     if rerun_sink is not None:
         logger = RerunLogger(rerun_sink, recording_id=recording_id or Path(log).stem, outputs_dir=out_dir)
     try:
-        result = monitor_log(reader, model, options, logger, on_progress)
+        result = monitor_log(reader, model, options, logger, progress, precomputed, rows)
+    except BaseException:
+        save_partial(out_dir, rows)
+        marker.update(frames_done=len(rows), interrupted=True)
+        atomic_write(out_dir / INCOMPLETE_FILE, _text(json.dumps(marker, indent=2)))
+        raise
     finally:
         if logger is not None:
             logger.close()
     if logger is not None:
         result.rerun_warnings = list(logger.warnings)
-    return write_outputs(result, out_dir)
+    summary = write_outputs(result, out_dir)
+    (out_dir / INCOMPLETE_FILE).unlink(missing_ok=True)
+    (out_dir / PARTIAL_FILE).unlink(missing_ok=True)
+    return summary

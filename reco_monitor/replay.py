@@ -144,7 +144,12 @@ def _reduction_for(frame: LogFrame, target: tuple[int, int]) -> int:
     return 1
 
 
-def _prepare(frame: LogFrame, target: tuple[int, int]) -> _Prepared:
+_PRECOMPUTED = "precomputed"
+
+
+def _prepare(frame: LogFrame, target: tuple[int, int], skip: frozenset = frozenset()) -> _Prepared:
+    if (frame.camera, frame.index) in skip:  # a resumed run already has this frame's result
+        return _Prepared(frame, None, None, _PRECOMPUTED)
     if not frame.usable:
         return _Prepared(frame, None, None, frame.status)
     try:
@@ -156,7 +161,7 @@ def _prepare(frame: LogFrame, target: tuple[int, int]) -> _Prepared:
 
 
 def frame_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_size: int,
-                  prefetch: int) -> Iterator[list[_Prepared]]:
+                  prefetch: int, skip: frozenset = frozenset()) -> Iterator[list[_Prepared]]:
     """Decode in a background thread (OpenCV releases the GIL) into a bounded queue of batches."""
     q: queue.Queue = queue.Queue(maxsize=max(1, prefetch))
     stop = threading.Event()
@@ -168,7 +173,7 @@ def frame_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_siz
             for frame in frames:
                 if stop.is_set():
                     return
-                batch.append(_prepare(frame, target))
+                batch.append(_prepare(frame, target, skip))
                 if len(batch) >= batch_size:
                     q.put(batch)
                     batch = []
@@ -203,22 +208,28 @@ def replay_frames(
     options: ReplayOptions,
     on_frame: Callable[[FrameResult, LogFrame], None] | None = None,
     on_progress: Callable[[int, int | None], None] | None = None,
+    precomputed: dict[tuple[str, int], FrameResult] | None = None,
+    rows: list[FrameResult] | None = None,
 ) -> LogRun:
     """Run the model over every frame of an open log, in log-time order.
 
     ``on_frame`` sees each result with its log frame as soon as it is made (trackers, Rerun); every frame of
-    the log yields exactly one result, ``status`` "ok" or the reason it was skipped.
+    the log yields exactly one result, ``status`` "ok" or the reason it was skipped. ``precomputed`` results
+    (camera, frame index) of an interrupted run are used as they are, without decoding or inference.
+    ``rows`` (appended to as the run goes) lets a caller save partial results if the run is interrupted.
     """
+    precomputed = precomputed or {}
     cameras = {c.name: CameraRun(c.name) for c in reader.cameras}
     expected = sum((c.image_count or 0) for c in reader.cameras) or None
     target = tuple(model.cfg.image_size)
     variant = options.variant or model.cfg.variant
-    rows: list[FrameResult] = []
+    rows = [] if rows is None else rows
     done = 0
     model_seconds = 0.0
     model_frames = 0
     start = time.perf_counter()
-    for batch in frame_batches(reader.iter_frames(), target, options.batch_size, options.prefetch_batches):
+    skip = frozenset(precomputed)
+    for batch in frame_batches(reader.iter_frames(), target, options.batch_size, options.prefetch_batches, skip):
         ready = [p for p in batch if p.status == "ok"]
         outputs = {}
         if ready:
@@ -239,7 +250,15 @@ def replay_frames(
             f = p.frame
             cam = cameras.setdefault(f.camera, CameraRun(f.camera))
             cam.frames_total += 1
-            if p.status != "ok":
+            if p.status == _PRECOMPUTED:
+                result = precomputed[(f.camera, f.index)]
+                if result.status != "ok":
+                    cam.skipped[result.status] = cam.skipped.get(result.status, 0) + 1
+                else:
+                    if cam.T_nominal is not None and not np.allclose(cam.T_nominal, f.T_nominal, atol=1e-9):
+                        cam.calibration_changes.append(f.t_s)
+                    cam.K, cam.T_nominal, cam.image_size = f.K.copy(), f.T_nominal.copy(), f.image_size
+            elif p.status != "ok":
                 cam.skipped[p.status] = cam.skipped.get(p.status, 0) + 1
                 result = FrameResult(f.camera, f.index, f.t_s, p.status)
             else:

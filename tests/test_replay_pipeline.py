@@ -162,3 +162,51 @@ def test_score_command_reads_a_finished_run(tiny_checkpoint, two_camera_log, tmp
     assert result.exit_code == 0, result.output
     score = json.loads((out / "score.json").read_text())
     assert "persistent" in json.dumps(score) and "transient" in json.dumps(score)
+
+
+def test_an_interrupted_run_is_marked_incomplete_and_resume_gives_the_same_outputs(tiny_checkpoint,
+                                                                                    two_camera_log, tmp_path):
+    """A run killed mid-way (SIGTERM) leaves INCOMPLETE.json; --resume finishes it with identical estimates."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    reference = tmp_path / "reference"
+    base = ["replay", str(two_camera_log), "--checkpoint", str(tiny_checkpoint), "--no-rerun", "-q",
+            "--threads", "1", "--batch-size", "1"]
+    assert CliRunner().invoke(main, base + ["--out", str(reference)]).exit_code == 0
+
+    out = tmp_path / "interrupted"
+    # Slow the model down so that the kill lands mid-run, and make partial saves frequent.
+    code = ("import time, sys\n"
+            "import reco_monitor.outputs as o\n"
+            "o._PARTIAL_EVERY = 5\n"
+            "import reco_monitor.replay as r\n"
+            "orig = r.RECO.forward\n"
+            "def slow(self, *a, **k):\n"
+            "    time.sleep(0.2)\n"
+            "    return orig(self, *a, **k)\n"
+            "r.RECO.forward = slow\n"
+            "from reco_monitor.cli import main\n"
+            f"main({base + ['--out', str(out)]!r})\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (out / "partial_results.parquet").exists():
+        time.sleep(0.1)
+    os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    marker = json.loads((out / "INCOMPLETE.json").read_text())
+    assert marker["interrupted"] and 0 < marker["frames_done"] < 60
+    assert not (out / "summary.json").exists()
+
+    refused = CliRunner().invoke(main, base + ["--out", str(out)])
+    assert refused.exit_code == 1 and "--resume" in refused.output
+    resumed = CliRunner().invoke(main, base + ["--out", str(out), "--resume"])
+    assert resumed.exit_code == 0, resumed.output
+    assert not (out / "INCOMPLETE.json").exists()
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "estimates.parquet"),
+                                  pd.read_parquet(reference / "estimates.parquet"))
+    pd.testing.assert_frame_equal(pd.read_csv(out / "episodes.csv"), pd.read_csv(reference / "episodes.csv"))

@@ -1,0 +1,564 @@
+"""Classical reference-image estimator of a static camera's pose offset (OpenCV only, no learning).
+
+A static roadside camera that rotates about its optical centre moves every scene point by the homography
+``K R K^-1``, whatever its depth; the ground plane moves by a plane-induced homography that also sees changes
+of height and position. :class:`HomographyEstimator` keeps features of a reference frame (taken at the
+reference pose, usually the calibration) on static structure only - moving objects' 2D boxes (padded) and the
+sky above the horizon are masked - and for a new frame
+
+1. matches features (SIFT where this OpenCV build has it, ORB otherwise) with a ratio test;
+2. keeps the matches consistent with one homography (RANSAC); under a pure rotation that is every static
+   point, under a translation it is the ground plane;
+3. seeds the rotation from that homography projected to the nearest rotation (``K^-1 H K``);
+4. refines all six offsets jointly by robust (Huber) Gauss-Newton on the reprojection error of a
+   point model: each reference feature is a ray from the reference optical centre with the inverse depth of
+   its ground intersection under the reference pose (z = 0), or inverse depth 0 (a point at infinity) where
+   the ray is above the horizon or meets the ground beyond ``far_range_m``. Rotation alone moves every
+   feature by ``K R K^-1`` independently of that depth, so building faces (whose ground depth is wrong) are
+   exact for rotations; height and position changes are measured by the parallax of ground features;
+5. reports a 1-sigma per axis from the residual-scaled Gauss-Newton covariance, and NaN for an axis whose
+   sigma is beyond what the data can tell (translation along the ground is weakly observable for a camera
+   looking far down the road: a weak prior keeps the solve well posed and the axis is reported
+   unobservable rather than as a guess).
+
+Frames, units and the offset are the project's conventions (``reco.geometry``): ego x forward, y left, z up,
+ground z = 0; ``T`` ego -> camera (OpenCV); the offset ``[roll, pitch, yaw, tx, ty, tz]`` moves the camera about
+its own optical centre with axes in the ego frame (``R_d = Rz(yaw) Ry(pitch) Rx(roll)``, ``C' = [[R_d C_R, c + t]]``);
+yaw > 0 turns left, pitch > 0 tilts down, tz > 0 raises. The estimate is the camera's motion away from the
+**reference** pose (the ``T_nominal`` given to :meth:`HomographyEstimator.set_reference`), shown in display
+units (degrees, metres).
+
+Degenerate frames (black or uniform image, heavy blur, too few features or inliers, a homography that
+does not describe a rotation) are reported by ``status`` with the offset all NaN, never as zero offsets.
+The library never prints, logs to stdout or exits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from reco import geometry
+
+__all__ = [
+    "HomographyConfig",
+    "HomographyEstimate",
+    "HomographyEstimator",
+    "STATUSES",
+    "available_features",
+]
+
+#: Every status :meth:`HomographyEstimator.estimate` may report.
+STATUSES: tuple[str, ...] = ("ok", "too_few_features", "too_few_inliers", "low_texture", "degenerate", "no_reference")
+
+_DEG = 180.0 / math.pi
+
+
+def available_features() -> tuple[str, ...]:
+    """Feature types this OpenCV build offers to the estimator (``"orb"`` always; ``"sift"``, ``"akaze"`` if present)."""
+    names = []
+    if hasattr(cv2, "SIFT_create"):
+        names.append("sift")
+    if hasattr(cv2, "AKAZE_create"):
+        names.append("akaze")
+    names.append("orb")
+    return tuple(names)
+
+
+@dataclass
+class HomographyConfig:
+    """Thresholds of :class:`HomographyEstimator`. Pixel values are in pixels of the *input* image unless noted."""
+
+    # --- features
+    feature: str = "auto"  # "auto" (sift if this cv2 build has it, else orb) | "sift" | "akaze" | "orb"
+    max_features: int = 2000  # keypoints kept per image (strongest first)
+    max_image_side: int = 960  # images are downscaled (INTER_AREA) so the longer side is at most this, for speed
+    ratio_test: float = 0.8  # Lowe's ratio: best / second-best descriptor distance must be below this
+    # --- masks
+    sky_margin_deg: float = 1.0  # features whose ray points more than this above the horizon are dropped (sky, clouds)
+    box_padding_px: float = 6.0  # moving objects' boxes are grown by this many pixels on every side ...
+    box_padding_frac: float = 0.1  # ... plus this fraction of the box size (shadows, box error)
+    # --- degeneracy gates
+    min_texture: float = 2.0  # mean |Laplacian| (grey levels, processing scale) over the mask; below: "low_texture"
+    min_sharpness_ratio: float = 0.25  # texture relative to the reference's; below: "low_texture" (blur, fog, night)
+    min_features: int = 30  # keypoints on static structure; fewer: "too_few_features"
+    min_matches: int = 20  # ratio-test matches; fewer: "too_few_inliers"
+    min_inliers: int = 20  # inliers of the final 6-DoF fit; fewer: "too_few_inliers"
+    min_inlier_fraction: float = 0.15  # inliers / matches; lower: "too_few_inliers" (mostly a different scene)
+    min_spread_frac: float = 0.15  # inliers' pixel spread (std of u and of v) over the image side; less: "degenerate"
+    # --- robust fitting
+    ransac_threshold_px: float = 2.0  # RANSAC reprojection threshold of the homography, processing pixels
+    ransac_confidence: float = 0.999  # RANSAC confidence
+    ransac_max_iters: int = 2000  # RANSAC iterations at most
+    inlier_threshold_px: float = 2.0  # residual (processing pixels) under the 6-DoF model to count as an inlier
+    huber_px: float = 0.75  # Huber scale of the Gauss-Newton loss, processing pixels
+    gn_iterations: int = 8  # Gauss-Newton (IRLS) iterations per round
+    far_range_m: float = 250.0  # ground intersections farther than this are treated as points at infinity
+    max_rotation_deg: float = 15.0  # a seed rotation larger than this is "degenerate" (not a small offset)
+    # --- translation and observability
+    translation_prior_m: tuple[float, float, float] = (3.0, 3.0, 3.0)  # weak zero-mean prior on (tx, ty, tz), m
+    max_sigma_deg: float = 0.5  # a rotation axis with a 1-sigma beyond this is reported NaN (not observable)
+    max_sigma_m: float = 1.0  # a translation axis with a 1-sigma beyond this is reported NaN (not observable)
+    sigma_floor: tuple[float, ...] = field(
+        default_factory=lambda: (0.005, 0.005, 0.005, 0.005, 0.005, 0.005)
+    )  # minimum reported 1-sigma per axis (deg, deg, deg, m, m, m): match noise is not independent
+    # --- reference accumulation (update_reference)
+    min_support_fraction: float = 0.5  # reference features re-found in fewer of the update frames are pruned
+
+    def __post_init__(self) -> None:
+        if self.feature not in ("auto", "sift", "akaze", "orb"):
+            raise ValueError(f"feature must be auto | sift | akaze | orb, got {self.feature!r}")
+        if self.feature != "auto" and self.feature not in available_features():
+            raise ValueError(f"feature {self.feature!r} is not in this OpenCV build; available: {available_features()}")
+        if not 0.0 < self.ratio_test <= 1.0:
+            raise ValueError(f"ratio_test must be in (0, 1], got {self.ratio_test}")
+        if self.max_image_side < 64:
+            raise ValueError(f"max_image_side must be at least 64, got {self.max_image_side}")
+        if self.max_features < 8:
+            raise ValueError(f"max_features must be at least 8, got {self.max_features}")
+        if len(self.translation_prior_m) != 3 or min(self.translation_prior_m) <= 0:
+            raise ValueError(f"translation_prior_m must be three positive values, got {self.translation_prior_m}")
+        if len(self.sigma_floor) != 6:
+            raise ValueError(f"sigma_floor must have 6 values, got {self.sigma_floor}")
+
+    @property
+    def feature_type(self) -> str:
+        """The feature type actually used (``auto`` resolved)."""
+        if self.feature != "auto":
+            return self.feature
+        return "sift" if "sift" in available_features() else "orb"
+
+
+@dataclass
+class HomographyEstimate:
+    """The estimator's answer for one frame.
+
+    Attributes:
+        offset: (6,) ``[roll, pitch, yaw, tx, ty, tz]`` in display units (deg, deg, deg, m, m, m): the camera's
+            motion away from the reference pose. NaN where not observable; all NaN unless ``status == "ok"``.
+        sigma: (6,) 1-sigma per axis in the same units; inf where not observable or status is not ok.
+        status: one of :data:`STATUSES`.
+        inliers: matches consistent with the final 6-DoF fit.
+        matches: ratio-test matches between the reference and this frame.
+    """
+
+    offset: np.ndarray
+    sigma: np.ndarray
+    status: str
+    inliers: int = 0
+    matches: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def offset_rad(self) -> np.ndarray:
+        """(6,) the offset in library units (radians, metres)."""
+        return self.offset * np.array([1 / _DEG] * 3 + [1.0] * 3)
+
+    @classmethod
+    def failed(cls, status: str, matches: int = 0, inliers: int = 0) -> "HomographyEstimate":
+        return cls(np.full(6, np.nan), np.full(6, np.inf), status, inliers, matches)
+
+
+# ----------------------------------------------------------------------------- small numpy geometry
+
+
+def _rot_xyz(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (the rotation of ``reco.geometry.offset_to_rotation``), float64."""
+    cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    return rz @ ry @ rx
+
+
+def _euler(r: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`_rot_xyz`: ``[roll, pitch, yaw]`` radians."""
+    yaw = math.atan2(r[1, 0], r[0, 0])
+    pitch = math.atan2(-r[2, 0], math.hypot(r[0, 0], r[1, 0]))
+    roll = math.atan2(r[2, 1], r[2, 2])
+    return np.array([roll, pitch, yaw])
+
+
+def _check_calibration(image: np.ndarray, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(
+            f"image must be an (H, W, 3) uint8 RGB array, got {getattr(image, 'shape', None)} {getattr(image, 'dtype', None)}"
+        )
+    K = np.asarray(K, np.float64)
+    T = np.asarray(T, np.float64)
+    if K.shape != (3, 3) or T.shape != (4, 4):
+        raise ValueError(f"K must be (3, 3) and T_nominal (4, 4), got {K.shape} and {T.shape}")
+    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(T))):
+        raise ValueError("K and T_nominal must be finite")
+    return K, T
+
+
+@dataclass
+class _Frame:
+    """Features of one frame on static structure, keypoints in input-image pixels."""
+
+    points: np.ndarray  # (N, 2) float64 pixel coordinates of the input image
+    descriptors: np.ndarray | None  # (N, D)
+    texture: float  # mean |Laplacian| over the static mask at processing scale
+    scale: float  # processing scale (processing px = scale * input px)
+    size: tuple[int, int]  # input (width, height)
+
+
+@dataclass
+class _Reference:
+    frame: _Frame
+    K: np.ndarray
+    T: np.ndarray
+    rays_ego: np.ndarray  # (N, 3) unit ego-frame ray of every reference keypoint
+    inv_depth: np.ndarray  # (N,) 1 / distance along the ray to the ground (0: at infinity)
+    support: np.ndarray  # (N,) update frames in which the keypoint was an inlier
+    updates: int = 0
+
+
+class HomographyEstimator:
+    """Reference-image pose-offset estimator for a static camera (see the module docstring).
+
+    Usage::
+
+        est = HomographyEstimator()
+        est.set_reference(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
+        result = est.estimate(frame.image, frame.K, frame.T_nominal, frame.boxes_2d)
+        if result.ok: result.offset  # deg, deg, deg, m, m, m
+    """
+
+    def __init__(self, config: HomographyConfig | None = None):
+        self.config = config or HomographyConfig()
+        self._reference: _Reference | None = None
+        feature = self.config.feature_type
+        self._feature = feature
+        self._norm = cv2.NORM_HAMMING if feature in ("orb", "akaze") else cv2.NORM_L2
+        self._matcher = cv2.BFMatcher(self._norm, crossCheck=False)
+
+    # ------------------------------------------------------------------ reference
+
+    @property
+    def has_reference(self) -> bool:
+        return self._reference is not None
+
+    @property
+    def reference_features(self) -> int:
+        """Keypoints in the reference (0 without one)."""
+        return 0 if self._reference is None else len(self._reference.frame.points)
+
+    def set_reference(self, image: np.ndarray, K: np.ndarray, T_nominal: np.ndarray,
+                      boxes_2d: np.ndarray | None = None) -> None:
+        """Take the reference frame: features on static structure of an image taken at the pose ``T_nominal``.
+
+        Args:
+            image: (H, W, 3) uint8 RGB.
+            K: (3, 3) intrinsics of ``image``.
+            T_nominal: (4, 4) ego -> camera extrinsic of the reference pose (the offsets are measured from it).
+            boxes_2d: (N, 4) ``x1, y1, x2, y2`` pixels of moving objects to mask, or None.
+
+        Raises:
+            ValueError: malformed inputs, or a reference without usable texture/features (a black frame is no reference).
+        """
+        K, T = _check_calibration(image, K, T_nominal)
+        frame = self._features(image, K, T, boxes_2d)
+        if frame.texture < self.config.min_texture or len(frame.points) < self.config.min_features:
+            raise ValueError(
+                f"reference frame has too little static texture ({len(frame.points)} features, texture {frame.texture:.2f})"
+            )
+        rays, inv_depth = self._rays(frame.points, K, T)
+        self._reference = _Reference(frame, K, T, rays, inv_depth, np.zeros(len(rays), np.int64))
+
+    def update_reference(self, image: np.ndarray, K: np.ndarray, T_nominal: np.ndarray,
+                         boxes_2d: np.ndarray | None = None) -> HomographyEstimate:
+        """Accumulate a healthy frame into the reference: count which reference features it re-finds.
+
+        The frame is estimated against the reference; if that is ``ok`` every reference feature that is an
+        inlier gains support. After two or more accepted frames, features found in fewer than
+        ``min_support_fraction`` of them (unmasked parked or slow objects, shadows, noise) are pruned, so the
+        reference converges to the static structure. Frames that are not ``ok`` change nothing.
+
+        Returns:
+            the estimate of the frame against the (previous) reference.
+        """
+        result, used = self._estimate(image, K, T_nominal, boxes_2d)
+        ref = self._reference
+        if ref is None or not result.ok or used is None:
+            return result
+        ref.support[used] += 1
+        ref.updates += 1
+        if ref.updates >= 2:
+            keep = ref.support >= self.config.min_support_fraction * ref.updates
+            if keep.sum() >= max(self.config.min_features, 4 * self.config.min_inliers):
+                frame = ref.frame
+                ref.frame = _Frame(frame.points[keep], frame.descriptors[keep], frame.texture, frame.scale, frame.size)
+                ref.rays_ego, ref.inv_depth, ref.support = ref.rays_ego[keep], ref.inv_depth[keep], ref.support[keep]
+        return result
+
+    # ------------------------------------------------------------------ estimate
+
+    def estimate(self, image: np.ndarray, K: np.ndarray, T_nominal: np.ndarray,
+                 boxes_2d: np.ndarray | None = None) -> HomographyEstimate:
+        """The camera's offset from the reference pose seen in ``image``.
+
+        Args:
+            image: (H, W, 3) uint8 RGB (any size; ``K`` must be its intrinsics).
+            K: (3, 3) intrinsics of ``image``.
+            T_nominal: (4, 4) the calibration the unit believes in (used for the sky mask of this frame only;
+                the offset is measured from the reference pose).
+            boxes_2d: (N, 4) ``x1, y1, x2, y2`` pixels of moving objects to mask, or None.
+        """
+        return self._estimate(image, K, T_nominal, boxes_2d)[0]
+
+    def _estimate(self, image, K, T_nominal, boxes_2d) -> tuple[HomographyEstimate, np.ndarray | None]:
+        cfg = self.config
+        K, T = _check_calibration(image, K, T_nominal)
+        ref = self._reference
+        if ref is None:
+            return HomographyEstimate.failed("no_reference"), None
+        frame = self._features(image, K, T, boxes_2d)
+        if frame.texture < cfg.min_texture or frame.texture < cfg.min_sharpness_ratio * ref.frame.texture:
+            return HomographyEstimate.failed("low_texture"), None
+        if len(frame.points) < cfg.min_features or frame.descriptors is None:
+            return HomographyEstimate.failed("too_few_features"), None
+
+        ref_idx, cur_idx = self._match(ref.frame.descriptors, frame.descriptors)
+        n_matches = len(ref_idx)
+        if n_matches < max(cfg.min_matches, 8):
+            return HomographyEstimate.failed("too_few_inliers", n_matches), None
+        p_ref = ref.frame.points[ref_idx]
+        p_cur = frame.points[cur_idx]
+
+        # Homography RANSAC (processing-scale threshold): the consistent set and the rotation seed.
+        thr = cfg.ransac_threshold_px / frame.scale
+        H, mask = cv2.findHomography(p_ref, p_cur, cv2.RANSAC, thr, maxIters=cfg.ransac_max_iters,
+                                     confidence=cfg.ransac_confidence)
+        if H is None or mask is None or not np.all(np.isfinite(H)):
+            return HomographyEstimate.failed("degenerate", n_matches), None
+        ransac_in = mask.ravel().astype(bool)
+        if ransac_in.sum() < cfg.min_inliers:
+            return HomographyEstimate.failed("too_few_inliers", n_matches, int(ransac_in.sum())), None
+        seed = self._rotation_seed(H, ref.K, K, ref.T)
+        if seed is None or np.degrees(np.abs(seed)).max() > cfg.max_rotation_deg:
+            return HomographyEstimate.failed("degenerate", n_matches, int(ransac_in.sum())), None
+
+        rays, inv_depth = ref.rays_ego[ref_idx], ref.inv_depth[ref_idx]
+        d = np.concatenate([seed, np.zeros(3)])
+        use = ransac_in
+        inl_thr = cfg.inlier_threshold_px / frame.scale
+        huber = cfg.huber_px / frame.scale
+        for _round in range(3):
+            d, cov, ok = self._gauss_newton(d, rays[use], inv_depth[use], p_cur[use], K, ref.T, huber)
+            if not ok:
+                return HomographyEstimate.failed("degenerate", n_matches, int(use.sum())), None
+            residual = np.linalg.norm(self._predict(d, rays, inv_depth, K, ref.T) - p_cur, axis=1)
+            new_use = np.isfinite(residual) & (residual < inl_thr)
+            if new_use.sum() < cfg.min_inliers:
+                return HomographyEstimate.failed("too_few_inliers", n_matches, int(new_use.sum())), None
+            if np.array_equal(new_use, use):
+                break
+            use = new_use
+        n_in = int(use.sum())
+        if n_in < cfg.min_inliers or n_in < cfg.min_inlier_fraction * n_matches:
+            return HomographyEstimate.failed("too_few_inliers", n_matches, n_in), None
+        width, height = frame.size
+        spread = np.std(p_cur[use], axis=0) / np.array([width, height], np.float64)
+        if spread.min() < cfg.min_spread_frac:
+            return HomographyEstimate.failed("degenerate", n_matches, n_in), None
+
+        # Final fit on the final inlier set; report relative to the reference via reco.geometry (signs).
+        d, cov, ok = self._gauss_newton(d, rays[use], inv_depth[use], p_cur[use], K, ref.T, huber)
+        if not ok or not np.all(np.isfinite(d)):
+            return HomographyEstimate.failed("degenerate", n_matches, n_in), None
+        T_ref = torch.from_numpy(ref.T)
+        T_est = geometry.apply_offset(T_ref, torch.from_numpy(d))
+        offset = geometry.offset_to_display(geometry.relative_offset(T_ref, T_est)).numpy().copy()
+        scale = np.array([_DEG] * 3 + [1.0] * 3)
+        sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None)) * scale
+        sigma = np.maximum(sigma, np.asarray(cfg.sigma_floor, np.float64))
+        limits = np.array([cfg.max_sigma_deg] * 3 + [cfg.max_sigma_m] * 3)
+        unobservable = ~np.isfinite(sigma) | (sigma > limits)
+        offset[unobservable] = np.nan
+        sigma[unobservable] = np.inf
+        if unobservable[:3].any():  # without the rotation nothing is trustworthy
+            return HomographyEstimate.failed("degenerate", n_matches, n_in), None
+        return HomographyEstimate(offset, sigma, "ok", n_in, n_matches), ref_idx[use]
+
+    # ------------------------------------------------------------------ features
+
+    def _detector(self):
+        n = self.config.max_features
+        if self._feature == "sift":
+            return cv2.SIFT_create(nfeatures=n)
+        if self._feature == "akaze":
+            return cv2.AKAZE_create()
+        return cv2.ORB_create(nfeatures=n, scaleFactor=1.2, nlevels=8, fastThreshold=10)
+
+    def _static_mask(self, size_proc: tuple[int, int], scale: float, K: np.ndarray, T: np.ndarray,
+                     boxes_2d: np.ndarray | None) -> np.ndarray:
+        """uint8 mask at processing scale: 255 on static structure (below the sky line, outside padded boxes)."""
+        cfg = self.config
+        wp, hp = size_proc
+        # Ego z of the unit ray of each pixel: sin(elevation). Linear in (u, v) before normalisation.
+        u_in = (np.arange(wp, dtype=np.float64) + 0.5) / scale - 0.5
+        v_in = (np.arange(hp, dtype=np.float64) + 0.5) / scale - 0.5
+        m = T[:3, :3].T @ np.linalg.inv(K)  # pixel (u, v, 1) -> ego ray
+        rx = m[:, 0][:, None, None] * u_in[None, None, :] + m[:, 1][:, None, None] * v_in[None, :, None] + m[:, 2][:, None, None]
+        elevation = np.arcsin(np.clip(rx[2] / np.linalg.norm(rx, axis=0), -1.0, 1.0))
+        mask = np.where(elevation < math.radians(cfg.sky_margin_deg), 255, 0).astype(np.uint8)
+        if boxes_2d is not None and len(boxes_2d):
+            boxes = np.asarray(boxes_2d, np.float64).reshape(-1, 4)
+            pad_u = cfg.box_padding_px + cfg.box_padding_frac * (boxes[:, 2] - boxes[:, 0])
+            pad_v = cfg.box_padding_px + cfg.box_padding_frac * (boxes[:, 3] - boxes[:, 1])
+            for (x1, y1, x2, y2), pu, pv in zip(boxes, pad_u, pad_v):
+                if not np.all(np.isfinite([x1, y1, x2, y2])):
+                    continue
+                a = (int(math.floor((x1 - pu) * scale)), int(math.floor((y1 - pv) * scale)))
+                b = (int(math.ceil((x2 + pu) * scale)), int(math.ceil((y2 + pv) * scale)))
+                cv2.rectangle(mask, a, b, 0, thickness=-1)
+        return mask
+
+    def _features(self, image: np.ndarray, K: np.ndarray, T: np.ndarray, boxes_2d: np.ndarray | None) -> _Frame:
+        height, width = image.shape[:2]
+        scale = min(1.0, self.config.max_image_side / max(width, height))
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        if scale < 1.0:
+            size_proc = (max(16, int(round(width * scale))), max(16, int(round(height * scale))))
+            gray = cv2.resize(gray, size_proc, interpolation=cv2.INTER_AREA)
+            scale = size_proc[0] / width
+        else:
+            size_proc = (width, height)
+        mask = self._static_mask(size_proc, scale, K, T, boxes_2d)
+        inside = mask > 0
+        if not inside.any():
+            return _Frame(np.zeros((0, 2)), None, 0.0, scale, (width, height))
+        lap = cv2.Laplacian(gray, cv2.CV_32F, ksize=3)
+        texture = float(np.abs(lap)[inside].mean())
+        if texture < self.config.min_texture:
+            return _Frame(np.zeros((0, 2)), None, texture, scale, (width, height))
+        keypoints, descriptors = self._detector().detectAndCompute(gray, mask)
+        if not keypoints or descriptors is None:
+            return _Frame(np.zeros((0, 2)), None, texture, scale, (width, height))
+        pts = np.array([kp.pt for kp in keypoints], np.float64)
+        pts = (pts + 0.5) / scale - 0.5  # processing pixel -> input pixel (pixel-centre convention)
+        return _Frame(pts, descriptors, texture, scale, (width, height))
+
+    def _match(self, desc_ref: np.ndarray, desc_cur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if desc_ref is None or desc_cur is None or len(desc_ref) < 2 or len(desc_cur) < 2:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        knn = self._matcher.knnMatch(desc_ref, desc_cur, k=2)
+        ratio = self.config.ratio_test
+        pairs = [(m[0].queryIdx, m[0].trainIdx) for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+        if not pairs:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        pairs_arr = np.array(pairs, np.int64)
+        # One reference feature per current feature (keep the first, i.e. the lowest reference index).
+        _, first = np.unique(pairs_arr[:, 1], return_index=True)
+        pairs_arr = pairs_arr[np.sort(first)]
+        return pairs_arr[:, 0], pairs_arr[:, 1]
+
+    # ------------------------------------------------------------------ geometry
+
+    def _rays(self, points: np.ndarray, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unit ego rays of pixels under the reference pose, and the inverse depth of their ground intersection."""
+        homog = np.column_stack([points, np.ones(len(points))])
+        rays = homog @ np.linalg.inv(K).T @ T[:3, :3]  # R^T applied to row vectors: camera -> ego
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        center = -T[:3, :3].T @ T[:3, 3]
+        dz = rays[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = np.where(dz < -1e-9, -center[2] / dz, np.inf)
+        inv_depth = np.where((depth > 0) & (depth < self.config.far_range_m), 1.0 / depth, 0.0)
+        return rays, inv_depth
+
+    @staticmethod
+    def _predict(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, K: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) in the current image of reference features under the offset ``d`` (rad, m) from ``T_ref``.
+
+        A feature is ``X = c + ray / w`` (``w`` its inverse depth, 0 at infinity); the moved camera sees
+        ``C'_R^T (X - c - t) = C'_R^T (ray - w t) / w``, whose projection does not depend on the scale ``1 / w``.
+        """
+        r_d = _rot_xyz(d[0], d[1], d[2])
+        rot_cam_to_ego = r_d @ T_ref[:3, :3].T
+        cam = (rays - inv_depth[:, None] * d[3:][None, :]) @ rot_cam_to_ego  # rows: (C'_R^T v)^T = v^T C'_R
+        uvw = cam @ K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pix = uvw[:, :2] / uvw[:, 2:3]
+        pix[uvw[:, 2] <= 1e-9] = np.nan
+        return pix
+
+    @staticmethod
+    def _rotation_seed(H: np.ndarray, K_ref: np.ndarray, K_cur: np.ndarray, T_ref: np.ndarray) -> np.ndarray | None:
+        """[roll, pitch, yaw] (rad) of the rotation nearest to the homography ``H`` (reference -> current pixels).
+
+        A rotation ``R_d`` about the centre maps pixels by ``K C_R^T R_d^T C_R K^-1``; so ``R_d = C_R M^T C_R^T``
+        with ``M`` the rotation nearest to ``K_cur^-1 H K_ref`` (scale and sign removed).
+        """
+        m = np.linalg.inv(K_cur) @ H @ K_ref
+        if not np.all(np.isfinite(m)):
+            return None
+        u, s, vt = np.linalg.svd(m)
+        if s[0] <= 0:
+            return None
+        r = u @ vt
+        if np.linalg.det(r) < 0:
+            return None
+        c_r = T_ref[:3, :3].T
+        r_d = c_r @ r.T @ c_r.T
+        angles = _euler(r_d)
+        return angles if np.all(np.isfinite(angles)) else None
+
+    def _gauss_newton(self, d0: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, p_cur: np.ndarray,
+                      K: np.ndarray, T_ref: np.ndarray, huber: float) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Robust Gauss-Newton over the 6 offsets (IRLS, Huber); returns the offset, its covariance and success."""
+        n = len(rays)
+        if n < 6:
+            return d0, np.full((6, 6), np.inf), False
+        prior_info = np.zeros((6, 6))
+        prior_info[3:, 3:] = np.diag(1.0 / np.square(np.asarray(self.config.translation_prior_m, np.float64)))
+        eps = np.array([1e-6] * 3 + [1e-4] * 3)
+        d = d0.astype(np.float64).copy()
+        info = None
+        for _ in range(self.config.gn_iterations):
+            pred = self._predict(d, rays, inv_depth, K, T_ref)
+            r = (pred - p_cur).ravel()
+            if not np.all(np.isfinite(r)):
+                return d, np.full((6, 6), np.inf), False
+            J = np.empty((2 * n, 6))
+            for k in range(6):
+                step = np.zeros(6)
+                step[k] = eps[k]
+                J[:, k] = (self._predict(d + step, rays, inv_depth, K, T_ref).ravel() - r - p_cur.ravel()) / eps[k]
+            e = np.hypot(r[0::2], r[1::2])
+            w = np.where(e <= huber, 1.0, huber / np.maximum(e, 1e-12))
+            w2 = np.repeat(w, 2)
+            jtw = J.T * w2
+            # Noise scale from the robust residuals; the prior is in the same (pixel^2) units through s2.
+            dof = max(2 * n - 6, 1)
+            s2 = max(float((w2 * r * r).sum()) / dof, 1e-8)
+            info = jtw @ J / s2 + prior_info
+            grad = jtw @ r / s2 + prior_info @ d
+            try:
+                delta = -np.linalg.solve(info, grad)
+            except np.linalg.LinAlgError:
+                return d, np.full((6, 6), np.inf), False
+            if not np.all(np.isfinite(delta)):
+                return d, np.full((6, 6), np.inf), False
+            d = d + delta
+            if np.abs(delta[:3]).max() < 1e-8 and np.abs(delta[3:]).max() < 1e-5:
+                break
+        # Covariance at the solution (residual-scaled).
+        pred = self._predict(d, rays, inv_depth, K, T_ref)
+        r = (pred - p_cur).ravel()
+        if not np.all(np.isfinite(r)) or info is None:
+            return d, np.full((6, 6), np.inf), False
+        try:
+            cov = np.linalg.inv(info)
+        except np.linalg.LinAlgError:
+            return d, np.full((6, 6), np.inf), False
+        return d, cov, bool(np.all(np.isfinite(cov)))
