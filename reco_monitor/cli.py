@@ -400,6 +400,13 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
             reference = {name: cam["reference"] for name, cam in earlier["cameras"].items() if "reference" in cam}
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise UserError(f"{reference_path}: not a reco-monitor summary.json ({exc})") from None
+    from reco_monitor.logs import open_log
+
+    for p in paths:  # bad logs fail fast, before the model loads
+        try:
+            open_log(p, camera, topic, start_s, end_s)
+        except LogError as exc:
+            raise UserError(str(exc)) from None
     try:
         model = load_replay_model(Path(checkpoint) if checkpoint else None, threads=threads)
     except CheckpointError as exc:
@@ -506,6 +513,89 @@ def score(run_dir: str) -> None:
     axis; precision, recall, F1, detection delay, false alarms per hour. Writes score.json.
     """
     _score_dir(Path(run_dir))
+
+
+def _print_fleet(table) -> None:
+    """The fleet table as text: one line per camera; failed jobs with their error."""
+    import pandas as pd
+
+    from reco_monitor.replay import DISPLAY_NAMES
+
+    def cell(value, fmt: str) -> str:
+        return "-" if value is None or pd.isna(value) else format(value, fmt)
+
+    width = max([len("camera"), *(len(str(c)) for c in table["camera"].fillna("-"))])
+    log_width = max([len("log"), *(len(str(c)) for c in table["log"])])
+    click.echo(f"{'camera':<{width}} {'log':<{log_width}} {'status':<6} {'verdict':<8} {'frames':>7} {'ok':>6} "
+               f"{'alerts':>6} {'onset_s':>7}  " + " ".join(f"{n:>9}" for n in DISPLAY_NAMES))
+    for row in table.itertuples(index=False):
+        row = row._asdict()
+        offsets = []
+        for n in DISPLAY_NAMES:
+            v = row[f"persistent_{n}"]
+            offsets.append("-" if pd.isna(v) or v == 0.0 else f"{v:+.2f}")
+        camera = "-" if pd.isna(row["camera"]) else row["camera"]
+        verdict = "-" if pd.isna(row["verdict"]) else row["verdict"]
+        click.echo(f"{camera:<{width}} {row['log']:<{log_width}} {row['status']:<6} {verdict:<8} "
+                   f"{cell(row['frames_total'], 'd'):>7} {cell(row['frames_processed'], 'd'):>6} "
+                   f"{cell(row['alerts'], 'd'):>6} {cell(row['onset_s'], '.1f'):>7}  "
+                   + " ".join(f"{c:>9}" for c in offsets))
+    for row in table[table["status"] == "error"].itertuples(index=False):
+        click.echo(f"error: {row.log_path}" + ("" if pd.isna(row.camera) else f" ({row.camera})")
+                   + f": {row.error}", err=True)
+
+
+@main.command()
+@click.argument("inputs", nargs=-1, required=True, type=click.Path())
+@click.option("--out", "out", type=click.Path(file_okay=False), required=True,
+              help="Fleet folder: <log>/<camera>/ (or <log>/ with --per-log) per job, fleet_summary.parquet/.csv.")
+@click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="local: a process pool on this machine; ray: Ray actors (pip install -e .[fleet]).")
+@click.option("--workers", type=click.IntRange(1), default=2, show_default=True,
+              help="Worker processes / Ray actors, each holding one model.")
+@click.option("--address", default=None,
+              help="With --engine ray: an existing Ray cluster, e.g. ray://head:10001 (Ray Client) or auto (the "
+                   "cluster this machine belongs to); its nodes need reco-monitor and the same paths. "
+                   "Default: a local Ray with --workers CPUs.")
+@click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
+              help="Model checkpoint (default: the bundled model).")
+@click.option("--per-camera/--per-log", default=True, show_default=True,
+              help="One job (and one recording.rrd) per camera of each log, or one per log.")
+@click.option("--no-rerun", is_flag=True, help="No Rerun recordings.")
+@click.option("--overwrite", is_flag=True, help="Replace results already in the fleet folder.")
+@click.option("--threads", type=click.IntRange(1), default=1, show_default=True, help="Torch threads per worker.")
+@click.option("-q", "--quiet", is_flag=True, help="No line per finished job.")
+def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_rerun, overwrite, threads,
+          quiet) -> None:
+    """Replay many logs in parallel and summarise every camera in one table.
+
+    INPUTS are .mcap logs and folders of them. Each job (a camera of a log, or a log with --per-log) is a
+    full replay with its own outputs and Rerun recording; all recordings of a log share its recording id, so
+    `rerun OUT/<log>/*/recording.rrd` opens them together. Prints the fleet table and writes it to
+    OUT/fleet_summary.parquet and OUT/fleet_summary.csv. A log that cannot be read is a row with status
+    "error"; the other jobs still run. Exit status: 0 when the fleet ran (whatever the verdicts), 1 for bad
+    input.
+    """
+    from reco_monitor.fleet import SUMMARY_CSV, SUMMARY_PARQUET, FleetError, run_fleet
+
+    if address and engine != "ray":
+        raise UserError("--address needs --engine ray")
+
+    def on_job_done(result, done: int, total: int) -> None:
+        if not quiet:
+            state = "ok" if result.error is None else f"error: {result.error}"
+            click.echo(f"[{done}/{total}] {result.job.label}: {state} ({result.seconds:.1f} s)", err=True)
+
+    try:
+        table = run_fleet([Path(p) for p in inputs], Path(out), Path(checkpoint) if checkpoint else None,
+                          engine=engine, workers=workers, address=address, per_camera=per_camera,
+                          rerun=not no_rerun, on_job_done=on_job_done, threads=threads, overwrite=overwrite)
+    except FleetError as exc:
+        raise UserError(str(exc)) from None
+    _print_fleet(table)
+    failed = int((table["status"] == "error").sum())
+    click.echo(f"wrote {Path(out) / SUMMARY_PARQUET} and {Path(out) / SUMMARY_CSV}"
+               + (f" ({failed} failed job(s))" if failed else ""))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -82,6 +82,7 @@ class MonitorResult:
     regions: int
     reference_s: float
     rerun_warnings: list[str] = field(default_factory=list)
+    damage: dict = field(default_factory=dict)  # what the reader lost to a damaged log (bytes, frames)
 
     @property
     def cameras(self) -> list[str]:
@@ -274,8 +275,10 @@ def monitor_log(
     monitor.finish(max(run.duration_s, max((r.t_s for r in run.rows), default=0.0)))
     truth = pd.DataFrame.from_records(monitor.truth_rows, columns=["camera", "kind", "axis", "start_s", "end_s",
                                                                    "source", "amplitude"])
+    damage = {"damaged": bool(reader.damaged), "lost_bytes": reader.lost_bytes, "lost_frames": reader.lost_frames,
+              "undecodable_messages": int(getattr(reader, "undecodable_messages", 0))}
     return MonitorResult(Path(reader.path), run, monitor.segments, truth, int(model.cfg.regions), reference_s,
-                         list(getattr(rerun, "warnings", []) or []))
+                         list(getattr(rerun, "warnings", []) or []), damage)
 
 
 def summary_dict(result: MonitorResult) -> dict:
@@ -320,6 +323,7 @@ def summary_dict(result: MonitorResult) -> dict:
         "frames_per_s": (sum(c.frames_total for c in run.cameras.values()) / run.seconds) if run.seconds else None,
         "model_frames_per_s": None if math.isnan(run.model_fps) else run.model_fps,
         "warnings": run.warnings + result.rerun_warnings,
+        "damage": result.damage,
         "has_ground_truth": run.has_ground_truth,
         "cameras": cameras,
     }

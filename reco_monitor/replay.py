@@ -25,6 +25,7 @@ from reco.geometry import AXES, AXIS_UNITS, offset_to_display
 from reco.model.checkpoint import load_model
 from reco.model.reco import RECO
 from reco_monitor.logs.reader import LogError, LogFrame, LogReader
+from reco_monitor.validation import calibration_problem
 
 __all__ = ["ReplayOptions", "FrameResult", "CameraRun", "LogRun", "replay_frames", "load_replay_model", "DISPLAY_NAMES",
            "frame_batches"]
@@ -152,6 +153,9 @@ def _prepare(frame: LogFrame, target: tuple[int, int], skip: frozenset = frozens
         return _Prepared(frame, None, None, _PRECOMPUTED)
     if not frame.usable:
         return _Prepared(frame, None, None, frame.status)
+    problem = calibration_problem(frame.K, frame.T_nominal, frame.image_size)
+    if problem is not None:
+        return _Prepared(frame, None, None, problem)
     try:
         sample = frame.decode(_reduction_for(frame, target))
     except LogError:
@@ -170,10 +174,16 @@ def frame_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_siz
     def produce() -> None:
         try:
             batch: list[_Prepared] = []
+            last_t: dict[str, float] = {}
             for frame in frames:
                 if stop.is_set():
                     return
-                batch.append(_prepare(frame, target, skip))
+                if frame.camera in last_t and frame.t_s <= last_t[frame.camera]:
+                    # a duplicated or out-of-order timestamp: time must increase per camera for the tracker
+                    batch.append(_Prepared(frame, None, None, "duplicate_or_out_of_order_timestamp"))
+                else:
+                    last_t[frame.camera] = frame.t_s
+                    batch.append(_prepare(frame, target, skip))
                 if len(batch) >= batch_size:
                     q.put(batch)
                     batch = []

@@ -78,6 +78,16 @@ class HomographyConfig:
     max_features: int = 2000  # keypoints kept per image (strongest first)
     max_image_side: int = 960  # images are downscaled (INTER_AREA) so the longer side is at most this, for speed
     ratio_test: float = 0.8  # Lowe's ratio: best / second-best descriptor distance must be below this
+    sift_contrast: float = 0.02  # SIFT contrastThreshold (OpenCV default 0.04): more features on faint road texture
+    # --- sub-pixel tracking (pyramidal Lucas-Kanade seeded by the descriptor homography)
+    refine_lk: bool = True  # track reference corners into the frame for sub-pixel matches (same image size only)
+    lk_corners: int = 1500  # Shi-Tomasi corners of the reference to track
+    lk_corner_quality: float = 0.005  # goodFeaturesToTrack qualityLevel
+    lk_min_distance_px: float = 4.0  # goodFeaturesToTrack minDistance, processing pixels
+    lk_window_px: int = 15  # LK window side, processing pixels
+    lk_levels: int = 2  # LK pyramid levels above the seed (the homography already brings tracks within a few px)
+    lk_fb_max_px: float = 0.25  # forward-backward error allowed, processing pixels
+    blur_sigma_px: float = 0.0  # Gaussian pre-blur of the processing image (aliased edges, sensor noise), processing px
     # --- masks
     sky_margin_deg: float = 1.0  # features whose ray points more than this above the horizon are dropped (sky, clouds)
     box_padding_px: float = 6.0  # moving objects' boxes are grown by this many pixels on every side ...
@@ -89,12 +99,12 @@ class HomographyConfig:
     min_matches: int = 20  # ratio-test matches; fewer: "too_few_inliers"
     min_inliers: int = 20  # inliers of the final 6-DoF fit; fewer: "too_few_inliers"
     min_inlier_fraction: float = 0.15  # inliers / matches; lower: "too_few_inliers" (mostly a different scene)
-    min_spread_frac: float = 0.15  # inliers' pixel spread (std of u and of v) over the image side; less: "degenerate"
+    min_spread_frac: float = 0.04  # inliers' pixel spread (std of u and of v) over the image side; less: "degenerate"
     # --- robust fitting
     ransac_threshold_px: float = 2.0  # RANSAC reprojection threshold of the homography, processing pixels
     ransac_confidence: float = 0.999  # RANSAC confidence
     ransac_max_iters: int = 2000  # RANSAC iterations at most
-    inlier_threshold_px: float = 2.0  # residual (processing pixels) under the 6-DoF model to count as an inlier
+    inlier_threshold_px: float = 1.0  # residual (processing pixels) under the 6-DoF model to count as an inlier
     huber_px: float = 0.75  # Huber scale of the Gauss-Newton loss, processing pixels
     gn_iterations: int = 8  # Gauss-Newton (IRLS) iterations per round
     far_range_m: float = 250.0  # ground intersections farther than this are treated as points at infinity
@@ -209,6 +219,8 @@ class _Frame:
     texture: float  # mean |Laplacian| over the static mask at processing scale
     scale: float  # processing scale (processing px = scale * input px)
     size: tuple[int, int]  # input (width, height)
+    gray: np.ndarray | None = None  # processing-scale grey image
+    mask: np.ndarray | None = None  # processing-scale static mask (255 = static structure)
 
 
 @dataclass
@@ -219,6 +231,10 @@ class _Reference:
     rays_ego: np.ndarray  # (N, 3) unit ego-frame ray of every reference keypoint
     inv_depth: np.ndarray  # (N,) 1 / distance along the ray to the ground (0: at infinity)
     support: np.ndarray  # (N,) update frames in which the keypoint was an inlier
+    corners: np.ndarray  # (M, 2) Shi-Tomasi corners (input pixels) tracked by LK
+    corner_rays: np.ndarray  # (M, 3)
+    corner_inv_depth: np.ndarray  # (M,)
+    corner_support: np.ndarray  # (M,)
     updates: int = 0
 
 
@@ -272,7 +288,10 @@ class HomographyEstimator:
                 f"reference frame has too little static texture ({len(frame.points)} features, texture {frame.texture:.2f})"
             )
         rays, inv_depth = self._rays(frame.points, K, T)
-        self._reference = _Reference(frame, K, T, rays, inv_depth, np.zeros(len(rays), np.int64))
+        corners = self._corners(frame)
+        c_rays, c_inv = self._rays(corners, K, T)
+        self._reference = _Reference(frame, K, T, rays, inv_depth, np.zeros(len(rays), np.int64),
+                                     corners, c_rays, c_inv, np.zeros(len(corners), np.int64))
 
     def update_reference(self, image: np.ndarray, K: np.ndarray, T_nominal: np.ndarray,
                          boxes_2d: np.ndarray | None = None) -> HomographyEstimate:
@@ -290,14 +309,22 @@ class HomographyEstimator:
         ref = self._reference
         if ref is None or not result.ok or used is None:
             return result
-        ref.support[used] += 1
+        kind, idx = used
+        (ref.corner_support if kind == "lk" else ref.support)[idx] += 1
         ref.updates += 1
         if ref.updates >= 2:
-            keep = ref.support >= self.config.min_support_fraction * ref.updates
-            if keep.sum() >= max(self.config.min_features, 4 * self.config.min_inliers):
-                frame = ref.frame
-                ref.frame = _Frame(frame.points[keep], frame.descriptors[keep], frame.texture, frame.scale, frame.size)
-                ref.rays_ego, ref.inv_depth, ref.support = ref.rays_ego[keep], ref.inv_depth[keep], ref.support[keep]
+            need = max(self.config.min_features, 4 * self.config.min_inliers)
+            if kind == "lk":
+                keep = ref.corner_support >= self.config.min_support_fraction * ref.updates
+                if keep.sum() >= need:
+                    ref.corners, ref.corner_rays = ref.corners[keep], ref.corner_rays[keep]
+                    ref.corner_inv_depth, ref.corner_support = ref.corner_inv_depth[keep], ref.corner_support[keep]
+            else:
+                keep = ref.support >= self.config.min_support_fraction * ref.updates
+                if keep.sum() >= need:
+                    f = ref.frame
+                    ref.frame = _Frame(f.points[keep], f.descriptors[keep], f.texture, f.scale, f.size, f.gray, f.mask)
+                    ref.rays_ego, ref.inv_depth, ref.support = ref.rays_ego[keep], ref.inv_depth[keep], ref.support[keep]
         return result
 
     # ------------------------------------------------------------------ estimate
@@ -348,8 +375,18 @@ class HomographyEstimator:
             return HomographyEstimate.failed("degenerate", n_matches, int(ransac_in.sum())), None
 
         rays, inv_depth = ref.rays_ego[ref_idx], ref.inv_depth[ref_idx]
-        d = np.concatenate([seed, np.zeros(3)])
+        kind = "desc"
         use = ransac_in
+        tracks = self._track(ref, frame, H) if cfg.refine_lk else None
+        if tracks is not None and len(tracks[0]) >= max(cfg.min_inliers, ransac_in.sum()):
+            kind = "lk"
+            ref_idx, p_cur = tracks
+            rays, inv_depth = ref.corner_rays[ref_idx], ref.corner_inv_depth[ref_idx]
+            p_h = cv2.perspectiveTransform(ref.corners[ref_idx][None], H)[0]
+            use = np.linalg.norm(p_h - p_cur, axis=1) < thr
+            if use.sum() < cfg.min_inliers:
+                return HomographyEstimate.failed("too_few_inliers", n_matches, int(use.sum())), None
+        d = np.concatenate([seed, np.zeros(3)])
         inl_thr = cfg.inlier_threshold_px / frame.scale
         huber = cfg.huber_px / frame.scale
         for _round in range(3):
@@ -387,14 +424,14 @@ class HomographyEstimator:
         sigma[unobservable] = np.inf
         if unobservable[:3].any():  # without the rotation nothing is trustworthy
             return HomographyEstimate.failed("degenerate", n_matches, n_in), None
-        return HomographyEstimate(offset, sigma, "ok", n_in, n_matches), ref_idx[use]
+        return HomographyEstimate(offset, sigma, "ok", n_in, n_matches), (kind, ref_idx[use])
 
     # ------------------------------------------------------------------ features
 
     def _detector(self):
         n = self.config.max_features
         if self._feature == "sift":
-            return cv2.SIFT_create(nfeatures=n)
+            return cv2.SIFT_create(nfeatures=n, contrastThreshold=self.config.sift_contrast)
         if self._feature == "akaze":
             return cv2.AKAZE_create()
         return cv2.ORB_create(nfeatures=n, scaleFactor=1.2, nlevels=8, fastThreshold=10)
@@ -434,6 +471,8 @@ class HomographyEstimator:
         else:
             size_proc = (width, height)
         mask = self._static_mask(size_proc, scale, K, T, boxes_2d)
+        if self.config.blur_sigma_px > 0:
+            gray = cv2.GaussianBlur(gray, (0, 0), self.config.blur_sigma_px)
         inside = mask > 0
         if not inside.any():
             return _Frame(np.zeros((0, 2)), None, 0.0, scale, (width, height))
@@ -443,10 +482,48 @@ class HomographyEstimator:
             return _Frame(np.zeros((0, 2)), None, texture, scale, (width, height))
         keypoints, descriptors = self._detector().detectAndCompute(gray, mask)
         if not keypoints or descriptors is None:
-            return _Frame(np.zeros((0, 2)), None, texture, scale, (width, height))
+            return _Frame(np.zeros((0, 2)), None, texture, scale, (width, height), gray, mask)
         pts = np.array([kp.pt for kp in keypoints], np.float64)
         pts = (pts + 0.5) / scale - 0.5  # processing pixel -> input pixel (pixel-centre convention)
-        return _Frame(pts, descriptors, texture, scale, (width, height))
+        return _Frame(pts, descriptors, texture, scale, (width, height), gray, mask)
+
+    def _corners(self, frame: _Frame) -> np.ndarray:
+        """Shi-Tomasi corners of a frame's static mask, input pixels ((0, 2) when tracking is off)."""
+        cfg = self.config
+        if not cfg.refine_lk or frame.gray is None:
+            return np.zeros((0, 2))
+        pts = cv2.goodFeaturesToTrack(frame.gray, cfg.lk_corners, cfg.lk_corner_quality, cfg.lk_min_distance_px,
+                                      mask=frame.mask, blockSize=5)
+        if pts is None:
+            return np.zeros((0, 2))
+        return (pts.reshape(-1, 2).astype(np.float64) + 0.5) / frame.scale - 0.5
+
+    def _track(self, ref: _Reference, frame: _Frame, H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """LK tracks of the reference corners into ``frame`` seeded by ``H``: (reference corner index, input pixels)."""
+        cfg = self.config
+        rf = ref.frame
+        if len(ref.corners) == 0 or rf.gray is None or frame.gray is None or rf.gray.shape != frame.gray.shape:
+            return None
+        s = frame.scale
+        p0 = ((ref.corners + 0.5) * s - 0.5).astype(np.float32)
+        seed = cv2.perspectiveTransform(ref.corners[None], H)[0]
+        p1 = ((seed + 0.5) * s - 0.5).astype(np.float32)
+        win = (cfg.lk_window_px, cfg.lk_window_px)
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(rf.gray, frame.gray, p0, p1.copy(), winSize=win, maxLevel=cfg.lk_levels,
+                                             criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        if p1 is None:
+            return None
+        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(frame.gray, rf.gray, p1, p0.copy(), winSize=win, maxLevel=cfg.lk_levels,
+                                               criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        ok = (st.ravel() == 1) & (st_b.ravel() == 1) & (np.linalg.norm(pb - p0, axis=1) < cfg.lk_fb_max_px)
+        hp, wp = frame.gray.shape
+        xi = np.clip(np.round(p1[:, 0]).astype(int), 0, wp - 1)
+        yi = np.clip(np.round(p1[:, 1]).astype(int), 0, hp - 1)
+        inside = (p1[:, 0] >= 0) & (p1[:, 0] <= wp - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= hp - 1)
+        ok &= inside & (frame.mask[yi, xi] > 0)  # not onto a moving object of this frame
+        idx = np.nonzero(ok)[0]
+        return idx, (p1[idx].astype(np.float64) + 0.5) / s - 0.5
 
     def _match(self, desc_ref: np.ndarray, desc_cur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if desc_ref is None or desc_cur is None or len(desc_ref) < 2 or len(desc_cur) < 2:

@@ -73,6 +73,7 @@ __all__ = [
 ]
 
 MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
+_UNIT_QUATERNION_TOL = 1e-2  # |norm - 1| beyond this is not a rotation (float32 senders stay far below)
 STATUS_OK = "ok"
 STATUS_NO_CALIBRATION = "no_calibration"
 STATUS_NO_TRANSFORM = "no_transform"
@@ -1020,6 +1021,11 @@ class LogReader:
             if not np.all(np.isfinite(t)) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
                 self._warn(f"{self.name}: transform {parent} -> {child} on {channel.topic} has an unset or invalid "
                            f"rotation; skipped")
+                continue
+            if abs(float(np.linalg.norm(q)) - 1.0) > _UNIT_QUATERNION_TOL:
+                # not a rotation: normalising would hide a broken calibration source
+                self._warn(f"{self.name}: transform {parent} -> {child} on {channel.topic} has a rotation that is "
+                           f"not a unit quaternion (norm {np.linalg.norm(q):.3f}); skipped")
                 continue
             out.append((child, _Tf(t_ns, _extrinsic_from_pose(t, q), parent)))
         return out

@@ -1,0 +1,471 @@
+"""Replay many logs at once: one job per log (or per log and camera), run on a local process pool or on Ray.
+
+Every job runs :func:`run_job`, which is :func:`~reco_monitor.outputs.replay_to_dir` for one log (one camera
+of it with ``per_camera``) plus the rows it contributes to the fleet table, with errors caught: a log that
+cannot be read becomes a row whose ``status`` is "error", never a failed fleet. Each worker loads the model
+once and keeps it for all the jobs it is given.
+
+Engines:
+
+* ``local``: a :class:`concurrent.futures.ProcessPoolExecutor` ("spawn" start method, safe with torch) whose
+  initializer loads the model once per worker process, torch set to ``threads`` threads (default 1).
+* ``ray``: one Ray actor per worker, each loading the model in its constructor, fed jobs as it becomes free.
+  Without ``address`` a local Ray with ``workers * threads`` CPUs is started (and shut down afterwards);
+  with ``address`` it connects to an existing cluster: ``ray://head:10001`` (Ray Client) or ``auto`` (the
+  cluster this machine is a node of). A Ray the caller already initialised is used as it is and left
+  running. On a cluster, every node needs this package installed, and the checkpoint, the logs and
+  ``out_dir`` at the same paths (a shared file system): the jobs read and write them where they run.
+
+Layout of ``out_dir``: per camera ``<log>/<camera>/`` (the replay outputs and ``recording.rrd``), per log
+``<log>/``; ``<log>`` is the log's file name without ``.mcap`` (``-2``, ``-3``... appended when two inputs
+share a name). Every recording of one log has application id ``reco-monitor`` and the log's name as
+recording id, so ``rerun out/<log>/*/recording.rrd`` opens a log's cameras as one recording, like a
+single-log replay's. ``fleet_summary.parquet`` and ``fleet_summary.csv`` hold the fleet table (see
+:data:`TABLE_COLUMNS`), written atomically once every job has finished.
+
+Results are the single-log replay's exactly: a worker runs the same code on the same frames in the same
+batches (bit-identical floats when the in-process replay uses as many torch threads as the workers).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import multiprocessing
+import re
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Iterator, Sequence
+
+import pandas as pd
+
+from reco_monitor.monitor import MonitorOptions
+from reco_monitor.outputs import atomic_write, has_results
+from reco_monitor.replay import DISPLAY_NAMES
+
+__all__ = ["FleetError", "FleetJob", "JobResult", "ENGINES", "TABLE_COLUMNS", "SUMMARY_PARQUET", "SUMMARY_CSV",
+           "RECORDING_FILE", "expand_inputs", "plan_jobs", "run_job", "run_fleet", "fleet_table"]
+
+ENGINES: tuple[str, ...] = ("local", "ray")
+SUMMARY_PARQUET = "fleet_summary.parquet"
+SUMMARY_CSV = "fleet_summary.csv"
+RECORDING_FILE = "recording.rrd"
+RAY_INSTALL_HINT = 'the ray engine needs Ray, which is not installed: pip install -e ".[fleet]"'
+
+#: Columns of the fleet table, in order. One row per camera of each log (one row per failed job);
+#: ``persistent_<axis>`` is the persistent offset (degrees / metres) the drift tracker settled on.
+TABLE_COLUMNS: tuple[str, ...] = (
+    "camera", "log", "status", "verdict", "frames_total", "frames_processed", "frames_skipped",
+    *(f"persistent_{n}" for n in DISPLAY_NAMES), "alerts", "onset_s", "error", "warnings", "seconds",
+    "log_path", "out_dir", "rrd", "corrected_json",
+)
+_INT_COLUMNS = ("frames_total", "frames_processed", "frames_skipped", "alerts")
+_FLOAT_COLUMNS = (*(f"persistent_{n}" for n in DISPLAY_NAMES), "onset_s", "seconds")
+
+
+class FleetError(Exception):
+    """A fleet that cannot run at all: no inputs, results in the way, no Ray, a model that cannot load."""
+
+
+@dataclass(frozen=True)
+class FleetJob:
+    """One replay: a log, or one camera of it (``camera``), into ``out_dir``.
+
+    ``error`` is set when planning already failed (a log whose cameras cannot be listed): such a job is
+    reported, not run.
+    """
+
+    log: Path
+    name: str  # the log's name in the fleet (its output folder under the fleet's out_dir)
+    camera: str | None
+    out_dir: Path
+    recording_id: str
+    error: str | None = None
+
+    @property
+    def label(self) -> str:
+        return self.name if self.camera is None else f"{self.name}/{self.camera}"
+
+
+@dataclass
+class JobResult:
+    """What a job gives back: its table rows (one per camera; one error row when it failed)."""
+
+    job: FleetJob
+    rows: list[dict] = field(default_factory=list)
+    error: str | None = None
+    seconds: float = 0.0
+    fatal: bool = False  # the worker could not load the model: the whole fleet stops
+
+    @property
+    def status(self) -> str:
+        return "ok" if self.error is None else "error"
+
+
+# ----------------------------------------------------------------------------- planning
+
+
+def expand_inputs(inputs: Iterable[str | Path]) -> list[Path]:
+    """Logs and folders -> the logs: a folder gives its ``*.mcap`` files (not recursive), sorted by name.
+
+    Order is kept otherwise, and a log given twice (itself and through its folder) counts once.
+    Raises :class:`FleetError` for a path that does not exist, a folder without logs, or no inputs at all.
+    """
+    logs: list[Path] = []
+    seen: set[Path] = set()
+    for item in inputs:
+        path = Path(item)
+        if path.is_dir():
+            found = sorted((p for p in path.glob("*.mcap") if p.is_file()), key=lambda p: p.name)
+            if not found:
+                raise FleetError(f"{path}: no .mcap files in this folder")
+        elif path.exists():
+            found = [path]
+        else:
+            raise FleetError(f"{path}: no such file or folder")
+        for p in found:
+            key = p.resolve()
+            if key not in seen:
+                seen.add(key)
+                logs.append(p)
+    if not logs:
+        raise FleetError("no logs given")
+    return logs
+
+
+def _safe_name(name: str) -> str:
+    """A camera or log name as one path component."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "unnamed"
+
+
+def _unique(name: str, taken: set[str]) -> str:
+    candidate, n = name, 1
+    while candidate in taken:
+        n += 1
+        candidate = f"{name}-{n}"
+    taken.add(candidate)
+    return candidate
+
+
+def plan_jobs(logs: Sequence[str | Path], out_dir: Path, per_camera: bool = True) -> list[FleetJob]:
+    """The jobs for ``logs`` (already expanded, see :func:`expand_inputs`), in log then camera order.
+
+    ``per_camera`` opens each log to list its cameras (cheap: the MCAP summary); a log that cannot be opened
+    gets one job carrying the error. Per log, nothing is opened here.
+    """
+    from reco_monitor.logs import LogError, open_log
+
+    out_dir = Path(out_dir)
+    jobs: list[FleetJob] = []
+    names: set[str] = set()
+    for log in map(Path, logs):
+        name = _unique(_safe_name(log.stem), names)
+        log_dir = out_dir / name
+        if not per_camera:
+            jobs.append(FleetJob(log, name, None, log_dir, name))
+            continue
+        try:
+            cameras = [c.name for c in open_log(log).cameras]
+        except LogError as exc:
+            jobs.append(FleetJob(log, name, None, log_dir, name, error=str(exc)))
+            continue
+        folders: set[str] = set()
+        for camera in cameras:
+            jobs.append(FleetJob(log, name, camera, log_dir / _unique(_safe_name(camera), folders), name))
+    return jobs
+
+
+# ----------------------------------------------------------------------------- one job
+
+
+def _job_options(options: MonitorOptions, job: FleetJob) -> MonitorOptions:
+    if job.camera is None:
+        return options
+    return dataclasses.replace(options, replay=dataclasses.replace(options.replay, camera=job.camera, topic=None))
+
+
+def _error_text(exc: BaseException) -> str:
+    from reco_monitor.logs import LogError
+
+    text = str(exc).strip().splitlines()
+    text = text[0] if text else ""
+    return text if isinstance(exc, LogError) and text else f"{type(exc).__name__}: {text}".rstrip(": ")
+
+
+def _error_row(job: FleetJob, error: str, seconds: float = float("nan")) -> dict:
+    return {"camera": job.camera, "log": job.name, "status": "error", "error": error, "seconds": seconds,
+            "log_path": str(job.log), "out_dir": str(job.out_dir)}
+
+
+def _rows(job: FleetJob, summary: dict, seconds: float, rrd: Path | None) -> list[dict]:
+    alerts: dict[str, int] = {}
+    alerts_file = job.out_dir / "alerts.jsonl"
+    if alerts_file.exists():
+        for line in alerts_file.read_text().splitlines():
+            if line.strip():
+                camera = json.loads(line).get("camera")
+                alerts[camera] = alerts.get(camera, 0) + 1
+    corrected = summary.get("corrected_calibrations", {})
+    warnings = "; ".join(summary.get("warnings", [])) or None
+    rows = []
+    for camera, cam in summary["cameras"].items():
+        level = cam.get("persistent_offset", {})
+        row = {"camera": camera, "log": job.name, "status": "ok", "verdict": cam["verdict"],
+               "frames_total": cam["frames_total"], "frames_processed": cam["frames_processed"],
+               "frames_skipped": cam["frames_skipped"],
+               **{f"persistent_{n}": level.get(n, float("nan")) for n in DISPLAY_NAMES},
+               "alerts": alerts.get(camera, 0), "onset_s": cam.get("onset_s"), "error": None,
+               "warnings": warnings, "seconds": seconds, "log_path": str(job.log), "out_dir": str(job.out_dir),
+               "rrd": None if rrd is None else str(rrd),
+               "corrected_json": str(job.out_dir / corrected[camera]["json"]) if camera in corrected else None}
+        rows.append(row)
+    return rows
+
+
+def run_job(model, job: FleetJob, options: MonitorOptions, rerun: bool = True) -> JobResult:
+    """Replay one job with a loaded ``model``; every error becomes the result's ``error`` (never raised).
+
+    Both engines run this in their workers; it is also the way to run one job in-process.
+    """
+    from reco_monitor.outputs import replay_to_dir
+    from reco_monitor.rerun_log import RerunSink
+
+    start = time.perf_counter()
+    if job.error is not None:
+        return JobResult(job, [_error_row(job, job.error, 0.0)], job.error, 0.0)
+    rrd = job.out_dir / RECORDING_FILE if rerun else None
+    try:
+        sink = RerunSink("rrd", path=rrd) if rrd is not None else None
+        summary = replay_to_dir(job.log, job.out_dir, model, _job_options(options, job), sink, job.recording_id)
+        seconds = time.perf_counter() - start
+        return JobResult(job, _rows(job, summary, seconds, rrd), None, seconds)
+    except Exception as exc:  # one bad log must not stop the fleet
+        seconds = time.perf_counter() - start
+        error = _error_text(exc)
+        return JobResult(job, [_error_row(job, error, seconds)], error, seconds)
+
+
+class _Worker:
+    """A worker's model, loaded once; the local pool keeps one per process, Ray one per actor."""
+
+    def __init__(self, checkpoint: Path | None, variant: str | None, threads: int) -> None:
+        self.model = None
+        self.error: str | None = None
+        try:
+            import cv2
+            import torch
+
+            cv2.setNumThreads(threads)
+            try:
+                torch.set_num_interop_threads(threads)
+            except RuntimeError:  # already set in this process
+                pass
+            from reco_monitor.replay import load_replay_model
+
+            self.model = load_replay_model(checkpoint, variant, threads)
+        except Exception as exc:
+            self.error = f"cannot load the model: {_error_text(exc)}"
+
+    def run(self, job: FleetJob, options: MonitorOptions, rerun: bool) -> JobResult:
+        if self.error is not None:
+            return JobResult(job, [_error_row(job, self.error)], self.error, fatal=True)
+        return run_job(self.model, job, options, rerun)
+
+
+# ----------------------------------------------------------------------------- engines
+
+_POOL_WORKER: _Worker | None = None
+
+
+def _pool_init(checkpoint: Path | None, variant: str | None, threads: int) -> None:
+    global _POOL_WORKER
+    _POOL_WORKER = _Worker(checkpoint, variant, threads)
+
+
+def _pool_run(job: FleetJob, options: MonitorOptions, rerun: bool) -> JobResult:
+    assert _POOL_WORKER is not None, "the pool initializer did not run"
+    return _POOL_WORKER.run(job, options, rerun)
+
+
+def _run_local(jobs: list[FleetJob], checkpoint, variant, workers: int, threads: int, options: MonitorOptions,
+               rerun: bool) -> Iterator[JobResult]:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_pool_init, initargs=(checkpoint, variant, threads))
+    try:
+        futures = {pool.submit(_pool_run, job, options, rerun): job for job in jobs}
+        for future in as_completed(futures):
+            try:
+                yield future.result()
+            except Exception as exc:  # the worker process died (BrokenProcessPool) or the result did not pickle
+                job = futures[future]
+                error = f"worker failed: {_error_text(exc)}"
+                yield JobResult(job, [_error_row(job, error)], error)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise FleetError(RAY_INSTALL_HINT) from None
+    return ray
+
+
+def _run_ray(jobs: list[FleetJob], checkpoint, variant, workers: int, threads: int, options: MonitorOptions,
+             rerun: bool, address: str | None) -> Iterator[JobResult]:
+    ray = _import_ray()
+    started = False
+    if not ray.is_initialized():
+        try:
+            if address:
+                ray.init(address=address, ignore_reinit_error=True, log_to_driver=False,
+                         logging_level=logging.WARNING)
+            else:
+                ray.init(num_cpus=workers * threads, include_dashboard=False, ignore_reinit_error=True,
+                         log_to_driver=False, logging_level=logging.WARNING)
+        except Exception as exc:
+            where = f"connect to the Ray cluster at {address}" if address else "start a local Ray"
+            raise FleetError(f"cannot {where}: {_error_text(exc)}") from None
+        started = True
+    actors = []
+    try:
+        actor_class = ray.remote(_Worker).options(num_cpus=threads, max_restarts=1)
+        actors = [actor_class.remote(checkpoint, variant, threads) for _ in range(workers)]
+        options_ref = ray.put(options)
+        idle = list(actors)
+        pending = list(reversed(jobs))
+        running: dict = {}  # object ref -> (job, actor)
+        while pending or running:
+            while idle and pending:
+                actor, job = idle.pop(), pending.pop()
+                running[actor.run.remote(job, options_ref, rerun)] = (job, actor)
+            if not running:  # every actor died: report what is left
+                for job in reversed(pending):
+                    yield JobResult(job, [_error_row(job, "worker failed: no Ray worker left")],
+                                    "worker failed: no Ray worker left")
+                return
+            [ref], _ = ray.wait(list(running), num_returns=1)
+            job, actor = running.pop(ref)
+            try:
+                result = ray.get(ref)
+                idle.append(actor)
+            except ray.exceptions.ActorDiedError as exc:  # gone for good: no more jobs for it
+                result = JobResult(job, [_error_row(job, f"worker failed: {_error_text(exc)}")],
+                                   f"worker failed: {_error_text(exc)}")
+            except ray.exceptions.RayError as exc:  # e.g. the actor restarts: it takes jobs again
+                result = JobResult(job, [_error_row(job, f"worker failed: {_error_text(exc)}")],
+                                   f"worker failed: {_error_text(exc)}")
+                idle.append(actor)
+            yield result
+    finally:
+        for actor in actors:
+            try:
+                ray.kill(actor)
+            except Exception:  # already gone
+                pass
+        if started:
+            ray.shutdown()
+
+
+# ----------------------------------------------------------------------------- the fleet
+
+
+def fleet_table(results: Sequence[JobResult]) -> pd.DataFrame:
+    """The fleet table of ``results`` (in their order): :data:`TABLE_COLUMNS`, stable dtypes."""
+    rows = [row for r in results for row in r.rows]
+    table = pd.DataFrame.from_records(rows, columns=list(TABLE_COLUMNS))
+    for column in _INT_COLUMNS:
+        table[column] = pd.array(table[column], dtype="Int64")
+    for column in _FLOAT_COLUMNS:
+        table[column] = pd.to_numeric(table[column], errors="coerce").astype("float64")
+    for column in set(TABLE_COLUMNS) - set(_INT_COLUMNS) - set(_FLOAT_COLUMNS):
+        table[column] = table[column].astype("string")
+    return table
+
+
+def run_fleet(
+    inputs: Sequence[str | Path],
+    out_dir: Path,
+    checkpoint: Path | None = None,
+    engine: str = "local",
+    workers: int = 2,
+    address: str | None = None,
+    per_camera: bool = True,
+    rerun: bool = True,
+    options: MonitorOptions | None = None,
+    on_job_done: Callable[[JobResult, int, int], None] | None = None,
+    *,
+    threads: int = 1,
+    overwrite: bool = False,
+) -> pd.DataFrame:
+    """Replay every log of ``inputs`` (files and folders of ``*.mcap``) into ``out_dir``; the fleet table.
+
+    Args:
+        checkpoint: the model (None: the bundled default); every worker loads it once.
+        engine: "local" (process pool of ``workers``) or "ray" (``workers`` actors; ``address``: an existing
+            cluster such as ``ray://head:10001`` or ``auto``, else a local Ray).
+        per_camera: one job per (log, camera), else one per log.
+        rerun: write a ``recording.rrd`` per job.
+        options: monitoring options for every job (per camera, ``replay.camera`` is set to the job's camera).
+        on_job_done: called in this process as each job finishes: ``(result, done, total)``.
+        threads: torch threads per worker.
+        overwrite: replace results already in the jobs' folders (else :class:`FleetError`).
+
+    A job that fails (a log that cannot be read) is a row with ``status`` "error" and its ``error``; the other
+    jobs run on. Raises :class:`FleetError` when nothing can run (no logs, results in the way, Ray missing, the
+    model cannot be loaded). Writes ``fleet_summary.parquet`` and ``fleet_summary.csv`` into ``out_dir``.
+    """
+    if engine not in ENGINES:
+        raise FleetError(f"unknown engine {engine!r}; use one of {', '.join(ENGINES)}")
+    if workers < 1 or threads < 1:
+        raise FleetError("workers and threads must be at least 1")
+    if address and engine != "ray":
+        raise FleetError("an address is for the ray engine")
+    if engine == "ray":
+        _import_ray()  # fail before any work
+    out_dir = Path(out_dir)
+    options = options if options is not None else MonitorOptions()
+    checkpoint = Path(checkpoint) if checkpoint is not None else None
+    jobs = plan_jobs(expand_inputs(inputs), out_dir, per_camera)
+    if not overwrite:
+        in_the_way = [str(j.out_dir) for j in jobs if has_results(j.out_dir)]
+        in_the_way += [str(out_dir / f) for f in (SUMMARY_PARQUET, SUMMARY_CSV) if (out_dir / f).exists()]
+        if in_the_way:
+            more = f" and {len(in_the_way) - 1} more" if len(in_the_way) > 1 else ""
+            raise FleetError(f"{in_the_way[0]}{more}: already hold results; overwrite them or use another folder")
+
+    results: dict[FleetJob, JobResult] = {}
+    total = len(jobs)
+
+    def done(result: JobResult) -> None:
+        if result.fatal:
+            raise FleetError(result.error)
+        results[result.job] = result
+        if on_job_done is not None:
+            on_job_done(result, len(results), total)
+
+    for job in jobs:
+        if job.error is not None:
+            done(run_job(None, job, options, rerun))
+    runnable = [j for j in jobs if j.error is None]
+    if runnable:
+        n = min(workers, len(runnable))
+        variant = options.replay.variant
+        if engine == "local":
+            stream = _run_local(runnable, checkpoint, variant, n, threads, options, rerun)
+        else:
+            stream = _run_ray(runnable, checkpoint, variant, n, threads, options, rerun, address)
+        try:
+            for result in stream:
+                done(result)
+        finally:
+            stream.close()  # stops the pool / Ray now, also when a callback or a fatal error interrupts
+    table = fleet_table([results[j] for j in jobs])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write(out_dir / SUMMARY_PARQUET, lambda p: table.to_parquet(p, index=False))
+    atomic_write(out_dir / SUMMARY_CSV, lambda p: table.to_csv(p, index=False))
+    return table
