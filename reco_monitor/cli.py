@@ -541,8 +541,9 @@ def _print_fleet(table) -> None:
                    f"{cell(row['alerts'], 'd'):>6} {cell(row['onset_s'], '.1f'):>7}  "
                    + " ".join(f"{c:>9}" for c in offsets))
     for row in table[table["status"] == "error"].itertuples(index=False):
-        click.echo(f"error: {row.log_path}" + ("" if pd.isna(row.camera) else f" ({row.camera})")
-                   + f": {row.error}", err=True)
+        where = "" if pd.isna(row.camera) else f" (camera {row.camera})"
+        text = row.error if str(row.error).startswith(str(row.log_path)) else f"{row.log_path}: {row.error}"
+        click.echo(f"error{where}: {text}", err=True)
 
 
 @main.command()
@@ -554,9 +555,10 @@ def _print_fleet(table) -> None:
 @click.option("--workers", type=click.IntRange(1), default=2, show_default=True,
               help="Worker processes / Ray actors, each holding one model.")
 @click.option("--address", default=None,
-              help="With --engine ray: an existing Ray cluster, e.g. ray://head:10001 (Ray Client) or auto (the "
-                   "cluster this machine belongs to); its nodes need reco-monitor and the same paths. "
-                   "Default: a local Ray with --workers CPUs.")
+              help="With --engine ray: an existing Ray cluster, e.g. ray://head:10001 (Ray Client, needs "
+                   "pip install 'ray[client]') or auto (the cluster this machine belongs to); its nodes need "
+                   "reco-monitor and the checkpoint, logs and --out at the same paths. Default: a local Ray "
+                   "with --workers CPUs, shut down at the end.")
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
               help="Model checkpoint (default: the bundled model).")
 @click.option("--per-camera/--per-log", default=True, show_default=True,

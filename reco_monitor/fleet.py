@@ -11,10 +11,11 @@ Engines:
   initializer loads the model once per worker process, torch set to ``threads`` threads (default 1).
 * ``ray``: one Ray actor per worker, each loading the model in its constructor, fed jobs as it becomes free.
   Without ``address`` a local Ray with ``workers * threads`` CPUs is started (and shut down afterwards);
-  with ``address`` it connects to an existing cluster: ``ray://head:10001`` (Ray Client) or ``auto`` (the
-  cluster this machine is a node of). A Ray the caller already initialised is used as it is and left
-  running. On a cluster, every node needs this package installed, and the checkpoint, the logs and
-  ``out_dir`` at the same paths (a shared file system): the jobs read and write them where they run.
+  with ``address`` it connects to an existing cluster: ``ray://head:10001`` (Ray Client, which needs
+  ``pip install "ray[client]"``) or ``auto`` (the cluster this machine is a node of). A Ray the caller
+  already initialised is used as it is and left running. On a cluster, every node needs this package
+  installed, and the checkpoint, the logs and ``out_dir`` at the same paths (a shared file system): the
+  jobs read and write them where they run.
 
 Layout of ``out_dir``: per camera ``<log>/<camera>/`` (the replay outputs and ``recording.rrd``), per log
 ``<log>/``; ``<log>`` is the log's file name without ``.mcap`` (``-2``, ``-3``... appended when two inputs
@@ -427,10 +428,11 @@ def run_fleet(
         raise FleetError("an address is for the ray engine")
     if engine == "ray":
         _import_ray()  # fail before any work
-    out_dir = Path(out_dir)
+    # Absolute paths: a Ray worker does not run in this folder (on a cluster, not even on this machine).
+    out_dir = Path(out_dir).absolute()
     options = options if options is not None else MonitorOptions()
-    checkpoint = Path(checkpoint) if checkpoint is not None else None
-    jobs = plan_jobs(expand_inputs(inputs), out_dir, per_camera)
+    checkpoint = Path(checkpoint).absolute() if checkpoint is not None else None
+    jobs = plan_jobs([p.absolute() for p in expand_inputs(inputs)], out_dir, per_camera)
     if not overwrite:
         in_the_way = [str(j.out_dir) for j in jobs if has_results(j.out_dir)]
         in_the_way += [str(out_dir / f) for f in (SUMMARY_PARQUET, SUMMARY_CSV) if (out_dir / f).exists()]

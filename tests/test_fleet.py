@@ -202,3 +202,8 @@ def test_cli_fleet_prints_the_table(tiny_checkpoint, logs_dir, tmp_path):
     assert again.exit_code == 1 and "already hold results" in again.output and "Traceback" not in again.output
     bad = CliRunner().invoke(main, ["fleet", str(logs_dir), "--out", str(out), "--address", "auto"])
     assert bad.exit_code == 1 and "--engine ray" in bad.output
+    # A model that cannot load stops the fleet with one line (not one error row per job).
+    no_model = CliRunner().invoke(main, ["fleet", str(logs_dir / "beta.mcap"), "--out", str(tmp_path / "m"),
+                                         "--checkpoint", str(tmp_path / "missing.pt"), "--workers", "1"])
+    assert no_model.exit_code == 1 and "cannot load the model" in no_model.output
+    assert "Traceback" not in no_model.output and not (tmp_path / "m" / SUMMARY_PARQUET).exists()

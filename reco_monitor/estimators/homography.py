@@ -108,14 +108,19 @@ class HomographyConfig:
     huber_px: float = 0.75  # Huber scale of the Gauss-Newton loss, processing pixels
     gn_iterations: int = 8  # Gauss-Newton (IRLS) iterations per round
     far_range_m: float = 250.0  # ground intersections farther than this are treated as points at infinity
+    free_depth: bool = True  # features off the ground (building faces, poles) get their own depth when that fits
+    free_depth_gain_px: float = 0.3  # ... only if it lowers their residual by this much (processing px)
+    min_depth_m: float = 2.0  # a freed feature is at least this far from the camera
+    rounds: int = 5  # rounds of (fit, depth update, inlier re-selection)
     max_rotation_deg: float = 15.0  # a seed rotation larger than this is "degenerate" (not a small offset)
     # --- translation and observability
     translation_prior_m: tuple[float, float, float] = (3.0, 3.0, 3.0)  # weak zero-mean prior on (tx, ty, tz), m
     max_sigma_deg: float = 0.5  # a rotation axis with a 1-sigma beyond this is reported NaN (not observable)
     max_sigma_m: float = 1.0  # a translation axis with a 1-sigma beyond this is reported NaN (not observable)
     sigma_floor: tuple[float, ...] = field(
-        default_factory=lambda: (0.005, 0.005, 0.005, 0.005, 0.005, 0.005)
-    )  # minimum reported 1-sigma per axis (deg, deg, deg, m, m, m): match noise is not independent
+        default_factory=lambda: (0.02, 0.02, 0.02, 0.05, 0.05, 0.05)
+    )  # minimum reported 1-sigma per axis (deg, deg, deg, m, m, m): the residual covariance ignores systematic
+    # errors (correlated match noise, off-ground structure), so it is floored at the measured synthetic accuracy
     # --- reference accumulation (update_reference)
     min_support_fraction: float = 0.5  # reference features re-found in fewer of the update frames are pruned
 
@@ -378,7 +383,7 @@ class HomographyEstimator:
         kind = "desc"
         use = ransac_in
         tracks = self._track(ref, frame, H) if cfg.refine_lk else None
-        if tracks is not None and len(tracks[0]) >= max(cfg.min_inliers, ransac_in.sum()):
+        if tracks is not None and len(tracks[0]) >= 2 * cfg.min_inliers:
             kind = "lk"
             ref_idx, p_cur = tracks
             rays, inv_depth = ref.corner_rays[ref_idx], ref.corner_inv_depth[ref_idx]
@@ -389,10 +394,14 @@ class HomographyEstimator:
         d = np.concatenate([seed, np.zeros(3)])
         inl_thr = cfg.inlier_threshold_px / frame.scale
         huber = cfg.huber_px / frame.scale
-        for _round in range(3):
+        ground_inv_depth = inv_depth
+        for _round in range(cfg.rounds):
             d, cov, ok = self._gauss_newton(d, rays[use], inv_depth[use], p_cur[use], K, ref.T, huber)
             if not ok:
                 return HomographyEstimate.failed("degenerate", n_matches, int(use.sum())), None
+            if cfg.free_depth:
+                inv_depth = self._free_depth(d, rays, ground_inv_depth, p_cur, K, ref.T,
+                                             cfg.free_depth_gain_px / frame.scale)
             residual = np.linalg.norm(self._predict(d, rays, inv_depth, K, ref.T) - p_cur, axis=1)
             new_use = np.isfinite(residual) & (residual < inl_thr)
             if new_use.sum() < cfg.min_inliers:
@@ -568,6 +577,37 @@ class HomographyEstimator:
             pix = uvw[:, :2] / uvw[:, 2:3]
         pix[uvw[:, 2] <= 1e-9] = np.nan
         return pix
+
+    def _free_depth(self, d: np.ndarray, rays: np.ndarray, ground_inv_depth: np.ndarray, p_cur: np.ndarray,
+                    K: np.ndarray, T_ref: np.ndarray, gain: float) -> np.ndarray:
+        """Per-feature inverse depth: the ground's, unless a nearer point on the ray (above the ground) fits better.
+
+        A static feature lies on its reference ray no farther than the ground (``w >= w_ground``; above the
+        horizon ``w >= 0``). Under the current offset the best ``w`` is one Gauss-Newton step along the epipolar
+        direction; it is taken only where it lowers the residual by ``gain`` pixels (off-ground structure),
+        so ground features keep the ground depth and carry the translation.
+        """
+        w0 = ground_inv_depth
+        r0 = self._predict(d, rays, w0, K, T_ref) - p_cur
+        step = 1e-4
+        g = (self._predict(d, rays, w0 + step, K, T_ref) - p_cur - r0) / step
+        gg = (g * g).sum(axis=1)
+        w_max = 1.0 / self.config.min_depth_m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = w0 - (g * r0).sum(axis=1) / gg
+        w = np.where(np.isfinite(w) & (gg > 1e-6), w, w0)
+        for _ in range(2):  # the projection is not linear in w: two more steps from the first guess
+            r = self._predict(d, rays, np.clip(w, w0, w_max), K, T_ref) - p_cur
+            gw = (self._predict(d, rays, np.clip(w, w0, w_max) + step, K, T_ref) - p_cur - r) / step
+            ggw = (gw * gw).sum(axis=1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                w_next = np.clip(w, w0, w_max) - (gw * r).sum(axis=1) / ggw
+            w = np.where(np.isfinite(w_next) & (ggw > 1e-6), w_next, w)
+        w = np.clip(w, w0, w_max)
+        e0 = np.linalg.norm(r0, axis=1)
+        e1 = np.linalg.norm(self._predict(d, rays, w, K, T_ref) - p_cur, axis=1)
+        better = np.isfinite(e1) & np.isfinite(e0) & (e1 < e0 - gain)
+        return np.where(better, w, w0)
 
     @staticmethod
     def _rotation_seed(H: np.ndarray, K_ref: np.ndarray, K_cur: np.ndarray, T_ref: np.ndarray) -> np.ndarray | None:

@@ -1,0 +1,186 @@
+"""Reference-image homography estimator on the synthetic world (conventions: yaw > 0 left, pitch > 0 down, tz > 0 up)."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from reco import geometry
+from reco.data.synthetic import SyntheticWorld
+from reco_monitor.estimators import HomographyConfig, HomographyEstimator
+from reco_monitor.estimators import homography as hmod
+
+cv2.setNumThreads(1)
+SIZE = (640, 360)
+ROT_TOL_DEG = 0.05
+
+
+def offset(roll=0.0, pitch=0.0, yaw=0.0, tx=0.0, ty=0.0, tz=0.0):
+    """(display (deg/m), library (rad/m)) offsets."""
+    display = np.array([roll, pitch, yaw, tx, ty, tz], np.float64)
+    return display, np.r_[np.radians(display[:3]), display[3:]]
+
+
+_WORLDS: dict = {}
+
+
+def world_and_estimator(site):
+    if site not in _WORLDS:
+        world = SyntheticWorld(site, image_size=SIZE, seed=0)
+        ref = world.render(0.0)
+        est = HomographyEstimator()
+        est.set_reference(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
+        _WORLDS[site] = (world, est, ref)
+    return _WORLDS[site]
+
+
+def run(site, time_s, **axes):
+    world, est, _ = world_and_estimator(site)
+    want, rad = offset(**axes)
+    sample = world.render(time_s, rad)
+    return est.estimate(sample.image, sample.K, sample.T_nominal, sample.boxes_2d), want
+
+
+@pytest.mark.parametrize("site", ["intersection-b", "junction-d"])
+@pytest.mark.parametrize("time_s", [0.0, 3.0])  # 3 s: the traffic has moved; vehicles are masked by their boxes
+@pytest.mark.parametrize("axes", [{"yaw": 1.0}, {"pitch": -0.7}])
+def test_pure_rotation_is_recovered(site, time_s, axes):
+    result, want = run(site, time_s, **axes)
+    assert result.status == "ok", result
+    assert result.inliers >= 50
+    np.testing.assert_allclose(result.offset[:3], want[:3], atol=ROT_TOL_DEG)
+    assert np.all(np.abs(result.offset[3:]) < 0.05)
+    assert np.all(np.isfinite(result.sigma)) and np.all(result.sigma > 0)
+
+
+def test_pure_rotation_at_the_building_heavy_intersection_a():
+    for axes in ({"yaw": 1.0}, {"pitch": -0.7}):
+        result, want = run("intersection-a", 3.0, **axes)
+        assert result.status == "ok"
+        np.testing.assert_allclose(result.offset[1:3], want[1:3], atol=ROT_TOL_DEG)
+        assert abs(result.offset[0]) < 0.1  # roll (about the near-optical axis) is the weakest rotation here
+
+
+@pytest.mark.parametrize("site", ["intersection-b", "junction-d"])
+@pytest.mark.parametrize("tz", [-0.3, 0.3])
+def test_height_change_is_seen_as_height_not_rotation(site, tz):
+    result, want = run(site, 3.0, tz=tz)
+    assert result.status == "ok"
+    assert result.offset[5] == pytest.approx(tz, abs=0.06)
+    assert np.sign(result.offset[5]) == np.sign(tz)
+    assert np.all(np.abs(result.offset[1:3]) < ROT_TOL_DEG)
+    assert abs(result.offset[0]) < 0.08  # roll, about the near-optical axis, is the weakest rotation
+
+
+def test_signs_follow_the_conventions():
+    left, _ = run("junction-d", 0.0, yaw=0.5)
+    up, _ = run("junction-d", 0.0, tz=0.2)
+    down, _ = run("junction-d", 0.0, pitch=0.5)
+    assert left.offset[2] > 0.4  # camera turned left -> yaw > 0
+    assert up.offset[5] > 0.1  # camera raised -> tz > 0
+    assert down.offset[1] > 0.4  # camera tilted down -> pitch > 0
+
+
+def _degenerate(image_fn):
+    world, est, ref = world_and_estimator("junction-d")
+    image = image_fn(world.render(0.0).image)
+    return est.estimate(image, ref.K, ref.T_nominal, None)
+
+
+@pytest.mark.parametrize("name, image_fn", [
+    ("black", lambda im: np.zeros_like(im)),
+    ("grey", lambda im: np.full_like(im, 128)),
+    ("blur", lambda im: cv2.GaussianBlur(im, (0, 0), 12.0)),
+    ("noise", lambda im: np.random.default_rng(0).integers(0, 256, im.shape, dtype=np.uint8)),
+])
+def test_degenerate_frames_are_flagged_never_zero(name, image_fn):
+    result = _degenerate(image_fn)
+    assert result.status != "ok", name
+    assert result.status in hmod.STATUSES
+    assert np.all(np.isnan(result.offset)) and np.all(np.isinf(result.sigma))
+
+
+def test_no_reference_and_bad_references():
+    world, _, ref = world_and_estimator("junction-d")
+    est = HomographyEstimator()
+    result = est.estimate(ref.image, ref.K, ref.T_nominal)
+    assert result.status == "no_reference" and np.all(np.isnan(result.offset))
+    with pytest.raises(ValueError):
+        est.set_reference(np.zeros_like(ref.image), ref.K, ref.T_nominal)
+    with pytest.raises(ValueError):
+        est.set_reference(ref.image[..., 0], ref.K, ref.T_nominal)
+
+
+def test_the_reference_against_itself_is_zero():
+    _, est, ref = world_and_estimator("intersection-b")
+    result = est.estimate(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
+    assert result.status == "ok"
+    assert np.all(np.abs(result.offset[:3]) < 0.01) and np.all(np.abs(result.offset[3:]) < 0.01)
+
+
+def test_sky_and_boxes_are_masked():
+    world, est, ref = world_and_estimator("intersection-a")
+    mask = est._static_mask(SIZE, 1.0, ref.K, ref.T_nominal, ref.boxes_2d)
+    x1, y1, x2, y2 = ref.boxes_2d[np.argmax((ref.boxes_2d[:, 2] - ref.boxes_2d[:, 0]))]
+    assert mask[int((y1 + y2) / 2), int((x1 + x2) / 2)] == 0
+    # Without boxes: a direction 2 deg above the horizon straight ahead is sky, 3 deg below is kept.
+    mask = est._static_mask(SIZE, 1.0, ref.K, ref.T_nominal, None)
+    T = torch.from_numpy(ref.T_nominal)
+    for elevation, expected in ((2.0, 0), (-3.0, 255)):  # inside the image (half FOV ~15 deg, depression 12)
+        p, _ = geometry.project(torch.tensor([[1000.0, 0.0, 6.5 + 1000 * math.tan(math.radians(elevation))]],
+                                             dtype=torch.float64), torch.from_numpy(ref.K), T)
+        u, v = p[0].numpy()
+        assert 0 <= u < SIZE[0] and 0 <= v < SIZE[1]
+        assert mask[int(round(v)), int(round(u))] == expected
+    pts = est._reference.frame.points
+    rays, _ = est._rays(pts, ref.K, ref.T_nominal)
+    assert np.degrees(np.arcsin(rays[:, 2])).max() < est.config.sky_margin_deg + 0.5
+
+
+def test_numpy_model_matches_reco_geometry():
+    rng = np.random.default_rng(1)
+    d = np.r_[np.radians(rng.normal(0, 1, 3)), rng.normal(0, 0.3, 3)]
+    R = geometry.offset_to_rotation(torch.from_numpy(d)).numpy()
+    np.testing.assert_allclose(hmod._rot_xyz(*d[:3]), R, atol=1e-12)
+    np.testing.assert_allclose(hmod._euler(R), d[:3], atol=1e-12)
+    _, est, ref = world_and_estimator("junction-d")
+    pix = np.array([[100.0, 300.0], [320.0, 200.0], [600.0, 250.0]])
+    rays, inv_depth = est._rays(pix, ref.K, ref.T_nominal)
+    ground, _ = geometry.backproject_to_ground(torch.from_numpy(pix), torch.from_numpy(ref.K), torch.from_numpy(ref.T_nominal))
+    T_new = geometry.apply_offset(torch.from_numpy(ref.T_nominal), torch.from_numpy(d))
+    want, _ = geometry.project(ground, torch.from_numpy(ref.K), T_new)
+    got = est._predict(d, rays, inv_depth, ref.K, ref.T_nominal)
+    np.testing.assert_allclose(got, want.numpy(), atol=1e-6)
+
+
+def test_update_reference_accumulates_healthy_frames_only():
+    world = SyntheticWorld("junction-d", image_size=SIZE, seed=0)
+    ref = world.render(0.0)
+    est = HomographyEstimator(HomographyConfig())
+    est.set_reference(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
+    n0 = len(est._reference.corners)
+    for t in (1.0, 2.0):
+        s = world.render(t)
+        assert est.update_reference(s.image, s.K, s.T_nominal, s.boxes_2d).ok
+    assert est.update_reference(np.zeros_like(ref.image), ref.K, ref.T_nominal).status != "ok"
+    assert 0 < len(est._reference.corners) <= n0
+    result, want = run_with(est, world, 3.0, yaw=1.0)
+    assert result.ok and abs(result.offset[2] - 1.0) < ROT_TOL_DEG
+
+
+def run_with(est, world, time_s, **axes):
+    want, rad = offset(**axes)
+    s = world.render(time_s, rad)
+    return est.estimate(s.image, s.K, s.T_nominal, s.boxes_2d), want
+
+
+def test_orb_fallback_works():
+    world = SyntheticWorld("junction-d", image_size=SIZE, seed=0)
+    ref = world.render(0.0)
+    est = HomographyEstimator(HomographyConfig(feature="orb"))
+    est.set_reference(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
+    result, want = run_with(est, world, 0.0, yaw=1.0)
+    assert result.ok
+    np.testing.assert_allclose(result.offset[:3], want[:3], atol=ROT_TOL_DEG)
