@@ -73,6 +73,27 @@ def _floats(value: str) -> list[float]:
         raise click.BadParameter(f"expected comma-separated numbers, got {value!r}") from None
 
 
+def format_results(results: list[dict], markdown: bool = False) -> list[str]:
+    """One line per setting: Car AP3D easy/moderate/hard, yaw and z offset error (median) near/far, frames/s."""
+    header = ["variant", "perturb", "mean", "sigma", "Car AP3D e/m/h", "yaw err near/far (deg)",
+              "tz err near/far (m)", "pitch err near/far (deg)", "fps"]
+    rows = []
+    for r in results:
+        car = r["ap"].get("Car", {})
+        err = r["offset_error"]
+        rows.append([r["variant"], r["perturb"], f"{r['mean']:.1f}", f"{r['sigma']:.2f}",
+                     "/".join(f"{car.get(d, float('nan')):.1f}" for d in ("easy", "moderate", "hard")),
+                     f"{err['near']['yaw_deg']['median']:.3f}/{err['far']['yaw_deg']['median']:.3f}",
+                     f"{err['near']['tz_m']['median']:.3f}/{err['far']['tz_m']['median']:.3f}",
+                     f"{err['near']['pitch_deg']['median']:.3f}/{err['far']['pitch_deg']['median']:.3f}",
+                     f"{r['fps']:.1f}"])
+    if markdown:
+        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        return lines + ["| " + " | ".join(row) + " |" for row in rows]
+    widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h) for i, h in enumerate(header)]
+    return ["  ".join(c.rjust(w) for c, w in zip(line, widths)) for line in [header, *rows]]
+
+
 @main.command()
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
               help="Checkpoint file (default: the bundled default model).")
@@ -88,7 +109,8 @@ def _floats(value: str) -> list[float]:
 @click.option("--limit", type=int, default=None, help="Evaluate only the first N frames.")
 @click.option("--batch-size", default=8, show_default=True)
 @click.option("--out", "out_path", type=click.Path(dir_okay=False), default=None, help="Write results.json here.")
-def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch_size, out_path) -> None:
+@click.option("--markdown", is_flag=True, help="Print the table as Markdown (as in reco/RESULTS.md).")
+def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch_size, out_path, markdown) -> None:
     """AP|R40 (3D IoU; easy/moderate/hard), offset error and frames/s per perturbation setting."""
     import sys
 
@@ -134,15 +156,8 @@ def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch
 
         results += run_evaluation(model, cfg, frames, settings, v, batch_size, progress=on_eval)
         bar.close()
-    click.echo(f"{'variant':<8} {'perturb':<10} {'mean':>5} {'sigma':>5} | {'Car AP3D e/m/h':>20} | "
-               f"{'yaw err near/far (deg)':>22} | {'tz err near/far (m)':>20} | {'fps':>5}")
-    for r in results:
-        car = r["ap"].get("Car", {})
-        ap = "/".join(f"{car.get(d, float('nan')):.1f}" for d in ("easy", "moderate", "hard"))
-        yaw = f"{r['offset_error']['near']['yaw_deg']['median']:.3f}/{r['offset_error']['far']['yaw_deg']['median']:.3f}"
-        tz = f"{r['offset_error']['near']['tz_m']['median']:.3f}/{r['offset_error']['far']['tz_m']['median']:.3f}"
-        click.echo(f"{r['variant']:<8} {r['perturb']:<10} {r['mean']:>5.1f} {r['sigma']:>5.2f} | {ap:>20} | "
-                   f"{yaw:>22} | {tz:>20} | {r['fps']:>5.1f}")
+    for line in format_results(results, markdown):
+        click.echo(line)
     if out_path:
         payload = {"checkpoint": str(checkpoint or "default"), "data": data_spec, "settings": results}
         Path(out_path).write_text(json.dumps(payload, indent=2))

@@ -16,7 +16,7 @@ __all__ = ["MODEL_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoi
            "default_checkpoint_path"]
 
 #: Bump when a change makes older weights incompatible (layer names or shapes, output conventions).
-MODEL_VERSION = 1
+MODEL_VERSION = 2  # 2: calibration-aware ray channels in the region-aware module
 _FORMAT = "reco-checkpoint"
 
 
