@@ -27,7 +27,9 @@ def main() -> None:
               help="Run folder (default: runs/<config name>). An existing run is resumed.")
 @click.option("--fresh", is_flag=True, help="Ignore an existing last.pt and start again.")
 @click.option("--max-minutes", type=float, default=None, help="Stop (after a checkpoint) after this many minutes.")
-def train(config_name: str, run_dir: str | None, fresh: bool, max_minutes: float | None) -> None:
+@click.option("--stop-at-step", type=int, default=None, help="Stop (after a checkpoint) at this step of the schedule.")
+def train(config_name: str, run_dir: str | None, fresh: bool, max_minutes: float | None,
+          stop_at_step: int | None) -> None:
     """Train a model; checkpoints every few hundred steps and resumes where it stopped."""
     import sys
 
@@ -59,7 +61,7 @@ def train(config_name: str, run_dir: str | None, fresh: bool, max_minutes: float
             click.echo(f"step {p.step}/{p.total} {terms} images/s={p.images_per_s:.1f}", err=True)
 
     result = run_training(cfg, out, resume=not fresh, on_progress=on_progress, on_render=on_render,
-                          max_seconds=None if max_minutes is None else max_minutes * 60)
+                          max_seconds=None if max_minutes is None else max_minutes * 60, stop_at_step=stop_at_step)
     bar.close()
     render_bar.close()
     state = "finished" if result["finished"] else "stopped (resume with the same command)"

@@ -58,10 +58,11 @@ def _lr_at(step: int, cfg: Config) -> float:
 
 def train(cfg: Config, run_dir: Path, resume: bool = True, on_progress: Callable[[TrainProgress], None] | None = None,
           on_render: Callable[[int, int], None] | None = None, cache: FrameCache | None = None,
-          max_seconds: float | None = None) -> dict:
+          max_seconds: float | None = None, stop_at_step: int | None = None) -> dict:
     """Train (or continue training) ``cfg`` in ``run_dir``; returns the final metrics.
 
-    ``max_seconds`` stops early (after a checkpoint) so long runs can be split across sessions.
+    ``max_seconds`` stops early (after a checkpoint) so long runs can be split across sessions;
+    ``stop_at_step`` stops (after a checkpoint) at that step of the schedule.
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -121,7 +122,8 @@ def train(cfg: Config, run_dir: Path, resume: bool = True, on_progress: Callable
                 if on_progress:
                     on_progress(TrainProgress(step, cfg.train.steps, mean, rate))
                 running, window_images, window_start = {}, 0, time.perf_counter()
-            out_of_time = max_seconds is not None and time.perf_counter() - start > max_seconds
+            out_of_time = (max_seconds is not None and time.perf_counter() - start > max_seconds) or \
+                (stop_at_step is not None and step >= stop_at_step)
             if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps or out_of_time:
                 save_checkpoint(last, model, cfg, {"optimizer": optimizer.state_dict(), "step": step,
                                                    "rng_state": rng.bit_generator.state,
