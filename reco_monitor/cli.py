@@ -341,19 +341,24 @@ def _print_summary(summary: dict) -> None:
 @click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True)
 @click.option("--threads", type=click.IntRange(1), default=None, help="Torch threads (default: the checkpoint's).")
 @click.option("--score", is_flag=True, help="Score against the log's ground truth (simulated logs) too.")
+@click.option("--estimator", type=click.Choice(["reco", "homography", "fused"]), default="reco", show_default=True,
+              help="Offsets from RECO, from a reference-frame homography (RECO's detections mask moving "
+                   "objects), or both fused per axis by their uncertainties.")
 @click.option("--fail-on-alert", is_flag=True,
               help=f"Exit with status {EXIT_RECALIBRATE} when any camera needs recalibration.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resume, rrd_path, spawn, connect_url, serve,
            no_rerun, maps_every, reference_s, reference_path, tolerance_m, range_m, hold_s, batch_size, threads,
-           score, fail_on_alert, quiet) -> None:
+           score, estimator, fail_on_alert, quiet) -> None:
     """Replay MCAP logs through RECO and report each camera's calibration health.
 
     Per camera: healthy, jitter (transient shaking that returns to nominal) or drift (a persistent shift
     that needs recalibration, with the corrected extrinsic). With no LOGS, replays the bundled recordings.
     Writes estimates.parquet, tracks.parquet, episodes.csv, alerts.jsonl, summary.json, corrected
-    calibrations and a Rerun recording into the output folder. Exit status: 0 when it ran (healthy or
-    not), 1 for bad input, 3 with --fail-on-alert when a camera needs recalibration.
+    calibrations and a Rerun recording into the output folder. With --estimator homography or fused the
+    offsets are measured from each camera's first usable frame (the tracker measures change against its
+    reference level either way). Exit status: 0 when it ran (healthy or not), 1 for bad input, 3 with
+    --fail-on-alert when a camera needs recalibration.
     """
     import json
     import sys
@@ -394,6 +399,9 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
             hint = "--resume to continue it" if is_incomplete(d) else "--overwrite or another --out"
             raise UserError(f"{d}: already holds {'an interrupted run' if is_incomplete(d) else 'results'}; use {hint}")
     reference = None
+    if reference_path and estimator != "reco":
+        raise UserError(f"--reference needs --estimator reco: {estimator} offsets are measured from this log's "
+                        "first frame, not from the calibration")
     if reference_path:
         try:
             earlier = json.loads(Path(reference_path).read_text())
@@ -412,7 +420,8 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
     except CheckpointError as exc:
         raise UserError(str(exc)) from None
     options = MonitorOptions(
-        ReplayOptions(camera=camera, topic=topic, start_s=start_s, end_s=end_s, batch_size=batch_size),
+        ReplayOptions(camera=camera, topic=topic, start_s=start_s, end_s=end_s, batch_size=batch_size,
+                      estimator=estimator),
         TrackerConfig(hold_s=hold_s, displacement_m=tolerance_m, range_m=range_m),
         reference_s=reference_s, reference=reference, maps_every=maps_every)
     interactive = sys.stderr.isatty() and not quiet
@@ -464,7 +473,8 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
         finally:
             bar.close()
         fps = summary.get("frames_per_s") or float("nan")
-        click.echo(f"{path}: {summary['duration_s']:.1f} s, {fps:.1f} frames/s -> {out_dir}")
+        via = "" if estimator == "reco" else f" ({estimator})"
+        click.echo(f"{path}: {summary['duration_s']:.1f} s, {fps:.1f} frames/s{via} -> {out_dir}")
         for warning in summary["warnings"]:
             click.echo(f"warning: {warning}", err=True)
         _print_summary(summary)
@@ -598,6 +608,66 @@ def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_reru
     failed = int((table["status"] == "error").sum())
     click.echo(f"wrote {Path(out) / SUMMARY_PARQUET} and {Path(out) / SUMMARY_CSV}"
                + (f" ({failed} failed job(s))" if failed else ""))
+
+
+@main.command()
+@click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
+              help="RECO checkpoint (default: the bundled model, reco/checkpoints/default.pt).")
+@click.option("--estimators", default="reco,homography,fused", show_default=True,
+              help="Comma-separated estimators to compare.")
+@click.option("--out", "out", type=click.Path(file_okay=False), default="compare", show_default=True,
+              help="Folder for compare.csv, compare.json, the cached simulated logs (logs/) and every run (runs/).")
+@click.option("--scenario", "scenario_paths", multiple=True, type=click.Path(dir_okay=False),
+              help="Scenario TOML file (repeatable); default: the bundled comparison scenarios.")
+@click.option("--threads", type=click.IntRange(1), default=None, help="Torch threads (default: the checkpoint's).")
+@click.option("-q", "--quiet", is_flag=True, help="No progress lines.")
+def compare(checkpoint, estimators, out, scenario_paths, threads, quiet) -> None:
+    """Replay simulated scenarios with each estimator and print one comparison table.
+
+    Per estimator and axis: offset error (median, p90, after removing each run's reference bias), coverage,
+    persistent-drift precision, recall and delay, false alarms per hour and frames/s; then per estimator and
+    scenario the persistent-drift F1. Every figure comes from this one run. The bundled scenarios (480x272,
+    10 fps, 40 s): yaw-ramp, heavy-traffic, height-step, strong-jitter, low-texture. Simulated logs are
+    cached in OUT/logs. Writes OUT/compare.csv and OUT/compare.json.
+    """
+    import time
+
+    from reco.model.checkpoint import CheckpointError
+    from reco_monitor.compare import compare_estimators, format_comparison, write_comparison
+    from reco_monitor.replay import ESTIMATORS
+    from reco_monitor.scenario import ScenarioError, load_scenario
+
+    names = [e.strip() for e in estimators.split(",") if e.strip()]
+    unknown = [e for e in names if e not in ESTIMATORS]
+    if unknown or not names:
+        raise UserError(f"--estimators: unknown {', '.join(unknown) or '(none given)'}; choose from "
+                        f"{', '.join(ESTIMATORS)}")
+    scenarios = None
+    if scenario_paths:
+        try:
+            scenarios = [load_scenario(p) for p in scenario_paths]
+        except ScenarioError as exc:
+            raise UserError(str(exc)) from None
+    last = [0.0, ""]
+
+    def on_progress(stage: str, done: int, total: int | None) -> None:
+        if quiet:
+            return
+        now = time.monotonic()
+        if stage != last[1] or now - last[0] > 10:
+            click.echo(f"{stage}: {done}/{total or '?'} frames", err=True)
+            last[0], last[1] = now, stage
+
+    try:
+        table = compare_estimators(scenarios, Path(checkpoint) if checkpoint else None, names, Path(out),
+                                   on_progress, threads=threads)
+    except CheckpointError as exc:
+        raise UserError(str(exc)) from None
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    click.echo(format_comparison(table))
+    csv_path, json_path = write_comparison(table, Path(out))
+    click.echo(f"wrote {csv_path} and {json_path}")
 
 
 if __name__ == "__main__":  # pragma: no cover

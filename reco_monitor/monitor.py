@@ -8,10 +8,16 @@ streams images, detections, offsets, displacement maps and events to an optional
 
 A calibration that changes mid-log is a real recalibration: that camera's tracker is finished and a new one
 starts with a fresh reference (a new *segment*); the summary lists the changes.
+
+The tracker is the same whichever estimator made the offsets (``ReplayOptions.estimator``: "reco",
+"homography" or "fused"); it measures change against its reference level, so the homography's offsets from
+the first frame and RECO's from the calibration need no conversion. The replay is given the tracker's
+reference window (the fused estimator measures RECO's reference level and noise over it).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -271,7 +277,10 @@ def monitor_log(
     monitor = _Monitor(model, options, reader, rerun, reference_s)
     if rerun is not None:
         rerun.send_blueprint([c.name for c in reader.cameras])
-    run = replay_frames(reader, model, options.replay, monitor, on_progress, precomputed, rows)
+    replay_options = options.replay
+    if replay_options.reference_s is None:
+        replay_options = dataclasses.replace(replay_options, reference_s=reference_s)
+    run = replay_frames(reader, model, replay_options, monitor, on_progress, precomputed, rows)
     monitor.finish(max(run.duration_s, max((r.t_s for r in run.rows), default=0.0)))
     truth = pd.DataFrame.from_records(monitor.truth_rows, columns=["camera", "kind", "axis", "start_s", "end_s",
                                                                    "source", "amplitude"])
@@ -325,5 +334,6 @@ def summary_dict(result: MonitorResult) -> dict:
         "warnings": run.warnings + result.rerun_warnings,
         "damage": result.damage,
         "has_ground_truth": run.has_ground_truth,
+        "estimator": run.estimator,
         "cameras": cameras,
     }

@@ -4,6 +4,37 @@ The pipeline per log: a reader thread decodes JPEG frames at the cheapest reduce
 the network input (``cv2.IMREAD_REDUCED_COLOR_N``), resizes them to it, and fills a bounded queue; the main
 thread runs the model on batches under ``torch.inference_mode``, feeds each camera's drift tracker, and
 streams everything to an optional Rerun logger. Nothing is held per frame except the output rows.
+
+Estimators (``ReplayOptions.estimator``); whichever runs, the drift tracker consumes its near/far offsets
+unchanged, and RECO always runs (its detections are an output, and they mask moving objects):
+
+* ``"reco"`` (default): the learned model's near and far offsets from the calibration.
+* ``"homography"``: per camera a :class:`~reco_monitor.estimators.HomographyEstimator` whose reference is the
+  camera's first usable frame (network-size image and intrinsics; moving objects masked by RECO's detections
+  projected to 2D boxes, at most :data:`MAX_MASK_FRACTION` of the image, strongest first), set again after a
+  calibration change. Every frame's near = far = its offset from that reference frame, NaN when its status is
+  not "ok" (the estimates column ``estimator_status``; ``status`` stays "ok" for the frame accounting).
+* ``"fused"``: per axis and region, inverse-variance fusion (:func:`~reco_monitor.estimators.fuse`) of
+  RECO made relative (minus its level: the median over the reference window, the running median before the
+  window has passed) and the homography made relative the same way. The homography's 1-sigma is its
+  reported one times the per-axis :data:`HOMOGRAPHY_SIGMA_SCALE` (measured on synthetic frames at the
+  network size). RECO's 1-sigma is measured from its disagreement with the homography: ``r`` = 1.4826
+  median ``|RECO - homography|`` (a robust RMS about zero, both relative) over the last
+  :data:`DISAGREEMENT_FRAMES` frames that both estimated, or over the last :data:`DISAGREEMENT_FAST_FRAMES`
+  of them if larger, and RECO's sigma = max(sqrt(r^2 - sigma_h^2), r / 2, RECO's frame-to-frame noise over
+  the reference window); its spread over the reference window stands in until :data:`MIN_NOISE_SAMPLES`
+  such frames are in. Disagreement beyond the homography's calibrated sigma is thus put on RECO: RECO's
+  errors are mostly slow (scene and traffic dependent) and it may under-report a change, which its noise
+  in a calm reference window cannot show, while true camera vibration, which both see, inflates any noise
+  measured on one series alone. Disagreements older than :data:`DISAGREEMENT_MAX_AGE_S` are forgotten.
+  Where the homography fails (NaN), RECO alone carries the estimate unless it has recently measured more
+  than :data:`RECO_GAP_RATIO` times the homography's sigma: then the frame is NaN on that axis, as in the
+  homography's own series (a tracker fed the better estimator's sparse frames does better than one fed
+  gaps filled with a much worse one). Where the two agree, RECO lowers the noise.
+
+The reference window is the tracker's (``ReplayOptions.reference_s``; ``monitor_log`` passes its own, and
+without one it is ``min(60 s, a quarter of the log)``). A resumed run with a classical estimator recomputes
+every frame: its offsets are relative to the first frame, which a resumed run has not decoded.
 """
 
 from __future__ import annotations
@@ -12,6 +43,7 @@ import math
 import queue
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator
@@ -20,20 +52,51 @@ import numpy as np
 import pandas as pd
 import torch
 
+from reco.boxes import box_corners
 from reco.data.training import resize_sample
 from reco.geometry import AXES, AXIS_UNITS, offset_to_display
 from reco.model.checkpoint import load_model
 from reco.model.reco import RECO
+from reco_monitor.estimators import HomographyConfig, HomographyEstimator, fuse
 from reco_monitor.logs.reader import LogError, LogFrame, LogReader
 from reco_monitor.validation import calibration_problem
 
 __all__ = ["ReplayOptions", "FrameResult", "CameraRun", "LogRun", "replay_frames", "load_replay_model", "DISPLAY_NAMES",
-           "frame_batches"]
+           "frame_batches", "ESTIMATORS", "HOMOGRAPHY_SIGMA_SCALE", "MAX_MASK_FRACTION", "MIN_NOISE_SAMPLES",
+           "DISAGREEMENT_FRAMES", "DISAGREEMENT_FAST_FRAMES", "DISAGREEMENT_MAX_AGE_S", "RECO_GAP_RATIO",
+           "detection_boxes_2d"]
 
 #: Offset component names as users read them (degrees / metres), in storage order.
 DISPLAY_NAMES: tuple[str, ...] = tuple(f"{a}_{AXIS_UNITS[a]}" for a in AXES)
 
 _REDUCTIONS = (8, 4, 2, 1)
+
+#: What ``ReplayOptions.estimator`` may be (see the module docstring).
+ESTIMATORS: tuple[str, ...] = ("reco", "homography", "fused")
+#: Per axis (roll, pitch, yaw, tx, ty, tz), the factor that turns the homography's reported 1-sigma into its
+#: measured error in the fusion. At the network size (480x272) the reported sigma is its configured floor
+#: (0.02 deg, 0.05 m) on almost every frame; the robust error spread measured on intersection-a/b, highway-c
+#: and junction-d (30 frames each, random offsets up to ~0.3 deg / 0.1 m) was at most 0.06, 0.05, 0.007 deg and
+#: 0.008, 0.007, 0.024 m: overconfident on roll and pitch, pessimistic on yaw and the translations.
+HOMOGRAPHY_SIGMA_SCALE: tuple[float, ...] = (3.0, 2.5, 0.5, 0.2, 0.2, 0.5)
+#: RECO's 1-sigma in the fusion comes from its disagreement with the homography over the last this many frames
+#: that both estimated (see the module docstring).
+DISAGREEMENT_FRAMES = 100
+#: ... or over the last this many, whichever is larger: a sudden disagreement (a change one of them does not
+#: follow) moves the weight within a few frames.
+DISAGREEMENT_FAST_FRAMES = 10
+#: ... and never from frames older than this (seconds): a homography that stopped working long ago says
+#: nothing about RECO now.
+DISAGREEMENT_MAX_AGE_S = 30.0
+#: Where the homography gives no estimate, RECO's alone is passed on only if its measured sigma is at most
+#: this many times the homography's (when it last estimated); otherwise the fused value is NaN there.
+RECO_GAP_RATIO = 3.0
+#: Moving-object masks from the detections (padded as the homography pads them) cover at most this fraction
+#: of the image, strongest boxes first: a detector that sees objects everywhere (an untrained or confused
+#: model) must not blind the homography, and in dense traffic unmasked vehicles are only RANSAC outliers.
+MAX_MASK_FRACTION = 0.3
+#: Reference-window frames needed before a measured 1-sigma is used in the fusion.
+MIN_NOISE_SAMPLES = 10
 
 
 @dataclass
@@ -48,6 +111,13 @@ class ReplayOptions:
     threads: int | None = None  # torch threads (None: the checkpoint's training setting)
     maps_every: int = 10  # log displacement maps to Rerun every N frames per camera
     variant: str | None = None
+    estimator: str = "reco"  # "reco" | "homography" | "fused" (see the module docstring)
+    reference_s: float | None = None  # fused: RECO's reference window (None: min(60 s, a quarter of the log))
+    homography: HomographyConfig | None = None  # None: HomographyConfig() defaults
+
+    def __post_init__(self) -> None:
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
 
 
 @dataclass
@@ -63,6 +133,7 @@ class FrameResult:
     boundaries_m: np.ndarray | None = None
     detections: dict | None = None
     truth: np.ndarray | None = None  # (6,) degrees / metres
+    estimator_status: str | None = None  # homography / fused: the homography's status of this frame
 
 
 @dataclass
@@ -90,6 +161,8 @@ class LogRun:
     has_ground_truth: bool
     seconds: float
     model_fps: float
+    estimator: str = "reco"
+    estimator_seconds: float = 0.0  # time spent in the classical estimator and the fusion (0 for "reco")
 
     def estimates_frame(self, regions: int) -> pd.DataFrame:
         """The estimates table: one row per camera frame (see the README for the columns)."""
@@ -106,6 +179,8 @@ class LogRun:
             else:
                 rec.update({f"boundary_{i + 1}_m": float(v) for i, v in enumerate(b)})
             rec["detections"] = 0 if r.detections is None else int(len(r.detections["scores"]))
+            if self.estimator != "reco":
+                rec["estimator_status"] = r.estimator_status
             if self.has_ground_truth:
                 vals = nan6 if r.truth is None else r.truth
                 rec.update({f"true_{n}": float(v) for n, v in zip(DISPLAY_NAMES, vals)})
@@ -212,6 +287,179 @@ def frame_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_siz
                 worker.join(timeout=0.05)
 
 
+def detection_boxes_2d(detections: dict | None, K: np.ndarray, T: np.ndarray, image_size: tuple[int, int],
+                       max_fraction: float = MAX_MASK_FRACTION, padding_px: float = 0.0,
+                       padding_frac: float = 0.0) -> np.ndarray:
+    """(N, 4) ``x1, y1, x2, y2`` pixel boxes of the detected 3D boxes (ego frame) seen through ``K``, ``T``.
+
+    Boxes partly behind the camera or outside the image are dropped; the others are taken strongest first
+    while their union, each grown by ``padding_px`` plus ``padding_frac`` of its size as the homography
+    estimator masks it, stays within ``max_fraction`` of the image (a box that would exceed it is skipped).
+    """
+    width, height = int(image_size[0]), int(image_size[1])
+    if not detections or len(detections.get("scores", ())) == 0:
+        return np.zeros((0, 4))
+    boxes = np.asarray(detections["boxes_3d"], np.float64).reshape(-1, 7)
+    scores = np.asarray(detections["scores"], np.float64).reshape(-1)
+    corners = box_corners(boxes)  # (N, 8, 3) ego
+    cam = corners @ np.asarray(T, np.float64)[:3, :3].T + np.asarray(T, np.float64)[:3, 3]
+    front = (cam[..., 2] > 0.5).all(axis=1)
+    uvw = cam @ np.asarray(K, np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pix = uvw[..., :2] / uvw[..., 2:3]
+    x1 = np.clip(pix[..., 0].min(axis=1), 0.0, width)
+    x2 = np.clip(pix[..., 0].max(axis=1), 0.0, width)
+    y1 = np.clip(pix[..., 1].min(axis=1), 0.0, height)
+    y2 = np.clip(pix[..., 1].max(axis=1), 0.0, height)
+    valid = front & np.isfinite(x1 + x2 + y1 + y2) & (x2 - x1 >= 1.0) & (y2 - y1 >= 1.0)
+    cell = 4  # coverage is counted on a grid of cell x cell pixels
+    covered = np.zeros((height // cell + 1, width // cell + 1), bool)
+    budget = max_fraction * covered.size
+    keep = []
+    for i in np.argsort(-scores, kind="stable"):
+        if not valid[i]:
+            continue
+        pu = padding_px + padding_frac * (x2[i] - x1[i])
+        pv = padding_px + padding_frac * (y2[i] - y1[i])
+        a, b = int(max(x1[i] - pu, 0.0) // cell), int(math.ceil(min(x2[i] + pu, width) / cell))
+        c, d = int(max(y1[i] - pv, 0.0) // cell), int(math.ceil(min(y2[i] + pv, height) / cell))
+        trial = covered.copy()
+        trial[c:d, a:b] = True
+        if trial.sum() > budget:
+            continue
+        covered = trial
+        keep.append(i)
+    keep = np.sort(np.array(keep, np.int64))
+    return np.stack([x1, y1, x2, y2], axis=1)[keep] if len(keep) else np.zeros((0, 4))
+
+
+def _nanmedian(a: np.ndarray) -> np.ndarray:
+    """Column medians ignoring NaN (NaN where a column has none), without warnings."""
+    out = np.full(a.shape[1], np.nan)
+    for j in range(a.shape[1]):
+        col = a[:, j]
+        col = col[np.isfinite(col)]
+        if len(col):
+            out[j] = float(np.median(col))
+    return out
+
+
+class _ReferenceStats:
+    """Level and 1-sigma of a series (channels) over its first ``window_s`` seconds, running until then.
+
+    level: the median; noise: 1.4826 MAD(first differences) / sqrt(2); sigma: the larger of the noise and
+    the spread about the level (1.4826 MAD(x - level)); both NaN with fewer than :data:`MIN_NOISE_SAMPLES`
+    finite samples in a channel.
+    """
+
+    def __init__(self, channels: int, window_s: float):
+        self.window_s = float(window_s)
+        self.t0: float | None = None
+        self.fixed = False
+        self._rows: list[np.ndarray] = []
+        self.level = np.full(channels, np.nan)
+        self.noise = np.full(channels, np.nan)
+        self.sigma = np.full(channels, np.nan)
+
+    def push(self, t_s: float, x: np.ndarray) -> None:
+        if self.fixed:
+            return
+        if self.t0 is None:
+            self.t0 = t_s
+        if t_s - self.t0 >= self.window_s:
+            self.fixed = True
+            self._rows = []
+            return
+        self._rows.append(np.asarray(x, np.float64).copy())
+        rows = np.stack(self._rows)
+        self.level = _nanmedian(rows)
+        spread = 1.4826 * _nanmedian(np.abs(rows - self.level))
+        if len(rows) > 1:
+            diff = np.diff(rows, axis=0)
+            noise = 1.4826 * _nanmedian(np.abs(diff - _nanmedian(diff))) / math.sqrt(2.0)
+        else:
+            noise = np.full(rows.shape[1], np.nan)
+        enough = np.isfinite(rows).sum(axis=0) >= MIN_NOISE_SAMPLES
+
+        def usable(v: np.ndarray) -> np.ndarray:
+            return np.where(enough & np.isfinite(v) & (v > 0), v, np.nan)
+
+        self.noise = usable(noise)
+        self.sigma = usable(np.fmax(spread, noise))
+
+
+class _ClassicalCamera:
+    """One camera's homography estimator and, for "fused", the statistics that weigh RECO against it."""
+
+    def __init__(self, estimator: str, config: HomographyConfig, reference_s: float, K: np.ndarray,
+                 T: np.ndarray):
+        self.estimator = estimator
+        self.homography = HomographyEstimator(config)
+        self.has_reference = False
+        self.K, self.T = K.copy(), T.copy()  # the calibration this state belongs to (the log's, not resized)
+        self.reco = _ReferenceStats(12, reference_s)
+        self.hom = _ReferenceStats(6, reference_s)
+        self.disagreement: deque = deque(maxlen=DISAGREEMENT_FRAMES)  # (t_s, (12,) RECO - homography, relative)
+        self.last_hom_sigma = np.full(12, np.nan)  # the homography's calibrated sigma when it last estimated
+
+    def step(self, p: _Prepared, reco_near: np.ndarray, reco_far: np.ndarray,
+             detections: dict | None) -> tuple[np.ndarray, np.ndarray, str]:
+        """(near, far, homography status) of one usable frame."""
+        image, K, T = p.image, p.K, p.frame.T_nominal
+        cfg = self.homography.config
+        boxes = detection_boxes_2d(detections, K, T, (image.shape[1], image.shape[0]), MAX_MASK_FRACTION,
+                                   cfg.box_padding_px, cfg.box_padding_frac)
+        if not self.has_reference:
+            try:
+                self.homography.set_reference(image, K, T, boxes)
+                self.has_reference = True
+            except ValueError:  # no usable texture in this frame: the next usable frame is tried
+                pass
+        est = self.homography.estimate(image, K, T, boxes)
+        if self.estimator == "homography":
+            return est.offset.copy(), est.offset.copy(), est.status
+        t = p.frame.t_s
+        reco = np.concatenate([np.asarray(reco_near, np.float64), np.asarray(reco_far, np.float64)])
+        self.reco.push(t, reco)
+        if est.ok:
+            self.hom.push(t, est.offset)
+        reco_rel = reco - self.reco.level
+        hom_rel = np.tile(est.offset - self.hom.level, 2)
+        hom_sigma = np.tile(np.asarray(HOMOGRAPHY_SIGMA_SCALE) * est.sigma, 2)
+        reco_sigma = self.reco.sigma
+        informed = np.isfinite(hom_rel) & np.isfinite(hom_sigma)
+        self.last_hom_sigma = np.where(informed, hom_sigma, self.last_hom_sigma)
+        both = np.isfinite(reco_rel) & informed
+        if both.any():
+            self.disagreement.append((t, np.where(both, reco_rel - hom_rel, np.nan)))
+        while self.disagreement and t - self.disagreement[0][0] > DISAGREEMENT_MAX_AGE_S:
+            self.disagreement.popleft()
+        if self.disagreement:
+            d = np.stack([row for _, row in self.disagreement])
+            # robust RMS about zero (wander and bias count), over the long window and the last few frames
+            rms = np.fmax(1.4826 * _nanmedian(np.abs(d)), 1.4826 * _nanmedian(np.abs(d[-DISAGREEMENT_FAST_FRAMES:])))
+            enough = np.isfinite(d).sum(axis=0) >= MIN_NOISE_SAMPLES
+            h = np.where(informed, hom_sigma, self.last_hom_sigma)
+            h2 = np.where(np.isfinite(h), h, 0.0) ** 2
+            measured = np.fmax(np.fmax(np.sqrt(np.clip(rms ** 2 - h2, 0.0, None)), 0.5 * rms), self.reco.noise)
+            measured_ok = enough & np.isfinite(measured) & (measured > 0)
+            reco_sigma = np.where(measured_ok, measured, reco_sigma)
+            # RECO fills the homography's gaps only where it has recently proved nearly as good
+            worse = measured_ok & ~informed & (measured > RECO_GAP_RATIO * self.last_hom_sigma)
+            reco_rel = np.where(worse, np.nan, reco_rel)
+        near, _ = fuse([(reco_rel[:6], reco_sigma[:6]), (hom_rel[:6], hom_sigma[:6])])
+        far, _ = fuse([(reco_rel[6:], reco_sigma[6:]), (hom_rel[6:], hom_sigma[6:])])
+        return near, far, est.status
+
+
+def _reference_window(options: ReplayOptions, reader: LogReader) -> float:
+    if options.reference_s is not None:
+        return float(options.reference_s)
+    from reco_monitor.monitor import reference_seconds  # the tracker's default window
+
+    return reference_seconds(reader.duration_s)
+
+
 def replay_frames(
     reader: LogReader,
     model: RECO,
@@ -229,6 +477,13 @@ def replay_frames(
     ``rows`` (appended to as the run goes) lets a caller save partial results if the run is interrupted.
     """
     precomputed = precomputed or {}
+    classical = options.estimator != "reco"
+    if classical:  # offsets relative to the first frame: a resumed run must see it again
+        precomputed = {}
+    states: dict[str, _ClassicalCamera] = {}
+    hom_config = options.homography or HomographyConfig()
+    reference_s = _reference_window(options, reader) if classical else 0.0
+    estimator_seconds = 0.0
     cameras = {c.name: CameraRun(c.name) for c in reader.cameras}
     expected = sum((c.image_count or 0) for c in reader.cameras) or None
     target = tuple(model.cfg.image_size)
@@ -279,7 +534,18 @@ def replay_frames(
                 truth = None
                 if f.offset_true is not None:
                     truth = offset_to_display(torch.from_numpy(np.asarray(f.offset_true, np.float64))).numpy()
-                result = FrameResult(f.camera, f.index, f.t_s, "ok", off[0], off[-1], bnd, det, truth)
+                if classical:
+                    t0 = time.perf_counter()
+                    state = states.get(f.camera)
+                    if state is None or not (np.allclose(state.T, f.T_nominal, atol=1e-9)
+                                             and np.allclose(state.K, f.K, atol=1e-9)):
+                        state = states[f.camera] = _ClassicalCamera(options.estimator, hom_config, reference_s,
+                                                                    f.K, f.T_nominal)
+                    near, far, est_status = state.step(p, off[0], off[-1], det)
+                    estimator_seconds += time.perf_counter() - t0
+                    result = FrameResult(f.camera, f.index, f.t_s, "ok", near, far, bnd, det, truth, est_status)
+                else:
+                    result = FrameResult(f.camera, f.index, f.t_s, "ok", off[0], off[-1], bnd, det, truth)
             rows.append(result)
             if on_frame is not None:
                 on_frame(result, f)
@@ -288,7 +554,8 @@ def replay_frames(
             on_progress(done, expected)
     return LogRun(Path(reader.path), cameras, rows, list(reader.warnings), reader.duration_s,
                   reader.has_ground_truth, time.perf_counter() - start,
-                  model_frames / model_seconds if model_seconds else float("nan"))
+                  model_frames / model_seconds if model_seconds else float("nan"), options.estimator,
+                  estimator_seconds)
 
 
 def load_replay_model(checkpoint: Path | None = None, variant: str | None = None,

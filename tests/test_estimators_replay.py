@@ -1,0 +1,156 @@
+"""`replay --estimator reco|homography|fused` on a small simulated log with a 1 deg yaw step.
+
+The RECO model here is tiny and untrained (its offsets carry no information and its detections are
+noise), so what these tests protect is that the homography estimator sees the step on its own, that the
+fusion runs and accounts for every frame, and that the default estimator's results do not change.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from click.testing import CliRunner
+
+from reco.model.checkpoint import save_checkpoint
+from reco.model.config import load_config
+from reco.model.reco import RECO
+from reco_monitor.cli import main
+from reco_monitor.logs import open_log
+from reco_monitor.monitor import MonitorOptions, monitor_log
+from reco_monitor.replay import ReplayOptions, detection_boxes_2d, load_replay_model
+from reco_monitor.scenario import parse_scenario
+from reco_monitor.simulate import simulate
+
+cv2.setNumThreads(1)
+
+STEP_S = 4.0
+YAW_STEP = """
+duration_s = 8
+fps = 5
+seed = 3
+site = "intersection-b"
+image_size = [480, 272]
+[[perturbation]]
+kind = "step"
+axis = "yaw"
+start_s = 4.0
+amplitude = 1.0
+"""
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """The tiny test model at the CPU model's input size (480x272), so the homography sees full detail."""
+    torch.manual_seed(0)
+    cfg = load_config("tiny")
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, image_size=(480, 272)))
+    path = tmp_path_factory.mktemp("ckpt") / "tiny-480.pt"
+    save_checkpoint(path, RECO(cfg.model).eval(), cfg, half=True)
+    return path
+
+
+@pytest.fixture(scope="module")
+def model(checkpoint):
+    return load_replay_model(checkpoint, threads=1)
+
+
+@pytest.fixture(scope="module")
+def step_log(tmp_path_factory):
+    path = tmp_path_factory.mktemp("logs") / "yaw-step.mcap"
+    simulate(parse_scenario(YAW_STEP, "yaw-step.toml"), path, jpeg_quality=85)
+    return path
+
+
+@pytest.fixture(scope="module")
+def runs(model, step_log):
+    out = {}
+    for estimator in ("reco", "homography", "fused"):
+        result = monitor_log(open_log(step_log), model,
+                             MonitorOptions(ReplayOptions(batch_size=4, estimator=estimator), maps_every=0))
+        out[estimator] = (result, result.run.estimates_frame(result.regions))
+    return out
+
+
+def _step(estimates: pd.DataFrame, column: str) -> float:
+    t = estimates["t_s"].to_numpy()
+    y = estimates[column].to_numpy(float)
+    return float(np.nanmedian(y[t >= STEP_S]) - np.nanmedian(y[t < STEP_S]))
+
+
+def test_homography_sees_the_yaw_step_whatever_the_untrained_model_says(runs):
+    _, est = runs["homography"]
+    assert (est["status"] == "ok").all()  # the frame accounting is RECO's: every frame was usable
+    assert set(est["estimator_status"]) <= {"ok", "too_few_features", "too_few_inliers", "low_texture",
+                                            "degenerate", "no_reference"}
+    ok = est["estimator_status"] == "ok"
+    assert ok.mean() >= 0.6
+    assert np.isnan(est.loc[~ok, "near_yaw_deg"]).all()  # a failed frame is NaN, never a zero offset
+    for region in ("near", "far"):
+        assert _step(est, f"{region}_yaw_deg") == pytest.approx(1.0, abs=0.1)
+        assert abs(_step(est, f"{region}_pitch_deg")) < 0.1
+    np.testing.assert_array_equal(est["near_yaw_deg"].to_numpy(), est["far_yaw_deg"].to_numpy())
+
+
+def test_fused_runs_and_accounts_for_every_frame(runs, step_log):
+    result, est = runs["fused"]
+    frames = {c.name: c.image_count for c in open_log(step_log).cameras}
+    assert len(est) == sum(frames.values())
+    assert (est["status"] == "ok").all() and "estimator_status" in est.columns
+    for region in ("near", "far"):
+        values = est[f"{region}_yaw_deg"].to_numpy(float)
+        assert np.isfinite(values).mean() >= 0.6
+    # the untrained RECO is constant (no noise to measure): the homography carries the fusion
+    assert _step(est, "near_yaw_deg") == pytest.approx(1.0, abs=0.1)
+    cam = result.run.cameras["cam0"]
+    assert cam.frames_processed == cam.frames_total == frames["cam0"]
+    assert result.run.estimator == "fused" and result.run.estimator_seconds > 0
+
+
+def test_the_default_estimator_is_unchanged(runs, model, step_log):
+    result, est = runs["reco"]
+    assert "estimator_status" not in est.columns
+    assert result.run.estimator == "reco" and result.run.estimator_seconds == 0.0
+    plain = monitor_log(open_log(step_log), model, MonitorOptions(ReplayOptions(batch_size=4), maps_every=0))
+    again = plain.run.estimates_frame(plain.regions)
+    pd.testing.assert_frame_equal(est, again)
+    assert ReplayOptions().estimator == "reco"
+    with pytest.raises(ValueError, match="estimator"):
+        ReplayOptions(estimator="magic")
+
+
+def test_detection_masks_are_capped_and_projected():
+    K = np.array([[500.0, 0, 240], [0, 500.0, 136], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0.0, -1, 0], [0, 0, -1], [1, 0, 0]])  # ego x forward -> camera z, at the origin
+    T[1, 3] = 0.0
+    car = [20.0, 0.0, -2.0, 2.0, 1.5, 4.5, 0.0]  # 20 m ahead, 2 m below the camera
+    behind = [-10.0, 0.0, 0.0, 2.0, 1.5, 4.5, 0.0]
+    huge = [3.0, 0.0, 0.0, 20.0, 20.0, 4.0, 0.0]  # fills the image: would blind the homography
+    det = {"boxes_3d": np.array([car, behind, huge]), "scores": np.array([0.5, 0.9, 0.95]), "classes": ["car"] * 3}
+    boxes = detection_boxes_2d(det, K, T, (480, 272))
+    assert boxes.shape == (1, 4)  # behind the camera: dropped; the huge one exceeds the mask budget
+    x1, y1, x2, y2 = boxes[0]
+    assert x1 < 240 < x2 and 136 < y2 and 0 <= x1 and x2 <= 480
+    assert detection_boxes_2d(None, K, T, (480, 272)).shape == (0, 4)
+
+
+def test_cli_replay_takes_the_estimator(checkpoint, step_log, tmp_path):
+    out = tmp_path / "run"
+    result = CliRunner().invoke(main, ["replay", str(step_log), "--checkpoint", str(checkpoint), "--out", str(out),
+                                       "--no-rerun", "-q", "--threads", "1", "--estimator", "homography"])
+    assert result.exit_code == 0, result.output
+    assert "(homography)" in result.output
+    est = pd.read_parquet(out / "estimates.parquet")
+    assert "estimator_status" in est.columns
+    import json
+
+    assert json.loads((out / "summary.json").read_text())["estimator"] == "homography"
+    bad = CliRunner().invoke(main, ["replay", str(step_log), "--checkpoint", str(checkpoint), "--out",
+                                    str(tmp_path / "r2"), "--no-rerun", "-q", "--estimator", "fused", "--reference",
+                                    str(out / "summary.json")])
+    assert bad.exit_code == 1 and "--reference needs --estimator reco" in bad.output
