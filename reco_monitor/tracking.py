@@ -98,7 +98,8 @@ class TrackerConfig:
     band_k: float = 2.0  # onset: last time the level was within band_k sigmas of the reference
     segment_k: float = 4.0  # settled level restarts when the level leaves it by this many sigmas
     clear_s: float = 1.0  # an unconfirmed excursion is dropped after this long back within tolerance
-    warn_fraction: float = 1.0  # warn when the level passes this fraction of the persistent threshold
+    warn_fraction: float = 1.0  # warn when the level passes this fraction of the persistent threshold ...
+    warn_after_s: float = 2.0  # ... and stays beyond it this long (a brief wander of the level is not news)
     merge_gap_s: float = 1.0  # near/far episodes this close in time count as overlapping
     noise_max_samples: int = 600  # noise sigma from up to this many first differences of calm frames per channel
     min_noise_samples: int = 10  # differences needed before the noise sigma (and detection) is used
@@ -312,6 +313,7 @@ class DriftTracker:
         # alerts, per axis
         self._alerts: list[TrackerAlert] = []
         self._axis_warned = np.zeros(_NA, dtype=bool)
+        self._axis_over_since: dict[int, float] = {}  # axis -> since when its level is beyond the warn threshold
         self._axis_last_warn_level = np.full(_NA, np.nan)
 
     # ------------------------------------------------------------------ construction helpers
@@ -621,7 +623,8 @@ class DriftTracker:
             over = [ch for ch in chans if np.isfinite(dev[ch]) and abs(dev[ch]) > c.warn_fraction * thr[ch]]
             if over:
                 self._axis_last_warn_level[axis] = t
-                if not self._axis_warned[axis]:
+                since = self._axis_over_since.setdefault(axis, t)
+                if not self._axis_warned[axis] and t - since >= c.warn_after_s:
                     self._axis_warned[axis] = True
                     ch = max(over, key=lambda k: abs(dev[k]))
                     name = AXES[axis]
@@ -631,8 +634,10 @@ class DriftTracker:
                         message=(f"{name} level {dev[ch]:+.3g} {unit} from the reference ({REGIONS[ch // _NA]}), "
                                  f"beyond {c.warn_fraction * thr[ch]:.3g} {unit}; not yet confirmed"),
                     ))
-            elif self._axis_warned[axis] and t - self._axis_last_warn_level[axis] >= c.clear_s:
-                self._axis_warned[axis] = False
+            else:
+                self._axis_over_since.pop(axis, None)
+                if self._axis_warned[axis] and t - self._axis_last_warn_level[axis] >= c.clear_s:
+                    self._axis_warned[axis] = False
 
     # ------------------------------------------------------------------ end of log
 
@@ -792,8 +797,11 @@ def tolerances_from_geometry(
     displacement_m: float = 0.3,
     range_m: float = 50.0,
     overrides: Mapping[str, float] | None = None,
-    rotation_bounds_deg: tuple[float, float] = (0.05, 2.0),
-    translation_bounds_m: tuple[float, float] = (0.02, 1.0),
+    # The lower bounds are the resolution of the per-frame estimators: below about 0.1 deg / 0.03 m the tracked
+    # level of the bundled model wanders with the traffic on a calm log (pitch of a low-depression camera would
+    # otherwise get 0.05 deg at 50 m).
+    rotation_bounds_deg: tuple[float, float] = (0.1, 2.0),
+    translation_bounds_m: tuple[float, float] = (0.03, 1.0),
 ) -> dict[str, float]:
     """Per-axis tolerance (display units) that moves the ground by ``displacement_m`` at ``range_m``.
 
