@@ -212,3 +212,22 @@ def test_fuzzed_logs_never_crash_and_always_account_for_their_frames(model, scen
         outcomes["replayed"] += 1
         outcomes["damaged"] += bool(summary["damage"]["damaged"])
     assert outcomes["replayed"] > 30 and outcomes["error"] > 30, outcomes
+
+
+def test_a_channel_with_an_unknown_schema_is_ignored(model, scene, tmp_path):
+    sample, jpeg = scene
+    path = tmp_path / "unknown.mcap"
+    with LogWriter(path) as w:
+        w.add_camera("cam0", SIZE[0], SIZE[1], sample.K, sample.T_nominal)
+        w.write_calibration(0, "cam0")
+        w.write_transform(0)
+        mcap = w._mcap  # the underlying mcap writer: a vendor channel beside ours
+        schema = mcap.register_schema(name="acme.RadarBlob", encoding="protobuf", data=b"\x00\x01garbage")
+        channel = mcap.register_channel(topic="/acme/radar", message_encoding="protobuf", schema_id=schema)
+        for i in range(4):
+            mcap.add_message(channel_id=channel, log_time=int(0.2 * i * NS) + 5, data=b"\xff" * 16,
+                             publish_time=int(0.2 * i * NS) + 5)
+            w.write_image("cam0", int(0.2 * i * NS) + 1, jpeg, "jpeg")
+    summary = run(model, path)
+    accounted(summary)
+    assert summary["cameras"]["cam0"]["frames_processed"] == 4
