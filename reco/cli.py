@@ -146,7 +146,12 @@ def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch
             frames = frames_from_source(data_spec, cfg, limit)
         except ValueError as exc:
             raise UserError(str(exc)) from None
-    settings = [Setting(perturb, m, sigma) for m in (_floats(means) if perturb not in ("pitch-roll", "none") else [1.0])]
+    if perturb == "pitch-roll":  # the paper's fixed draw, N(1, 1.67) deg on pitch and roll
+        settings = [Setting(perturb, 1.0, 1.67)]
+    elif perturb == "none":
+        settings = [Setting(perturb, 0.0, 0.0)]
+    else:
+        settings = [Setting(perturb, m, sigma) for m in _floats(means)]
     results = []
     for v in (variant or (cfg.model.variant,)):
         bar = tqdm(desc=f"evaluate {v}", unit="frame", disable=not interactive)
