@@ -6,19 +6,14 @@ estimator, score, one table, files) is what is protected.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 from click.testing import CliRunner
 
 from reco.geometry import AXES
-from reco.model.checkpoint import save_checkpoint
-from reco.model.config import load_config
-from reco.model.reco import RECO
 from reco_monitor.cli import main
 from reco_monitor.compare import (SCENARIOS, TABLE_COLUMNS, bundled_scenarios, compare_estimators,
                                   format_comparison, fused_shortfalls, write_comparison)
@@ -39,13 +34,8 @@ amplitude = 1.5
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = load_config("tiny")
-    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, image_size=(480, 272)))
-    path = tmp_path_factory.mktemp("ckpt") / "tiny-480.pt"
-    save_checkpoint(path, RECO(cfg.model).eval(), cfg, half=True)
-    return path
+def checkpoint(tiny_checkpoint_480):
+    return tiny_checkpoint_480
 
 
 @pytest.fixture(scope="module")

@@ -7,18 +7,13 @@ fusion runs and accounts for every frame, and that the default estimator's resul
 
 from __future__ import annotations
 
-import dataclasses
 
 import cv2
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 from click.testing import CliRunner
 
-from reco.model.checkpoint import save_checkpoint
-from reco.model.config import load_config
-from reco.model.reco import RECO
 from reco_monitor.cli import main
 from reco_monitor.logs import open_log
 from reco_monitor.monitor import MonitorOptions, monitor_log
@@ -44,14 +39,8 @@ amplitude = 1.0
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    """The tiny test model at the CPU model's input size (480x272), so the homography sees full detail."""
-    torch.manual_seed(0)
-    cfg = load_config("tiny")
-    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, image_size=(480, 272)))
-    path = tmp_path_factory.mktemp("ckpt") / "tiny-480.pt"
-    save_checkpoint(path, RECO(cfg.model).eval(), cfg, half=True)
-    return path
+def checkpoint(tiny_checkpoint_480):
+    return tiny_checkpoint_480
 
 
 @pytest.fixture(scope="module")

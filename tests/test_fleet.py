@@ -12,12 +12,8 @@ import sys
 
 import pandas as pd
 import pytest
-import torch
 from click.testing import CliRunner
 
-from reco.model.checkpoint import save_checkpoint
-from reco.model.config import load_config
-from reco.model.reco import RECO
 from reco_monitor.cli import main
 from reco_monitor.fleet import (SUMMARY_CSV, SUMMARY_PARQUET, TABLE_COLUMNS, FleetError, expand_inputs, plan_jobs,
                                 run_fleet)
@@ -64,15 +60,6 @@ frequency_hz = 2.0
 """
 
 CAMERAS = {"alpha": ["cam0", "cam1"], "beta": ["north"]}
-
-
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = load_config("tiny")
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
-    save_checkpoint(path, RECO(cfg.model).eval(), cfg, half=True)
-    return path
 
 
 @pytest.fixture(scope="module")

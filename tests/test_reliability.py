@@ -9,13 +9,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-import torch
 from click.testing import CliRunner
 
 from reco.data.synthetic import SITES, SyntheticWorld
-from reco.model.checkpoint import save_checkpoint
-from reco.model.config import load_config
-from reco.model.reco import RECO
 from reco_monitor.cli import main
 from reco_monitor.logs import LogError, LogWriter, open_log
 from reco_monitor.monitor import MonitorOptions, monitor_log, summary_dict
@@ -26,12 +22,8 @@ NS = 1_000_000_000
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = load_config("tiny")
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
-    save_checkpoint(path, RECO(cfg.model).eval(), cfg, half=True)
-    return load_replay_model(path, threads=1)
+def model(tiny_checkpoint):
+    return load_replay_model(tiny_checkpoint, threads=1)
 
 
 @pytest.fixture(scope="module")

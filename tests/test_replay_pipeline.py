@@ -11,12 +11,8 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 from click.testing import CliRunner
 
-from reco.model.checkpoint import save_checkpoint
-from reco.model.config import load_config
-from reco.model.reco import RECO
 from reco_monitor.cli import EXIT_RECALIBRATE, main
 from reco_monitor.logs import open_log
 from reco_monitor.monitor import MonitorOptions, monitor_log, reference_seconds
@@ -51,16 +47,6 @@ duration_s = 2.0
 amplitude = 1.2
 frequency_hz = 2.0
 """
-
-
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = load_config("tiny")
-    model = RECO(cfg.model).eval()
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
-    save_checkpoint(path, model, cfg, half=True)
-    return path
 
 
 @pytest.fixture(scope="module")
