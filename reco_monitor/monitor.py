@@ -236,10 +236,14 @@ class _Monitor:
             self.rerun.log_maps(result.camera, result.frame, result.t_s, maps, self.grid)
             weights = gate_profile(result.boundaries_m, self.model.cfg.tau_m, self.variant, self._gate_ranges)
             self.rerun.log_gate_profile(result.camera, result.frame, result.t_s, self._gate_ranges, weights)
+        self._send_new_alerts(result.camera, tracker)
+
+    def _send_new_alerts(self, camera: str, tracker: DriftTracker) -> None:
+        """Log to Rerun the tracker's alerts that have not been logged yet."""
         sent = self._alerts_sent.get(id(tracker), 0)
         for alert in tracker.alerts[sent:]:
             level_name = "ERROR" if alert.severity == "recalibrate" else "WARN"
-            self.rerun.log_event(result.camera, alert.t_s, level_name, f"{alert.severity}: {alert.message}")
+            self.rerun.log_event(camera, alert.t_s, level_name, f"{alert.severity}: {alert.message}")
         self._alerts_sent[id(tracker)] = len(tracker.alerts)
 
     def finish(self, duration_s: float) -> None:
@@ -248,10 +252,7 @@ class _Monitor:
                 seg = segs[-1]
                 seg.tracker.finish(duration_s)
                 if self.rerun is not None:
-                    sent = self._alerts_sent.get(id(seg.tracker), 0)
-                    for alert in seg.tracker.alerts[sent:]:
-                        self.rerun.log_event(camera, alert.t_s, "ERROR" if alert.severity == "recalibrate"
-                                             else "WARN", f"{alert.severity}: {alert.message}")
+                    self._send_new_alerts(camera, seg.tracker)
                     for ep in seg.tracker.episodes:
                         end = "ongoing" if ep.end_s is None else f"{ep.end_s:.1f} s"
                         self.rerun.log_event(camera, ep.start_s, "WARN" if ep.kind == "persistent" else "INFO",

@@ -150,6 +150,12 @@ class CameraRun:
     def frames_processed(self) -> int:
         return self.frames_total - sum(self.skipped.values())
 
+    def note_calibration(self, frame: LogFrame) -> None:
+        """Record the calibration of a processed frame, and when it differs from the previous one."""
+        if self.T_nominal is not None and not np.allclose(self.T_nominal, frame.T_nominal, atol=1e-9):
+            self.calibration_changes.append(frame.t_s)
+        self.K, self.T_nominal, self.image_size = frame.K.copy(), frame.T_nominal.copy(), frame.image_size
+
 
 @dataclass
 class LogRun:
@@ -520,16 +526,12 @@ def replay_frames(
                 if result.status != "ok":
                     cam.skipped[result.status] = cam.skipped.get(result.status, 0) + 1
                 else:
-                    if cam.T_nominal is not None and not np.allclose(cam.T_nominal, f.T_nominal, atol=1e-9):
-                        cam.calibration_changes.append(f.t_s)
-                    cam.K, cam.T_nominal, cam.image_size = f.K.copy(), f.T_nominal.copy(), f.image_size
+                    cam.note_calibration(f)
             elif p.status != "ok":
                 cam.skipped[p.status] = cam.skipped.get(p.status, 0) + 1
                 result = FrameResult(f.camera, f.index, f.t_s, p.status)
             else:
-                if cam.T_nominal is not None and not np.allclose(cam.T_nominal, f.T_nominal, atol=1e-9):
-                    cam.calibration_changes.append(f.t_s)
-                cam.K, cam.T_nominal, cam.image_size = f.K.copy(), f.T_nominal.copy(), f.image_size
+                cam.note_calibration(f)
                 off, bnd, det = outputs[id(p)]
                 truth = None
                 if f.offset_true is not None:
