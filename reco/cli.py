@@ -28,18 +28,21 @@ def main() -> None:
 @click.option("--fresh", is_flag=True, help="Ignore an existing last.pt and start again.")
 @click.option("--max-minutes", type=float, default=None, help="Stop (after a checkpoint) after this many minutes.")
 @click.option("--stop-at-step", type=int, default=None, help="Stop (after a checkpoint) at this step of the schedule.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Override a config value (TOML syntax), e.g. --set train.lambda_offset=0 --set train.steps=500. "
+                   "Repeat for several; give --run-dir to keep the run apart from the config's own.")
 def train(config_name: str, run_dir: str | None, fresh: bool, max_minutes: float | None,
-          stop_at_step: int | None) -> None:
+          stop_at_step: int | None, overrides: tuple[str, ...]) -> None:
     """Train a model; checkpoints every few hundred steps and resumes where it stopped."""
     import sys
 
     from tqdm import tqdm
 
-    from reco.model.config import load_config
+    from reco.model.config import load_config, override_config
     from reco.train import train as run_training
 
     try:
-        cfg = load_config(config_name)
+        cfg = override_config(load_config(config_name), overrides)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     out = Path(run_dir or Path("runs") / cfg.name)
@@ -112,7 +115,11 @@ def format_results(results: list[dict], markdown: bool = False) -> list[str]:
 @click.option("--batch-size", default=8, show_default=True)
 @click.option("--out", "out_path", type=click.Path(dir_okay=False), default=None, help="Write results.json here.")
 @click.option("--markdown", is_flag=True, help="Print the table as Markdown (as in reco/RESULTS.md).")
-def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch_size, out_path, markdown) -> None:
+@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
+              help="Convolutions in bfloat16 or float32 (auto: bfloat16 where the CPU runs it natively), as in "
+                   "reco-monitor replay.")
+def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch_size, out_path, markdown,
+             precision) -> None:
     """AP|R40 (3D IoU; easy/moderate/hard), offset error and frames/s per perturbation setting."""
     import sys
 
@@ -127,7 +134,8 @@ def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch
         raise UserError(f"--perturb {perturb!r}: use one of {', '.join(AXES)}, pitch-roll or none")
     try:
         model, cfg, _ = load_model(checkpoint)
-    except CheckpointError as exc:
+        model.set_precision(precision).optimize_for_inference()
+    except (CheckpointError, ValueError) as exc:
         raise UserError(str(exc)) from None
     torch.set_num_threads(cfg.train.threads)
     interactive = sys.stderr.isatty()

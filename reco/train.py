@@ -77,7 +77,7 @@ def train(cfg: Config, run_dir: Path, resume: bool = True, on_progress: Callable
         spread = cfg.train.perturb if cfg.data.pose_spread == "perturb" else None
         cache = load_or_render(run_dir / "train_frames.npz", cfg.data, cfg.data.train_frames,
                                tuple(cfg.model.image_size), cfg.data.seed, on_render, spread)
-    model = RECO(cfg.model).to(memory_format=torch.channels_last)
+    model = RECO(cfg.model).to(memory_format=torch.channels_last).set_precision(cfg.train.precision)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     rng = np.random.default_rng(cfg.train.seed)
     step = 0

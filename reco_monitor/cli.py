@@ -340,6 +340,9 @@ def _print_summary(summary: dict) -> None:
               help="A shift is persistent once it stays beyond tolerance this long.")
 @click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True)
 @click.option("--threads", type=click.IntRange(1), default=None, help="Torch threads (default: the checkpoint's).")
+@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
+              help="Convolutions in bfloat16 (about 2x faster where the CPU has AMX / AVX-512 BF16; the pose "
+                   "heads stay float32) or float32. auto: bfloat16 where native.")
 @click.option("--score", is_flag=True, help="Score against the log's ground truth (simulated logs) too.")
 @click.option("--estimator", type=click.Choice(["reco", "homography", "fused"]), default="reco", show_default=True,
               help="Offsets from RECO, from a reference-frame homography (RECO's detections mask moving "
@@ -349,7 +352,7 @@ def _print_summary(summary: dict) -> None:
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resume, rrd_path, spawn, connect_url, serve,
            no_rerun, maps_every, reference_s, reference_path, tolerance_m, range_m, hold_s, batch_size, threads,
-           score, estimator, fail_on_alert, quiet) -> None:
+           precision, score, estimator, fail_on_alert, quiet) -> None:
     """Replay MCAP logs through RECO and report each camera's calibration health.
 
     Per camera: healthy, jitter (transient shaking that returns to nominal) or drift (a persistent shift
@@ -416,8 +419,8 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
         except LogError as exc:
             raise UserError(str(exc)) from None
     try:
-        model = load_replay_model(Path(checkpoint) if checkpoint else None, threads=threads)
-    except CheckpointError as exc:
+        model = load_replay_model(Path(checkpoint) if checkpoint else None, threads=threads, precision=precision)
+    except (CheckpointError, ValueError) as exc:
         raise UserError(str(exc)) from None
     options = MonitorOptions(
         ReplayOptions(camera=camera, topic=topic, start_s=start_s, end_s=end_s, batch_size=batch_size,

@@ -70,6 +70,9 @@ __all__ = ["ReplayOptions", "FrameResult", "CameraRun", "LogRun", "replay_frames
 DISPLAY_NAMES: tuple[str, ...] = tuple(f"{a}_{AXIS_UNITS[a]}" for a in AXES)
 
 _REDUCTIONS = (8, 4, 2, 1)
+#: A reduced JPEG decode may be this much smaller than the network input (the resize then stretches it a
+#: little): 1920x1080 decodes at 1/4 to 480x270 for a 480x272 input, 1.7x faster than at 1/2 and resized.
+REDUCED_DECODE_SLACK = 0.02
 
 #: What ``ReplayOptions.estimator`` may be (see the module docstring).
 ESTIMATORS: tuple[str, ...] = ("reco", "homography", "fused")
@@ -216,12 +219,13 @@ class _Prepared:
 
 
 def _reduction_for(frame: LogFrame, target: tuple[int, int]) -> int:
-    """The largest JPEG reduction that still decodes at least the network size."""
+    """The largest JPEG reduction that still decodes the network size, less :data:`REDUCED_DECODE_SLACK`."""
     if frame.format != "jpeg" or frame.image_size is None:
         return 1
     width, height = frame.image_size
+    need_w, need_h = (math.floor(t * (1.0 - REDUCED_DECODE_SLACK)) for t in target)
     for r in _REDUCTIONS:
-        if math.ceil(width / r) >= target[0] and math.ceil(height / r) >= target[1]:
+        if math.ceil(width / r) >= need_w and math.ceil(height / r) >= need_h:
             return r
     return 1
 
@@ -561,8 +565,10 @@ def replay_frames(
 
 
 def load_replay_model(checkpoint: Path | None = None, variant: str | None = None,
-                      threads: int | None = None) -> RECO:
-    """The model for a replay (the bundled default when ``checkpoint`` is None), threads set for inference."""
+                      threads: int | None = None, precision: str = "auto") -> RECO:
+    """The model for a replay (the bundled default when ``checkpoint`` is None), threads and precision set for
+    inference ("auto": bfloat16 convolutions where the CPU runs them natively, see reco.model.precision),
+    BatchNorm folded (:meth:`RECO.optimize_for_inference`)."""
     model, cfg, _ = load_model(checkpoint, variant)
     torch.set_num_threads(threads or cfg.train.threads)
-    return model.eval()
+    return model.set_precision(precision).optimize_for_inference()

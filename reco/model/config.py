@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["ModelConfig", "DataConfig", "PerturbConfig", "TrainConfig", "Config", "load_config", "config_from_dict",
-           "bundled_configs"]
+           "bundled_configs", "override_config"]
 
 VARIANTS = ("none", "global", "hard", "soft")
 
@@ -106,6 +106,7 @@ class TrainConfig:
     checkpoint_every: int = 250
     log_every: int = 25
     threads: int = 2
+    precision: str = "fp32"  # fp32 | bf16 | auto: convolutions in bfloat16 where native (reco.model.precision)
     seed: int = 0
     perturb: PerturbConfig = field(default_factory=PerturbConfig)
 
@@ -165,3 +166,30 @@ def load_config(name_or_path: str | Path) -> Config:
         raise ValueError(f"{where}: not valid TOML ({exc})") from None
     values.setdefault("name", path.stem if path.suffix == ".toml" else str(name_or_path))
     return config_from_dict(values, where)
+
+
+def override_config(cfg: Config, assignments: list[str] | tuple[str, ...]) -> Config:
+    """``cfg`` with ``KEY=VALUE`` assignments applied, e.g. ``train.lambda_offset=0`` or
+    ``train.perturb.sigma={ yaw = 2.0 }``; VALUE is a TOML value (a bare word is taken as a string).
+
+    Raises ValueError naming the assignment when it is malformed or names an unknown key.
+    """
+    values = cfg.to_dict()
+    for assignment in assignments:
+        key, sep, raw = assignment.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"override {assignment!r}: expected KEY=VALUE, e.g. train.steps=500")
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw.strip()
+        parts = key.strip().split(".")
+        node = values
+        for part in parts[:-1]:
+            if not isinstance(node.get(part), dict):
+                raise ValueError(f"override {assignment!r}: {part!r} is not a config section")
+            node = node[part]
+        if parts[-1] not in node:
+            raise ValueError(f"override {assignment!r}: unknown key {key.strip()!r}")
+        node[parts[-1]] = value
+    return config_from_dict(values, "config with overrides")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +15,7 @@ from reco.model.backbone import FPNNeck, ResNet
 from reco.model.bev import CompensatedBEVSampler, region_weights
 from reco.model.config import VARIANTS, ModelConfig
 from reco.model.head import CenterHead, build_targets, decode_detections, focal_loss, regression_loss
+from reco.model.precision import resolve_precision
 from reco.model.region import RegionAwareModule
 
 __all__ = ["RECO", "RecoOutput", "reprojection_loss", "offset_loss"]
@@ -49,11 +51,38 @@ class RECO(nn.Module):
         self.head = CenterHead(cfg.bev_channels, len(cfg.classes))
         self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.autocast_dtype: torch.dtype | None = None  # see set_precision
+
+    def set_precision(self, precision: str) -> "RECO":
+        """"fp32", "bf16" or "auto" (bf16 where native) for the convolutions; see reco.model.precision."""
+        self.autocast_dtype = resolve_precision(precision, self.mean.device)
+        return self
+
+    def optimize_for_inference(self) -> "RECO":
+        """Eval mode with BatchNorm folded into the convolutions and channels-last weights (same outputs up to
+        float rounding, faster); the model can no longer be trained. See reco.model.inference."""
+        from reco.model.inference import fold_batchnorm
+
+        fold_batchnorm(self.eval())
+        self.inference_only = True
+        return self.to(memory_format=torch.channels_last)
+
+    def train(self, mode: bool = True) -> "RECO":
+        if mode and getattr(self, "inference_only", False):
+            raise RuntimeError("this model was optimised for inference (BatchNorm folded) and cannot be trained")
+        return super().train(mode)
+
+    def _low_precision(self):
+        if self.autocast_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.mean.device.type, dtype=self.autocast_dtype)
 
     def preprocess(self, images_uint8: torch.Tensor) -> torch.Tensor:
         """(B, H, W, 3) uint8 RGB at the network size -> normalised (B, 3, H, W) float."""
-        x = images_uint8.permute(0, 3, 1, 2).float().div_(255.0)
-        return ((x - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
+        x = images_uint8.permute(0, 3, 1, 2).float()  # (B, H, W, 3) memory is already channels-last
+        # one fused pass: x / 255 / std - mean / std
+        x = torch.addcmul(-self.mean / self.std, x, 1.0 / (255.0 * self.std))
+        return x.contiguous(memory_format=torch.channels_last)
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, T: torch.Tensor, variant: str | None = None) -> RecoOutput:
         """Args: images (B, 3, H, W) normalised (see :meth:`preprocess`); K (B, 3, 3) at the network size;
@@ -61,11 +90,15 @@ class RECO(nn.Module):
         variant = variant or self.cfg.variant
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
-        features = self.neck(self.backbone(images))
-        offsets, boundaries = self.region(features, K, T)
-        bev, gates = self.sampler(self.bev_reduce(features), K, T, offsets, boundaries, variant)
-        heatmap, regression = self.head(self.bev_encoder(bev))
-        return RecoOutput(heatmap, regression, offsets, boundaries, gates)
+        with self._low_precision():
+            features = self.neck(self.backbone(images))
+            bev_features = self.bev_reduce(features)
+        # The pose heads and the compensated sampling stay in float32 (see reco.model.precision).
+        offsets, boundaries = self.region(features.float(), K, T)
+        bev, gates = self.sampler(bev_features.float(), K, T, offsets, boundaries, variant)
+        with self._low_precision():
+            heatmap, regression = self.head(self.bev_encoder(bev))
+        return RecoOutput(heatmap.float().contiguous(), regression.float().contiguous(), offsets, boundaries, gates)
 
     # ------------------------------------------------------------------ training
 

@@ -1,0 +1,125 @@
+"""Inference speed-ups change speed, not results: folded BatchNorm, bfloat16 convolutions, reduced JPEG decode."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from reco.data.training import make_batch, render_synthetic_frames
+from reco.model import precision
+from reco.model.config import PerturbConfig, load_config
+from reco.model.inference import fold_batchnorm
+from reco.model.reco import RECO
+from reco_monitor.logs.reader import LogFrame
+from reco_monitor.replay import _reduction_for
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config("tiny")
+
+
+@pytest.fixture(scope="module")
+def batch(cfg):
+    frames = render_synthetic_frames(cfg.data, 2, tuple(cfg.model.image_size), seed=5)
+    return make_batch(frames, np.arange(2), PerturbConfig(sigma={"yaw": 1.0}), np.random.default_rng(0))
+
+
+def trained_looking_model(cfg) -> RECO:
+    """An untrained model whose BatchNorms hold non-trivial statistics (as a trained one would)."""
+    torch.manual_seed(0)
+    model = RECO(cfg.model)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+    with torch.no_grad():  # the pose head starts at zero; give it weights so offsets depend on the features
+        model.region.pose_head.weight.normal_(0, 0.05)
+    return model.eval()
+
+
+def test_folding_batchnorm_keeps_the_outputs(cfg, batch):
+    model = trained_looking_model(cfg)
+    images = model.preprocess(batch.images)
+    with torch.inference_mode():
+        before = model(images, batch.K, batch.T_given)
+    folded = model.optimize_for_inference()
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    with torch.inference_mode():
+        after = folded(images, batch.K, batch.T_given)
+    assert torch.count_nonzero(before.offsets) > 0
+    torch.testing.assert_close(after.offsets, before.offsets, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(after.heatmap, before.heatmap, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(after.regression, before.regression, atol=1e-4, rtol=1e-4)
+
+
+def test_a_folded_model_refuses_training_and_folding_needs_eval_mode(cfg):
+    with pytest.raises(ValueError, match="eval mode"):
+        fold_batchnorm(RECO(cfg.model).train())
+    folded = RECO(cfg.model).eval().optimize_for_inference()
+    with pytest.raises(RuntimeError, match="cannot be trained"):
+        folded.train()
+
+
+def test_precision_names_resolve_and_bf16_is_refused_where_not_native(monkeypatch):
+    assert precision.resolve_precision("fp32") is None
+    with pytest.raises(ValueError, match="precision must be one of"):
+        precision.resolve_precision("fp16")
+    monkeypatch.setattr(precision, "bf16_supported", lambda device="cpu": False)
+    assert precision.resolve_precision("auto") is None
+    with pytest.raises(ValueError, match="no native bfloat16"):
+        precision.resolve_precision("bf16")
+    monkeypatch.setattr(precision, "bf16_supported", lambda device="cpu": True)
+    assert precision.resolve_precision("auto") is torch.bfloat16
+
+
+@pytest.mark.skipif(not precision.bf16_supported(), reason="this CPU has no native bfloat16")
+def test_bf16_convolutions_keep_the_pose_heads_in_float32(cfg, batch):
+    model = trained_looking_model(cfg)
+    images = model.preprocess(batch.images)
+    with torch.inference_mode():
+        reference = model.set_precision("fp32")(images, batch.K, batch.T_given)
+        low = model.set_precision("bf16")(images, batch.K, batch.T_given)
+    assert low.offsets.dtype == low.heatmap.dtype == torch.float32
+    # bfloat16 features move the offsets by a small fraction of their size, never by a unit change
+    scale = reference.offsets.abs().max()
+    assert float((low.offsets - reference.offsets).abs().max()) < 0.05 * float(scale)
+
+
+def _jpeg_frame(width, height, fmt="jpeg"):
+    return LogFrame(camera="cam", index=0, t_s=0.0, log_time_ns=0, topic="/cam", data=b"", format=fmt,
+                    K=np.eye(3), image_size=(width, height), T_nominal=np.eye(4), calibration_t_s=0.0,
+                    transform_t_s=0.0, status="ok", truth=None)
+
+
+def test_jpeg_decodes_at_the_cheapest_reduction_that_still_covers_the_input():
+    assert _reduction_for(_jpeg_frame(1920, 1080), (480, 272)) == 4  # 480x270: 2 rows short, within the slack
+    assert _reduction_for(_jpeg_frame(1920, 1080), (960, 540)) == 2
+    assert _reduction_for(_jpeg_frame(3840, 2160), (480, 272)) == 8
+    assert _reduction_for(_jpeg_frame(1600, 900), (480, 272)) == 2  # 400x225 would be far too small
+    assert _reduction_for(_jpeg_frame(480, 272), (480, 272)) == 1
+    assert _reduction_for(_jpeg_frame(1920, 1080, "png"), (480, 272)) == 1
+
+
+def test_the_samplers_grid_projection_equals_projecting_every_point(cfg, batch):
+    from reco import geometry
+
+    model = trained_looking_model(cfg)
+    sampler = model.sampler
+    offsets = torch.tensor([[[0.01, -0.02, 0.03, 0.1, -0.2, 0.3], [-0.02, 0.01, -0.01, 0.0, 0.1, -0.2]]] * 2)
+    boundaries = torch.tensor([[18.0], [23.0]])
+    pixels, depth, weights = sampler.geometry_for(batch.K, batch.T_given, offsets, boundaries, "soft")
+    T_regions = geometry.apply_offset(batch.T_given[:, None].float(), offsets)
+    points = sampler.sample_points().reshape(-1, 3)
+    expected_px, expected_depth = geometry.project(points.expand(2, 2, -1, 3), batch.K[:, None].float(), T_regions)
+    j, (hb, wb) = sampler.num_heights, sampler.bev_shape
+    w = weights.permute(0, 3, 1, 2)[:, :, None].expand(-1, -1, j, -1, -1).reshape(2, 2, -1)  # (B, k, J*Hb*Wb)
+    blended_px = (expected_px * w[..., None]).sum(1).view(2, j, hb, wb, 2).permute(0, 4, 1, 2, 3)
+    blended_depth = (expected_depth * w).sum(1).view(2, j, hb, wb)
+    torch.testing.assert_close(depth, blended_depth, atol=1e-3, rtol=1e-5)
+    in_front = blended_depth > 0.5
+    torch.testing.assert_close(pixels[:, 0][in_front], blended_px[:, 0][in_front], atol=0.05, rtol=1e-4)
+    torch.testing.assert_close(pixels[:, 1][in_front], blended_px[:, 1][in_front], atol=0.05, rtol=1e-4)
