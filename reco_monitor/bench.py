@@ -98,7 +98,8 @@ def _forward_seconds(model, batches, variant: str) -> float:
     return time.perf_counter() - start
 
 
-def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, work_dir=None) -> dict:
+def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, work_dir=None,
+                 precision: str = "auto") -> dict:
     """Model forward alone vs the full replay on the same frames, soft vs none, and the tracker's cost.
 
     Forward passes of the two variants are interleaved ``repeats`` times and the fastest of each is kept,
@@ -116,7 +117,7 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
     from reco_monitor.rerun_log import RerunSink
     from reco_monitor.tracking import DriftTracker, TrackerConfig
 
-    model = load_replay_model(checkpoint)
+    model = load_replay_model(checkpoint, precision=precision)
     batches = _decoded_batches(log, model, batch_size)
     frames = sum(len(b[0]) for b in batches)
     _forward_seconds(model, batches[:2], "soft")  # warm-up
@@ -142,6 +143,7 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
     model_ms = 1000 * min(soft) / frames
     return {
         "log": str(log), "frames": frames, "machine": machine_description(),
+        "precision": "fp32" if model.autocast_dtype is None else "bf16",
         "forward_soft_fps": frames / min(soft), "forward_none_fps": frames / min(none),
         "soft_over_none": min(soft) / min(none),
         "replay_fps": frames / min(replay_s), "replay_over_forward": min(replay_s) / min(soft),

@@ -116,7 +116,9 @@ def bench_render_cmd(size: str, frames: int) -> None:
 @click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None,
               help="Where the simulated benchmark logs are kept (default: ~/.cache/reco-monitor/bench).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Also write the figures here.")
-def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path) -> None:
+@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
+              help="As in reco-monitor replay.")
+def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path, precision) -> None:
     """Replay speed and memory, as ratios measured in one run.
 
     Model forward alone vs the full replay on the same frames (goal <= 1.2), soft vs none forward time
@@ -147,8 +149,9 @@ def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path)
             bar.close()
 
     log = make(duration_s, parse_size(size))
-    figures = bench_replay(log, Path(checkpoint) if checkpoint else None)
-    click.echo(f"replay benchmark on {log.name} ({figures['frames']} frames), {machine_description()}")
+    figures = bench_replay(log, Path(checkpoint) if checkpoint else None, precision=precision)
+    click.echo(f"replay benchmark on {log.name} ({figures['frames']} frames, {figures['precision']} convolutions), "
+               f"{machine_description()}")
     rows = [("model forward, soft (frames/s)", f"{figures['forward_soft_fps']:.1f}", ""),
             ("model forward, none (frames/s)", f"{figures['forward_none_fps']:.1f}", ""),
             ("soft / none forward time", f"{figures['soft_over_none']:.3f}", "<= 1.05"),
@@ -158,8 +161,9 @@ def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path)
             ("tracker / model time", f"{figures['tracker_over_model']:.4f}", "negligible"),
             ("every frame accounted for", str(figures["frames_accounted"]), "True")]
     if memory:
-        short = peak_memory_mb(make(60.0, (480, 272)), checkpoint)
-        long = peak_memory_mb(make(600.0, (480, 272)), checkpoint)
+        extra = ("--precision", precision)
+        short = peak_memory_mb(make(60.0, (480, 272)), checkpoint, extra)
+        long = peak_memory_mb(make(600.0, (480, 272)), checkpoint, extra)
         figures["memory"] = {"1min": short, "10min": long, "ratio": long["peak_mb"] / short["peak_mb"]}
         rows += [("peak memory, 1-min log (MB)", f"{short['peak_mb']:.0f}", ""),
                  ("peak memory, 10-min log (MB)", f"{long['peak_mb']:.0f}", ""),

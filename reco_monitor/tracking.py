@@ -103,7 +103,7 @@ class TrackerConfig:
     merge_gap_s: float = 1.0  # near/far episodes this close in time count as overlapping
     noise_max_samples: int = 600  # noise sigma from up to this many first differences of calm frames per channel
     min_noise_samples: int = 10  # differences needed before the noise sigma (and detection) is used
-    min_transient_s: float = 0.3  # shorter excursions of the transient amplitude are noise, not jitter
+    min_transient_s: float = 0.5  # shorter excursions of the transient amplitude are noise, not jitter
 
 
 @dataclass
@@ -802,6 +802,9 @@ def tolerances_from_geometry(
     # otherwise get 0.05 deg at 50 m).
     rotation_bounds_deg: tuple[float, float] = (0.1, 2.0),
     translation_bounds_m: tuple[float, float] = (0.03, 1.0),
+    # Height is the bundled model's weakest axis: its tracked tz level wanders by up to 0.06 m on calm and
+    # jittery logs (pitch jitter couples into it), so smaller height changes cannot be confirmed.
+    min_height_m: float = 0.08,
 ) -> dict[str, float]:
     """Per-axis tolerance (display units) that moves the ground by ``displacement_m`` at ``range_m``.
 
@@ -811,7 +814,8 @@ def tolerances_from_geometry(
     median displacement per unit offset gives the sensitivity and ``tolerance = displacement_m / sensitivity``.
     Where no cell near that point is visible the visible cells closest in range are used; an axis that does not
     move the ground there (zero sensitivity) gets the upper bound. Each tolerance is clamped to
-    ``rotation_bounds_deg`` / ``translation_bounds_m``; ``overrides`` (axis -> display units) win.
+    ``rotation_bounds_deg`` / ``translation_bounds_m`` (``tz`` at least ``min_height_m``); ``overrides`` (axis ->
+    display units) win.
 
     Args:
         K: (3, 3) intrinsics (numpy or torch). T_nominal: (4, 4) ego->camera extrinsic.
@@ -849,6 +853,8 @@ def tolerances_from_geometry(
         else:
             per_rad_or_m = 0.0
         lo, hi = rotation_bounds_deg if axis in ROTATION_AXES else translation_bounds_m
+        if axis == "tz":
+            lo = max(lo, min_height_m)
         if per_rad_or_m <= 1e-12 or not math.isfinite(per_rad_or_m):
             tol = hi
         else:

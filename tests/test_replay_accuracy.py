@@ -1,11 +1,11 @@
 """The monitor with the bundled model on freshly simulated logs (new seeds, magnitudes and times).
 
-The product's promises, at what the bundled CPU model measures today: a 1 deg yaw drift and a 0.3 m height
-step are found as persistent on the right axis, dated within 5 s, with a recalibrate alert; the height is
-measured within 0.08 m, the yaw within YAW_LEVEL_TOL_DEG (the goal is 0.15 deg: the bundled model measured
-0.18 and 0.26 deg on these two logs, see reco/checkpoints/MODEL_CARD.md); jitter bursts are transient episodes
-and raise no recalibration (3 of 4 bursts found; goal 9 in 10); a calm camera raises no persistent episode and
-no recalibration (its tracked level can wander past a tolerance for a few seconds and raise a warn).
+The product's promises, at the goals: a 1 deg yaw drift and a 0.3 m height step are found as persistent on
+the right axis, dated within 5 s, measured within 0.15 deg / 0.08 m, with a recalibrate alert; jitter bursts
+are all found as transient episodes and raise no persistent episode; a calm camera raises nothing.
+Measured with the bundled model (bf16 and fp32 alike): yaw levels 0.975 / -0.968 deg, height -0.25 m, 4 of 4
+bursts. Known and not asserted: the bundled model couples a height step into pitch (+0.36 deg persistent
+here) and a yaw ramp at intersection-a into the far pitch (+0.04 deg level, recalibrate); see the model card.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from reco_monitor.replay import ReplayOptions, load_replay_model
 from reco_monitor.scenario import parse_scenario
 from reco_monitor.simulate import simulate
 
-YAW_LEVEL_TOL_DEG = 0.35  # measured 0.18 and 0.26 here; margin for other CPUs
+YAW_LEVEL_TOL_DEG = 0.15  # the goal; measured 0.025 and 0.032 here
 
 HEADER = """
 duration_s = 32
@@ -73,8 +73,9 @@ start_s = {start_s}
     assert abs(found["level"].iloc[0] - amplitude) <= YAW_LEVEL_TOL_DEG, found.to_string()
     assert ((alerts["severity"] == "recalibrate") & (alerts["axis"] == "yaw")).any()
     assert result.verdict("cam0") == "drift"
-    # Not asserted: no persistent episode on another axis. The bundled model couples a yaw step at junction-d
-    # into pitch (-0.14 deg) and height (+0.05 m): a known false alarm (see the model card).
+    if kind == "step":  # the ramp at intersection-a also raises a far-pitch episode (module docstring)
+        others = episodes[(episodes["kind"] == "persistent") & (episodes["axis"] != "yaw")]
+        assert others.empty, others.to_string()
 
 
 def test_a_height_step_is_found_on_z(model, tmp_path):
@@ -107,18 +108,17 @@ amplitude = {amplitude}
 frequency_hz = 2.0
 """
     result, episodes, alerts = replay(model, tmp_path, "jitter", text)
-    assert persistent_on(episodes, "yaw").empty and persistent_on(episodes, "pitch").empty, episodes.to_string()
+    assert (episodes["kind"] == "persistent").sum() == 0, episodes.to_string()
     assert not (alerts["severity"] == "recalibrate").any()
     transient = episodes[episodes["kind"] == "transient"]
     found = sum(any((transient["axis"] == axis) & ((transient["start_s"] - start).abs() <= 5.0))
                 for axis, start, _ in bursts)
-    # Goal 0.9; the bundled model finds 3 of these 4 here (the last pitch burst, at the end of the log, is
-    # missed); the bound leaves one burst of margin for floating-point differences on other CPUs.
-    assert found / len(bursts) >= 0.5, transient.to_string()
+    assert found / len(bursts) >= 0.9, transient.to_string()
+    assert result.verdict("cam0") == "jitter"
 
 
-def test_a_calm_camera_raises_no_recalibration(model, tmp_path):
+def test_a_calm_camera_raises_nothing(model, tmp_path):
     result, episodes, alerts = replay(model, tmp_path, "calm", HEADER.format(seed=105, site="highway-c"))
-    assert (episodes["kind"] == "persistent").sum() == 0, episodes.to_string()
-    assert not (alerts["severity"] == "recalibrate").any(), alerts.to_string()
-    assert result.verdict("cam0") in ("healthy", "jitter")
+    assert episodes.empty, episodes.to_string()
+    assert alerts.empty, alerts.to_string()
+    assert result.verdict("cam0") == "healthy"

@@ -78,8 +78,10 @@ def test_tolerances_from_geometry_typical_pole(tolerances):
         assert math.isfinite(value) and value > 0, axis
     assert 0.05 <= tolerances["pitch"] <= 2.0 and 0.05 <= tolerances["roll"] <= 2.0
     assert 0.02 <= tolerances["tz"] <= 1.0
-    # a height change of 1 m moves the ground at 50 m by ~50/6 m: tolerance ~0.036 m
-    assert tolerances["tz"] == pytest.approx(0.3 * 6.0 / 50.0, rel=0.2)
+    # a height change of 1 m moves the ground at 50 m by ~50/6 m: tolerance ~0.036 m, raised to the height floor
+    geometric = tolerances_from_geometry(*typical_pole(), min_height_m=0.0)
+    assert geometric["tz"] == pytest.approx(0.3 * 6.0 / 50.0, rel=0.2)
+    assert tolerances["tz"] == pytest.approx(0.08)
 
 
 def test_tolerances_scale_with_range_and_overrides():

@@ -23,9 +23,11 @@ def bf16_supported(device: torch.device | str = "cpu") -> bool:
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
     if device.type != "cpu" or not torch.backends.mkldnn.is_available():
         return False
+    # AMX tiles or AVX-512 BF16 dot products; oneDNN's own check also accepts plain AVX-512 (emulated, slower).
+    probes = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
     try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
+        return any(bool(probe()) for probe in probes if probe is not None)
+    except RuntimeError:
         return False
 
 
