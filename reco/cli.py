@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from reco import __version__
+from reco.model.config import PRECISIONS
 
 
 class UserError(click.ClickException):
@@ -115,7 +116,7 @@ def format_results(results: list[dict], markdown: bool = False) -> list[str]:
 @click.option("--batch-size", default=8, show_default=True)
 @click.option("--out", "out_path", type=click.Path(dir_okay=False), default=None, help="Write results.json here.")
 @click.option("--markdown", is_flag=True, help="Print the table as Markdown (as in reco/RESULTS.md).")
-@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
+@click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
               help="Convolutions in bfloat16 or float32 (auto: bfloat16 where the CPU runs it natively), as in "
                    "reco-monitor replay.")
 def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch_size, out_path, markdown,

@@ -128,6 +128,6 @@ def evaluate(model: RECO, cfg: Config, frames: FrameCache, settings: list[Settin
             "frames": len(frames), "ap": ap,
             "offset_error": _offset_errors(est, np.concatenate(truths).astype(np.float64)),
             "fps": len(frames) / elapsed if elapsed > 0 else float("nan"),
-            "precision": "fp32" if model.autocast_dtype is None else str(model.autocast_dtype).removeprefix("torch."),
+            "precision": model.precision,
         })
     return results

@@ -143,7 +143,7 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
     model_ms = 1000 * min(soft) / frames
     return {
         "log": str(log), "frames": frames, "machine": machine_description(),
-        "precision": "fp32" if model.autocast_dtype is None else "bf16",
+        "precision": model.precision,
         "forward_soft_fps": frames / min(soft), "forward_none_fps": frames / min(none),
         "soft_over_none": min(soft) / min(none),
         "replay_fps": frames / min(replay_s), "replay_over_forward": min(replay_s) / min(soft),

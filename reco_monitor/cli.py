@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from reco.model.config import PRECISIONS
 from reco_monitor import __version__
 
 
@@ -116,7 +117,7 @@ def bench_render_cmd(size: str, frames: int) -> None:
 @click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None,
               help="Where the simulated benchmark logs are kept (default: ~/.cache/reco-monitor/bench).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Also write the figures here.")
-@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
+@click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
               help="As in reco-monitor replay.")
 def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path, precision) -> None:
     """Replay speed and memory, as ratios measured in one run.
@@ -344,7 +345,7 @@ def _print_summary(summary: dict) -> None:
               help="A shift is persistent once it stays beyond tolerance this long.")
 @click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True)
 @click.option("--threads", type=click.IntRange(1), default=None, help="Torch threads (default: the checkpoint's).")
-@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
+@click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
               help="Convolutions in bfloat16 (about 2x faster where the CPU has AMX / AVX-512 BF16; the pose "
                    "heads stay float32) or float32. auto: bfloat16 where native.")
 @click.option("--score", is_flag=True, help="Score against the log's ground truth (simulated logs) too.")

@@ -13,9 +13,10 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["ModelConfig", "DataConfig", "PerturbConfig", "TrainConfig", "Config", "load_config", "config_from_dict",
-           "bundled_configs", "override_config"]
+           "bundled_configs", "override_config", "VARIANTS", "PRECISIONS"]
 
 VARIANTS = ("none", "global", "hard", "soft")
+PRECISIONS = ("auto", "fp32", "bf16")  # see reco.model.precision
 
 
 @dataclass

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["PRECISIONS", "bf16_supported", "resolve_precision"]
+from reco.model.config import PRECISIONS
 
-PRECISIONS = ("auto", "fp32", "bf16")
+__all__ = ["PRECISIONS", "bf16_supported", "resolve_precision"]
 
 
 def bf16_supported(device: torch.device | str = "cpu") -> bool:

@@ -52,11 +52,17 @@ class RECO(nn.Module):
         self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.autocast_dtype: torch.dtype | None = None  # see set_precision
+        self.inference_only = False  # see optimize_for_inference
 
     def set_precision(self, precision: str) -> "RECO":
         """"fp32", "bf16" or "auto" (bf16 where native) for the convolutions; see reco.model.precision."""
         self.autocast_dtype = resolve_precision(precision, self.mean.device)
         return self
+
+    @property
+    def precision(self) -> str:
+        """The precision the convolutions run in: "fp32" or "bf16" (what "auto" resolved to)."""
+        return "fp32" if self.autocast_dtype is None else "bf16"
 
     def optimize_for_inference(self) -> "RECO":
         """Eval mode with BatchNorm folded into the convolutions and channels-last weights (same outputs up to
@@ -68,7 +74,7 @@ class RECO(nn.Module):
         return self.to(memory_format=torch.channels_last)
 
     def train(self, mode: bool = True) -> "RECO":
-        if mode and getattr(self, "inference_only", False):
+        if mode and self.inference_only:
             raise RuntimeError("this model was optimised for inference (BatchNorm folded) and cannot be trained")
         return super().train(mode)
 
