@@ -41,8 +41,9 @@ def compute_losses(model: RECO, cfg: Config, batch: Batch) -> dict[str, torch.Te
     image_size = tuple(cfg.model.image_size)
     losses["reprojection"] = reprojection_loss(out, batch.K, batch.T_given, batch.boxes_3d, batch.boxes_2d,
                                                batch.truncation, image_size, cfg.model.variant, cfg.model.tau_m)
-    losses["offset"] = offset_loss(out, batch.offset_true, model.region.pose_scale)
     t = cfg.train
+    losses["offset"] = offset_loss(out, batch.offset_true, model.region.pose_scale,
+                                   torch.tensor(t.offset_axis_weights, dtype=torch.float32))
     losses["total"] = (losses["heatmap"] + losses["regression"] + t.lambda_rep * losses["reprojection"]
                        + t.lambda_offset * losses["offset"])
     return losses

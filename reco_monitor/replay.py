@@ -40,6 +40,7 @@ every frame: its offsets are relative to the first frame, which a resumed run ha
 from __future__ import annotations
 
 import math
+import os
 import queue
 import threading
 import time
@@ -249,14 +250,37 @@ def _prepare(frame: LogFrame, target: tuple[int, int], skip: frozenset = frozens
     return _Prepared(frame, resized.image, resized.K, "ok")
 
 
+#: Nice value of the decode thread (Linux; see :func:`_yield_to_model`); 0 leaves its priority alone.
+DECODE_THREAD_NICE = 19
+
+
+def _yield_to_model() -> None:
+    """Lower the calling thread's scheduling priority (Linux: a per-thread nice value; elsewhere nothing).
+
+    The model's convolutions run as OpenMP parallel regions over every core, each as slow as its slowest
+    thread, so a decode that takes a core for a full time slice stalls the whole region. At a low priority the
+    decode runs mostly in the forward's single-threaded stretches; when it falls behind, the model waits on the
+    queue, which frees the cores for it, so nothing starves.
+    """
+    if DECODE_THREAD_NICE and hasattr(os, "setpriority") and hasattr(threading, "get_native_id"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), DECODE_THREAD_NICE)
+        except OSError:  # not permitted or not supported: the normal priority
+            pass
+
+
 def frame_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_size: int,
                   prefetch: int, skip: frozenset = frozenset()) -> Iterator[list[_Prepared]]:
-    """Decode in a background thread (OpenCV releases the GIL) into a bounded queue of batches."""
+    """Decode in a background thread (OpenCV releases the GIL) into a bounded queue of batches.
+
+    The thread runs at a low priority (:func:`_yield_to_model`) so that it fills the model's idle gaps.
+    """
     q: queue.Queue = queue.Queue(maxsize=max(1, prefetch))
     stop = threading.Event()
     done = object()
 
     def produce() -> None:
+        _yield_to_model()
         try:
             batch: list[_Prepared] = []
             last_t: dict[str, float] = {}

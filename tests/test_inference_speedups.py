@@ -1,6 +1,8 @@
 """Inference speed-ups change speed, not results: folded BatchNorm, bfloat16 convolutions, reduced JPEG decode."""
 
 import dataclasses
+import os
+import threading
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ from reco.model.config import PerturbConfig, load_config
 from reco.model.inference import fold_batchnorm
 from reco.model.reco import RECO
 from reco_monitor.logs.reader import LogFrame
-from reco_monitor.replay import _reduction_for
+from reco_monitor.replay import DECODE_THREAD_NICE, _reduction_for, frame_batches
 
 
 @pytest.fixture(scope="module")
@@ -123,3 +125,19 @@ def test_the_samplers_grid_projection_equals_projecting_every_point(cfg, batch):
     in_front = blended_depth > 0.5
     torch.testing.assert_close(pixels[:, 0][in_front], blended_px[:, 0][in_front], atol=0.05, rtol=1e-4)
     torch.testing.assert_close(pixels[:, 1][in_front], blended_px[:, 1][in_front], atol=0.05, rtol=1e-4)
+
+
+@pytest.mark.skipif(not hasattr(os, "getpriority") or not hasattr(threading, "get_native_id"),
+                    reason="per-thread priorities are a Linux feature")
+def test_the_decode_thread_runs_at_a_lower_priority_than_the_model():
+    seen = {}
+
+    def frames():  # a generator is run by the decode thread
+        seen["decode"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        return
+        yield
+
+    before = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    assert list(frame_batches(frames(), (480, 272), 4, 2)) == []
+    assert seen["decode"] == DECODE_THREAD_NICE
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before  # the model's thread is untouched

@@ -11,7 +11,7 @@ from reco.data.training import make_batch, render_synthetic_frames
 from reco.model.backbone import ResNet
 from reco.model.checkpoint import CheckpointError, MODEL_VERSION, load_model, save_checkpoint
 from reco.model.config import PerturbConfig, load_config
-from reco.model.reco import RECO, RecoOutput, reprojection_loss
+from reco.model.reco import RECO, RecoOutput, offset_loss, reprojection_loss
 from reco.train import compute_losses, train
 
 DEG = math.pi / 180
@@ -186,3 +186,27 @@ def test_calibration_error_batches_hand_the_model_the_wrong_extrinsic(frames):
     batch = batch_for(frames, offsets=d)
     moved = geometry.apply_offset(batch.T_given.double(), torch.from_numpy(d))
     assert torch.allclose(moved, torch.from_numpy(frames.T_true), atol=1e-5)
+
+
+def test_offset_loss_axis_weights_scale_each_axis_and_all_ones_is_the_plain_loss():
+    scale = torch.tensor([0.035, 0.035, 0.05, 0.5, 0.5, 1.0])
+    truth = torch.zeros(3, 6)
+    error = torch.zeros(3, 2, 6)
+    error[..., 5] = 0.4  # a height error alone (metres)
+    out = _output_with(error, torch.full((3, 1), 20.0))
+    plain = offset_loss(out, truth, scale)
+    assert torch.allclose(offset_loss(out, truth, scale, torch.ones(6)), plain)
+    tz_x3 = offset_loss(out, truth, scale, torch.tensor([1.0, 1.0, 1.0, 1.0, 1.0, 3.0]))
+    assert torch.allclose(tz_x3, 3 * plain)
+    assert offset_loss(out, truth, scale, torch.tensor([1.0, 5.0, 1.0, 1.0, 1.0, 0.0])).item() == 0.0
+    with pytest.raises(ValueError, match="shape"):
+        offset_loss(out, truth, scale, torch.ones(5))
+
+
+def test_train_config_refuses_bad_offset_axis_weights():
+    from reco.model.config import override_config
+
+    with pytest.raises(ValueError, match="offset_axis_weights"):
+        override_config(load_config("tiny"), ["train.offset_axis_weights=[1, 1, 1]"])
+    with pytest.raises(ValueError, match="offset_axis_weights"):
+        override_config(load_config("tiny"), ["train.offset_axis_weights=[1, 1, 1, 1, 1, -1]"])

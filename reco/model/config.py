@@ -98,6 +98,9 @@ class TrainConfig:
     warmup_steps: int = 200
     lambda_rep: float = 0.1
     lambda_offset: float = 1.0  # direct offset loss (0 = the paper's configuration)
+    # Per-axis weights of the offset loss, [roll, pitch, yaw, tx, ty, tz]: a larger weight spends more of the
+    # shared pose features on that axis (the per-axis optimum of a fixed representation does not move).
+    offset_axis_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
     lambda_boundary: float = 0.0
     # "error": the calibration handed to the model is the true pose minus a sampled error (the paper);
     # "independent": drawn around the site's nominal independently of the image pose (see reco.data.training).
@@ -110,6 +113,10 @@ class TrainConfig:
     precision: str = "fp32"  # fp32 | bf16 | auto: convolutions in bfloat16 where native (reco.model.precision)
     seed: int = 0
     perturb: PerturbConfig = field(default_factory=PerturbConfig)
+
+    def __post_init__(self):
+        if len(self.offset_axis_weights) != 6 or any(w < 0 for w in self.offset_axis_weights):
+            raise ValueError("train.offset_axis_weights needs 6 non-negative numbers (roll, pitch, yaw, tx, ty, tz)")
 
 
 @dataclass

@@ -191,7 +191,17 @@ def reprojection_loss(out: RecoOutput, K: torch.Tensor, T: torch.Tensor, boxes_l
     return ((pred - target) ** 2).sum(-1)[valid].mean()
 
 
-def offset_loss(out: RecoOutput, offset_true: torch.Tensor, pose_scale: torch.Tensor) -> torch.Tensor:
-    """Smooth-L1 between every region's offset and the injected perturbation, per axis in units of pose_scale."""
+def offset_loss(out: RecoOutput, offset_true: torch.Tensor, pose_scale: torch.Tensor,
+                axis_weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Smooth-L1 between every region's offset and the injected perturbation, per axis in units of pose_scale.
+
+    ``axis_weights`` (6,), ordered [roll, pitch, yaw, tx, ty, tz], scales each axis's term (default all 1); the
+    mean is over batch, regions and axes either way, so all-ones weights give the unweighted loss.
+    """
     diff = (out.offsets - offset_true[:, None, :].float()) / pose_scale
-    return F.smooth_l1_loss(diff, torch.zeros_like(diff), beta=0.1)
+    per_axis = F.smooth_l1_loss(diff, torch.zeros_like(diff), beta=0.1, reduction="none")
+    if axis_weights is not None:
+        if axis_weights.shape != (6,):
+            raise ValueError(f"axis_weights must have shape (6,), got {tuple(axis_weights.shape)}")
+        per_axis = per_axis * axis_weights.to(per_axis)
+    return per_axis.mean()
