@@ -89,13 +89,24 @@ def _decoded_batches(log, model, batch_size: int):
     return batches
 
 
-def _forward_seconds(model, batches, variant: str) -> float:
-    start = time.perf_counter()
+def _forward_seconds(model, batches, variant: str, cpu: list | None = None) -> float:
+    """Wall seconds of the forward passes (and decoding to boxes) over ``batches``; the process CPU seconds
+    they took are appended to ``cpu`` when given."""
+    start, cpu_start = time.perf_counter(), time.process_time()
     with torch.inference_mode():
         for images, K, T in batches:
             out = model(model.preprocess(images), K, T, variant)
             model.decode(out)
+    if cpu is not None:
+        cpu.append(time.process_time() - cpu_start)
     return time.perf_counter() - start
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on."""
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, work_dir=None,
@@ -103,7 +114,10 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
     """Model forward alone vs the full replay on the same frames, soft vs none, and the tracker's cost.
 
     Forward passes of the two variants are interleaved ``repeats`` times and the fastest of each is kept,
-    so that a noisy machine still gives meaningful ratios.
+    so that a noisy machine still gives meaningful ratios. CPU time (all threads) is kept beside the wall time:
+    ``replay_cpu_ms_per_frame / cores`` is as fast as the replay can be on this machine, so
+    ``replay_over_forward_floor`` (that bound over the forward's wall time) tells a pipeline that fails to
+    overlap its work from one that has run out of cores.
     """
     import tempfile
     from pathlib import Path
@@ -121,18 +135,19 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
     batches = _decoded_batches(log, model, batch_size)
     frames = sum(len(b[0]) for b in batches)
     _forward_seconds(model, batches[:2], "soft")  # warm-up
-    soft, none = [], []
+    soft, none, soft_cpu = [], [], []
     for _ in range(repeats):
-        soft.append(_forward_seconds(model, batches, "soft"))
+        soft.append(_forward_seconds(model, batches, "soft", soft_cpu))
         none.append(_forward_seconds(model, batches, "none"))
     work = Path(work_dir or tempfile.mkdtemp(prefix="reco-bench-"))
     options = MonitorOptions(ReplayOptions(batch_size=batch_size))
-    replay_s = []
+    replay_s, replay_cpu = [], []
     for i in range(repeats):
         out = work / f"replay-{i}"
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         summary = replay_to_dir(Path(log), out, model, options, RerunSink("rrd", path=out / "recording.rrd"))
         replay_s.append(time.perf_counter() - start)
+        replay_cpu.append(time.process_time() - cpu_start)
     estimates = pd.read_parquet(work / "replay-0" / "estimates.parquet")
     near = estimates[[c for c in estimates.columns if c.startswith("near_")]].to_numpy()
     far = estimates[[c for c in estimates.columns if c.startswith("far_")]].to_numpy()
@@ -141,6 +156,10 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
     DriftTracker.fit(estimates["t_s"].to_numpy(), near, far, TrackerConfig(reference_s=10.0), tol)
     tracker_s = time.perf_counter() - start
     model_ms = 1000 * min(soft) / frames
+    cores = available_cores()
+    fastest = int(np.argmin(soft))
+    forward_cpu_ms = 1000 * soft_cpu[fastest] / frames
+    replay_cpu_ms = 1000 * min(replay_cpu) / frames
     return {
         "log": str(log), "frames": frames, "machine": machine_description(),
         "precision": model.precision,
@@ -149,6 +168,11 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
         "replay_fps": frames / min(replay_s), "replay_over_forward": min(replay_s) / min(soft),
         "tracker_ms_per_frame": 1000 * tracker_s / len(estimates), "model_ms_per_frame": model_ms,
         "tracker_over_model": (1000 * tracker_s / len(estimates)) / model_ms,
+        "cores": cores,
+        "forward_cpu_ms_per_frame": forward_cpu_ms, "forward_cores_busy": forward_cpu_ms / model_ms,
+        "replay_cpu_ms_per_frame": replay_cpu_ms,
+        "outside_model_cpu_ms_per_frame": replay_cpu_ms - forward_cpu_ms,
+        "replay_over_forward_floor": max(1.0, replay_cpu_ms / cores / model_ms),
         "frames_accounted": all(c["frames_processed"] + c["frames_skipped"] == c["frames_total"]
                                 for c in summary["cameras"].values()),
         "rrd_mb": float(np.round((work / "replay-0" / "recording.rrd").stat().st_size / 1e6, 2)),

@@ -124,7 +124,8 @@ def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path,
 
     Model forward alone vs the full replay on the same frames (goal <= 1.2), soft vs none forward time
     (goal <= 1.05), replay frames/s (goal >= 25 for 1920x1080 JPEG on 2 cores), tracker cost per frame, and
-    peak memory of a 1-minute vs a 10-minute log (goal: within 10 %).
+    peak memory of a 1-minute vs a 10-minute log (goal: within 10 %). CPU time per frame is printed beside:
+    the replay's CPU spread over every core bounds how close to the forward it can get on this machine.
     """
     import json
     import sys
@@ -158,6 +159,10 @@ def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path,
             ("soft / none forward time", f"{figures['soft_over_none']:.3f}", "<= 1.05"),
             ("full replay (frames/s)", f"{figures['replay_fps']:.1f}", ">= 25"),
             ("replay / forward time", f"{figures['replay_over_forward']:.3f}", "<= 1.2"),
+            (f"  bound on {figures['cores']} cores (replay CPU)", f"{figures['replay_over_forward_floor']:.3f}", ""),
+            ("forward CPU (ms/frame, cores busy)",
+             f"{figures['forward_cpu_ms_per_frame']:.1f} {figures['forward_cores_busy']:.2f}", ""),
+            ("replay CPU outside the model (ms/frame)", f"{figures['outside_model_cpu_ms_per_frame']:.1f}", ""),
             ("tracker (ms/frame)", f"{figures['tracker_ms_per_frame']:.3f}", ""),
             ("tracker / model time", f"{figures['tracker_over_model']:.4f}", "negligible"),
             ("every frame accounted for", str(figures["frames_accounted"]), "True")]
@@ -170,7 +175,7 @@ def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path,
                  ("peak memory, 10-min log (MB)", f"{long['peak_mb']:.0f}", ""),
                  ("10-min / 1-min peak memory", f"{figures['memory']['ratio']:.3f}", "<= 1.10")]
     for name, value, goal in rows:
-        click.echo(f"  {name:<34} {value:>10}   {goal}")
+        click.echo(f"  {name:<40} {value:>10}   {goal}")
     if json_path:
         Path(json_path).write_text(json.dumps(figures, indent=2))
 
