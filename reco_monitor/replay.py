@@ -1,7 +1,8 @@
 """Replay MCAP logs through the model: per-frame near/far offsets and detections, tracked over time.
 
-The pipeline per log: a reader thread decodes JPEG frames at the cheapest reduced scale that still covers
-the network input (``cv2.IMREAD_REDUCED_COLOR_N``), resizes them to it, and fills a bounded queue; the main
+The pipeline per log: a reader thread (at a low scheduling priority, so that it fills the model's idle
+gaps rather than stalling its parallel regions) decodes JPEG frames at the cheapest reduced scale that still
+covers the network input (``cv2.IMREAD_REDUCED_COLOR_N``), resizes them to it, and fills a bounded queue; the main
 thread runs the model on batches under ``torch.inference_mode``, feeds each camera's drift tracker, and
 streams everything to an optional Rerun logger. Nothing is held per frame except the output rows.
 
