@@ -106,7 +106,9 @@ def format_results(results: list[dict], markdown: bool = False) -> list[str]:
 @click.option("--variant", type=click.Choice(["none", "global", "hard", "soft"]), multiple=True,
               help="Compensation variant(s) to evaluate (default: the checkpoint's). Repeat for several.")
 @click.option("--data", "data_spec", default="synthetic:val", show_default=True,
-              help="synthetic:val, dair:/path/to/DAIR-V2X-I or rope3d:/path/to/Rope3D.")
+              help="synthetic:val (the checkpoint's own validation split: its data seed + 1000), "
+                   "synthetic:val:SEED (that split, e.g. to compare models trained on other seeds), "
+                   "dair:/path/to/DAIR-V2X-I or rope3d:/path/to/Rope3D.")
 @click.option("--perturb", default="yaw", show_default=True,
               help="Axis with the calibration error (roll, pitch, yaw, tx, ty, tz), 'pitch-roll' (the paper's "
                    "N(1, 1.67) deg on both) or 'none'.")
@@ -140,7 +142,10 @@ def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch
         raise UserError(str(exc)) from None
     torch.set_num_threads(cfg.train.threads)
     interactive = sys.stderr.isatty()
-    if data_spec == "synthetic:val":
+    if data_spec == "synthetic:val" or data_spec.startswith("synthetic:val:"):
+        val_seed = data_spec[len("synthetic:val:"):] or None
+        if val_seed is not None and not val_seed.isdigit():
+            raise UserError(f"--data {data_spec!r}: the seed after synthetic:val: must be a whole number")
         bar = tqdm(desc="render val", unit="frame", disable=not interactive)
 
         def on_render(done, total):
@@ -148,7 +153,7 @@ def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch
             bar.n = done
             bar.refresh()
 
-        frames = validation_frames(cfg, count=limit, progress=on_render)
+        frames = validation_frames(cfg, count=limit, progress=on_render, seed=val_seed)
         bar.close()
     else:
         try:

@@ -41,12 +41,19 @@ class Setting:
         return paper_setting(self.perturb, self.mean, self.sigma)
 
 
+VAL_SEED_OFFSET = 1000  # the validation split of a config is rendered with data.seed + this
+
+
 def validation_frames(cfg: Config, count: int | None = None, cache_dir: Path | None = None,
-                      progress: Callable[[int, int], None] | None = None) -> FrameCache:
-    """The synthetic validation split: the training recipe with a disjoint seed (new traffic, new random sites)."""
+                      progress: Callable[[int, int], None] | None = None, seed: int | None = None) -> FrameCache:
+    """The synthetic validation split: the training recipe with a disjoint seed (new traffic, new random sites).
+
+    ``seed``: render with this seed instead of ``cfg.data.seed + VAL_SEED_OFFSET``, so that models trained
+    on different seeds are compared on the same frames.
+    """
     count = count or cfg.data.val_frames
     size = tuple(cfg.model.image_size)
-    seed = cfg.data.seed + 1000
+    seed = cfg.data.seed + VAL_SEED_OFFSET if seed is None else int(seed)
     cache_dir = Path(cache_dir or Path.home() / ".cache" / "reco-monitor")
     name = f"val-{cfg.data.sites}-{seed}-{count}-{size[0]}x{size[1]}-{cfg.data.pose_jitter_deg}-{cfg.data.pose_jitter_m}.npz"
     return load_or_render(cache_dir / name, cfg.data, count, size, seed, progress)
