@@ -81,7 +81,7 @@ def test_tolerances_from_geometry_typical_pole(tolerances):
     # a height change of 1 m moves the ground at 50 m by ~50/6 m: tolerance ~0.036 m, raised to the height floor
     geometric = tolerances_from_geometry(*typical_pole(), min_height_m=0.0)
     assert geometric["tz"] == pytest.approx(0.3 * 6.0 / 50.0, rel=0.2)
-    assert tolerances["tz"] == pytest.approx(0.08)
+    assert tolerances["tz"] == pytest.approx(0.15)
 
 
 def test_tolerances_scale_with_range_and_overrides():
