@@ -803,8 +803,8 @@ def tolerances_from_geometry(
     rotation_bounds_deg: tuple[float, float] = (0.1, 2.0),
     translation_bounds_m: tuple[float, float] = (0.03, 1.0),
     # Height is the bundled model's noisiest axis: with passing traffic its tracked tz level wanders by up to
-    # 0.11-0.15 m on calm logs (stage-4 model; 0.06 m for stage 3), so smaller height changes cannot be
-    # confirmed; 0.12 still let a 20 s calm log read as a -0.11 m drift against its 5 s reference.
+    # 0.11-0.15 m on calm logs (measured with the stage-4 model; 0.06 m for stage 3), so smaller height
+    # changes cannot be confirmed; 0.12 still let a 20 s calm log read as a -0.11 m drift (5 s reference).
     min_height_m: float = 0.15,
 ) -> dict[str, float]:
     """Per-axis tolerance (display units) that moves the ground by ``displacement_m`` at ``range_m``.

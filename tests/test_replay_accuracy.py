@@ -3,10 +3,9 @@
 The product's promises, at the goals: a 1 deg yaw drift and a 0.3 m height step are found as persistent on
 the right axis, dated within 5 s, measured within 0.15 deg / 0.08 m, with a recalibrate alert; jitter bursts
 are all found as transient episodes and raise no persistent episode; a calm camera raises nothing.
-Measured with the bundled (stage-4) model: yaw levels 0.956 / -0.999 deg with no other axis, height -0.37 m,
-4 of 4 bursts. Known and asserted as misses (strict xfail, so a fix shows): the calm log raises short
-transient episodes (the model's pitch and height move with passing traffic by up to 0.1 deg / 0.14 m); not
-asserted: the height step also raises a false persistent pitch episode (+0.22 deg). See the model card.
+Measured with the bundled (stage-5) model: yaw levels 0.997 / -0.888 deg with no other axis, height -0.36 m,
+4 of 4 bursts, nothing at all on the calm log. Known and not asserted: the height step also raises a false
+persistent pitch episode (+0.24 deg). See the model card.
 """
 
 from __future__ import annotations
@@ -117,21 +116,8 @@ frequency_hz = 2.0
     assert result.verdict("cam0") == "jitter"
 
 
-@pytest.fixture(scope="module")
-def calm(model, tmp_path_factory):
-    return replay(model, tmp_path_factory.mktemp("calm"), "calm", HEADER.format(seed=105, site="highway-c"))
-
-
-def test_a_calm_camera_raises_no_alert_and_no_drift(calm):
-    result, episodes, alerts = calm
-    assert (episodes["kind"] == "persistent").sum() == 0, episodes.to_string()
-    assert alerts.empty, alerts.to_string()
-    assert result.verdict("cam0") != "drift"
-
-
-@pytest.mark.xfail(strict=True, reason="the bundled model's pitch and height move with passing traffic: short "
-                                       "transient episodes on a calm log (goal: nothing at all)")
-def test_a_calm_camera_raises_nothing_at_all(calm):
-    result, episodes, _ = calm
+def test_a_calm_camera_raises_nothing(model, tmp_path):
+    result, episodes, alerts = replay(model, tmp_path, "calm", HEADER.format(seed=105, site="highway-c"))
     assert episodes.empty, episodes.to_string()
+    assert alerts.empty, alerts.to_string()
     assert result.verdict("cam0") == "healthy"
