@@ -143,7 +143,7 @@ def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch
     torch.set_num_threads(cfg.train.threads)
     interactive = sys.stderr.isatty()
     if data_spec == "synthetic:val" or data_spec.startswith("synthetic:val:"):
-        val_seed = data_spec[len("synthetic:val:"):] or None
+        val_seed = data_spec.removeprefix("synthetic:val").removeprefix(":") or None  # None: the checkpoint's own
         if val_seed is not None and not val_seed.isdigit():
             raise UserError(f"--data {data_spec!r}: the seed after synthetic:val: must be a whole number")
         bar = tqdm(desc="render val", unit="frame", disable=not interactive)

@@ -89,17 +89,14 @@ def _decoded_batches(log, model, batch_size: int):
     return batches
 
 
-def _forward_seconds(model, batches, variant: str, cpu: list | None = None) -> float:
-    """Wall seconds of the forward passes (and decoding to boxes) over ``batches``; the process CPU seconds
-    they took are appended to ``cpu`` when given."""
+def _forward_seconds(model, batches, variant: str) -> tuple[float, float]:
+    """(wall, process CPU) seconds of the forward passes (and decoding to boxes) over ``batches``."""
     start, cpu_start = time.perf_counter(), time.process_time()
     with torch.inference_mode():
         for images, K, T in batches:
             out = model(model.preprocess(images), K, T, variant)
             model.decode(out)
-    if cpu is not None:
-        cpu.append(time.process_time() - cpu_start)
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - cpu_start
 
 
 def available_cores() -> int:
@@ -137,8 +134,10 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
     _forward_seconds(model, batches[:2], "soft")  # warm-up
     soft, none, soft_cpu = [], [], []
     for _ in range(repeats):
-        soft.append(_forward_seconds(model, batches, "soft", soft_cpu))
-        none.append(_forward_seconds(model, batches, "none"))
+        wall_s, cpu_s = _forward_seconds(model, batches, "soft")
+        soft.append(wall_s)
+        soft_cpu.append(cpu_s)
+        none.append(_forward_seconds(model, batches, "none")[0])
     work = Path(work_dir or tempfile.mkdtemp(prefix="reco-bench-"))
     options = MonitorOptions(ReplayOptions(batch_size=batch_size))
     replay_s, replay_cpu = [], []
