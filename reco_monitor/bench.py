@@ -107,14 +107,15 @@ def available_cores() -> int:
 
 
 def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, work_dir=None,
-                 precision: str = "auto") -> dict:
+                 precision: str = "auto", estimators: tuple[str, ...] = ("fused", "reco")) -> dict:
     """Model forward alone vs the full replay on the same frames, soft vs none, and the tracker's cost.
 
     Forward passes of the two variants are interleaved ``repeats`` times and the fastest of each is kept,
     so that a noisy machine still gives meaningful ratios. CPU time (all threads) is kept beside the wall time:
     ``replay_cpu_ms_per_frame / cores`` is as fast as the replay can be on this machine, so
     ``replay_over_forward_floor`` (that bound over the forward's wall time) tells a pipeline that fails to
-    overlap its work from one that has run out of cores.
+    overlap its work from one that has run out of cores. The full replay runs once per estimator (the first,
+    the default "fused", gives the top-level replay figures; ``by_estimator`` holds each).
     """
     import tempfile
     from pathlib import Path
@@ -139,32 +140,44 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
         soft_cpu.append(cpu_s)
         none.append(_forward_seconds(model, batches, "none")[0])
     work = Path(work_dir or tempfile.mkdtemp(prefix="reco-bench-"))
-    options = MonitorOptions(ReplayOptions(batch_size=batch_size))
-    replay_s, replay_cpu = [], []
-    for i in range(repeats):
-        out = work / f"replay-{i}"
-        start, cpu_start = time.perf_counter(), time.process_time()
-        summary = replay_to_dir(Path(log), out, model, options, RerunSink("rrd", path=out / "recording.rrd"))
-        replay_s.append(time.perf_counter() - start)
-        replay_cpu.append(time.process_time() - cpu_start)
-    estimates = pd.read_parquet(work / "replay-0" / "estimates.parquet")
+    model_ms = 1000 * min(soft) / frames
+    by_estimator, accounted = {}, True
+    for estimator in estimators:
+        options = MonitorOptions(ReplayOptions(batch_size=batch_size, estimator=estimator))
+        replay_s, replay_cpu, estimator_s = [], [], []
+        for i in range(repeats):
+            out = work / f"replay-{estimator}-{i}"
+            start, cpu_start = time.perf_counter(), time.process_time()
+            summary = replay_to_dir(Path(log), out, model, options, RerunSink("rrd", path=out / "recording.rrd"))
+            replay_s.append(time.perf_counter() - start)
+            replay_cpu.append(time.process_time() - cpu_start)
+            estimator_s.append(summary.get("estimator_seconds", 0.0))
+        accounted &= all(c["frames_processed"] + c["frames_skipped"] == c["frames_total"]
+                         for c in summary["cameras"].values())
+        by_estimator[estimator] = {
+            "replay_fps": frames / min(replay_s), "replay_over_forward": min(replay_s) / min(soft),
+            "replay_cpu_ms_per_frame": 1000 * min(replay_cpu) / frames,
+            "estimator_ms_per_frame": 1000 * min(estimator_s) / frames,
+        }
+    first = work / f"replay-{estimators[0]}-0"
+    estimates = pd.read_parquet(first / "estimates.parquet")
     near = estimates[[c for c in estimates.columns if c.startswith("near_")]].to_numpy()
     far = estimates[[c for c in estimates.columns if c.startswith("far_")]].to_numpy()
     tol = {a: 0.3 for a in ("roll", "pitch", "yaw", "tx", "ty", "tz")}
     start = time.perf_counter()
     DriftTracker.fit(estimates["t_s"].to_numpy(), near, far, TrackerConfig(reference_s=10.0), tol)
     tracker_s = time.perf_counter() - start
-    model_ms = 1000 * min(soft) / frames
     cores = available_cores()
     fastest = int(np.argmin(soft))
     forward_cpu_ms = 1000 * soft_cpu[fastest] / frames
-    replay_cpu_ms = 1000 * min(replay_cpu) / frames
+    default = by_estimator[estimators[0]]
+    replay_cpu_ms = default["replay_cpu_ms_per_frame"]
     return {
         "log": str(log), "frames": frames, "machine": machine_description(),
-        "precision": model.precision,
+        "precision": model.precision, "estimator": estimators[0], "by_estimator": by_estimator,
         "forward_soft_fps": frames / min(soft), "forward_none_fps": frames / min(none),
         "soft_over_none": min(soft) / min(none),
-        "replay_fps": frames / min(replay_s), "replay_over_forward": min(replay_s) / min(soft),
+        "replay_fps": default["replay_fps"], "replay_over_forward": default["replay_over_forward"],
         "tracker_ms_per_frame": 1000 * tracker_s / len(estimates), "model_ms_per_frame": model_ms,
         "tracker_over_model": (1000 * tracker_s / len(estimates)) / model_ms,
         "cores": cores,
@@ -172,9 +185,8 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
         "replay_cpu_ms_per_frame": replay_cpu_ms,
         "outside_model_cpu_ms_per_frame": replay_cpu_ms - forward_cpu_ms,
         "replay_over_forward_floor": max(1.0, replay_cpu_ms / cores / model_ms),
-        "frames_accounted": all(c["frames_processed"] + c["frames_skipped"] == c["frames_total"]
-                                for c in summary["cameras"].values()),
-        "rrd_mb": float(np.round((work / "replay-0" / "recording.rrd").stat().st_size / 1e6, 2)),
+        "frames_accounted": accounted,
+        "rrd_mb": float(np.round((first / "recording.rrd").stat().st_size / 1e6, 2)),
     }
 
 

@@ -157,12 +157,17 @@ def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path,
     rows = [("model forward, soft (frames/s)", f"{figures['forward_soft_fps']:.1f}", ""),
             ("model forward, none (frames/s)", f"{figures['forward_none_fps']:.1f}", ""),
             ("soft / none forward time", f"{figures['soft_over_none']:.3f}", "<= 1.05"),
-            ("full replay (frames/s)", f"{figures['replay_fps']:.1f}", ">= 25"),
-            ("replay / forward time", f"{figures['replay_over_forward']:.3f}", "<= 1.2"),
+            (f"full replay, {figures['estimator']} (frames/s)", f"{figures['replay_fps']:.1f}", ">= 25"),
+            (f"replay / forward time, {figures['estimator']}", f"{figures['replay_over_forward']:.3f}", "<= 1.2"),
             (f"  bound on {figures['cores']} cores (replay CPU)", f"{figures['replay_over_forward_floor']:.3f}", ""),
             ("forward CPU (ms/frame, cores busy)",
              f"{figures['forward_cpu_ms_per_frame']:.1f} {figures['forward_cores_busy']:.2f}", ""),
             ("replay CPU outside the model (ms/frame)", f"{figures['outside_model_cpu_ms_per_frame']:.1f}", ""),
+            *[row for name, e in list(figures["by_estimator"].items())[1:] for row in (
+                (f"full replay, {name} (frames/s)", f"{e['replay_fps']:.1f}", ""),
+                (f"replay / forward time, {name}", f"{e['replay_over_forward']:.3f}", ""))],
+            *[(f"{name} estimator (ms/frame)", f"{e['estimator_ms_per_frame']:.1f}", "")
+              for name, e in figures["by_estimator"].items() if e["estimator_ms_per_frame"] > 0],
             ("tracker (ms/frame)", f"{figures['tracker_ms_per_frame']:.3f}", ""),
             ("tracker / model time", f"{figures['tracker_over_model']:.4f}", "negligible"),
             ("every frame accounted for", str(figures["frames_accounted"]), "True")]
@@ -354,9 +359,10 @@ def _print_summary(summary: dict) -> None:
               help="Convolutions in bfloat16 (about 2x faster where the CPU has AMX / AVX-512 BF16; the pose "
                    "heads stay float32) or float32. auto: bfloat16 where native.")
 @click.option("--score", is_flag=True, help="Score against the log's ground truth (simulated logs) too.")
-@click.option("--estimator", type=click.Choice(["reco", "homography", "fused"]), default="reco", show_default=True,
-              help="Offsets from RECO, from a reference-frame homography (RECO's detections mask moving "
-                   "objects), or both fused per axis by their uncertainties.")
+@click.option("--estimator", type=click.Choice(["reco", "homography", "fused"]), default=None,
+              help="Offsets from RECO alone (fastest; the bundled model confuses pitch and height), from a "
+                   "reference-frame homography (RECO's detections mask moving objects), or both fused per "
+                   "axis by their uncertainties. Default: fused; reco with --reference.")
 @click.option("--fail-on-alert", is_flag=True,
               help=f"Exit with status {EXIT_RECALIBRATE} when any camera needs recalibration.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
@@ -368,10 +374,11 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
     Per camera: healthy, jitter (transient shaking that returns to nominal) or drift (a persistent shift
     that needs recalibration, with the corrected extrinsic). With no LOGS, replays the bundled recordings.
     Writes estimates.parquet, tracks.parquet, episodes.csv, alerts.jsonl, summary.json, corrected
-    calibrations and a Rerun recording into the output folder. With --estimator homography or fused the
-    offsets are measured from each camera's first usable frame (the tracker measures change against its
-    reference level either way). Exit status: 0 when it ran (healthy or not), 1 for bad input, 3 with
-    --fail-on-alert when a camera needs recalibration.
+    calibrations and a Rerun recording into the output folder. The offsets the tracker follows are, by
+    default, RECO's fused with a reference-frame homography (RECO's own offsets are kept beside them);
+    those are measured from each camera's first usable frame, RECO's alone (--estimator reco) from the
+    calibration; the tracker measures change against its reference level either way. Exit status: 0 when
+    it ran (healthy or not), 1 for bad input, 3 with --fail-on-alert when a camera needs recalibration.
     """
     import json
     import sys
@@ -412,6 +419,8 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
             hint = "--resume to continue it" if is_incomplete(d) else "--overwrite or another --out"
             raise UserError(f"{d}: already holds {'an interrupted run' if is_incomplete(d) else 'results'}; use {hint}")
     reference = None
+    if estimator is None:  # an earlier run's reference levels are the model's, measured from the calibration
+        estimator = "reco" if reference_path else "fused"
     if reference_path and estimator != "reco":
         raise UserError(f"--reference needs --estimator reco: {estimator} offsets are measured from this log's "
                         "first frame, not from the calibration")
@@ -486,7 +495,7 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
         finally:
             bar.close()
         fps = summary.get("frames_per_s") or float("nan")
-        via = "" if estimator == "reco" else f" ({estimator})"
+        via = f" ({estimator})"
         click.echo(f"{path}: {summary['duration_s']:.1f} s, {fps:.1f} frames/s{via} -> {out_dir}")
         for warning in summary["warnings"]:
             click.echo(f"warning: {warning}", err=True)

@@ -226,11 +226,14 @@ class _Monitor:
         self.rerun.log_frame(result.camera, result.frame, result.t_s, frame.data,
                              "image/png" if frame.format == "png" else "image/jpeg", frame.K, frame.T_nominal,
                              frame.image_size, result.near, result.far, result.boundaries_m, result.detections,
-                             result.truth, truth_boxes, level)
+                             result.truth, truth_boxes, level, result.model_near, result.model_far)
         n = self._frames_logged.get(result.camera, 0)
         self._frames_logged[result.camera] = n + 1
         if self.options.maps_every and n % self.options.maps_every == 0:
-            maps = displacement_maps(frame.K, frame.T_nominal, frame.image_size, result.near, result.far,
+            # the maps show the model's compensation (its own offsets, whichever estimator feeds the tracker)
+            comp_near, comp_far = ((result.near, result.far) if result.model_near is None
+                                   else (result.model_near, result.model_far))
+            maps = displacement_maps(frame.K, frame.T_nominal, frame.image_size, comp_near, comp_far,
                                      result.boundaries_m, self.model.cfg.tau_m, self.variant, result.truth,
                                      self.grid)
             self.rerun.log_maps(result.camera, result.frame, result.t_s, maps, self.grid)
@@ -336,5 +339,6 @@ def summary_dict(result: MonitorResult) -> dict:
         "damage": result.damage,
         "has_ground_truth": run.has_ground_truth,
         "estimator": run.estimator,
+        "estimator_seconds": run.estimator_seconds,  # in the homography and the fusion (0 for reco)
         "cameras": cameras,
     }

@@ -9,13 +9,14 @@ streams everything to an optional Rerun logger. Nothing is held per frame except
 Estimators (``ReplayOptions.estimator``); whichever runs, the drift tracker consumes its near/far offsets
 unchanged, and RECO always runs (its detections are an output, and they mask moving objects):
 
-* ``"reco"`` (default): the learned model's near and far offsets from the calibration.
+* ``"reco"``: the learned model's near and far offsets from the calibration (the fastest: no image work
+  beyond the model's; but the bundled model reads part of a pitch change as height and the reverse).
 * ``"homography"``: per camera a :class:`~reco_monitor.estimators.HomographyEstimator` whose reference is the
   camera's first usable frame (network-size image and intrinsics; moving objects masked by RECO's detections
   projected to 2D boxes, at most :data:`MAX_MASK_FRACTION` of the image, strongest first), set again after a
   calibration change. Every frame's near = far = its offset from that reference frame, NaN when its status is
   not "ok" (the estimates column ``estimator_status``; ``status`` stays "ok" for the frame accounting).
-* ``"fused"``: per axis and region, inverse-variance fusion (:func:`~reco_monitor.estimators.fuse`) of
+* ``"fused"`` (default): per axis and region, inverse-variance fusion (:func:`~reco_monitor.estimators.fuse`) of
   RECO made relative (minus its level: the median over the reference window, the running median before the
   window has passed) and the homography made relative the same way. The homography's 1-sigma is its
   reported one times the per-axis :data:`HOMOGRAPHY_SIGMA_SCALE` (measured on synthetic frames at the
@@ -28,10 +29,13 @@ unchanged, and RECO always runs (its detections are an output, and they mask mov
   errors are mostly slow (scene and traffic dependent) and it may under-report a change, which its noise
   in a calm reference window cannot show, while true camera vibration, which both see, inflates any noise
   measured on one series alone. Disagreements older than :data:`DISAGREEMENT_MAX_AGE_S` are forgotten.
-  Where the homography fails (NaN), RECO alone carries the estimate unless it has recently measured more
-  than :data:`RECO_GAP_RATIO` times the homography's sigma: then the frame is NaN on that axis, as in the
-  homography's own series (a tracker fed the better estimator's sparse frames does better than one fed
-  gaps filled with a much worse one). Where the two agree, RECO lowers the noise.
+  Where the homography fails (NaN) on an axis it has measured in at least :data:`MIN_NOISE_SAMPLES` of the
+  recent frames, the frame is NaN on that axis, as in the homography's own series: RECO's errors are
+  correlated with real changes (on the bundled sites it reads part of a height change as pitch), which its
+  agreement in calm frames cannot reveal, and a tracker fed the better estimator's sparse frames does better
+  than one fed gaps filled with a worse one (measured on the bundled drift-z log: a false pitch drift). RECO
+  alone carries the axes the homography has not measured for :data:`DISAGREEMENT_MAX_AGE_S` (unobservable
+  translations, a scene that lost its texture). Where the two agree, RECO lowers the noise.
 
 The reference window is the tracker's (``ReplayOptions.reference_s``; ``monitor_log`` passes its own, and
 without one it is ``min(60 s, a quarter of the log)``). A resumed run with a classical estimator recomputes
@@ -65,7 +69,7 @@ from reco_monitor.validation import calibration_problem
 
 __all__ = ["ReplayOptions", "FrameResult", "CameraRun", "LogRun", "replay_frames", "load_replay_model", "DISPLAY_NAMES",
            "frame_batches", "ESTIMATORS", "HOMOGRAPHY_SIGMA_SCALE", "MAX_MASK_FRACTION", "MIN_NOISE_SAMPLES",
-           "DISAGREEMENT_FRAMES", "DISAGREEMENT_FAST_FRAMES", "DISAGREEMENT_MAX_AGE_S", "RECO_GAP_RATIO",
+           "DISAGREEMENT_FRAMES", "DISAGREEMENT_FAST_FRAMES", "DISAGREEMENT_MAX_AGE_S",
            "detection_boxes_2d"]
 
 #: Offset component names as users read them (degrees / metres), in storage order.
@@ -93,9 +97,6 @@ DISAGREEMENT_FAST_FRAMES = 10
 #: ... and never from frames older than this (seconds): a homography that stopped working long ago says
 #: nothing about RECO now.
 DISAGREEMENT_MAX_AGE_S = 30.0
-#: Where the homography gives no estimate, RECO's alone is passed on only if its measured sigma is at most
-#: this many times the homography's (when it last estimated); otherwise the fused value is NaN there.
-RECO_GAP_RATIO = 3.0
 #: Moving-object masks from the detections (padded as the homography pads them) cover at most this fraction
 #: of the image, strongest boxes first: a detector that sees objects everywhere (an untrained or confused
 #: model) must not blind the homography, and in dense traffic unmasked vehicles are only RANSAC outliers.
@@ -116,7 +117,7 @@ class ReplayOptions:
     threads: int | None = None  # torch threads (None: the checkpoint's training setting)
     maps_every: int = 10  # log displacement maps to Rerun every N frames per camera
     variant: str | None = None
-    estimator: str = "reco"  # "reco" | "homography" | "fused" (see the module docstring)
+    estimator: str = "fused"  # "reco" | "homography" | "fused" (see the module docstring)
     reference_s: float | None = None  # fused: RECO's reference window (None: min(60 s, a quarter of the log))
     homography: HomographyConfig | None = None  # None: HomographyConfig() defaults
 
@@ -139,6 +140,8 @@ class FrameResult:
     detections: dict | None = None
     truth: np.ndarray | None = None  # (6,) degrees / metres
     estimator_status: str | None = None  # homography / fused: the homography's status of this frame
+    model_near: np.ndarray | None = None  # homography / fused: RECO's own near offset (near/far are the estimator's)
+    model_far: np.ndarray | None = None
 
 
 @dataclass
@@ -192,6 +195,9 @@ class LogRun:
             rec["detections"] = 0 if r.detections is None else int(len(r.detections["scores"]))
             if self.estimator != "reco":
                 rec["estimator_status"] = r.estimator_status
+                for prefix, values in (("reco_near", r.model_near), ("reco_far", r.model_far)):
+                    vals = nan6 if values is None else values
+                    rec.update({f"{prefix}_{n}": float(v) for n, v in zip(DISPLAY_NAMES, vals)})
             if self.has_ground_truth:
                 vals = nan6 if r.truth is None else r.truth
                 rec.update({f"true_{n}": float(v) for n, v in zip(DISPLAY_NAMES, vals)})
@@ -479,9 +485,10 @@ class _ClassicalCamera:
             measured = np.fmax(np.fmax(np.sqrt(np.clip(rms ** 2 - h2, 0.0, None)), 0.5 * rms), self.reco.noise)
             measured_ok = enough & np.isfinite(measured) & (measured > 0)
             reco_sigma = np.where(measured_ok, measured, reco_sigma)
-            # RECO fills the homography's gaps only where it has recently proved nearly as good
-            worse = measured_ok & ~informed & (measured > RECO_GAP_RATIO * self.last_hom_sigma)
-            reco_rel = np.where(worse, np.nan, reco_rel)
+            # A frame the homography could not measure stays a gap on the axes it has recently measured:
+            # RECO's errors are correlated with real changes (it reads pitch as height and the reverse), which
+            # agreement in calm frames cannot reveal, and the tracker copes with sparse frames.
+            reco_rel = np.where(enough & ~informed, np.nan, reco_rel)
         near, _ = fuse([(reco_rel[:6], reco_sigma[:6]), (hom_rel[:6], hom_sigma[:6])])
         far, _ = fuse([(reco_rel[6:], reco_sigma[6:]), (hom_rel[6:], hom_sigma[6:])])
         return near, far, est.status
@@ -574,7 +581,8 @@ def replay_frames(
                                                                     f.K, f.T_nominal)
                     near, far, est_status = state.step(p, off[0], off[-1], det)
                     estimator_seconds += time.perf_counter() - t0
-                    result = FrameResult(f.camera, f.index, f.t_s, "ok", near, far, bnd, det, truth, est_status)
+                    result = FrameResult(f.camera, f.index, f.t_s, "ok", near, far, bnd, det, truth, est_status,
+                                         off[0], off[-1])
                 else:
                     result = FrameResult(f.camera, f.index, f.t_s, "ok", off[0], off[-1], bnd, det, truth)
             rows.append(result)

@@ -9,7 +9,9 @@ Entity layout (``{c}`` = camera name; units in the names)::
     /cameras/{c}/image                       EncodedImage (the JPEG/PNG bytes, never decoded here)
     /cameras/{c}/image/detections            LineStrips2D, the 3D detections projected into the image
     /cameras/{c}/offsets/{near|far|truth|level}/{roll_deg,pitch_deg,yaw_deg,tx_m,ty_m,tz_m}   Scalars
-                                             (level_{key} when several levels are given, e.g. level_near, level_far)
+                                             (level_{key} when several levels are given, e.g. level_near, level_far;
+                                             reco_near, reco_far: the model's own offsets when near/far come from
+                                             the homography or the fusion)
     /cameras/{c}/boundary_m                  Scalars (k = 2), else /cameras/{c}/boundary_{i}_m, i = 1..k-1
     /cameras/{c}/bev/{noisy|compensation|residual}   DepthImage (metres, viridis, fixed range 0..max_m)
     /cameras/{c}/gate/{near|far|region_j}    BarChart of the region weights over ground range (abscissa metres)
@@ -55,12 +57,14 @@ APPLICATION_ID = "reco-monitor"
 SINK_KINDS: tuple[str, ...] = ("rrd", "spawn", "connect", "serve")
 #: Offset series leaf names, storage order: roll_deg, pitch_deg, yaw_deg, tx_m, ty_m, tz_m.
 SERIES_NAMES: tuple[str, ...] = tuple(f"{a}_{AXIS_UNITS[a]}" for a in AXES)
-SERIES_GROUPS: tuple[str, ...] = ("near", "far", "truth", "level")
+SERIES_GROUPS: tuple[str, ...] = ("near", "far", "truth", "level", "reco_near", "reco_far")
 GROUP_COLORS: dict[str, tuple[int, int, int]] = {
     "near": (31, 119, 180),
     "far": (255, 127, 14),
     "truth": (120, 120, 120),
     "level": (44, 160, 44),
+    "reco_near": (174, 199, 232),  # the model's own offsets, paler than the estimator's near / far
+    "reco_far": (255, 187, 120),
 }
 TRUTH_BOX_COLOR = (230, 230, 230)
 MAP_NAMES: tuple[str, ...] = ("noisy", "compensation", "residual")
@@ -447,11 +451,15 @@ class RerunLogger:
         truth_offset=None,
         truth_boxes=None,
         level: dict[str, np.ndarray] | None = None,
+        model_near=None,
+        model_far=None,
     ) -> None:
         """One camera frame: image, detections (2D overlay and 3D boxes), ground truth, offset and boundary series.
 
         ``near``/``far``/``truth_offset``/``level[...]`` are (6,) display units (deg, m); ``near``/``far`` may be None
-        for a frame the model did not process. ``level`` is the tracked persistent level (a (6,) array or a one-entry dict go to ``offsets/level``; a dict of several, e.g. near and
+        for a frame the model did not process. ``model_near``/``model_far``: RECO's own offsets when ``near``/``far``
+        come from another estimator (series ``offsets/reco_near`` and ``offsets/reco_far``; the detections are
+        drawn with them, the poses the model compensated with). ``level`` is the tracked persistent level (a (6,) array or a one-entry dict go to ``offsets/level``; a dict of several, e.g. near and
         far levels, to ``offsets/level_{key}``). ``detections``: ``boxes_3d`` (N, 7) ego frame ``x, y, z(centre), w, h, l, yaw``,
         ``scores`` (N,), ``classes`` (N,) class names.
         """
@@ -470,8 +478,9 @@ class RerunLogger:
             classes = ["Car"] * len(boxes) if classes is None else [str(c) for c in classes]
             colors = _class_colors(classes)
             if len(boxes):
-                T_near = _apply_offset_display(T, near) if near is not None else T
-                T_far = _apply_offset_display(T, far) if far is not None else T_near
+                box_near, box_far = (near, far) if model_near is None else (model_near, model_far)
+                T_near = _apply_offset_display(T, box_near) if box_near is not None else T
+                T_far = _apply_offset_display(T, box_far) if box_far is not None else T_near
                 seg, owner = self._project_boxes(boxes, K, T_near, T_far, None if b is None or not b.size else b[0], size)
                 strip_colors = colors[owner]
             else:
@@ -499,6 +508,8 @@ class RerunLogger:
         self._offset_series(camera, "near", near)
         self._offset_series(camera, "far", far)
         self._offset_series(camera, "truth", truth_offset)
+        self._offset_series(camera, "reco_near", model_near)
+        self._offset_series(camera, "reco_far", model_far)
         if level is not None:
             for group, values in _level_groups(level):
                 self._offset_series(camera, group, values)

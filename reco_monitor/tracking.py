@@ -9,8 +9,9 @@ sometimes missing (NaN) and carry a site-dependent constant bias, so every chang
 Per channel (region near / far / both = mean of the two, times axis; 18 channels, all vectorised):
 
 1. **Pre-filter** (causal Hampel, ``hampel_window_s``): an isolated sample further than ``hampel_k`` robust
-   sigmas from the trailing median is replaced by that median ("filtered value"); the second of two such
-   samples in a row is kept (the camera is really moving: the onset of a jitter burst or a step).
+   sigmas from the trailing median is replaced by that median ("filtered value"); a second such sample within
+   the window is kept (the camera is really moving: the onset of a jitter burst or a step; a fast shake
+   sampled as +A, 0, -A, 0 never stands out twice in a row).
 2. **Level**: trailing median of the filtered values over ``level_window_s``. **Transient part** =
    filtered value - level.
 3. **Settled level**: a winsorised running mean of the filtered values that restarts whenever the level
@@ -91,7 +92,8 @@ class TrackerConfig:
     hampel_k: float = 5.0  # pre-filter: robust sigmas beyond which a sample is replaced by the median
     level_window_s: float = 3.0  # trailing median that gives the level
     transient_window_s: float = 0.6  # window of the transient amplitude (energy of the transient part)
-    transient_trim: float = 0.3  # the largest 30 % of squared transient samples are dropped (surviving outliers)
+    transient_trim: float = 0.15  # the largest 15 % of squared transient samples are dropped (surviving outliers;
+    # not more: a fast shake sampled as +A, 0, -A, 0 has only half its frames away from rest)
     transient_clear_s: float = 0.5  # a transient ends when its amplitude stayed below threshold this long
     transient_noise_k: float = 2.5  # transient threshold >= this many noise sigmas (amplitude)
     level_noise_k: float = 5.0  # persistent threshold >= this many sigmas of (level - reference)
@@ -281,7 +283,7 @@ class DriftTracker:
         self._noise_n = np.zeros(_NCH, dtype=int)
         self._noise_pushes = 0
         self._prev_clean = np.full(_NCH, np.nan)
-        self._prev_beyond = np.zeros(_NCH, dtype=bool)
+        self._last_beyond_t = np.full(_NCH, -math.inf)  # when each channel last stood out of the Hampel band
         self._n_level = np.zeros(_NCH, dtype=int)
         # settled level (winsorised running mean that restarts on level changes)
         self._seg_sum = np.zeros(_NCH)
@@ -382,8 +384,8 @@ class DriftTracker:
         scale = 1.4826 * mad
         scale = np.where(np.isfinite(self._sigma), np.maximum(scale, self._sigma), scale)
         beyond = np.isfinite(x) & (np.abs(x - med) > c.hampel_k * scale) & (scale > 0)
-        outlier = beyond & ~self._prev_beyond  # two in a row are motion, not an outlier
-        self._prev_beyond = np.where(np.isfinite(x), beyond, self._prev_beyond)
+        outlier = beyond & (t - self._last_beyond_t > c.hampel_window_s)  # two within the window are motion
+        self._last_beyond_t = np.where(beyond, t, self._last_beyond_t)
         clean = np.where(outlier, med, x)
 
         # noise and reference from the reference period
@@ -806,15 +808,19 @@ def tolerances_from_geometry(
     # 0.11-0.15 m on calm logs (measured with the stage-4 model; 0.06 m for stage 3), so smaller height
     # changes cannot be confirmed; 0.12 still let a 20 s calm log read as a -0.11 m drift (5 s reference).
     min_height_m: float = 0.15,
+    half_width_m: float = 10.0,
 ) -> dict[str, float]:
     """Per-axis tolerance (display units) that moves the ground by ``displacement_m`` at ``range_m``.
 
     For each axis a small offset is applied to the nominal pose and the ground displacement field
     (:func:`reco.geometry.ground_displacement`, image taken at the moved pose, read with the nominal one) is
-    evaluated on ground cells around ``(range_m, 0)`` in the ego frame (x is the viewing direction); the
-    median displacement per unit offset gives the sensitivity and ``tolerance = displacement_m / sensitivity``.
-    Where no cell near that point is visible the visible cells closest in range are used; an axis that does not
-    move the ground there (zero sensitivity) gets the upper bound. Each tolerance is clamped to
+    evaluated on the visible ground cells at ``range_m +- 2.5 m`` ahead and up to ``half_width_m`` to either
+    side (the road at the working range; ego x is the viewing direction); the 90th percentile of the
+    displacement per unit offset gives the sensitivity and ``tolerance = displacement_m / sensitivity``. The
+    width matters for roll, which barely moves the ground straight ahead but moves it to the sides (1 deg of
+    roll shifts a point 10 m off-centre at 50 m by about a metre). Where no cell there is visible the visible
+    cells closest in range are used; an axis that does not move the ground there (zero sensitivity) gets the
+    upper bound. Each tolerance is clamped to
     ``rotation_bounds_deg`` / ``translation_bounds_m`` (``tz`` at least ``min_height_m``); ``overrides`` (axis ->
     display units) win.
 
@@ -832,10 +838,12 @@ def tolerances_from_geometry(
     T_t = torch.as_tensor(np.asarray(T_nominal, dtype=np.float64))
     step = 0.5  # m, cell spacing
     xs = torch.arange(max(step / 2, range_m - 30.0), range_m + 30.0 + 1e-9, step, dtype=torch.float64)
-    ys = torch.arange(-10.0 + step / 2, 10.0, step, dtype=torch.float64)
+    if half_width_m <= 0:
+        raise ValueError(f"half_width_m must be positive, got {half_width_m}")
+    ys = torch.arange(-half_width_m + step / 2, half_width_m, step, dtype=torch.float64)
     gx, gy = torch.meshgrid(xs, ys, indexing="ij")
     rng = torch.sqrt(gx**2 + gy**2)
-    near_point = ((gx - range_m).abs() <= 2.5) & (gy.abs() <= 2.5)
+    near_point = (gx - range_m).abs() <= 2.5
     deltas = {"deg": math.radians(0.1), "m": 0.02}
     out: dict[str, float] = {}
     for a, axis in enumerate(AXES):
@@ -850,7 +858,7 @@ def tolerances_from_geometry(
             dist = torch.where(visible, (rng - range_m).abs(), torch.full_like(rng, math.inf))
             pick = visible & (dist <= dist[visible].min() + 2.5)
         if bool(pick.any()):
-            per_rad_or_m = float(field_m[pick].median()) / delta
+            per_rad_or_m = float(torch.quantile(field_m[pick], 0.9)) / delta
         else:
             per_rad_or_m = 0.0
         lo, hi = rotation_bounds_deg if axis in ROTATION_AXES else translation_bounds_m

@@ -15,3 +15,7 @@ def test_replay_benchmark_reports_ratios_and_cpu_accounting(tiny_checkpoint, tmp
     assert figures["forward_cpu_ms_per_frame"] > 0 and figures["replay_cpu_ms_per_frame"] > 0
     assert abs(figures["outside_model_cpu_ms_per_frame"]
                - (figures["replay_cpu_ms_per_frame"] - figures["forward_cpu_ms_per_frame"])) < 1e-9
+    assert set(figures["by_estimator"]) == {"fused", "reco"} and figures["estimator"] == "fused"
+    assert figures["replay_fps"] == figures["by_estimator"]["fused"]["replay_fps"]
+    assert figures["by_estimator"]["fused"]["estimator_ms_per_frame"] > 0  # the homography and the fusion
+    assert figures["by_estimator"]["reco"]["estimator_ms_per_frame"] == 0

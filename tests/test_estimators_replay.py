@@ -2,7 +2,7 @@
 
 The RECO model here is tiny and untrained (its offsets carry no information and its detections are
 noise), so what these tests protect is that the homography estimator sees the step on its own, that the
-fusion runs and accounts for every frame, and that the default estimator's results do not change.
+fusion (the default) runs and accounts for every frame, and that the model's own offsets are kept beside it.
 """
 
 from __future__ import annotations
@@ -100,14 +100,17 @@ def test_fused_runs_and_accounts_for_every_frame(runs, step_log):
     assert result.run.estimator == "fused" and result.run.estimator_seconds > 0
 
 
-def test_the_default_estimator_is_unchanged(runs, model, step_log):
+def test_the_default_estimator_is_fused_and_the_model_offsets_are_kept(runs, model, step_log):
     result, est = runs["reco"]
-    assert "estimator_status" not in est.columns
+    assert "estimator_status" not in est.columns and not any(c.startswith("reco_") for c in est.columns)
     assert result.run.estimator == "reco" and result.run.estimator_seconds == 0.0
+    assert ReplayOptions().estimator == "fused"
     plain = monitor_log(open_log(step_log), model, MonitorOptions(ReplayOptions(batch_size=4), maps_every=0))
-    again = plain.run.estimates_frame(plain.regions)
-    pd.testing.assert_frame_equal(est, again)
-    assert ReplayOptions().estimator == "reco"
+    pd.testing.assert_frame_equal(runs["fused"][1], plain.run.estimates_frame(plain.regions))
+    fused = runs["fused"][1]
+    for region in ("near", "far"):  # RECO's own offsets, beside the estimator's, are the reco run's offsets
+        columns = [c for c in est.columns if c.startswith(f"{region}_")]
+        np.testing.assert_allclose(fused[[f"reco_{c}" for c in columns]].to_numpy(), est[columns].to_numpy())
     with pytest.raises(ValueError, match="estimator"):
         ReplayOptions(estimator="magic")
 

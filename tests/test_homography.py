@@ -184,3 +184,31 @@ def test_orb_fallback_works():
     result, want = run_with(est, world, 0.0, yaw=1.0)
     assert result.ok
     np.testing.assert_allclose(result.offset[:3], want[:3], atol=ROT_TOL_DEG)
+
+
+def test_a_sequence_is_tracked_from_the_previous_frame_without_descriptors_and_gives_the_same_offsets():
+    world = SyntheticWorld("intersection-b", image_size=SIZE, seed=0)
+    ref = world.render(0.0)
+    frames = [world.render(0.1 * i, offset(yaw=0.01 * i, tz=-0.005 * i)[1]) for i in range(1, 13)]
+    frames.append(world.render(1.3, offset(yaw=1.5)[1]))  # a sudden 1.4 deg jump: the descriptors re-seed
+
+    def estimates(track: bool):
+        est = HomographyEstimator(HomographyConfig(track_from_previous=track))
+        est.set_reference(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
+        detector, described = est._detector, []
+        est._detector = lambda: described.append(1) or detector()
+        out = [est.estimate(s.image, s.K, s.T_nominal, s.boxes_2d) for s in frames]
+        return out, len(described)
+
+    tracked, described_tracked = estimates(True)
+    every_frame, described_every = estimates(False)
+    assert described_every == len(frames)
+    assert described_tracked <= 3  # the first frame, the jump, and at most one re-seed on the way
+    for a, b in zip(tracked, every_frame):  # as close as the estimator's own 1-sigma floor (0.02 deg / 0.05 m)
+        assert a.ok and b.ok
+        np.testing.assert_allclose(a.offset[:3], b.offset[:3], atol=0.02)
+        np.testing.assert_allclose(a.offset[3:], b.offset[3:], atol=0.02)
+    for i, a in enumerate(tracked[:-1], start=1):
+        want = offset(yaw=0.01 * i, tz=-0.005 * i)[0]
+        np.testing.assert_allclose(a.offset, want, atol=ROT_TOL_DEG)
+    assert abs(tracked[-1].offset[2] - 1.5) < ROT_TOL_DEG

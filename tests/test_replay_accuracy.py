@@ -1,11 +1,11 @@
-"""The monitor with the bundled model on freshly simulated logs (new seeds, magnitudes and times).
+"""The monitor with the bundled model, default estimator (fused), on freshly simulated logs (new seeds,
+magnitudes and times).
 
 The product's promises, at the goals: a 1 deg yaw drift and a 0.3 m height step are found as persistent on
-the right axis, dated within 5 s, measured within 0.15 deg / 0.08 m, with a recalibrate alert; jitter bursts
-are all found as transient episodes and raise no persistent episode; a calm camera raises nothing.
-Measured with the bundled (stage-5) model: yaw levels 0.997 / -0.888 deg with no other axis, height -0.36 m,
-4 of 4 bursts, nothing at all on the calm log. Known and not asserted: the height step also raises a false
-persistent pitch episode (+0.24 deg). See the model card.
+the right axis and on no other, dated within 5 s, measured within 0.15 deg / 0.08 m, with a recalibrate
+alert; jitter bursts (yaw, pitch, roll; up to 2 deg, back within 3 s) are all found as transient episodes
+and raise no persistent episode; a calm camera raises nothing. Measured figures are in the README
+("Accuracy of the monitor"); RECO alone (``--estimator reco``) reads part of a height step as pitch.
 """
 
 from __future__ import annotations
@@ -91,12 +91,16 @@ amplitude = -0.3
     assert abs(found["start_s"].iloc[0] - 11.0) <= 5.0
     assert abs(found["level"].iloc[0] - (-0.3)) <= 0.08, found.to_string()
     assert ((alerts["severity"] == "recalibrate") & (alerts["axis"] == "tz")).any()
+    others = episodes[(episodes["kind"] == "persistent") & (episodes["axis"] != "tz")]
+    assert others.empty, others.to_string()
 
 
 def test_jitter_bursts_are_transient_and_raise_no_recalibration(model, tmp_path):
-    bursts = [("yaw", 9.0, 2.0), ("pitch", 15.0, 1.5), ("yaw", 21.0, -1.8), ("pitch", 27.0, 2.0)]
+    # axis, start s, peak deg, Hz (2.5 Hz at 10 fps: every other frame near rest, the pre-filter must keep it)
+    bursts = [("yaw", 8.0, 2.0, 2.0), ("pitch", 13.0, 1.5, 3.0), ("roll", 18.0, 1.0, 1.5), ("yaw", 23.0, -1.2, 2.5),
+              ("pitch", 28.0, 2.0, 2.0)]
     text = HEADER.format(seed=104, site="intersection-a")
-    for axis, start, amplitude in bursts:
+    for axis, start, amplitude, frequency_hz in bursts:
         text += f"""
 [[perturbation]]
 kind = "jitter"
@@ -104,14 +108,14 @@ axis = "{axis}"
 start_s = {start}
 duration_s = 2.5
 amplitude = {amplitude}
-frequency_hz = 2.0
+frequency_hz = {frequency_hz}
 """
     result, episodes, alerts = replay(model, tmp_path, "jitter", text)
     assert (episodes["kind"] == "persistent").sum() == 0, episodes.to_string()
     assert not (alerts["severity"] == "recalibrate").any()
     transient = episodes[episodes["kind"] == "transient"]
     found = sum(any((transient["axis"] == axis) & ((transient["start_s"] - start).abs() <= 5.0))
-                for axis, start, _ in bursts)
+                for axis, start, _, _ in bursts)
     assert found / len(bursts) >= 0.9, transient.to_string()
     assert result.verdict("cam0") == "jitter"
 

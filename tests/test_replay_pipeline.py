@@ -105,11 +105,19 @@ def test_cli_replay_writes_a_readable_rerun_recording(tiny_checkpoint, two_camer
     for chunk in RrdReader(rrd).stream():
         paths[chunk.entity_path] = paths.get(chunk.entity_path, 0) + chunk.num_rows
     frames = {c.name: c.image_count for c in open_log(two_camera_log).cameras}
+    estimates = pd.read_parquet(out / "estimates.parquet")
     for cam in ("cam0", "cam1"):
         assert f"/cameras/{cam}/image" in paths
-        for region in ("near", "far", "truth"):
-            series = f"/cameras/{cam}/offsets/{region}/yaw_deg"
-            assert paths.get(series, 0) >= frames[cam], series
+        mine = estimates[estimates["camera"] == cam]
+        for group in ("near", "far", "truth", "reco_near", "reco_far"):  # reco_*: the model's own offsets
+            for name in ("roll_deg", "pitch_deg", "yaw_deg", "tx_m", "ty_m", "tz_m"):
+                series = f"/cameras/{cam}/offsets/{group}/{name}"
+                # one row per frame with a finite value (the homography's failed frames are NaN, not logged),
+                # and one static row: the series' style
+                measured = int(np.isfinite(mine[f"{group.replace('truth', 'true')}_{name}"]).sum())
+                assert paths.get(series, 0) == measured + 1, series
+        assert all(paths.get(f"/cameras/{cam}/offsets/{g}/yaw_deg", 0) == frames[cam] + 1
+                   for g in ("truth", "reco_near", "reco_far"))
         assert any(p.startswith(f"/cameras/{cam}/bev/") for p in paths)
 
 

@@ -76,7 +76,10 @@ def test_tolerances_from_geometry_typical_pole(tolerances):
     assert tolerances["yaw"] == pytest.approx(0.34, abs=0.02)  # 0.3 m / 50 m in degrees
     for axis, value in tolerances.items():
         assert math.isfinite(value) and value > 0, axis
-    assert 0.05 <= tolerances["pitch"] <= 2.0 and 0.05 <= tolerances["roll"] <= 2.0
+    assert 0.05 <= tolerances["pitch"] <= 2.0
+    # roll barely moves the ground straight ahead but moves the road's edges: 10 m off-centre at 50 m, about
+    # 1 m per degree, so a third of a degree (not the upper bound, as a tolerance taken on the centre line gave)
+    assert 0.15 <= tolerances["roll"] <= 0.4
     assert 0.02 <= tolerances["tz"] <= 1.0
     # a height change of 1 m moves the ground at 50 m by ~50/6 m: tolerance ~0.036 m, raised to the height floor
     geometric = tolerances_from_geometry(*typical_pole(), min_height_m=0.0)
@@ -178,6 +181,23 @@ def test_jitter_bursts_are_transient(tolerances, seed):
     assert tracker.verdict() == "jitter"
     assert tracker.jitter_rms()[YAW] > tracker.jitter_rms()[AXES.index("roll")]
     np.testing.assert_array_equal(tracker.persistent_offset()[0], np.zeros(6))
+
+
+def test_a_burst_whose_samples_alternate_with_zeros_is_not_filtered_away(tolerances):
+    # 2.5 Hz sampled at 10 fps: +A, 0, -A, 0, ... no two frames in a row stand out from the trailing median,
+    # which is the pattern a precise estimator (the homography) gives of a fast yaw shake
+    t = np.arange(200) / FPS
+    rng = np.random.default_rng(3)
+    near = rng.normal(0.0, 0.01, (len(t), 6))
+    far = near + rng.normal(0.0, 0.002, (len(t), 6))
+    burst = damped_jitter(t, 8.0, 3.0, 1.2, 2.5)
+    add(near, far, YAW, burst)
+    assert np.all(np.abs(burst[80:110:2]) < 1e-9)  # every other frame of the burst is exactly at rest
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=5.0), tolerances)
+    transients = only(tracker.episodes, "transient")
+    assert [e.axis for e in transients] == ["yaw"]
+    assert abs(transients[0].start_s - 8.0) <= 1.0 and transients[0].peak > 0.5
+    assert only(tracker.episodes, "persistent") == []
 
 
 # ----------------------------------------------------------------------------- calm, NaN, API

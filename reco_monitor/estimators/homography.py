@@ -87,6 +87,7 @@ class HomographyConfig:
     lk_window_px: int = 15  # LK window side, processing pixels
     lk_levels: int = 2  # LK pyramid levels above the seed (the homography already brings tracks within a few px)
     lk_fb_max_px: float = 0.25  # forward-backward error allowed, processing pixels
+    track_from_previous: bool = True  # after an ok frame, seed LK with its homography and skip the descriptors
     blur_sigma_px: float = 0.0  # Gaussian pre-blur of the processing image (aliased edges, sensor noise), processing px
     # --- masks
     sky_margin_deg: float = 1.0  # features whose ray points more than this above the horizon are dropped (sky, clouds)
@@ -257,6 +258,8 @@ class HomographyEstimator:
     def __init__(self, config: HomographyConfig | None = None):
         self.config = config or HomographyConfig()
         self._reference: _Reference | None = None
+        self._previous_H: np.ndarray | None = None  # homography of the last ok frame (seeds the next one's tracks)
+        self._sky_cache: tuple | None = None  # (image size, scale, K, T) -> sky mask of that calibration
         feature = self.config.feature_type
         self._feature = feature
         self._norm = cv2.NORM_HAMMING if feature in ("orb", "akaze") else cv2.NORM_L2
@@ -297,6 +300,7 @@ class HomographyEstimator:
         c_rays, c_inv = self._rays(corners, K, T)
         self._reference = _Reference(frame, K, T, rays, inv_depth, np.zeros(len(rays), np.int64),
                                      corners, c_rays, c_inv, np.zeros(len(corners), np.int64))
+        self._previous_H = None
 
     def update_reference(self, image: np.ndarray, K: np.ndarray, T_nominal: np.ndarray,
                          boxes_2d: np.ndarray | None = None) -> HomographyEstimate:
@@ -353,36 +357,51 @@ class HomographyEstimator:
         ref = self._reference
         if ref is None:
             return HomographyEstimate.failed("no_reference"), None
-        frame = self._features(image, K, T, boxes_2d)
-        if frame.texture < cfg.min_texture or frame.texture < cfg.min_sharpness_ratio * ref.frame.texture:
-            return HomographyEstimate.failed("low_texture"), None
-        if len(frame.points) < cfg.min_features or frame.descriptors is None:
-            return HomographyEstimate.failed("too_few_features"), None
+        previous_H, self._previous_H = self._previous_H, None  # set again below if this frame is ok
+        tracked = None
+        if previous_H is not None:
+            # The camera barely moves between frames: the last frame's homography seeds LK tracks of the
+            # reference corners, and those tracks give this frame's homography, without descriptors (SIFT
+            # detection and matching are most of the cost). Any failure falls back to the descriptor path.
+            frame = self._features(image, K, T, boxes_2d, describe=False)
+            if frame.texture < cfg.min_texture or frame.texture < cfg.min_sharpness_ratio * ref.frame.texture:
+                return HomographyEstimate.failed("low_texture"), None
+            tracked = self._homography_from_tracks(ref, frame, previous_H)
+        if tracked is not None:
+            H, tracks, n_matches = tracked
+            thr = cfg.ransac_threshold_px / frame.scale
+        else:
+            frame = self._features(image, K, T, boxes_2d)
+            if frame.texture < cfg.min_texture or frame.texture < cfg.min_sharpness_ratio * ref.frame.texture:
+                return HomographyEstimate.failed("low_texture"), None
+            if len(frame.points) < cfg.min_features or frame.descriptors is None:
+                return HomographyEstimate.failed("too_few_features"), None
 
-        ref_idx, cur_idx = self._match(ref.frame.descriptors, frame.descriptors)
-        n_matches = len(ref_idx)
-        if n_matches < max(cfg.min_matches, 8):
-            return HomographyEstimate.failed("too_few_inliers", n_matches), None
-        p_ref = ref.frame.points[ref_idx]
-        p_cur = frame.points[cur_idx]
+            ref_idx, cur_idx = self._match(ref.frame.descriptors, frame.descriptors)
+            n_matches = len(ref_idx)
+            if n_matches < max(cfg.min_matches, 8):
+                return HomographyEstimate.failed("too_few_inliers", n_matches), None
+            p_ref = ref.frame.points[ref_idx]
+            p_cur = frame.points[cur_idx]
 
-        # Homography RANSAC (processing-scale threshold): the consistent set and the rotation seed.
-        thr = cfg.ransac_threshold_px / frame.scale
-        H, mask = cv2.findHomography(p_ref, p_cur, cv2.RANSAC, thr, maxIters=cfg.ransac_max_iters,
-                                     confidence=cfg.ransac_confidence)
-        if H is None or mask is None or not np.all(np.isfinite(H)):
-            return HomographyEstimate.failed("degenerate", n_matches), None
-        ransac_in = mask.ravel().astype(bool)
-        if ransac_in.sum() < cfg.min_inliers:
-            return HomographyEstimate.failed("too_few_inliers", n_matches, int(ransac_in.sum())), None
+            # Homography RANSAC (processing-scale threshold): the consistent set and the rotation seed.
+            thr = cfg.ransac_threshold_px / frame.scale
+            H, mask = cv2.findHomography(p_ref, p_cur, cv2.RANSAC, thr, maxIters=cfg.ransac_max_iters,
+                                         confidence=cfg.ransac_confidence)
+            if H is None or mask is None or not np.all(np.isfinite(H)):
+                return HomographyEstimate.failed("degenerate", n_matches), None
+            ransac_in = mask.ravel().astype(bool)
+            if ransac_in.sum() < cfg.min_inliers:
+                return HomographyEstimate.failed("too_few_inliers", n_matches, int(ransac_in.sum())), None
+            tracks = self._track(ref, frame, H) if cfg.refine_lk else None
         seed = self._rotation_seed(H, ref.K, K, ref.T)
         if seed is None or np.degrees(np.abs(seed)).max() > cfg.max_rotation_deg:
-            return HomographyEstimate.failed("degenerate", n_matches, int(ransac_in.sum())), None
+            return HomographyEstimate.failed("degenerate", n_matches), None
 
-        rays, inv_depth = ref.rays_ego[ref_idx], ref.inv_depth[ref_idx]
         kind = "desc"
-        use = ransac_in
-        tracks = self._track(ref, frame, H) if cfg.refine_lk else None
+        if tracked is None:
+            rays, inv_depth = ref.rays_ego[ref_idx], ref.inv_depth[ref_idx]
+            use = ransac_in
         if tracks is not None and len(tracks[0]) >= 2 * cfg.min_inliers:
             kind = "lk"
             ref_idx, p_cur = tracks
@@ -433,7 +452,27 @@ class HomographyEstimator:
         sigma[unobservable] = np.inf
         if unobservable[:3].any():  # without the rotation nothing is trustworthy
             return HomographyEstimate.failed("degenerate", n_matches, n_in), None
+        if cfg.track_from_previous and kind == "lk":
+            # The next frame is tracked and gated with this same homography (not one refitted to the final
+            # inliers: the 6-DoF fit's weak axes, roll above all, depend on which tracks start in its inlier
+            # set); once the camera has moved more than the RANSAC threshold the descriptors re-seed.
+            self._previous_H = H
         return HomographyEstimate(offset, sigma, "ok", n_in, n_matches), (kind, ref_idx[use])
+
+    def _homography_from_tracks(self, ref: _Reference, frame: _Frame,
+                                seed_H: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], int] | None:
+        """(``seed_H``, LK tracks seeded by it, track count), or None when too few tracks stay within the RANSAC
+        threshold of ``seed_H`` (the camera moved since the frame that gave it: the descriptors must re-seed)."""
+        cfg = self.config
+        tracks = self._track(ref, frame, seed_H)
+        if tracks is None or len(tracks[0]) < 2 * cfg.min_inliers:
+            return None
+        idx, p_cur = tracks
+        p_h = cv2.perspectiveTransform(ref.corners[idx][None], seed_H)[0]
+        close = np.linalg.norm(p_h - p_cur, axis=1) < cfg.ransac_threshold_px / frame.scale
+        if close.sum() < max(2 * cfg.min_inliers, cfg.min_inlier_fraction * len(idx)):
+            return None
+        return seed_H, tracks, len(idx)
 
     # ------------------------------------------------------------------ features
 
@@ -450,13 +489,17 @@ class HomographyEstimator:
         """uint8 mask at processing scale: 255 on static structure (below the sky line, outside padded boxes)."""
         cfg = self.config
         wp, hp = size_proc
-        # Ego z of the unit ray of each pixel: sin(elevation). Linear in (u, v) before normalisation.
-        u_in = (np.arange(wp, dtype=np.float64) + 0.5) / scale - 0.5
-        v_in = (np.arange(hp, dtype=np.float64) + 0.5) / scale - 0.5
-        m = T[:3, :3].T @ np.linalg.inv(K)  # pixel (u, v, 1) -> ego ray
-        rx = m[:, 0][:, None, None] * u_in[None, None, :] + m[:, 1][:, None, None] * v_in[None, :, None] + m[:, 2][:, None, None]
-        elevation = np.arcsin(np.clip(rx[2] / np.linalg.norm(rx, axis=0), -1.0, 1.0))
-        mask = np.where(elevation < math.radians(cfg.sky_margin_deg), 255, 0).astype(np.uint8)
+        key = (wp, hp, scale, K.tobytes(), T.tobytes())
+        if self._sky_cache is None or self._sky_cache[0] != key:  # the same for every frame of one calibration
+            # Ego z of the unit ray of each pixel: sin(elevation). Linear in (u, v) before normalisation.
+            u_in = (np.arange(wp, dtype=np.float64) + 0.5) / scale - 0.5
+            v_in = (np.arange(hp, dtype=np.float64) + 0.5) / scale - 0.5
+            m = T[:3, :3].T @ np.linalg.inv(K)  # pixel (u, v, 1) -> ego ray
+            rx = (m[:, 0][:, None, None] * u_in[None, None, :] + m[:, 1][:, None, None] * v_in[None, :, None]
+                  + m[:, 2][:, None, None])
+            elevation = np.arcsin(np.clip(rx[2] / np.linalg.norm(rx, axis=0), -1.0, 1.0))
+            self._sky_cache = (key, np.where(elevation < math.radians(cfg.sky_margin_deg), 255, 0).astype(np.uint8))
+        mask = self._sky_cache[1].copy()
         if boxes_2d is not None and len(boxes_2d):
             boxes = np.asarray(boxes_2d, np.float64).reshape(-1, 4)
             pad_u = cfg.box_padding_px + cfg.box_padding_frac * (boxes[:, 2] - boxes[:, 0])
@@ -469,7 +512,9 @@ class HomographyEstimator:
                 cv2.rectangle(mask, a, b, 0, thickness=-1)
         return mask
 
-    def _features(self, image: np.ndarray, K: np.ndarray, T: np.ndarray, boxes_2d: np.ndarray | None) -> _Frame:
+    def _features(self, image: np.ndarray, K: np.ndarray, T: np.ndarray, boxes_2d: np.ndarray | None,
+                  describe: bool = True) -> _Frame:
+        """Grey image, static mask, texture and (``describe``) keypoints with descriptors of one frame."""
         height, width = image.shape[:2]
         scale = min(1.0, self.config.max_image_side / max(width, height))
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
@@ -489,6 +534,8 @@ class HomographyEstimator:
         texture = float(np.abs(lap)[inside].mean())
         if texture < self.config.min_texture:
             return _Frame(np.zeros((0, 2)), None, texture, scale, (width, height))
+        if not describe:
+            return _Frame(np.zeros((0, 2)), None, texture, scale, (width, height), gray, mask)
         keypoints, descriptors = self._detector().detectAndCompute(gray, mask)
         if not keypoints or descriptors is None:
             return _Frame(np.zeros((0, 2)), None, texture, scale, (width, height), gray, mask)
