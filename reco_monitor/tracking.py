@@ -16,7 +16,8 @@ Per channel (region near / far / both = mean of the two, times axis; 18 channels
    filtered value - level.
 3. **Settled level**: a winsorised running mean of the filtered values that restarts whenever the level
    leaves it by more than ``segment_k`` sigmas; it is what a persistent episode reports (precise once the
-   camera has stopped moving).
+   camera has stopped moving), except that a segment younger than ``hold_s`` (a wobble at the end of the log)
+   does not replace the last one since the episode's onset that held that long (if it ended within ``hold_s``).
 4. **Noise sigma** per channel: from the first differences of the filtered values in the reference period
    (lower quartile of ``|diff|``, so a jitter burst inside the reference inflates it little).
 
@@ -288,6 +289,12 @@ class DriftTracker:
         # settled level (winsorised running mean that restarts on level changes)
         self._seg_sum = np.zeros(_NCH)
         self._seg_n = np.zeros(_NCH)
+        self._seg_t0 = np.full(_NCH, np.nan)  # when the current segment began
+        # the last segment that lasted at least hold_s (what a short wobble at the end must not replace)
+        self._stable_sum = np.zeros(_NCH)
+        self._stable_n = np.zeros(_NCH)
+        self._stable_t0 = np.full(_NCH, np.nan)
+        self._stable_end = np.full(_NCH, np.nan)
         # jitter RMS accumulators
         self._tr_sq = np.zeros(_NCH)
         self._tr_n = np.zeros(_NCH)
@@ -410,7 +417,7 @@ class DriftTracker:
         self._n_level = n_level
 
         # 3. settled level
-        self._update_segment(clean, level, sigma_level)
+        self._update_segment(t, clean, level, sigma_level)
 
         ok = np.isfinite(tr)
         warm = elapsed >= c.level_window_s
@@ -465,8 +472,9 @@ class DriftTracker:
             return np.full(_NCH, np.nan)
         return _nanmedian_cols(np.asarray(self._ref_rows))[0]
 
-    def _update_segment(self, clean: np.ndarray, level: np.ndarray, sigma_level: np.ndarray) -> None:
+    def _update_segment(self, t: float, clean: np.ndarray, level: np.ndarray, sigma_level: np.ndarray) -> None:
         c = self.config
+        self._seg_t0 = np.where(np.isnan(self._seg_t0), t, self._seg_t0)
         have = self._seg_n > 0
         mean = np.where(have, self._seg_sum / np.maximum(self._seg_n, 1), np.nan)
         sig = self._sigma
@@ -480,17 +488,33 @@ class DriftTracker:
         spread = c.segment_k * np.sqrt(sigma_level**2 + sig**2 / np.maximum(self._seg_n, 1))
         restart = np.isfinite(spread) & np.isfinite(level) & (np.abs(level - mean) > spread)
         if restart.any():
+            held = restart & (t - self._seg_t0 >= c.hold_s)
+            self._stable_sum = np.where(held, self._seg_sum, self._stable_sum)
+            self._stable_n = np.where(held, self._seg_n, self._stable_n)
+            self._stable_t0 = np.where(held, self._seg_t0, self._stable_t0)
+            self._stable_end = np.where(held, t, self._stable_end)
             w = self._levelw.array()
             fin = np.isfinite(w)
             self._seg_sum = np.where(restart, np.where(fin, w, 0.0).sum(axis=0), self._seg_sum)
             self._seg_n = np.where(restart, fin.sum(axis=0), self._seg_n)
+            self._seg_t0 = np.where(restart, self._levelw.t[0], self._seg_t0)
 
-    def _settled(self, ch: int) -> tuple[float, float]:
-        """Settled level minus reference of channel ``ch`` and its 1-sigma uncertainty."""
-        n = self._seg_n[ch]
+    def _settled(self, ch: int, since_s: float = -math.inf) -> tuple[float, float]:
+        """Settled level minus reference of channel ``ch`` and its 1-sigma uncertainty.
+
+        The current segment's, unless it is younger than ``hold_s`` and a segment that held at least that long
+        began at or after ``since_s`` (the episode's onset) and ended less than ``hold_s`` ago: a wobble at the
+        end of a log then does not replace the level the camera sat at.
+        """
+        n, total = self._seg_n[ch], self._seg_sum[ch]
+        hold = self.config.hold_s
+        recent = self._t_last is not None and self._t_last - self._stable_end[ch] < hold
+        young = self._t_last is not None and self._t_last - self._seg_t0[ch] < hold
+        if young and recent and self._stable_n[ch] > 0 and self._stable_t0[ch] >= since_s:
+            n, total = self._stable_n[ch], self._stable_sum[ch]
         if n <= 0:
             return float("nan"), float("nan")
-        mean = self._seg_sum[ch] / n
+        mean = total / n
         sig = self._sigma[ch] if np.isfinite(self._sigma[ch]) else 0.0
         return float(mean - self._ref[ch]), float(math.hypot(sig / math.sqrt(n), self._ref_sigma[ch]))
 
@@ -590,8 +614,8 @@ class DriftTracker:
         self._alerts_for_axes(t, dev, thr)
 
     def _refresh_level(self, ep: _RawEpisode, ch: int) -> None:
-        ep.level, ep.level_sigma = self._settled(ch)
-        ep.level_both, ep.level_both_sigma = self._settled(2 * _NA + ep.axis)
+        ep.level, ep.level_sigma = self._settled(ch, ep.start_s)
+        ep.level_both, ep.level_both_sigma = self._settled(2 * _NA + ep.axis, ep.start_s)
 
     def _confirm(self, ch: int, t: float, dev: float, thr: float) -> None:
         region, axis = divmod(ch, _NA)

@@ -203,7 +203,7 @@ def test_a_sequence_is_tracked_from_the_previous_frame_without_descriptors_and_g
     tracked, described_tracked = estimates(True)
     every_frame, described_every = estimates(False)
     assert described_every == len(frames)
-    assert described_tracked <= 3  # the first frame, the jump, and at most one re-seed on the way
+    assert described_tracked <= 5  # the first frame, the jump, and a few re-seeds as the camera moves away
     for a, b in zip(tracked, every_frame):  # as close as the estimator's own 1-sigma floor (0.02 deg / 0.05 m)
         assert a.ok and b.ok
         np.testing.assert_allclose(a.offset[:3], b.offset[:3], atol=0.02)

@@ -138,6 +138,16 @@ def test_step_is_persistent(tolerances, axis, amount, tol):
     assert times == sorted(times)
 
 
+def test_a_wobble_at_the_end_of_the_log_does_not_replace_the_settled_level(tolerances):
+    t, near, far = noisy_series(60.0, seed=8, outlier_rate=0.0)
+    add(near, far, YAW, np.where(t >= 20.0, 1.0, 0.0))
+    add(near, far, YAW, np.where(t >= 58.0, 0.6, 0.0))  # the last 2 s: the estimates wander off
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+    found = [e for e in only(tracker.episodes, "persistent") if e.axis == "yaw"]
+    assert len(found) == 1
+    assert found[0].level == pytest.approx(1.0, abs=0.1)  # where it sat for 38 s, not the last 2 s
+
+
 def test_explicit_reference_from_an_earlier_run(tolerances):
     t, near, far = noisy_series(60.0, seed=3)
     first = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=20.0), tolerances)

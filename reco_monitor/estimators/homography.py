@@ -88,6 +88,9 @@ class HomographyConfig:
     lk_levels: int = 2  # LK pyramid levels above the seed (the homography already brings tracks within a few px)
     lk_fb_max_px: float = 0.25  # forward-backward error allowed, processing pixels
     track_from_previous: bool = True  # after an ok frame, seed LK with its homography and skip the descriptors
+    track_min_agreement: float = 0.95  # ... while the share of tracks within the RANSAC threshold of that
+    # homography stays at least this fraction of what it was when the descriptors gave it (a height step moves
+    # the near ground off it while far structure stays: gated by a stale homography the fit reads pitch)
     blur_sigma_px: float = 0.0  # Gaussian pre-blur of the processing image (aliased edges, sensor noise), processing px
     # --- masks
     sky_margin_deg: float = 1.0  # features whose ray points more than this above the horizon are dropped (sky, clouds)
@@ -258,7 +261,9 @@ class HomographyEstimator:
     def __init__(self, config: HomographyConfig | None = None):
         self.config = config or HomographyConfig()
         self._reference: _Reference | None = None
-        self._previous_H: np.ndarray | None = None  # homography of the last ok frame (seeds the next one's tracks)
+        # (homography, share of tracks within the RANSAC threshold of it when the descriptors gave it) of the
+        # last ok frame: seeds and gates the next frame's tracks
+        self._previous_H: tuple[np.ndarray, float] | None = None
         self._sky_cache: tuple | None = None  # (image size, scale, K, T) -> sky mask of that calibration
         feature = self.config.feature_type
         self._feature = feature
@@ -366,9 +371,10 @@ class HomographyEstimator:
             frame = self._features(image, K, T, boxes_2d, describe=False)
             if frame.texture < cfg.min_texture or frame.texture < cfg.min_sharpness_ratio * ref.frame.texture:
                 return HomographyEstimate.failed("low_texture"), None
-            tracked = self._homography_from_tracks(ref, frame, previous_H)
+            tracked = self._homography_from_tracks(ref, frame, *previous_H)
         if tracked is not None:
             H, tracks, n_matches = tracked
+            agreement = previous_H[1]
             thr = cfg.ransac_threshold_px / frame.scale
         else:
             frame = self._features(image, K, T, boxes_2d)
@@ -408,6 +414,8 @@ class HomographyEstimator:
             rays, inv_depth = ref.corner_rays[ref_idx], ref.corner_inv_depth[ref_idx]
             p_h = cv2.perspectiveTransform(ref.corners[ref_idx][None], H)[0]
             use = np.linalg.norm(p_h - p_cur, axis=1) < thr
+            if tracked is None:
+                agreement = float(use.mean())
             if use.sum() < cfg.min_inliers:
                 return HomographyEstimate.failed("too_few_inliers", n_matches, int(use.sum())), None
         d = np.concatenate([seed, np.zeros(3)])
@@ -456,13 +464,14 @@ class HomographyEstimator:
             # The next frame is tracked and gated with this same homography (not one refitted to the final
             # inliers: the 6-DoF fit's weak axes, roll above all, depend on which tracks start in its inlier
             # set); once the camera has moved more than the RANSAC threshold the descriptors re-seed.
-            self._previous_H = H
+            self._previous_H = (H, agreement)
         return HomographyEstimate(offset, sigma, "ok", n_in, n_matches), (kind, ref_idx[use])
 
-    def _homography_from_tracks(self, ref: _Reference, frame: _Frame,
-                                seed_H: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], int] | None:
-        """(``seed_H``, LK tracks seeded by it, track count), or None when too few tracks stay within the RANSAC
-        threshold of ``seed_H`` (the camera moved since the frame that gave it: the descriptors must re-seed)."""
+    def _homography_from_tracks(self, ref: _Reference, frame: _Frame, seed_H: np.ndarray, agreement: float
+                                ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], int] | None:
+        """(``seed_H``, LK tracks seeded by it, track count), or None when fewer tracks stay within the RANSAC
+        threshold of ``seed_H`` than ``track_min_agreement`` of the share ``agreement`` they had when the
+        descriptors gave it (the camera moved since: the descriptors must re-seed)."""
         cfg = self.config
         tracks = self._track(ref, frame, seed_H)
         if tracks is None or len(tracks[0]) < 2 * cfg.min_inliers:
@@ -470,7 +479,7 @@ class HomographyEstimator:
         idx, p_cur = tracks
         p_h = cv2.perspectiveTransform(ref.corners[idx][None], seed_H)[0]
         close = np.linalg.norm(p_h - p_cur, axis=1) < cfg.ransac_threshold_px / frame.scale
-        if close.sum() < max(2 * cfg.min_inliers, cfg.min_inlier_fraction * len(idx)):
+        if close.sum() < max(2 * cfg.min_inliers, cfg.track_min_agreement * agreement * len(idx)):
             return None
         return seed_H, tracks, len(idx)
 
