@@ -427,7 +427,9 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
     if reference_path:
         try:
             earlier = json.loads(Path(reference_path).read_text())
-            reference = {name: cam["reference"] for name, cam in earlier["cameras"].items() if "reference" in cam}
+            # a fused / homography run's own levels are relative to its first frame: take the model's
+            key = "reference" if earlier.get("estimator", "reco") == "reco" else "model_reference"
+            reference = {name: cam[key] for name, cam in earlier["cameras"].items() if cam.get(key)}
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise UserError(f"{reference_path}: not a reco-monitor summary.json ({exc})") from None
     from reco_monitor.logs import open_log

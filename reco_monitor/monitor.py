@@ -294,6 +294,20 @@ def monitor_log(
                          list(getattr(rerun, "warnings", []) or []), damage)
 
 
+def _model_reference(rows, camera: str, start_s: float, reference_s: float) -> dict | None:
+    """RECO's own reference levels (medians of its near/far offsets over the reference window of the camera's
+    calibration starting at ``start_s``), in the form ``DriftTracker(reference=...)`` takes; None without any."""
+    near = [r.model_near for r in rows if r.camera == camera and r.model_near is not None
+            and start_s <= r.t_s < start_s + reference_s]
+    far = [r.model_far for r in rows if r.camera == camera and r.model_far is not None
+           and start_s <= r.t_s < start_s + reference_s]
+    if not near or not far:
+        return None
+    levels = {"near": np.nanmedian(np.stack(near), axis=0), "far": np.nanmedian(np.stack(far), axis=0)}
+    levels["both"] = np.nanmedian(0.5 * (np.stack(near) + np.stack(far)), axis=0)
+    return {region: {axis: float(v[a]) for a, axis in enumerate(AXES)} for region, v in levels.items()}
+
+
 def summary_dict(result: MonitorResult) -> dict:
     """summary.json: per camera frame counts, verdict, jitter RMS, persistent offsets with uncertainty, onset."""
     run = result.run
@@ -326,6 +340,8 @@ def summary_dict(result: MonitorResult) -> dict:
                 "nominal_extrinsic": seg.T_nominal.tolist(),
                 "reference": seg.tracker.reference_level(),
             })
+            if run.estimator != "reco":  # what a later --reference run (on the model alone) must start from
+                entry["model_reference"] = _model_reference(run.rows, name, seg.start_s, result.reference_s)
             if entry["verdict"] == "drift":
                 entry["corrected_extrinsic"] = seg.corrected_extrinsic().tolist()
         cameras[name] = entry

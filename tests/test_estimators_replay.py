@@ -146,3 +146,25 @@ def test_cli_replay_takes_the_estimator(checkpoint, step_log, tmp_path):
                                     str(tmp_path / "r2"), "--no-rerun", "-q", "--estimator", "fused", "--reference",
                                     str(out / "summary.json")])
     assert bad.exit_code == 1 and "--reference needs --estimator reco" in bad.output
+
+
+def test_cli_replay_defaults_to_fused_and_to_reco_with_an_earlier_reference(checkpoint, step_log, tmp_path):
+    import json
+
+    base = ["replay", str(step_log), "--checkpoint", str(checkpoint), "--no-rerun", "-q", "--threads", "1"]
+    first = CliRunner().invoke(main, base + ["--out", str(tmp_path / "a")])
+    assert first.exit_code == 0, first.output
+    assert "(fused)" in first.output
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert summary["estimator"] == "fused" and summary["estimator_seconds"] > 0
+    # an earlier run's reference levels are the model's (from the calibration): the model alone follows them
+    again = CliRunner().invoke(main, base + ["--out", str(tmp_path / "b"), "--reference",
+                                             str(tmp_path / "a" / "summary.json")])
+    assert again.exit_code == 0, again.output
+    assert "(reco)" in again.output
+    later = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert later["estimator"] == "reco"
+    # ... from the model's own levels in the fused run's summary, not the fusion's (relative to frame 0)
+    model_reference = summary["cameras"]["cam0"]["model_reference"]
+    for region in ("near", "far"):
+        assert later["cameras"]["cam0"]["reference"][region] == pytest.approx(model_reference[region])
