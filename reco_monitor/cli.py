@@ -600,9 +600,11 @@ def _print_fleet(table) -> None:
 @click.option("--no-rerun", is_flag=True, help="No Rerun recordings.")
 @click.option("--overwrite", is_flag=True, help="Replace results already in the fleet folder.")
 @click.option("--threads", type=click.IntRange(1), default=1, show_default=True, help="Torch threads per worker.")
+@click.option("--estimator", type=click.Choice(["reco", "homography", "fused"]), default="fused", show_default=True,
+              help="As in reco-monitor replay.")
 @click.option("-q", "--quiet", is_flag=True, help="No line per finished job.")
 def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_rerun, overwrite, threads,
-          quiet) -> None:
+          estimator, quiet) -> None:
     """Replay many logs in parallel and summarise every camera in one table.
 
     INPUTS are .mcap logs and folders of them. Each job (a camera of a log, or a log with --per-log) is a
@@ -613,6 +615,8 @@ def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_reru
     input.
     """
     from reco_monitor.fleet import SUMMARY_CSV, SUMMARY_PARQUET, FleetError, run_fleet
+    from reco_monitor.monitor import MonitorOptions
+    from reco_monitor.replay import ReplayOptions
 
     if address and engine != "ray":
         raise UserError("--address needs --engine ray")
@@ -625,7 +629,8 @@ def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_reru
     try:
         table = run_fleet([Path(p) for p in inputs], Path(out), Path(checkpoint) if checkpoint else None,
                           engine=engine, workers=workers, address=address, per_camera=per_camera,
-                          rerun=not no_rerun, on_job_done=on_job_done, threads=threads, overwrite=overwrite)
+                          rerun=not no_rerun, on_job_done=on_job_done, threads=threads, overwrite=overwrite,
+                          options=MonitorOptions(ReplayOptions(estimator=estimator)))
     except FleetError as exc:
         raise UserError(str(exc)) from None
     _print_fleet(table)

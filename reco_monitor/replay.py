@@ -29,13 +29,14 @@ unchanged, and RECO always runs (its detections are an output, and they mask mov
   errors are mostly slow (scene and traffic dependent) and it may under-report a change, which its noise
   in a calm reference window cannot show, while true camera vibration, which both see, inflates any noise
   measured on one series alone. Disagreements older than :data:`DISAGREEMENT_MAX_AGE_S` are forgotten.
-  Where the homography fails (NaN) on an axis it has measured in at least :data:`MIN_NOISE_SAMPLES` of the
-  recent frames, the frame is NaN on that axis, as in the homography's own series: RECO's errors are
-  correlated with real changes (on the bundled sites it reads part of a height change as pitch), which its
-  agreement in calm frames cannot reveal, and a tracker fed the better estimator's sparse frames does better
-  than one fed gaps filled with a worse one (measured on the bundled drift-z log: a false pitch drift). RECO
-  alone carries the axes the homography has not measured for :data:`DISAGREEMENT_MAX_AGE_S` (unobservable
-  translations, a scene that lost its texture). Where the two agree, RECO lowers the noise.
+  Where the homography fails (NaN) on an axis it has measured within the last :data:`DISAGREEMENT_MAX_AGE_S`
+  (or the calibration is younger than that), the frame is NaN on that axis, as in the homography's own
+  series: RECO's errors are correlated with real changes (on the bundled sites it reads part of a height
+  change as pitch), which its agreement in calm frames cannot reveal, and a tracker fed the better
+  estimator's sparse frames does better than one fed gaps filled with a worse one (measured: a false pitch
+  drift on the bundled drift-z log, a yaw drift lost in the dark). RECO alone carries the axes the
+  homography has not measured for that long (unobservable translations, a scene that lost its texture).
+  Where the two agree, RECO lowers the noise.
 
 The reference window is the tracker's (``ReplayOptions.reference_s``; ``monitor_log`` passes its own, and
 without one it is ``min(60 s, a quarter of the log)``). A resumed run with a classical estimator recomputes
@@ -442,6 +443,8 @@ class _ClassicalCamera:
         self.hom = _ReferenceStats(6, reference_s)
         self.disagreement: deque = deque(maxlen=DISAGREEMENT_FRAMES)  # (t_s, (12,) RECO - homography, relative)
         self.last_hom_sigma = np.full(12, np.nan)  # the homography's calibrated sigma when it last estimated
+        self.first_t: float | None = None  # this calibration's first frame
+        self.last_informed_t = np.full(12, np.nan)  # when the homography last measured each channel
 
     def step(self, p: _Prepared, reco_near: np.ndarray, reco_far: np.ndarray,
              detections: dict | None) -> tuple[np.ndarray, np.ndarray, str]:
@@ -460,6 +463,8 @@ class _ClassicalCamera:
         if self.estimator == "homography":
             return est.offset.copy(), est.offset.copy(), est.status
         t = p.frame.t_s
+        if self.first_t is None:
+            self.first_t = t
         reco = np.concatenate([np.asarray(reco_near, np.float64), np.asarray(reco_far, np.float64)])
         self.reco.push(t, reco)
         if est.ok:
@@ -470,11 +475,19 @@ class _ClassicalCamera:
         reco_sigma = self.reco.sigma
         informed = np.isfinite(hom_rel) & np.isfinite(hom_sigma)
         self.last_hom_sigma = np.where(informed, hom_sigma, self.last_hom_sigma)
+        self.last_informed_t = np.where(informed, t, self.last_informed_t)
+        # A frame the homography could not measure stays a gap, unless it has not measured that channel for
+        # DISAGREEMENT_MAX_AGE_S (since this calibration's first frame, if never): RECO's errors come with real
+        # changes (it reads pitch as height and the reverse), which agreement in calm frames cannot reveal,
+        # and the tracker copes with sparse frames.
+        unmeasured_s = t - np.where(np.isfinite(self.last_informed_t), self.last_informed_t, self.first_t)
+        reco_rel = np.where(~informed & (unmeasured_s < DISAGREEMENT_MAX_AGE_S), np.nan, reco_rel)
         both = np.isfinite(reco_rel) & informed
         if both.any():
             self.disagreement.append((t, np.where(both, reco_rel - hom_rel, np.nan)))
         while self.disagreement and t - self.disagreement[0][0] > DISAGREEMENT_MAX_AGE_S:
             self.disagreement.popleft()
+        proven = np.zeros(12, dtype=bool)
         if self.disagreement:
             d = np.stack([row for _, row in self.disagreement])
             # robust RMS about zero (wander and bias count), over the long window and the last few frames
@@ -485,10 +498,11 @@ class _ClassicalCamera:
             measured = np.fmax(np.fmax(np.sqrt(np.clip(rms ** 2 - h2, 0.0, None)), 0.5 * rms), self.reco.noise)
             measured_ok = enough & np.isfinite(measured) & (measured > 0)
             reco_sigma = np.where(measured_ok, measured, reco_sigma)
-            # A frame the homography could not measure stays a gap on the axes it has recently measured:
-            # RECO's errors are correlated with real changes (it reads pitch as height and the reverse), which
-            # agreement in calm frames cannot reveal, and the tracker copes with sparse frames.
-            reco_rel = np.where(enough & ~informed, np.nan, reco_rel)
+            proven = measured_ok & informed & (measured <= hom_sigma)
+        # Where the homography measures, RECO joins only on the channels where it has recently been measured
+        # to be at least as good: averaged in at a third of the weight, a RECO that reads a height step as
+        # 0.2 deg of pitch is still enough to lift a homography at 0.1 deg over the tolerance.
+        reco_rel = np.where(informed & ~proven, np.nan, reco_rel)
         near, _ = fuse([(reco_rel[:6], reco_sigma[:6]), (hom_rel[:6], hom_sigma[:6])])
         far, _ = fuse([(reco_rel[6:], reco_sigma[6:]), (hom_rel[6:], hom_sigma[6:])])
         return near, far, est.status

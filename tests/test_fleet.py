@@ -8,6 +8,8 @@ the fleet table and its files, the CLI.
 
 from __future__ import annotations
 
+import json
+
 import sys
 
 import pandas as pd
@@ -185,6 +187,11 @@ def test_cli_fleet_prints_the_table(tiny_checkpoint, logs_dir, tmp_path):
     assert lines[header + 2].split()[:3] == ["-", "broken", "error"]
     assert "error: " in result.output and "broken.mcap" in result.output and "1 failed job" in result.output
     assert (out / "beta" / "north" / "estimates.parquet").exists() and (out / SUMMARY_CSV).exists()
+    assert json.loads((out / "beta" / "north" / "summary.json").read_text())["estimator"] == "fused"  # default
+    model_only = CliRunner().invoke(main, args[:3] + ["--out", str(tmp_path / "reco"), *args[5:],
+                                                      "--estimator", "reco"])
+    assert model_only.exit_code == 0, model_only.output
+    assert json.loads((tmp_path / "reco" / "beta" / "north" / "summary.json").read_text())["estimator"] == "reco"
     again = CliRunner().invoke(main, args)
     assert again.exit_code == 1 and "already hold results" in again.output and "Traceback" not in again.output
     bad = CliRunner().invoke(main, ["fleet", str(logs_dir), "--out", str(out), "--address", "auto"])

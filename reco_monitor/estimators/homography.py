@@ -365,9 +365,9 @@ class HomographyEstimator:
         previous_H, self._previous_H = self._previous_H, None  # set again below if this frame is ok
         tracked = None
         if previous_H is not None:
-            # The camera barely moves between frames: the last frame's homography seeds LK tracks of the
-            # reference corners, and those tracks give this frame's homography, without descriptors (SIFT
-            # detection and matching are most of the cost). Any failure falls back to the descriptor path.
+            # The camera barely moves between frames: the last frame's homography seeds and gates LK tracks of
+            # the reference corners, without descriptors (SIFT detection and matching are most of the cost).
+            # Too few tracks agreeing with it, or any failure, falls back to the descriptor path.
             frame = self._features(image, K, T, boxes_2d, describe=False)
             if frame.texture < cfg.min_texture or frame.texture < cfg.min_sharpness_ratio * ref.frame.texture:
                 return HomographyEstimate.failed("low_texture"), None
@@ -463,7 +463,7 @@ class HomographyEstimator:
         if cfg.track_from_previous and kind == "lk":
             # The next frame is tracked and gated with this same homography (not one refitted to the final
             # inliers: the 6-DoF fit's weak axes, roll above all, depend on which tracks start in its inlier
-            # set); once the camera has moved more than the RANSAC threshold the descriptors re-seed.
+            # set); once fewer tracks agree with it (track_min_agreement) the descriptors seed again.
             self._previous_H = (H, agreement)
         return HomographyEstimate(offset, sigma, "ok", n_in, n_matches), (kind, ref_idx[use])
 
