@@ -36,7 +36,10 @@ unchanged, and RECO always runs (its detections are an output, and they mask mov
   estimator's sparse frames does better than one fed gaps filled with a worse one (measured: a false pitch
   drift on the bundled drift-z log, a yaw drift lost in the dark). RECO alone carries the axes the
   homography has not measured for that long (unobservable translations, a scene that lost its texture).
-  Where the two agree, RECO lowers the noise.
+  Where the homography measures, RECO joins the average only on the channels where its measured sigma is at
+  most the homography's (there it lowers the noise); elsewhere the homography's value stands alone (RECO at
+  a third of the weight, reading a height step as 0.2 deg of pitch, lifted a homography at 0.1 deg over the
+  tolerance on the compare height-step scenario).
 
 The reference window is the tracker's (``ReplayOptions.reference_s``; ``monitor_log`` passes its own, and
 without one it is ``min(60 s, a quarter of the log)``). A resumed run with a classical estimator recomputes
@@ -462,16 +465,24 @@ class _ClassicalCamera:
         est = self.homography.estimate(image, K, T, boxes)
         if self.estimator == "homography":
             return est.offset.copy(), est.offset.copy(), est.status
-        t = p.frame.t_s
+        near, far = self.combine(p.frame.t_s, reco_near, reco_far, est.offset, est.sigma if est.ok else None)
+        return near, far, est.status
+
+    def combine(self, t: float, reco_near: np.ndarray, reco_far: np.ndarray, hom_offset: np.ndarray,
+                hom_sigma_reported: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The fused (near, far) of one frame from RECO's offsets and the homography's (display units; the
+        homography's reported sigma, or None where it failed); see the module docstring."""
         if self.first_t is None:
             self.first_t = t
         reco = np.concatenate([np.asarray(reco_near, np.float64), np.asarray(reco_far, np.float64)])
         self.reco.push(t, reco)
-        if est.ok:
-            self.hom.push(t, est.offset)
+        if hom_sigma_reported is not None:
+            self.hom.push(t, hom_offset)
+        else:
+            hom_offset, hom_sigma_reported = np.full(6, np.nan), np.full(6, np.inf)
         reco_rel = reco - self.reco.level
-        hom_rel = np.tile(est.offset - self.hom.level, 2)
-        hom_sigma = np.tile(np.asarray(HOMOGRAPHY_SIGMA_SCALE) * est.sigma, 2)
+        hom_rel = np.tile(np.asarray(hom_offset, np.float64) - self.hom.level, 2)
+        hom_sigma = np.tile(np.asarray(HOMOGRAPHY_SIGMA_SCALE) * np.asarray(hom_sigma_reported, np.float64), 2)
         reco_sigma = self.reco.sigma
         informed = np.isfinite(hom_rel) & np.isfinite(hom_sigma)
         self.last_hom_sigma = np.where(informed, hom_sigma, self.last_hom_sigma)
@@ -505,7 +516,7 @@ class _ClassicalCamera:
         reco_rel = np.where(informed & ~proven, np.nan, reco_rel)
         near, _ = fuse([(reco_rel[:6], reco_sigma[:6]), (hom_rel[:6], hom_sigma[:6])])
         far, _ = fuse([(reco_rel[6:], reco_sigma[6:]), (hom_rel[6:], hom_sigma[6:])])
-        return near, far, est.status
+        return near, far
 
 
 def _reference_window(options: ReplayOptions, reader: LogReader) -> float:

@@ -49,3 +49,56 @@ def test_a_single_estimate_passes_through_and_shapes_are_checked():
     np.testing.assert_array_equal(sigma, s)
     with pytest.raises(ValueError):
         fuse([(np.zeros(6), np.ones(6)), (np.zeros(3), np.ones(3))])
+
+
+# ----------------------------------------------------------------------------- the replay's fused estimator
+
+PITCH, YAW = 1, 2
+REPORTED = np.full(6, 0.02)  # the homography's reported 1-sigma (its floor at the network size)
+
+
+def fused_camera(reference_s=10.0):
+    from reco_monitor.replay import _ClassicalCamera
+    from reco_monitor.estimators import HomographyConfig
+
+    return _ClassicalCamera("fused", HomographyConfig(), reference_s, np.eye(3), np.eye(4))
+
+
+def feed(camera, t, reco, hom, hom_ok=True):
+    near, far = camera.combine(t, reco, reco + 0.01, hom, REPORTED if hom_ok else None)
+    return near
+
+
+def test_a_reco_that_reads_a_height_step_as_pitch_does_not_move_the_homography_s_pitch():
+    rng = np.random.default_rng(0)
+    camera, out = fused_camera(), []
+    for i in range(300):
+        t = 0.1 * i
+        step = t >= 15.0
+        reco = rng.normal(0, 0.01, 6) + (0.2 if step else 0.0) * np.eye(6)[PITCH] + 0.5  # RECO: a constant bias
+        hom = rng.normal(0, 0.002, 6) + (0.1 if step else 0.0) * np.eye(6)[PITCH]
+        out.append((t, feed(camera, t, reco, hom)[PITCH], hom[PITCH]))
+    after = np.array([(f, h) for t, f, h in out if t >= 17.0])
+    np.testing.assert_allclose(after[:, 0], after[:, 1] - np.median([h for t, _, h in out if t < 10]), atol=0.01)
+
+
+def test_where_reco_is_as_good_as_the_homography_it_is_averaged_in():
+    rng = np.random.default_rng(1)
+    camera, diff = fused_camera(), []
+    for i in range(200):
+        t = 0.1 * i
+        reco, hom = rng.normal(0, 0.005, 6), rng.normal(0, 0.005, 6)
+        fused = feed(camera, t, reco, hom)
+        diff.append(abs(fused[PITCH] - (hom[PITCH] - camera.hom.level[PITCH])))
+    assert np.median(diff[-50:]) > 1e-4  # not the homography's value alone
+
+
+def test_a_failed_homography_frame_is_a_gap_until_the_homography_has_been_gone_30_s():
+    rng = np.random.default_rng(2)
+    camera = fused_camera()
+    for i in range(200):  # 20 s measured
+        feed(camera, 0.1 * i, rng.normal(0, 0.01, 6), rng.normal(0, 0.002, 6))
+    lost = [feed(camera, 20.0 + 0.1 * i, 0.3 + rng.normal(0, 0.01, 6), np.full(6, np.nan), hom_ok=False)
+            for i in range(400)]
+    assert np.all(np.isnan(lost[0])) and np.all(np.isnan(lost[290]))  # 29 s after the last measurement
+    assert lost[-1][YAW] == pytest.approx(0.3, abs=0.05)  # 40 s without it: RECO (relative to its reference)

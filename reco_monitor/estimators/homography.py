@@ -91,6 +91,9 @@ class HomographyConfig:
     track_min_agreement: float = 0.95  # ... while the share of tracks within the RANSAC threshold of that
     # homography stays at least this fraction of what it was when the descriptors gave it (a height step moves
     # the near ground off it while far structure stays: gated by a stale homography the fit reads pitch)
+    track_seed_deg: float = 0.2  # a frame found by the descriptors seeds tracking only if its offset is this close
+    track_seed_m: float = 0.1  # ... (and this close in translation) to the previous ok frame's: one wrong
+    # solution (a plane of unmasked traffic) then stays a lone outlier instead of being tracked for a second
     blur_sigma_px: float = 0.0  # Gaussian pre-blur of the processing image (aliased edges, sensor noise), processing px
     # --- masks
     sky_margin_deg: float = 1.0  # features whose ray points more than this above the horizon are dropped (sky, clouds)
@@ -264,6 +267,7 @@ class HomographyEstimator:
         # (homography, share of tracks within the RANSAC threshold of it when the descriptors gave it) of the
         # last ok frame: seeds and gates the next frame's tracks
         self._previous_H: tuple[np.ndarray, float] | None = None
+        self._last_offset: np.ndarray | None = None  # offset (display units) of the last ok frame
         self._sky_cache: tuple | None = None  # (image size, scale, K, T) -> sky mask of that calibration
         feature = self.config.feature_type
         self._feature = feature
@@ -306,6 +310,7 @@ class HomographyEstimator:
         self._reference = _Reference(frame, K, T, rays, inv_depth, np.zeros(len(rays), np.int64),
                                      corners, c_rays, c_inv, np.zeros(len(corners), np.int64))
         self._previous_H = None
+        self._last_offset = None
 
     def update_reference(self, image: np.ndarray, K: np.ndarray, T_nominal: np.ndarray,
                          boxes_2d: np.ndarray | None = None) -> HomographyEstimate:
@@ -460,12 +465,22 @@ class HomographyEstimator:
         sigma[unobservable] = np.inf
         if unobservable[:3].any():  # without the rotation nothing is trustworthy
             return HomographyEstimate.failed("degenerate", n_matches, n_in), None
-        if cfg.track_from_previous and kind == "lk":
+        if cfg.track_from_previous and kind == "lk" and (tracked is not None or self._agrees_with_last(offset)):
             # The next frame is tracked and gated with this same homography (not one refitted to the final
             # inliers: the 6-DoF fit's weak axes, roll above all, depend on which tracks start in its inlier
             # set); once fewer tracks agree with it (track_min_agreement) the descriptors seed again.
             self._previous_H = (H, agreement)
+        self._last_offset = offset
         return HomographyEstimate(offset, sigma, "ok", n_in, n_matches), (kind, ref_idx[use])
+
+    def _agrees_with_last(self, offset: np.ndarray) -> bool:
+        """Whether ``offset`` (display units) is within the seed tolerances of the last ok frame's offset."""
+        if self._last_offset is None:
+            return False
+        cfg = self.config
+        tol = np.array([cfg.track_seed_deg] * 3 + [cfg.track_seed_m] * 3)
+        diff = np.abs(offset - self._last_offset)
+        return bool(np.all(np.where(np.isfinite(diff), diff <= tol, True)))
 
     def _homography_from_tracks(self, ref: _Reference, frame: _Frame, seed_H: np.ndarray, agreement: float
                                 ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], int] | None:
