@@ -107,11 +107,13 @@ def available_cores() -> int:
 
 
 def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, work_dir=None,
-                 precision: str = "auto", estimators: tuple[str, ...] = ("fused", "reco")) -> dict:
+                 precision: str = "auto", estimators: tuple[str, ...] = ("fused", "reco"),
+                 forward_repeats: int = 6) -> dict:
     """Model forward alone vs the full replay on the same frames, soft vs none, and the tracker's cost.
 
-    Forward passes of the two variants are interleaved ``repeats`` times and the fastest of each is kept,
-    so that a noisy machine still gives meaningful ratios. CPU time (all threads) is kept beside the wall time:
+    Forward passes of the two variants are interleaved ``forward_repeats`` times and the fastest of each is
+    kept, so that a noisy machine still gives meaningful ratios (single passes vary by about 10 % here); the
+    full replays run ``repeats`` times each. CPU time (all threads) is kept beside the wall time:
     ``replay_cpu_ms_per_frame / cores`` is as fast as the replay can be on this machine, so
     ``replay_over_forward_floor`` (that bound over the forward's wall time) tells a pipeline that fails to
     overlap its work from one that has run out of cores. The full replay runs once per estimator (the first,
@@ -134,7 +136,7 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
     frames = sum(len(b[0]) for b in batches)
     _forward_seconds(model, batches[:2], "soft")  # warm-up
     soft, none, soft_cpu = [], [], []
-    for _ in range(repeats):
+    for _ in range(forward_repeats):
         wall_s, cpu_s = _forward_seconds(model, batches, "soft")
         soft.append(wall_s)
         soft_cpu.append(cpu_s)

@@ -7,7 +7,7 @@ def test_replay_benchmark_reports_ratios_and_cpu_accounting(tiny_checkpoint, tmp
     log = bench_log(tmp_path / "logs", 4.0, (320, 180))
     assert bench_log(tmp_path / "logs", 4.0, (320, 180)) == log  # simulated once, then reused
     figures = bench_replay(log, tiny_checkpoint, batch_size=4, repeats=1, work_dir=tmp_path / "work",
-                           precision="fp32")
+                           precision="fp32", forward_repeats=2)
     assert figures["frames"] == 40 and figures["frames_accounted"]
     assert figures["replay_over_forward"] > 0 and figures["soft_over_none"] > 0
     assert figures["cores"] >= 1

@@ -19,7 +19,7 @@ from reco_monitor.replay import ReplayOptions, load_replay_model
 from reco_monitor.scenario import parse_scenario
 from reco_monitor.simulate import simulate
 
-YAW_LEVEL_TOL_DEG = 0.15  # the goal; measured 0.025 and 0.032 here
+YAW_LEVEL_TOL_DEG = 0.15  # the goal; measured 0.008 and 0.017 here (fused)
 
 HEADER = """
 duration_s = 32
