@@ -35,6 +35,7 @@ The library never prints, logs to stdout or exits.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -368,23 +369,20 @@ class HomographyEstimator:
         if ref is None:
             return HomographyEstimate.failed("no_reference"), None
         previous_H, self._previous_H = self._previous_H, None  # set again below if this frame is ok
-        tracked = None
-        if previous_H is not None:
-            # The camera barely moves between frames: the last frame's homography seeds and gates LK tracks of
-            # the reference corners, without descriptors (SIFT detection and matching are most of the cost).
-            # Too few tracks agreeing with it, or any failure, falls back to the descriptor path.
-            frame = self._features(image, K, T, boxes_2d, describe=False)
-            if frame.texture < cfg.min_texture or frame.texture < cfg.min_sharpness_ratio * ref.frame.texture:
-                return HomographyEstimate.failed("low_texture"), None
-            tracked = self._homography_from_tracks(ref, frame, *previous_H)
-        if tracked is not None:
-            H, tracks, n_matches = tracked
-            agreement = previous_H[1]
-            thr = cfg.ransac_threshold_px / frame.scale
+        frame = self._prepare(image, K, T, boxes_2d)
+        if frame.texture < cfg.min_texture or frame.texture < cfg.min_sharpness_ratio * ref.frame.texture:
+            return HomographyEstimate.failed("low_texture"), None
+        thr = cfg.ransac_threshold_px / frame.scale
+        # The camera barely moves between frames: the last frame's homography seeds and gates LK tracks of the
+        # reference corners, without descriptors (SIFT detection and matching are most of the cost). Too few
+        # tracks agreeing with it falls back to the descriptor path.
+        tracks = None if previous_H is None else self._tracks_agreeing_with(ref, frame, *previous_H)
+        from_tracks = tracks is not None
+        if from_tracks:
+            H, agreement = previous_H
+            n_matches = len(tracks[0])
         else:
-            frame = self._features(image, K, T, boxes_2d)
-            if frame.texture < cfg.min_texture or frame.texture < cfg.min_sharpness_ratio * ref.frame.texture:
-                return HomographyEstimate.failed("low_texture"), None
+            frame = self._describe(frame)
             if len(frame.points) < cfg.min_features or frame.descriptors is None:
                 return HomographyEstimate.failed("too_few_features"), None
 
@@ -396,7 +394,6 @@ class HomographyEstimator:
             p_cur = frame.points[cur_idx]
 
             # Homography RANSAC (processing-scale threshold): the consistent set and the rotation seed.
-            thr = cfg.ransac_threshold_px / frame.scale
             H, mask = cv2.findHomography(p_ref, p_cur, cv2.RANSAC, thr, maxIters=cfg.ransac_max_iters,
                                          confidence=cfg.ransac_confidence)
             if H is None or mask is None or not np.all(np.isfinite(H)):
@@ -410,7 +407,7 @@ class HomographyEstimator:
             return HomographyEstimate.failed("degenerate", n_matches), None
 
         kind = "desc"
-        if tracked is None:
+        if not from_tracks:
             rays, inv_depth = ref.rays_ego[ref_idx], ref.inv_depth[ref_idx]
             use = ransac_in
         if tracks is not None and len(tracks[0]) >= 2 * cfg.min_inliers:
@@ -419,7 +416,7 @@ class HomographyEstimator:
             rays, inv_depth = ref.corner_rays[ref_idx], ref.corner_inv_depth[ref_idx]
             p_h = cv2.perspectiveTransform(ref.corners[ref_idx][None], H)[0]
             use = np.linalg.norm(p_h - p_cur, axis=1) < thr
-            if tracked is None:
+            if not from_tracks:
                 agreement = float(use.mean())
             if use.sum() < cfg.min_inliers:
                 return HomographyEstimate.failed("too_few_inliers", n_matches, int(use.sum())), None
@@ -465,7 +462,7 @@ class HomographyEstimator:
         sigma[unobservable] = np.inf
         if unobservable[:3].any():  # without the rotation nothing is trustworthy
             return HomographyEstimate.failed("degenerate", n_matches, n_in), None
-        if cfg.track_from_previous and kind == "lk" and (tracked is not None or self._agrees_with_last(offset)):
+        if cfg.track_from_previous and kind == "lk" and (from_tracks or self._agrees_with_last(offset)):
             # The next frame is tracked and gated with this same homography (not one refitted to the final
             # inliers: the 6-DoF fit's weak axes, roll above all, depend on which tracks start in its inlier
             # set); once fewer tracks agree with it (track_min_agreement) the descriptors seed again.
@@ -482,9 +479,9 @@ class HomographyEstimator:
         diff = np.abs(offset - self._last_offset)
         return bool(np.all(np.where(np.isfinite(diff), diff <= tol, True)))
 
-    def _homography_from_tracks(self, ref: _Reference, frame: _Frame, seed_H: np.ndarray, agreement: float
-                                ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], int] | None:
-        """(``seed_H``, LK tracks seeded by it, track count), or None when fewer tracks stay within the RANSAC
+    def _tracks_agreeing_with(self, ref: _Reference, frame: _Frame, seed_H: np.ndarray, agreement: float
+                              ) -> tuple[np.ndarray, np.ndarray] | None:
+        """LK tracks seeded by ``seed_H`` (as :meth:`_track`), or None when fewer of them stay within the RANSAC
         threshold of ``seed_H`` than ``track_min_agreement`` of the share ``agreement`` they had when the
         descriptors gave it (the camera moved since: the descriptors must re-seed)."""
         cfg = self.config
@@ -496,7 +493,7 @@ class HomographyEstimator:
         close = np.linalg.norm(p_h - p_cur, axis=1) < cfg.ransac_threshold_px / frame.scale
         if close.sum() < max(2 * cfg.min_inliers, cfg.track_min_agreement * agreement * len(idx)):
             return None
-        return seed_H, tracks, len(idx)
+        return tracks
 
     # ------------------------------------------------------------------ features
 
@@ -536,9 +533,12 @@ class HomographyEstimator:
                 cv2.rectangle(mask, a, b, 0, thickness=-1)
         return mask
 
-    def _features(self, image: np.ndarray, K: np.ndarray, T: np.ndarray, boxes_2d: np.ndarray | None,
-                  describe: bool = True) -> _Frame:
-        """Grey image, static mask, texture and (``describe``) keypoints with descriptors of one frame."""
+    def _features(self, image: np.ndarray, K: np.ndarray, T: np.ndarray, boxes_2d: np.ndarray | None) -> _Frame:
+        """Grey image, static mask, texture, keypoints and descriptors of one frame."""
+        return self._describe(self._prepare(image, K, T, boxes_2d))
+
+    def _prepare(self, image: np.ndarray, K: np.ndarray, T: np.ndarray, boxes_2d: np.ndarray | None) -> _Frame:
+        """Grey image, static mask and texture of one frame (no keypoints yet; no grey image without texture)."""
         height, width = image.shape[:2]
         scale = min(1.0, self.config.max_image_side / max(width, height))
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
@@ -558,14 +558,18 @@ class HomographyEstimator:
         texture = float(np.abs(lap)[inside].mean())
         if texture < self.config.min_texture:
             return _Frame(np.zeros((0, 2)), None, texture, scale, (width, height))
-        if not describe:
-            return _Frame(np.zeros((0, 2)), None, texture, scale, (width, height), gray, mask)
-        keypoints, descriptors = self._detector().detectAndCompute(gray, mask)
+        return _Frame(np.zeros((0, 2)), None, texture, scale, (width, height), gray, mask)
+
+    def _describe(self, frame: _Frame) -> _Frame:
+        """``frame`` with the keypoints and descriptors of its static mask (unchanged without a grey image)."""
+        if frame.gray is None:
+            return frame
+        keypoints, descriptors = self._detector().detectAndCompute(frame.gray, frame.mask)
         if not keypoints or descriptors is None:
-            return _Frame(np.zeros((0, 2)), None, texture, scale, (width, height), gray, mask)
+            return frame
         pts = np.array([kp.pt for kp in keypoints], np.float64)
-        pts = (pts + 0.5) / scale - 0.5  # processing pixel -> input pixel (pixel-centre convention)
-        return _Frame(pts, descriptors, texture, scale, (width, height), gray, mask)
+        pts = (pts + 0.5) / frame.scale - 0.5  # processing pixel -> input pixel (pixel-centre convention)
+        return dataclasses.replace(frame, points=pts, descriptors=descriptors)
 
     def _corners(self, frame: _Frame) -> np.ndarray:
         """Shi-Tomasi corners of a frame's static mask, input pixels ((0, 2) when tracking is off)."""
