@@ -9,6 +9,9 @@ import click
 from reco.model.config import PRECISIONS
 from reco_monitor import __version__
 
+#: reco_monitor.replay.ESTIMATORS, spelled out so that the CLI starts without importing torch and OpenCV.
+ESTIMATOR_CHOICES = ("reco", "homography", "fused")
+
 
 class UserError(click.ClickException):
     """A one-line error for bad input (no traceback)."""
@@ -359,7 +362,7 @@ def _print_summary(summary: dict) -> None:
               help="Convolutions in bfloat16 (about 2x faster where the CPU has AMX / AVX-512 BF16; the pose "
                    "heads stay float32) or float32. auto: bfloat16 where native.")
 @click.option("--score", is_flag=True, help="Score against the log's ground truth (simulated logs) too.")
-@click.option("--estimator", type=click.Choice(["reco", "homography", "fused"]), default=None,
+@click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default=None,
               help="Offsets from RECO alone (fastest; the bundled model confuses pitch and height), from a "
                    "reference-frame homography (RECO's detections mask moving objects), or both fused per "
                    "axis by their uncertainties. Default: fused; reco with --reference.")
@@ -600,7 +603,7 @@ def _print_fleet(table) -> None:
 @click.option("--no-rerun", is_flag=True, help="No Rerun recordings.")
 @click.option("--overwrite", is_flag=True, help="Replace results already in the fleet folder.")
 @click.option("--threads", type=click.IntRange(1), default=1, show_default=True, help="Torch threads per worker.")
-@click.option("--estimator", type=click.Choice(["reco", "homography", "fused"]), default="fused", show_default=True,
+@click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="fused", show_default=True,
               help="As in reco-monitor replay.")
 @click.option("-q", "--quiet", is_flag=True, help="No line per finished job.")
 def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_rerun, overwrite, threads,

@@ -297,14 +297,13 @@ def monitor_log(
 def _model_reference(rows, camera: str, start_s: float, reference_s: float) -> dict | None:
     """RECO's own reference levels (medians of its near/far offsets over the reference window of the camera's
     calibration starting at ``start_s``), in the form ``DriftTracker(reference=...)`` takes; None without any."""
-    near = [r.model_near for r in rows if r.camera == camera and r.model_near is not None
-            and start_s <= r.t_s < start_s + reference_s]
-    far = [r.model_far for r in rows if r.camera == camera and r.model_far is not None
-           and start_s <= r.t_s < start_s + reference_s]
-    if not near or not far:
+    picked = [r for r in rows if r.camera == camera and r.model_near is not None and r.model_far is not None
+              and start_s <= r.t_s < start_s + reference_s]
+    if not picked:
         return None
-    levels = {"near": np.nanmedian(np.stack(near), axis=0), "far": np.nanmedian(np.stack(far), axis=0)}
-    levels["both"] = np.nanmedian(0.5 * (np.stack(near) + np.stack(far)), axis=0)
+    near, far = np.stack([r.model_near for r in picked]), np.stack([r.model_far for r in picked])
+    levels = {"near": np.nanmedian(near, axis=0), "far": np.nanmedian(far, axis=0),
+              "both": np.nanmedian(0.5 * (near + far), axis=0)}
     return {region: {axis: float(v[a]) for a, axis in enumerate(AXES)} for region, v in levels.items()}
 
 
