@@ -445,7 +445,6 @@ class _ClassicalCamera:
         self.reco = _ReferenceStats(12, reference_s)
         self.hom = _ReferenceStats(6, reference_s)
         self.disagreement: deque = deque(maxlen=DISAGREEMENT_FRAMES)  # (t_s, (12,) RECO - homography, relative)
-        self.last_hom_sigma = np.full(12, np.nan)  # the homography's calibrated sigma when it last estimated
         self.first_t: float | None = None  # this calibration's first frame
         self.last_informed_t = np.full(12, np.nan)  # when the homography last measured each channel
 
@@ -485,7 +484,6 @@ class _ClassicalCamera:
         hom_sigma = np.tile(np.asarray(HOMOGRAPHY_SIGMA_SCALE) * np.asarray(hom_sigma_reported, np.float64), 2)
         reco_sigma = self.reco.sigma
         informed = np.isfinite(hom_rel) & np.isfinite(hom_sigma)
-        self.last_hom_sigma = np.where(informed, hom_sigma, self.last_hom_sigma)
         self.last_informed_t = np.where(informed, t, self.last_informed_t)
         # A frame the homography could not measure stays a gap, unless it has not measured that channel for
         # DISAGREEMENT_MAX_AGE_S (since this calibration's first frame, if never): RECO's errors come with real
@@ -504,8 +502,9 @@ class _ClassicalCamera:
             # robust RMS about zero (wander and bias count), over the long window and the last few frames
             rms = np.fmax(1.4826 * _nanmedian(np.abs(d)), 1.4826 * _nanmedian(np.abs(d[-DISAGREEMENT_FAST_FRAMES:])))
             enough = np.isfinite(d).sum(axis=0) >= MIN_NOISE_SAMPLES
-            h = np.where(informed, hom_sigma, self.last_hom_sigma)
-            h2 = np.where(np.isfinite(h), h, 0.0) ** 2
+            # (a channel the homography did not measure now has no disagreement within the window either,
+            # or RECO is a gap there: its sigma does not matter)
+            h2 = np.where(informed, hom_sigma, 0.0) ** 2
             measured = np.fmax(np.fmax(np.sqrt(np.clip(rms ** 2 - h2, 0.0, None)), 0.5 * rms), self.reco.noise)
             measured_ok = enough & np.isfinite(measured) & (measured > 0)
             reco_sigma = np.where(measured_ok, measured, reco_sigma)
