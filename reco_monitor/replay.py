@@ -2,9 +2,11 @@
 
 The pipeline per log: a reader thread (at a low scheduling priority, so that it fills the model's idle
 gaps rather than stalling its parallel regions) decodes JPEG frames at the cheapest reduced scale that still
-covers the network input (``cv2.IMREAD_REDUCED_COLOR_N``), resizes them to it, and fills a bounded queue; the main
-thread runs the model on batches under ``torch.inference_mode``, feeds each camera's drift tracker, and
-streams everything to an optional Rerun logger. Nothing is held per frame except the output rows.
+covers the network input (``cv2.IMREAD_REDUCED_COLOR_N``), resizes them to it, and fills a bounded queue; a
+model thread runs the network on batches under ``torch.inference_mode`` (up to the tensor half of decoding the
+detections); the caller's thread, one batch behind, runs NMS and the estimator, feeds each camera's drift
+tracker, and streams everything to an optional Rerun logger (:data:`OVERLAP_MODEL`). Nothing is held per
+frame except the output rows.
 
 Estimators (``ReplayOptions.estimator``); whichever runs, the drift tracker consumes its near/far offsets
 unchanged, and RECO always runs (its detections are an output, and they mask moving objects):
@@ -48,9 +50,11 @@ every frame: its offsets are relative to the first frame, which a resumed run ha
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -261,6 +265,16 @@ def _prepare(frame: LogFrame, target: tuple[int, int], skip: frozenset = frozens
     return _Prepared(frame, resized.image, resized.K, "ok")
 
 
+#: Run the network in its own thread, beside the per-frame work of the previous batch (False: one after the
+#: other, on the caller's thread). Where the network leaves a core free the two overlap (measured at one
+#: torch thread on two cores: 34 ms per frame against 51 ms one after the other); where it takes every core
+#: the replay is bound by its total CPU time either way.
+OVERLAP_MODEL = True
+#: Python's GIL switch interval while the stages overlap (seconds; None leaves it alone). At the default 5 ms
+#: the network's thread waited for the GIL at every operator while the per-frame work ran Python (measured
+#: at one torch thread: 39 ms per frame, 32 ms at 0.1 ms). Restored when the replay ends.
+GIL_SWITCH_INTERVAL_S: float | None = 1e-4
+
 #: Nice value of the decode thread (Linux; see :func:`_yield_to_model`); 0 leaves its priority alone.
 DECODE_THREAD_NICE = 19
 
@@ -280,40 +294,33 @@ def _yield_to_model() -> None:
             pass
 
 
-def frame_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_size: int,
-                  prefetch: int, skip: frozenset = frozenset()) -> Iterator[list[_Prepared]]:
-    """Decode in a background thread (OpenCV releases the GIL) into a bounded queue of batches.
+def _in_background(items: Iterator, maxsize: int, name: str, low_priority: bool = False) -> Iterator:
+    """Iterate ``items`` in a daemon thread into a bounded queue and yield them here, in order.
 
-    The thread runs at a low priority (:func:`_yield_to_model`) so that it fills the model's idle gaps.
+    An exception in the thread is raised here; closing this generator early stops the thread. With
+    ``low_priority`` the thread yields to the model (:func:`_yield_to_model`).
     """
-    q: queue.Queue = queue.Queue(maxsize=max(1, prefetch))
+    q: queue.Queue = queue.Queue(maxsize=max(1, maxsize))
     stop = threading.Event()
     done = object()
 
     def produce() -> None:
-        _yield_to_model()
+        if low_priority:
+            _yield_to_model()
         try:
-            batch: list[_Prepared] = []
-            last_t: dict[str, float] = {}
-            for frame in frames:
+            for item in items:
                 if stop.is_set():
                     return
-                if frame.camera in last_t and frame.t_s <= last_t[frame.camera]:
-                    # a duplicated or out-of-order timestamp: time must increase per camera for the tracker
-                    batch.append(_Prepared(frame, None, None, "duplicate_or_out_of_order_timestamp"))
-                else:
-                    last_t[frame.camera] = frame.t_s
-                    batch.append(_prepare(frame, target, skip))
-                if len(batch) >= batch_size:
-                    q.put(batch)
-                    batch = []
-            if batch:
-                q.put(batch)
+                q.put(item)
             q.put(done)
         except BaseException as exc:  # handed to the consumer, raised there
             q.put(exc)
+        finally:
+            close = getattr(items, "close", None)
+            if close is not None:  # an upstream background stage stops with this one
+                close()
 
-    worker = threading.Thread(target=produce, name="reco-monitor-decode", daemon=True)
+    worker = threading.Thread(target=produce, name=name, daemon=True)
     worker.start()
     try:
         while True:
@@ -330,6 +337,65 @@ def frame_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_siz
                 q.get_nowait()
             except queue.Empty:
                 worker.join(timeout=0.05)
+
+
+def _decoded_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_size: int,
+                     skip: frozenset) -> Iterator[list[_Prepared]]:
+    batch: list[_Prepared] = []
+    last_t: dict[str, float] = {}
+    for frame in frames:
+        if frame.camera in last_t and frame.t_s <= last_t[frame.camera]:
+            # a duplicated or out-of-order timestamp: time must increase per camera for the tracker
+            batch.append(_Prepared(frame, None, None, "duplicate_or_out_of_order_timestamp"))
+        else:
+            last_t[frame.camera] = frame.t_s
+            batch.append(_prepare(frame, target, skip))
+        if len(batch) >= batch_size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def frame_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_size: int,
+                  prefetch: int, skip: frozenset = frozenset()) -> Iterator[list[_Prepared]]:
+    """Batches of decoded frames, decoded in a background thread (OpenCV releases the GIL) at a low priority
+    (:func:`_yield_to_model`, so that it fills the model's idle gaps) into a queue of ``prefetch`` batches."""
+    return _in_background(_decoded_batches(frames, target, batch_size, skip), prefetch, "reco-monitor-decode",
+                          low_priority=True)
+
+
+@dataclass
+class _Inferred:
+    """One batch after the network: its usable frames, their offsets (B, R, 6) display units, boundaries
+    (B, R - 1) m and detection candidates before NMS (see ``RECO.detection_candidates``)."""
+
+    batch: list[_Prepared]
+    ready: list[_Prepared]
+    offsets: np.ndarray | None = None
+    boundaries: np.ndarray | None = None
+    candidates: list | None = None
+    seconds: float = 0.0
+
+
+def _inferred_batches(batches: Iterator[list[_Prepared]], model: RECO, variant: str) -> Iterator[_Inferred]:
+    """The network over each batch's usable frames, up to the tensor half of the detections' decoding (the
+    NumPy half, NMS, is left to the consumer, so that this stage is torch alone)."""
+    for batch in batches:
+        ready = [p for p in batch if p.status == "ok"]
+        if not ready:
+            yield _Inferred(batch, ready)
+            continue
+        images = torch.from_numpy(np.stack([p.image for p in ready]))
+        K = torch.from_numpy(np.stack([p.K for p in ready])).float()
+        T = torch.from_numpy(np.stack([p.frame.T_nominal for p in ready])).float()
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            out = model(model.preprocess(images), K, T, variant)
+            candidates = model.detection_candidates(out)
+            offsets = offset_to_display(out.offsets.double()).numpy()
+            boundaries = out.boundaries.double().numpy()
+        yield _Inferred(batch, ready, offsets, boundaries, candidates, time.perf_counter() - t0)
 
 
 def detection_boxes_2d(detections: dict | None, K: np.ndarray, T: np.ndarray, image_size: tuple[int, int],
@@ -360,6 +426,7 @@ def detection_boxes_2d(detections: dict | None, K: np.ndarray, T: np.ndarray, im
     cell = 4  # coverage is counted on a grid of cell x cell pixels
     covered = np.zeros((height // cell + 1, width // cell + 1), bool)
     budget = max_fraction * covered.size
+    count = 0
     keep = []
     for i in np.argsort(-scores, kind="stable"):
         if not valid[i]:
@@ -368,25 +435,27 @@ def detection_boxes_2d(detections: dict | None, K: np.ndarray, T: np.ndarray, im
         pv = padding_px + padding_frac * (y2[i] - y1[i])
         a, b = int(max(x1[i] - pu, 0.0) // cell), int(math.ceil(min(x2[i] + pu, width) / cell))
         c, d = int(max(y1[i] - pv, 0.0) // cell), int(math.ceil(min(y2[i] + pv, height) / cell))
-        trial = covered.copy()
-        trial[c:d, a:b] = True
-        if trial.sum() > budget:
+        new_cells = int((~covered[c:d, a:b]).sum())
+        if count + new_cells > budget:
             continue
-        covered = trial
+        covered[c:d, a:b] = True
+        count += new_cells
         keep.append(i)
     keep = np.sort(np.array(keep, np.int64))
     return np.stack([x1, y1, x2, y2], axis=1)[keep] if len(keep) else np.zeros((0, 4))
 
 
 def _nanmedian(a: np.ndarray) -> np.ndarray:
-    """Column medians ignoring NaN (NaN where a column has none), without warnings."""
-    out = np.full(a.shape[1], np.nan)
-    for j in range(a.shape[1]):
-        col = a[:, j]
-        col = col[np.isfinite(col)]
-        if len(col):
-            out[j] = float(np.median(col))
-    return out
+    """Column medians of (N, C) ``a`` ignoring NaN (NaN where a column has none), without warnings."""
+    a = np.asarray(a, np.float64)
+    if len(a) == 0:
+        return np.full(a.shape[1], np.nan)
+    finite = np.isfinite(a)
+    ordered = np.sort(np.where(finite, a, np.nan), axis=0)  # NaN sorts last
+    n = finite.sum(axis=0)
+    lo = np.take_along_axis(ordered, np.maximum((n - 1) // 2, 0)[None], axis=0)[0]
+    hi = np.take_along_axis(ordered, np.minimum(n // 2, len(a) - 1)[None], axis=0)[0]
+    return np.where(n > 0, (lo + hi) / 2, np.nan)  # as np.median: the mean of the two middle values
 
 
 class _ReferenceStats:
@@ -518,6 +587,18 @@ class _ClassicalCamera:
         return near, far
 
 
+@contextlib.contextmanager
+def _gil_switch_interval(seconds: float | None):
+    """Python's thread switch interval set to ``seconds`` (None: unchanged) for the block."""
+    old = sys.getswitchinterval()
+    if seconds:
+        sys.setswitchinterval(seconds)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(old)
+
+
 def _reference_window(options: ReplayOptions, reader: LogReader) -> float:
     if options.reference_s is not None:
         return float(options.reference_s)
@@ -560,61 +641,62 @@ def replay_frames(
     model_frames = 0
     start = time.perf_counter()
     skip = frozenset(precomputed)
-    for batch in frame_batches(reader.iter_frames(), target, options.batch_size, options.prefetch_batches, skip):
-        ready = [p for p in batch if p.status == "ok"]
-        outputs = {}
-        if ready:
-            images = torch.from_numpy(np.stack([p.image for p in ready]))
-            K = torch.from_numpy(np.stack([p.K for p in ready])).float()
-            T = torch.from_numpy(np.stack([p.frame.T_nominal for p in ready])).float()
-            t0 = time.perf_counter()
-            with torch.inference_mode():
-                out = model(model.preprocess(images), K, T, variant)
-                detections = model.decode(out)
-            model_seconds += time.perf_counter() - t0
-            model_frames += len(ready)
-            offsets = offset_to_display(out.offsets.double()).numpy()
-            boundaries = out.boundaries.double().numpy()
-            for j, p in enumerate(ready):
-                outputs[id(p)] = (offsets[j], boundaries[j], detections[j])
-        for p in batch:
-            f = p.frame
-            cam = cameras.setdefault(f.camera, CameraRun(f.camera))
-            cam.frames_total += 1
-            if p.status == _PRECOMPUTED:
-                result = precomputed[(f.camera, f.index)]
-                if result.status != "ok":
-                    cam.skipped[result.status] = cam.skipped.get(result.status, 0) + 1
+    batches = frame_batches(reader.iter_frames(), target, options.batch_size, options.prefetch_batches, skip)
+    # Three stages overlap: decoding (its own thread), the network (its own thread: torch releases the GIL,
+    # so it runs beside the per-frame work) and, here, NMS, the estimator, the trackers and Rerun
+    # (``on_frame``). One batch waits between the last two.
+    inferred = _inferred_batches(batches, model, variant)
+    if OVERLAP_MODEL:
+        inferred = _in_background(inferred, 1, "reco-monitor-model")
+    with contextlib.closing(inferred), _gil_switch_interval(GIL_SWITCH_INTERVAL_S if OVERLAP_MODEL else None):
+        for item in inferred:
+            batch, ready = item.batch, item.ready
+            outputs = {}
+            if ready:
+                t0 = time.perf_counter()
+                detections = model.select_detections(item.candidates)
+                model_seconds += item.seconds + time.perf_counter() - t0
+                model_frames += len(ready)
+                for j, p in enumerate(ready):
+                    outputs[id(p)] = (item.offsets[j], item.boundaries[j], detections[j])
+            for p in batch:
+                f = p.frame
+                cam = cameras.setdefault(f.camera, CameraRun(f.camera))
+                cam.frames_total += 1
+                if p.status == _PRECOMPUTED:
+                    result = precomputed[(f.camera, f.index)]
+                    if result.status != "ok":
+                        cam.skipped[result.status] = cam.skipped.get(result.status, 0) + 1
+                    else:
+                        cam.note_calibration(f)
+                elif p.status != "ok":
+                    cam.skipped[p.status] = cam.skipped.get(p.status, 0) + 1
+                    result = FrameResult(f.camera, f.index, f.t_s, p.status)
                 else:
                     cam.note_calibration(f)
-            elif p.status != "ok":
-                cam.skipped[p.status] = cam.skipped.get(p.status, 0) + 1
-                result = FrameResult(f.camera, f.index, f.t_s, p.status)
-            else:
-                cam.note_calibration(f)
-                off, bnd, det = outputs[id(p)]
-                truth = None
-                if f.offset_true is not None:
-                    truth = offset_to_display(torch.from_numpy(np.asarray(f.offset_true, np.float64))).numpy()
-                if classical:
-                    t0 = time.perf_counter()
-                    state = states.get(f.camera)
-                    if state is None or not (np.allclose(state.T, f.T_nominal, atol=1e-9)
-                                             and np.allclose(state.K, f.K, atol=1e-9)):
-                        state = states[f.camera] = _ClassicalCamera(options.estimator, hom_config, reference_s,
-                                                                    f.K, f.T_nominal)
-                    near, far, est_status = state.step(p, off[0], off[-1], det)
-                    estimator_seconds += time.perf_counter() - t0
-                    result = FrameResult(f.camera, f.index, f.t_s, "ok", near, far, bnd, det, truth, est_status,
-                                         off[0], off[-1])
-                else:
-                    result = FrameResult(f.camera, f.index, f.t_s, "ok", off[0], off[-1], bnd, det, truth)
-            rows.append(result)
-            if on_frame is not None:
-                on_frame(result, f)
-            done += 1
-        if on_progress is not None:
-            on_progress(done, expected)
+                    off, bnd, det = outputs[id(p)]
+                    truth = None
+                    if f.offset_true is not None:
+                        truth = offset_to_display(torch.from_numpy(np.asarray(f.offset_true, np.float64))).numpy()
+                    if classical:
+                        t0 = time.perf_counter()
+                        state = states.get(f.camera)
+                        if state is None or not (np.allclose(state.T, f.T_nominal, atol=1e-9)
+                                                 and np.allclose(state.K, f.K, atol=1e-9)):
+                            state = states[f.camera] = _ClassicalCamera(options.estimator, hom_config, reference_s,
+                                                                        f.K, f.T_nominal)
+                        near, far, est_status = state.step(p, off[0], off[-1], det)
+                        estimator_seconds += time.perf_counter() - t0
+                        result = FrameResult(f.camera, f.index, f.t_s, "ok", near, far, bnd, det, truth, est_status,
+                                             off[0], off[-1])
+                    else:
+                        result = FrameResult(f.camera, f.index, f.t_s, "ok", off[0], off[-1], bnd, det, truth)
+                rows.append(result)
+                if on_frame is not None:
+                    on_frame(result, f)
+                done += 1
+            if on_progress is not None:
+                on_progress(done, expected)
     return LogRun(Path(reader.path), cameras, rows, list(reader.warnings), reader.duration_s,
                   reader.has_ground_truth, time.perf_counter() - start,
                   model_frames / model_seconds if model_seconds else float("nan"), options.estimator,

@@ -172,3 +172,13 @@ def test_cli_replay_defaults_to_fused_and_to_reco_with_an_earlier_reference(chec
     model_reference = summary["cameras"]["cam0"]["model_reference"]
     for region in ("near", "far"):
         assert later["cameras"]["cam0"]["reference"][region] == pytest.approx(model_reference[region])
+
+
+def test_the_overlapped_pipeline_gives_exactly_what_one_stage_after_the_other_gives(runs, model, step_log,
+                                                                                    monkeypatch):
+    from reco_monitor import replay
+
+    monkeypatch.setattr(replay, "OVERLAP_MODEL", False)
+    serial = monitor_log(open_log(step_log), model,
+                         MonitorOptions(ReplayOptions(batch_size=4, estimator="fused"), maps_every=0))
+    pd.testing.assert_frame_equal(serial.run.estimates_frame(serial.regions), runs["fused"][1])

@@ -141,3 +141,110 @@ def test_the_decode_thread_runs_at_a_lower_priority_than_the_model():
     assert list(frame_batches(frames(), (480, 272), 4, 2)) == []
     assert seen["decode"] == DECODE_THREAD_NICE
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before  # the model's thread is untouched
+
+
+def _nms_comparing_all_pairs(boxes, scores, iou_threshold, classes):
+    """Greedy NMS within each class with the exact IoU of every pair (the reference for the fast one)."""
+    from reco.evaluation.iou import rotated_bev_iou
+
+    order = np.lexsort((np.arange(len(scores)), classes, -scores))
+    iou = rotated_bev_iou(boxes[order], boxes[order]) * (classes[order][:, None] == classes[order][None, :])
+    keep, suppressed = [], np.zeros(len(order), bool)
+    for a in range(len(order)):
+        if not suppressed[a]:
+            keep.append(order[a])
+            suppressed |= iou[a] > iou_threshold
+    return np.array(keep, np.int64)
+
+
+def test_nms_compares_only_neighbours_and_keeps_what_comparing_every_pair_keeps():
+    from reco.model.head import _nms
+
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        n = int(rng.integers(0, 40))
+        spread_m = 60.0 if trial % 2 else 8.0  # scattered traffic, and a crowd where most boxes overlap
+        boxes = np.column_stack([rng.uniform(0, spread_m, n), rng.uniform(-8, 8, n), np.zeros(n),
+                                 rng.uniform(1.5, 2.5, n), np.full(n, 1.5), rng.uniform(3, 6, n),
+                                 rng.uniform(-3, 3, n)])
+        scores = np.round(rng.random(n), 2)  # ties, as bfloat16 heads give
+        classes = rng.integers(0, 3, n)
+        for threshold in (0.1, 0.5):
+            assert np.array_equal(_nms(boxes, scores, threshold, classes),
+                                  _nms_comparing_all_pairs(boxes, scores, threshold, classes))
+
+
+def test_decode_is_the_tensor_half_then_the_numpy_half(cfg, batch):
+    model = trained_looking_model(cfg)
+    with torch.inference_mode():
+        out = model(model.preprocess(batch.images), batch.K, batch.T_given)
+        whole = model.decode(out)
+        halves = model.select_detections(model.detection_candidates(out))
+    for a, b in zip(whole, halves):
+        assert np.array_equal(a["boxes_3d"], b["boxes_3d"]) and np.array_equal(a["scores"], b["scores"])
+        assert list(a["classes"]) == list(b["classes"])
+
+
+def test_the_pose_fits_analytic_jacobian_equals_finite_differences():
+    from reco_monitor.estimators.homography import HomographyEstimator
+
+    rng = np.random.default_rng(1)
+    K = np.array([[500.0, 0.0, 240.0], [0.0, 500.0, 136.0], [0.0, 0.0, 1.0]])
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # looking along ego x
+    T[:3, 3] = -T[:3, :3] @ np.array([0.0, 0.0, 6.0])
+    rays = np.column_stack([rng.uniform(2, 4, 50), rng.normal(size=50), rng.normal(size=50) - 0.5])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    inv_depth = rng.uniform(0.0, 0.1, 50)
+    d = np.array([0.01, -0.02, 0.03, 0.2, -0.1, 0.3])
+    pixels, jacobian = HomographyEstimator._predict_with_jacobian(d, rays, inv_depth, K, T)
+    np.testing.assert_allclose(pixels, HomographyEstimator._predict(d, rays, inv_depth, K, T), rtol=1e-12)
+    for k in range(6):
+        step = np.zeros(6)
+        step[k] = 1e-7
+        central = (HomographyEstimator._predict(d + step, rays, inv_depth, K, T)
+                   - HomographyEstimator._predict(d - step, rays, inv_depth, K, T)) / 2e-7
+        np.testing.assert_allclose(jacobian[:, :, k], central, atol=1e-5 * max(1.0, np.abs(central).max()))
+
+
+def test_column_medians_ignore_nan_and_inf_exactly_as_numpy_median():
+    from reco_monitor.replay import _nanmedian
+
+    rng = np.random.default_rng(2)
+    for n in (0, 1, 2, 3, 10, 101):
+        a = rng.normal(size=(n, 12))
+        a[rng.random(a.shape) < 0.3] = np.nan
+        if n:
+            a[:, 3] = np.nan
+            a[0, 4] = np.inf
+        expected = [float(np.median(c[np.isfinite(c)])) if np.isfinite(c).any() else np.nan for c in a.T]
+        np.testing.assert_array_equal(_nanmedian(a), np.array(expected))
+
+
+def test_a_background_stage_keeps_order_raises_here_and_stops_its_source_when_closed():
+    from reco_monitor.replay import _in_background
+
+    assert list(_in_background(iter(range(50)), 2, "test")) == list(range(50))
+
+    def failing():
+        yield 1
+        raise RuntimeError("decoder broke")
+
+    with pytest.raises(RuntimeError, match="decoder broke"):
+        list(_in_background(failing(), 2, "test"))
+
+    closed = threading.Event()
+
+    def endless():
+        try:
+            i = 0
+            while True:
+                yield i
+                i += 1
+        finally:
+            closed.set()
+
+    stage = _in_background(endless(), 2, "test")
+    assert next(stage) == 0
+    stage.close()
+    assert closed.wait(5.0)  # the source generator was closed, not left blocked on a full queue

@@ -17,7 +17,8 @@ from torch.nn import functional as F
 
 from reco.evaluation.iou import rotated_bev_iou
 
-__all__ = ["CenterHead", "build_targets", "focal_loss", "decode_detections", "REG_CHANNELS"]
+__all__ = ["CenterHead", "build_targets", "focal_loss", "decode_detections", "detection_candidates",
+           "select_detections", "REG_CHANNELS"]
 
 REG_CHANNELS = 8
 
@@ -113,12 +114,29 @@ def regression_loss(regression: torch.Tensor, targets: dict) -> torch.Tensor:
     return (F.l1_loss(pred, targets["regression"], reduction="none") * mask).sum() / (mask.sum() * ch).clamp(min=1.0)
 
 
-def _nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
-    order = np.argsort(-scores)
-    keep = []
+def _nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, classes: np.ndarray | None = None) -> np.ndarray:
+    """Greedy rotated-BEV NMS within each class: indices of ``boxes`` (N, 7) kept, highest score first (ties:
+    lower class, then lower index; bfloat16 heads tie often)."""
+    order = np.lexsort((np.arange(len(scores)), np.zeros(len(scores)) if classes is None else classes, -scores))
     if len(order) == 0:
         return np.zeros(0, np.int64)
-    iou = rotated_bev_iou(boxes[order], boxes[order])
+    ranked = boxes[order]
+    # Rectangles whose circumscribed circles do not meet cannot overlap: only boxes with such a neighbour of
+    # their class are compared exactly (in a frame of scattered vehicles, none).
+    radius = 0.5 * np.hypot(ranked[:, 3], ranked[:, 5])
+    gap = np.hypot(ranked[:, None, 0] - ranked[None, :, 0], ranked[:, None, 1] - ranked[None, :, 1])
+    near = gap < radius[:, None] + radius[None, :]
+    if classes is not None:
+        ranked_classes = np.asarray(classes)[order]
+        near &= ranked_classes[:, None] == ranked_classes[None, :]
+    np.fill_diagonal(near, False)
+    crowded = np.nonzero(near.any(axis=1))[0]
+    if len(crowded) == 0:
+        return order.astype(np.int64)
+    iou = np.zeros((len(order), len(order)))
+    iou[np.ix_(crowded, crowded)] = np.where(near[np.ix_(crowded, crowded)],
+                                             rotated_bev_iou(ranked[crowded], ranked[crowded]), 0.0)
+    keep = []
     suppressed = np.zeros(len(order), bool)
     for a in range(len(order)):
         if suppressed[a]:
@@ -128,32 +146,43 @@ def _nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndar
     return np.array(keep, np.int64)
 
 
-def decode_detections(heatmap: torch.Tensor, regression: torch.Tensor, class_names, bev_x_m, bev_y_m, cell_m,
-                      max_detections: int = 100, score_threshold: float = 0.1, nms_iou: float = 0.1) -> list[dict]:
-    """Per sample: ``boxes_3d`` (N, 7) ego frame, ``scores`` (N,), ``classes`` (N,) names."""
+def detection_candidates(heatmap: torch.Tensor, regression: torch.Tensor, bev_x_m, bev_y_m, cell_m,
+                         max_detections: int = 100, score_threshold: float = 0.1
+                         ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per sample, the heatmap peaks above ``score_threshold`` before NMS: ``boxes`` (N, 7) ego frame, float64,
+    ``scores`` (N,) and class indices (N,). Tensor work only, batched (see :func:`select_detections`)."""
     b, c, hb, wb = heatmap.shape
     prob = torch.sigmoid(heatmap)
     peaks = prob * (F.max_pool2d(prob, 3, 1, 1) == prob)
-    scores, flat = peaks.view(b, -1).topk(min(max_detections, c * hb * wb))
+    scores, flat = peaks.view(b, -1).topk(min(max_detections, c * hb * wb))  # (B, k)
+    cell = flat % (hb * wb)
+    i, j = (cell // wb).float(), (cell % wb).float()
+    reg = regression.reshape(b, REG_CHANNELS, -1).gather(2, cell[:, None, :].expand(-1, REG_CHANNELS, -1))
+    x = bev_x_m[0] + (i + reg[:, 0]) * cell_m
+    y = bev_y_m[0] + (j + reg[:, 1]) * cell_m
+    size = torch.exp(reg[:, 3:6].clamp(-5, 5))
+    yaw = torch.atan2(reg[:, 6], reg[:, 7])
+    boxes = torch.stack([x, y, reg[:, 2], size[:, 0], size[:, 1], size[:, 2], yaw], 2).numpy().astype(np.float64)
+    scores_np = scores.numpy().astype(np.float64)
+    classes = (flat // (hb * wb)).numpy()
+    keep = scores.numpy() >= score_threshold
+    return [(boxes[s][keep[s]], scores_np[s][keep[s]], classes[s][keep[s]]) for s in range(b)]
+
+
+def select_detections(candidates: list[tuple[np.ndarray, np.ndarray, np.ndarray]], class_names,
+                      nms_iou: float = 0.1) -> list[dict]:
+    """Per sample of :func:`detection_candidates`: ``boxes_3d`` (N, 7) ego frame, ``scores`` (N,), ``classes``
+    (N,) names, after rotated-BEV NMS within each class (NumPy only)."""
     out = []
-    for s in range(b):
-        keep = scores[s] >= score_threshold
-        idx = flat[s][keep]
-        cls = (idx // (hb * wb)).numpy()
-        cell = idx % (hb * wb)
-        i, j = (cell // wb).float(), (cell % wb).float()
-        reg = regression[s].view(REG_CHANNELS, -1)[:, cell]
-        x = bev_x_m[0] + (i + reg[0]) * cell_m
-        y = bev_y_m[0] + (j + reg[1]) * cell_m
-        size = torch.exp(reg[3:6].clamp(-5, 5))
-        yaw = torch.atan2(reg[6], reg[7])
-        boxes = torch.stack([x, y, reg[2], size[0], size[1], size[2], yaw], 1).numpy().astype(np.float64)
-        sc = scores[s][keep].numpy().astype(np.float64)
-        kept = []
-        for k in np.unique(cls):
-            members = np.nonzero(cls == k)[0]
-            kept.extend(members[_nms(boxes[members], sc[members], nms_iou)])
-        kept = np.array(sorted(kept, key=lambda q: -sc[q]), np.int64)
-        out.append({"boxes_3d": boxes[kept].reshape(-1, 7), "scores": sc[kept],
-                    "classes": np.array([class_names[q] for q in cls[kept]], dtype=object)})
+    for boxes, scores, classes in candidates:
+        kept = _nms(boxes, scores, nms_iou, classes)
+        out.append({"boxes_3d": boxes[kept].reshape(-1, 7), "scores": scores[kept],
+                    "classes": np.array([class_names[q] for q in classes[kept]], dtype=object)})
     return out
+
+
+def decode_detections(heatmap: torch.Tensor, regression: torch.Tensor, class_names, bev_x_m, bev_y_m, cell_m,
+                      max_detections: int = 100, score_threshold: float = 0.1, nms_iou: float = 0.1) -> list[dict]:
+    """Per sample: ``boxes_3d`` (N, 7) ego frame, ``scores`` (N,), ``classes`` (N,) names."""
+    return select_detections(detection_candidates(heatmap, regression, bev_x_m, bev_y_m, cell_m, max_detections,
+                                                  score_threshold), class_names, nms_iou)

@@ -14,7 +14,7 @@ from reco import geometry
 from reco.model.backbone import FPNNeck, ResNet
 from reco.model.bev import CompensatedBEVSampler, region_weights
 from reco.model.config import VARIANTS, ModelConfig
-from reco.model.head import CenterHead, build_targets, decode_detections, focal_loss, regression_loss
+from reco.model.head import CenterHead, build_targets, detection_candidates, focal_loss, regression_loss, select_detections
 from reco.model.precision import resolve_precision
 from reco.model.region import RegionAwareModule
 
@@ -119,10 +119,18 @@ class RECO(nn.Module):
     # ------------------------------------------------------------------ inference
 
     def decode(self, out: RecoOutput) -> list[dict]:
+        """Per sample: ``boxes_3d`` (N, 7) ego frame, ``scores`` (N,), ``classes`` (N,) names."""
+        return self.select_detections(self.detection_candidates(out))
+
+    def detection_candidates(self, out: RecoOutput) -> list[tuple]:
+        """The tensor half of :meth:`decode` (heatmap peaks as NumPy boxes, scores, class indices)."""
         cfg = self.cfg
-        return decode_detections(out.heatmap.detach().float().cpu(), out.regression.detach().float().cpu(),
-                                 cfg.classes, cfg.bev_x_m, cfg.bev_y_m, cfg.bev_cell_m, cfg.max_detections,
-                                 cfg.score_threshold, cfg.nms_iou)
+        return detection_candidates(out.heatmap.detach().float().cpu(), out.regression.detach().float().cpu(),
+                                    cfg.bev_x_m, cfg.bev_y_m, cfg.bev_cell_m, cfg.max_detections, cfg.score_threshold)
+
+    def select_detections(self, candidates: list[tuple]) -> list[dict]:
+        """The NumPy half of :meth:`decode` (NMS per class)."""
+        return select_detections(candidates, self.cfg.classes, self.cfg.nms_iou)
 
 
 def _pad_boxes(boxes_list, boxes2d_list, truncation_list, device):

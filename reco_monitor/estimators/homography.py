@@ -201,6 +201,18 @@ def _rot_xyz(roll: float, pitch: float, yaw: float) -> np.ndarray:
     return rz @ ry @ rx
 
 
+def _rot_xyz_derivatives(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """(3, 3, 3): the derivatives of :func:`_rot_xyz` by roll, pitch and yaw (the first index), float64."""
+    cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    drx = np.array([[0.0, 0.0, 0.0], [0.0, -sr, -cr], [0.0, cr, -sr]])
+    dry = np.array([[-sp, 0.0, cp], [0.0, 0.0, 0.0], [-cp, 0.0, -sp]])
+    drz = np.array([[-sy, -cy, 0.0], [cy, -sy, 0.0], [0.0, 0.0, 0.0]])
+    return np.stack([rz @ ry @ drx, rz @ dry @ rx, drz @ ry @ rx])
+
+
 def _euler(r: np.ndarray) -> np.ndarray:
     """Inverse of :func:`_rot_xyz`: ``[roll, pitch, yaw]`` radians."""
     yaw = math.atan2(r[1, 0], r[0, 0])
@@ -653,6 +665,26 @@ class HomographyEstimator:
         pix[uvw[:, 2] <= 1e-9] = np.nan
         return pix
 
+    @staticmethod
+    def _predict_with_jacobian(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, K: np.ndarray,
+                               T_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_predict` (N, 2) and its Jacobian (N, 2, 6) by the offset ``d`` (per radian, per metre)."""
+        rot_cam_to_ego = _rot_xyz(d[0], d[1], d[2]) @ T_ref[:3, :3].T
+        v = rays - inv_depth[:, None] * d[3:][None, :]
+        uvw = v @ (rot_cam_to_ego @ K.T)
+        # d uvw / d angle_k = v dR_k C K^T; d uvw / d t_j = -w (row j of R_d C K^T)
+        d_uvw = np.empty((len(rays), 6, 3))
+        d_uvw[:, :3] = np.einsum("ni,kij->nkj", v, _rot_xyz_derivatives(d[0], d[1], d[2]) @ (T_ref[:3, :3].T @ K.T))
+        d_uvw[:, 3:] = -inv_depth[:, None, None] * (rot_cam_to_ego @ K.T)[None]
+        z = uvw[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pix = uvw[:, :2] / z[:, None]
+            jac = (d_uvw[:, :, :2] - pix[:, None, :] * d_uvw[:, :, 2:3]) / z[:, None, None]  # (N, 6, 2)
+        behind = z <= 1e-9
+        pix[behind] = np.nan
+        jac[behind] = np.nan
+        return pix, jac.transpose(0, 2, 1)
+
     def _free_depth(self, d: np.ndarray, rays: np.ndarray, ground_inv_depth: np.ndarray, p_cur: np.ndarray,
                     K: np.ndarray, T_ref: np.ndarray, gain: float) -> np.ndarray:
         """Per-feature inverse depth: the ground's, unless a nearer point on the ray (above the ground) fits better.
@@ -713,19 +745,14 @@ class HomographyEstimator:
             return d0, np.full((6, 6), np.inf), False
         prior_info = np.zeros((6, 6))
         prior_info[3:, 3:] = np.diag(1.0 / np.square(np.asarray(self.config.translation_prior_m, np.float64)))
-        eps = np.array([1e-6] * 3 + [1e-4] * 3)
         d = d0.astype(np.float64).copy()
         info = None
         for _ in range(self.config.gn_iterations):
-            pred = self._predict(d, rays, inv_depth, K, T_ref)
+            pred, jac = self._predict_with_jacobian(d, rays, inv_depth, K, T_ref)
             r = (pred - p_cur).ravel()
             if not np.all(np.isfinite(r)):
                 return d, np.full((6, 6), np.inf), False
-            J = np.empty((2 * n, 6))
-            for k in range(6):
-                step = np.zeros(6)
-                step[k] = eps[k]
-                J[:, k] = (self._predict(d + step, rays, inv_depth, K, T_ref).ravel() - r - p_cur.ravel()) / eps[k]
+            J = jac.reshape(2 * n, 6)  # rows u0, v0, u1, ... as r
             e = np.hypot(r[0::2], r[1::2])
             w = np.where(e <= huber, 1.0, huber / np.maximum(e, 1e-12))
             w2 = np.repeat(w, 2)
