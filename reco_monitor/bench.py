@@ -108,7 +108,7 @@ def available_cores() -> int:
 
 def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, work_dir=None,
                  precision: str = "auto", estimators: tuple[str, ...] = ("fused", "reco"),
-                 forward_repeats: int = 6) -> dict:
+                 forward_repeats: int = 6, spare_core_repeats: int = 2) -> dict:
     """Model forward alone vs the full replay on the same frames, soft vs none, and the tracker's cost.
 
     Forward passes of the two variants are interleaved ``forward_repeats`` times and the fastest of each is
@@ -117,7 +117,9 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
     ``replay_cpu_ms_per_frame / cores`` is as fast as the replay can be on this machine, so
     ``replay_over_forward_floor`` (that bound over the forward's wall time) tells a pipeline that fails to
     overlap its work from one that has run out of cores. The full replay runs once per estimator (the first,
-    the default "fused", gives the top-level replay figures; ``by_estimator`` holds each).
+    the default "fused", gives the top-level replay figures; ``by_estimator`` holds each). ``spare_core``
+    (None on one core): forward and default replay again with the network on one thread fewer than the
+    cores, the other core left to decoding and the per-frame work, fastest of ``spare_core_repeats``.
     """
     import tempfile
     from pathlib import Path
@@ -161,6 +163,27 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
             "replay_cpu_ms_per_frame": 1000 * min(replay_cpu) / frames,
             "estimator_ms_per_frame": 1000 * min(estimator_s) / frames,
         }
+    # With one core left to the rest of the pipeline (the network on cores - 1 threads, forward and replay
+    # alike) the per-frame work overlaps the network: what the replay costs on a machine with a core to spare.
+    spare = None
+    cores = available_cores()
+    if cores > 1 and spare_core_repeats > 0:
+        threads = torch.get_num_threads()
+        torch.set_num_threads(cores - 1)
+        try:
+            _forward_seconds(model, batches[:2], "soft")
+            forward_s = min(_forward_seconds(model, batches, "soft")[0] for _ in range(spare_core_repeats))
+            options = MonitorOptions(ReplayOptions(batch_size=batch_size, estimator=estimators[0]))
+            replay_s = []
+            for i in range(spare_core_repeats):
+                out = work / f"replay-spare-core-{i}"
+                start = time.perf_counter()
+                replay_to_dir(Path(log), out, model, options, RerunSink("rrd", path=out / "recording.rrd"))
+                replay_s.append(time.perf_counter() - start)
+        finally:
+            torch.set_num_threads(threads)
+        spare = {"threads": cores - 1, "forward_fps": frames / forward_s, "replay_fps": frames / min(replay_s),
+                 "replay_over_forward": min(replay_s) / forward_s}
     first = work / f"replay-{estimators[0]}-0"
     estimates = pd.read_parquet(first / "estimates.parquet")
     near = estimates[[c for c in estimates.columns if c.startswith("near_")]].to_numpy()
@@ -169,7 +192,6 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
     start = time.perf_counter()
     DriftTracker.fit(estimates["t_s"].to_numpy(), near, far, TrackerConfig(reference_s=10.0), tol)
     tracker_s = time.perf_counter() - start
-    cores = available_cores()
     fastest = int(np.argmin(soft))
     forward_cpu_ms = 1000 * soft_cpu[fastest] / frames
     default = by_estimator[estimators[0]]
@@ -187,7 +209,7 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
         "replay_cpu_ms_per_frame": replay_cpu_ms,
         "outside_model_cpu_ms_per_frame": replay_cpu_ms - forward_cpu_ms,
         "replay_over_forward_floor": max(1.0, replay_cpu_ms / cores / model_ms),
-        "frames_accounted": accounted,
+        "frames_accounted": accounted, "spare_core": spare,
         "rrd_mb": float(np.round((first / "recording.rrd").stat().st_size / 1e6, 2)),
     }
 

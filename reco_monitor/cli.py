@@ -129,6 +129,8 @@ def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path,
     (goal <= 1.05), replay frames/s (goal >= 25 for 1920x1080 JPEG on 2 cores), tracker cost per frame, and
     peak memory of a 1-minute vs a 10-minute log (goal: within 10 %). CPU time per frame is printed beside:
     the replay's CPU spread over every core bounds how close to the forward it can get on this machine.
+    The forward and the replay are measured again with the network on one thread fewer than the cores,
+    which leaves a core to decoding and the per-frame work (what a machine with a core to spare sees).
     """
     import json
     import sys
@@ -171,6 +173,12 @@ def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path,
                 (f"replay / forward time, {name}", f"{e['replay_over_forward']:.3f}", ""))],
             *[(f"{name} estimator (ms/frame)", f"{e['estimator_ms_per_frame']:.1f}", "")
               for name, e in figures["by_estimator"].items() if e["estimator_ms_per_frame"] > 0],
+            *([] if figures["spare_core"] is None else [
+                (f"one core left free (network on {figures['spare_core']['threads']} thread(s)): forward, "
+                 f"replay (frames/s)",
+                 f"{figures['spare_core']['forward_fps']:.1f} {figures['spare_core']['replay_fps']:.1f}", ""),
+                ("  replay / forward time, one core left free",
+                 f"{figures['spare_core']['replay_over_forward']:.3f}", "")]),
             ("tracker (ms/frame)", f"{figures['tracker_ms_per_frame']:.3f}", ""),
             ("tracker / model time", f"{figures['tracker_over_model']:.4f}", "negligible"),
             ("every frame accounted for", str(figures["frames_accounted"]), "True")]
