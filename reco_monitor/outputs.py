@@ -20,12 +20,15 @@ import numpy as np
 from reco_monitor.monitor import MonitorResult, summary_dict
 
 __all__ = ["write_outputs", "atomic_write", "RESULT_FILES", "SUMMARY_FILE", "INCOMPLETE_FILE", "has_results",
-           "is_incomplete", "replay_to_dir", "save_partial", "load_partial"]
+           "is_incomplete", "replay_to_dir", "save_partial", "load_partial", "remove_partial"]
 
 SUMMARY_FILE = "summary.json"
 #: Present while a run is in progress or after it was interrupted: the folder's results are not finished.
 INCOMPLETE_FILE = "INCOMPLETE.json"
-PARTIAL_FILE = "partial_results.parquet"
+#: The per-frame results of an unfinished run, one ``part-<first row>.parquet`` per save (only the rows since
+#: the previous save: what a save holds in memory does not grow with the log).
+PARTIAL_DIR = "partial_results"
+PARTIAL_FILE = "partial_results.parquet"  # the single file of earlier versions, still read by --resume
 _PARTIAL_EVERY = 500  # frames between saves of the partial results (a SIGKILL loses at most this many)
 RESULT_FILES = ("estimates.parquet", "detections.parquet", "tracks.parquet", "episodes.csv", "alerts.jsonl",
                 "ground_truth_episodes.csv", SUMMARY_FILE)
@@ -42,15 +45,19 @@ def is_incomplete(out_dir: Path) -> bool:
     return (Path(out_dir) / INCOMPLETE_FILE).exists()
 
 
-def save_partial(out_dir: Path, rows: list) -> None:
-    """The per-frame results so far (everything the model computed), so that ``--resume`` can skip them."""
+def save_partial(out_dir: Path, rows: list, start: int = 0) -> int:
+    """Save ``rows[start:]`` (the results since the previous save) as one part of the partial results, so that
+    ``--resume`` can skip them; returns the number of rows saved in all (the next ``start``)."""
     import pandas as pd
 
     def opt(values):
         return None if values is None else np.asarray(values, dtype=np.float64).tolist()
 
+    new_rows = list(rows[start:])
+    if not new_rows:
+        return start
     records = []
-    for r in list(rows):
+    for r in new_rows:
         det = r.detections
         records.append({
             "camera": r.camera, "frame": r.frame, "t_s": r.t_s, "status": r.status,
@@ -63,7 +70,17 @@ def save_partial(out_dir: Path, rows: list) -> None:
     frame = pd.DataFrame.from_records(records, columns=["camera", "frame", "t_s", "status", "near", "far",
                                                         "boundaries_m", "truth", "det_boxes", "det_scores",
                                                         "det_classes", "det_dtype"])
-    atomic_write(Path(out_dir) / PARTIAL_FILE, lambda p: frame.to_parquet(p, index=False))
+    # A resumed run emits the same rows in the same order, so its parts replace the interrupted run's.
+    atomic_write(Path(out_dir) / PARTIAL_DIR / f"part-{start:09d}.parquet", lambda p: frame.to_parquet(p, index=False))
+    return start + len(new_rows)
+
+
+def remove_partial(out_dir: Path) -> None:
+    """Delete the partial results of ``out_dir`` (both layouts)."""
+    import shutil
+
+    shutil.rmtree(Path(out_dir) / PARTIAL_DIR, ignore_errors=True)
+    (Path(out_dir) / PARTIAL_FILE).unlink(missing_ok=True)
 
 
 def load_partial(out_dir: Path) -> dict:
@@ -72,15 +89,16 @@ def load_partial(out_dir: Path) -> dict:
 
     from reco_monitor.replay import FrameResult
 
-    path = Path(out_dir) / PARTIAL_FILE
-    if not path.exists():
-        return {}
+    out_dir = Path(out_dir)
+    paths = [out_dir / PARTIAL_FILE] if (out_dir / PARTIAL_FILE).exists() else []
+    paths += sorted((out_dir / PARTIAL_DIR).glob("part-*.parquet")) if (out_dir / PARTIAL_DIR).is_dir() else []
     out = {}
 
     def arr(values):
         return None if values is None else np.asarray(values, dtype=np.float64)
 
-    for rec in pd.read_parquet(path).to_dict("records"):
+    records = (rec for path in paths for rec in pd.read_parquet(path).to_dict("records"))
+    for rec in records:  # parts may overlap after several interruptions: the same frame, the same result
         det = None
         if rec["det_scores"] is not None:
             dtype = np.dtype(rec["det_dtype"])
@@ -181,7 +199,7 @@ def replay_to_dir(log: Path, out_dir: Path, model, options, rerun_sink=None, rec
     out_dir.mkdir(parents=True, exist_ok=True)
     precomputed = load_partial(out_dir) if resume else {}
     if not resume:
-        (out_dir / PARTIAL_FILE).unlink(missing_ok=True)
+        remove_partial(out_dir)
     marker = {"log": str(log), "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(),
               "frames_done": len(precomputed), "interrupted": False,
               "note": "this folder's results are not finished; run the same replay with --resume to continue"}
@@ -193,8 +211,7 @@ def replay_to_dir(log: Path, out_dir: Path, model, options, rerun_sink=None, rec
 
     def progress(done: int, total: int | None) -> None:
         if done - saved[0] >= _PARTIAL_EVERY:
-            save_partial(out_dir, rows)
-            saved[0] = done
+            saved[0] = save_partial(out_dir, rows, saved[0])
         if on_progress is not None:
             on_progress(done, total)
 
@@ -204,7 +221,7 @@ def replay_to_dir(log: Path, out_dir: Path, model, options, rerun_sink=None, rec
     try:
         result = monitor_log(reader, model, options, logger, progress, precomputed, rows)
     except BaseException:
-        save_partial(out_dir, rows)
+        save_partial(out_dir, rows, saved[0])
         marker.update(frames_done=len(rows), interrupted=True)
         atomic_write(out_dir / INCOMPLETE_FILE, _text(json.dumps(marker, indent=2)))
         raise
@@ -215,5 +232,5 @@ def replay_to_dir(log: Path, out_dir: Path, model, options, rerun_sink=None, rec
         result.rerun_warnings = list(logger.warnings)
     summary = write_outputs(result, out_dir)
     (out_dir / INCOMPLETE_FILE).unlink(missing_ok=True)
-    (out_dir / PARTIAL_FILE).unlink(missing_ok=True)
+    remove_partial(out_dir)
     return summary

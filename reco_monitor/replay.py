@@ -214,16 +214,22 @@ class LogRun:
 
     def detections_frame(self) -> pd.DataFrame:
         """Every detection: camera, frame, t_s, class, score and the box (ego frame, metres / radians)."""
-        rows = []
-        for r in self.rows:
-            if not r.detections:
-                continue
-            for box, score, cls in zip(r.detections["boxes_3d"], r.detections["scores"], r.detections["classes"]):
-                rows.append({"camera": r.camera, "frame": r.frame, "t_s": r.t_s, "class": str(cls),
-                             "score": float(score), **dict(zip(("x_m", "y_m", "z_m", "w_m", "h_m", "l_m", "yaw_rad"),
-                                                              map(float, box)))})
-        columns = ["camera", "frame", "t_s", "class", "score", "x_m", "y_m", "z_m", "w_m", "h_m", "l_m", "yaw_rad"]
-        return pd.DataFrame.from_records(rows, columns=columns)
+        box_columns = ("x_m", "y_m", "z_m", "w_m", "h_m", "l_m", "yaw_rad")
+        rows = [r for r in self.rows if r.detections and len(r.detections["scores"])]
+        # Built column by column: a log of hours holds millions of detections, far too many for a dict each.
+        counts = np.array([len(r.detections["scores"]) for r in rows], np.int64)
+        boxes = (np.concatenate([np.asarray(r.detections["boxes_3d"], np.float64).reshape(-1, 7) for r in rows])
+                 if rows else np.zeros((0, 7)))
+        table = {
+            "camera": np.repeat(np.array([r.camera for r in rows], dtype=object), counts),
+            "frame": np.repeat(np.array([r.frame for r in rows], np.int64), counts),
+            "t_s": np.repeat(np.array([r.t_s for r in rows], np.float64), counts),
+            "class": np.array([str(c) for r in rows for c in r.detections["classes"]], dtype=object),
+            "score": (np.concatenate([np.asarray(r.detections["scores"], np.float64) for r in rows])
+                      if rows else np.zeros(0)),
+        }
+        table.update({name: boxes[:, i] for i, name in enumerate(box_columns)})
+        return pd.DataFrame(table)
 
 
 @dataclass
@@ -658,7 +664,9 @@ def replay_frames(
                 model_seconds += item.seconds + time.perf_counter() - t0
                 model_frames += len(ready)
                 for j, p in enumerate(ready):
-                    outputs[id(p)] = (item.offsets[j], item.boundaries[j], detections[j])
+                    # copied on this thread: views would keep the model thread's batch arrays alive with the
+                    # rows, and small blocks it allocated, kept for the whole log, fragment its malloc arena
+                    outputs[id(p)] = (item.offsets[j].copy(), item.boundaries[j].copy(), detections[j])
             for p in batch:
                 f = p.frame
                 cam = cameras.setdefault(f.camera, CameraRun(f.camera))

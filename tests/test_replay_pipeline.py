@@ -187,7 +187,7 @@ def test_an_interrupted_run_is_marked_incomplete_and_resume_gives_the_same_outpu
             f"main({base + ['--out', str(out)]!r})\n")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (out / "partial_results.parquet").exists():
+    while time.monotonic() < deadline and not list(out.glob("partial_results/part-*.parquet")):
         time.sleep(0.1)
     os.kill(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
@@ -204,3 +204,32 @@ def test_an_interrupted_run_is_marked_incomplete_and_resume_gives_the_same_outpu
     pd.testing.assert_frame_equal(pd.read_parquet(out / "estimates.parquet"),
                                   pd.read_parquet(reference / "estimates.parquet"))
     pd.testing.assert_frame_equal(pd.read_csv(out / "episodes.csv"), pd.read_csv(reference / "episodes.csv"))
+
+
+def test_partial_results_are_saved_as_parts_of_the_new_rows_only_and_load_back_whole(tmp_path):
+    from reco_monitor.outputs import PARTIAL_DIR, load_partial, remove_partial, save_partial
+    from reco_monitor.replay import FrameResult
+
+    def row(i):
+        det = {"boxes_3d": np.full((2, 7), float(i), np.float32), "scores": np.array([0.9, 0.5], np.float32),
+               "classes": np.array(["Car", "Cyclist"], dtype=object)}
+        return FrameResult("cam0", i, 0.1 * i, "ok", np.full(6, i * 0.01), np.full(6, -i * 0.01), np.array([60.0]),
+                           det)
+
+    rows = [row(i) for i in range(7)]
+    assert save_partial(tmp_path, rows[:4]) == 4
+    assert save_partial(tmp_path, rows, 4) == 7
+    assert save_partial(tmp_path, rows, 7) == 7  # nothing new: no empty part
+    parts = sorted(p.name for p in (tmp_path / PARTIAL_DIR).iterdir())
+    assert parts == ["part-000000000.parquet", "part-000000004.parquet"]
+    assert len(pd.read_parquet(tmp_path / PARTIAL_DIR / parts[1])) == 3  # only the rows since the last save
+    loaded = load_partial(tmp_path)
+    assert sorted(loaded) == [("cam0", i) for i in range(7)]
+    np.testing.assert_array_equal(loaded[("cam0", 5)].near, rows[5].near)
+    assert loaded[("cam0", 5)].detections["boxes_3d"].dtype == np.float32
+    assert list(loaded[("cam0", 5)].detections["classes"]) == ["Car", "Cyclist"]
+    # a resumed run saves the same rows again from the start: the parts are replaced, nothing is doubled
+    assert save_partial(tmp_path, rows[:5]) == 5
+    assert sorted(load_partial(tmp_path)) == [("cam0", i) for i in range(7)]
+    remove_partial(tmp_path)
+    assert load_partial(tmp_path) == {}
