@@ -225,12 +225,22 @@ def peak_memory_mb(log, checkpoint=None, extra_args=()) -> dict:
     args = ["replay", str(log), "--out", out, "-q", *extra_args]
     if checkpoint:
         args += ["--checkpoint", str(checkpoint)]
+    # The peak of this process's own memory: VmHWM (Linux). ru_maxrss would report the benchmark process's
+    # resident size instead, whenever that is larger: Linux carries it over the fork and exec of the child.
     code = ("import json, resource, sys\n"
             "from reco_monitor.cli import main\n"
+            "def peak_kb():\n"
+            "    try:\n"
+            "        for line in open('/proc/self/status'):\n"
+            "            if line.startswith('VmHWM:'):\n"
+            "                return int(line.split()[1])\n"
+            "    except OSError:\n"
+            "        pass\n"
+            "    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
             "try:\n"
             f"    main({args!r}, standalone_mode=False)\n"
             "finally:\n"
-            "    print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, flush=True)\n")
+            "    print('PEAK', peak_kb(), flush=True)\n")
     start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     seconds = time.perf_counter() - start
