@@ -144,17 +144,22 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
         soft_cpu.append(cpu_s)
         none.append(_forward_seconds(model, batches, "none")[0])
     work = Path(work_dir or tempfile.mkdtemp(prefix="reco-bench-"))
+
+    def timed_replay(out: Path, options: MonitorOptions) -> tuple[float, float, dict]:
+        """(wall s, process CPU s, summary) of one whole replay of ``log`` into ``out``, with Rerun."""
+        start, cpu_start = time.perf_counter(), time.process_time()
+        summary = replay_to_dir(Path(log), out, model, options, RerunSink("rrd", path=out / "recording.rrd"))
+        return time.perf_counter() - start, time.process_time() - cpu_start, summary
+
     model_ms = 1000 * min(soft) / frames
     by_estimator, accounted = {}, True
     for estimator in estimators:
         options = MonitorOptions(ReplayOptions(batch_size=batch_size, estimator=estimator))
         replay_s, replay_cpu, estimator_s = [], [], []
         for i in range(repeats):
-            out = work / f"replay-{estimator}-{i}"
-            start, cpu_start = time.perf_counter(), time.process_time()
-            summary = replay_to_dir(Path(log), out, model, options, RerunSink("rrd", path=out / "recording.rrd"))
-            replay_s.append(time.perf_counter() - start)
-            replay_cpu.append(time.process_time() - cpu_start)
+            wall_s, cpu_s, summary = timed_replay(work / f"replay-{estimator}-{i}", options)
+            replay_s.append(wall_s)
+            replay_cpu.append(cpu_s)
             estimator_s.append(summary.get("estimator_seconds", 0.0))
         accounted &= all(c["frames_processed"] + c["frames_skipped"] == c["frames_total"]
                          for c in summary["cameras"].values())
@@ -174,12 +179,7 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
             _forward_seconds(model, batches[:2], "soft")
             forward_s = min(_forward_seconds(model, batches, "soft")[0] for _ in range(spare_core_repeats))
             options = MonitorOptions(ReplayOptions(batch_size=batch_size, estimator=estimators[0]))
-            replay_s = []
-            for i in range(spare_core_repeats):
-                out = work / f"replay-spare-core-{i}"
-                start = time.perf_counter()
-                replay_to_dir(Path(log), out, model, options, RerunSink("rrd", path=out / "recording.rrd"))
-                replay_s.append(time.perf_counter() - start)
+            replay_s = [timed_replay(work / f"replay-spare-core-{i}", options)[0] for i in range(spare_core_repeats)]
         finally:
             torch.set_num_threads(threads)
         spare = {"threads": cores - 1, "forward_fps": frames / forward_s, "replay_fps": frames / min(replay_s),

@@ -73,6 +73,7 @@ from reco.model.checkpoint import load_model
 from reco.model.reco import RECO
 from reco_monitor.estimators import HomographyConfig, HomographyEstimator, fuse
 from reco_monitor.logs.reader import LogError, LogFrame, LogReader
+from reco_monitor.tracking import nanmedian_columns
 from reco_monitor.validation import calibration_problem
 
 __all__ = ["ReplayOptions", "FrameResult", "CameraRun", "LogRun", "replay_frames", "load_replay_model", "DISPLAY_NAMES",
@@ -452,16 +453,11 @@ def detection_boxes_2d(detections: dict | None, K: np.ndarray, T: np.ndarray, im
 
 
 def _nanmedian(a: np.ndarray) -> np.ndarray:
-    """Column medians of (N, C) ``a`` ignoring NaN (NaN where a column has none), without warnings."""
+    """Column medians of (N, C) ``a`` ignoring NaN and inf (NaN where a column has none), without warnings."""
     a = np.asarray(a, np.float64)
     if len(a) == 0:
         return np.full(a.shape[1], np.nan)
-    finite = np.isfinite(a)
-    ordered = np.sort(np.where(finite, a, np.nan), axis=0)  # NaN sorts last
-    n = finite.sum(axis=0)
-    lo = np.take_along_axis(ordered, np.maximum((n - 1) // 2, 0)[None], axis=0)[0]
-    hi = np.take_along_axis(ordered, np.minimum(n // 2, len(a) - 1)[None], axis=0)[0]
-    return np.where(n > 0, (lo + hi) / 2, np.nan)  # as np.median: the mean of the two middle values
+    return nanmedian_columns(np.where(np.isfinite(a), a, np.nan))[0]
 
 
 class _ReferenceStats:
@@ -664,8 +660,7 @@ def replay_frames(
                 model_seconds += item.seconds + time.perf_counter() - t0
                 model_frames += len(ready)
                 for j, p in enumerate(ready):
-                    # copied on this thread: views would keep the model thread's batch arrays alive with the
-                    # rows, and small blocks it allocated, kept for the whole log, fragment its malloc arena
+                    # copies: views would keep each batch's whole offset and boundary arrays alive with the rows
                     outputs[id(p)] = (item.offsets[j].copy(), item.boundaries[j].copy(), detections[j])
             for p in batch:
                 f = p.frame

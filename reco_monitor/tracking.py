@@ -157,7 +157,7 @@ class _RawEpisode:
     confirmed_s: float | None = None
 
 
-def _nanmedian_cols(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def nanmedian_columns(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Column medians ignoring NaN (NaN where a column has none) and the finite counts; no warnings."""
     s = np.sort(a, axis=0)  # NaN sort last
     n = np.isfinite(a).sum(axis=0)
@@ -386,8 +386,8 @@ class DriftTracker:
         # 1. Hampel pre-filter (trailing window, current sample included)
         self._hampel.push(t, x)
         h = self._hampel.array()
-        med, _ = _nanmedian_cols(h)
-        mad, _ = _nanmedian_cols(np.abs(h - med))
+        med, _ = nanmedian_columns(h)
+        mad, _ = nanmedian_columns(np.abs(h - med))
         scale = 1.4826 * mad
         scale = np.where(np.isfinite(self._sigma), np.maximum(scale, self._sigma), scale)
         beyond = np.isfinite(x) & (np.abs(x - med) > c.hampel_k * scale) & (scale > 0)
@@ -409,7 +409,7 @@ class DriftTracker:
 
         # 2. level and transient part
         self._levelw.push(t, clean)
-        level, n_level = _nanmedian_cols(self._levelw.array())
+        level, n_level = nanmedian_columns(self._levelw.array())
         tr = clean - level
         self._energy.push(t, tr)
         amp = _transient_amplitude(self._energy.array(), c.transient_trim, self._sigma)
@@ -451,14 +451,14 @@ class DriftTracker:
             self._update_noise()
 
     def _update_noise(self) -> None:
-        med, n = _nanmedian_cols(np.abs(self._noise_buf))
+        med, n = nanmedian_columns(np.abs(self._noise_buf))
         sigma = med / (_MEDIAN_HALFNORMAL * math.sqrt(2.0))
         ok = (n >= self.config.min_noise_samples) & np.isfinite(sigma)
         self._sigma = np.where(ok, np.maximum(sigma, 1e-9), self._sigma)
 
     def _fix_reference(self) -> None:
         rows = np.asarray(self._ref_rows) if self._ref_rows else np.full((1, _NCH), np.nan)
-        ref, n = _nanmedian_cols(rows)
+        ref, n = nanmedian_columns(rows)
         self._ref = ref
         sigma = np.where(np.isfinite(self._sigma), self._sigma, 0.0)
         self._ref_sigma = _MEDIAN_EFF * sigma / np.sqrt(np.maximum(n, 1))
@@ -470,7 +470,7 @@ class DriftTracker:
             return self._ref
         if not self._ref_rows:
             return np.full(_NCH, np.nan)
-        return _nanmedian_cols(np.asarray(self._ref_rows))[0]
+        return nanmedian_columns(np.asarray(self._ref_rows))[0]
 
     def _update_segment(self, t: float, clean: np.ndarray, level: np.ndarray, sigma_level: np.ndarray) -> None:
         c = self.config
@@ -551,7 +551,7 @@ class DriftTracker:
         region, axis = divmod(ch, _NA)
         ref = self._provisional_reference()
         lvl = self._levelw.array()
-        level = _nanmedian_cols(lvl)[0] if len(lvl) else np.full(_NCH, np.nan)
+        level = nanmedian_columns(lvl)[0] if len(lvl) else np.full(_NCH, np.nan)
         ep = _RawEpisode(
             kind="transient", axis=axis, region=region, start_s=float(self._tr_start[ch]), end_s=end_s,
             peak=float(self._tr_peak[ch]), level=float(level[ch] - ref[ch]), level_sigma=0.0,
