@@ -17,6 +17,7 @@ from typing import Callable
 
 import numpy as np
 
+from reco_monitor.frame_results import FrameResult, FrameResultStore
 from reco_monitor.monitor import MonitorResult, summary_dict
 
 __all__ = ["write_outputs", "atomic_write", "RESULT_FILES", "SUMMARY_FILE", "INCOMPLETE_FILE", "has_results",
@@ -86,8 +87,6 @@ def remove_partial(out_dir: Path) -> None:
 def load_partial(out_dir: Path) -> dict:
     """(camera, frame index) -> FrameResult of an interrupted run's saved partial results (empty if none)."""
     import pandas as pd
-
-    from reco_monitor.replay import FrameResult
 
     out_dir = Path(out_dir)
     paths = [out_dir / PARTIAL_FILE] if (out_dir / PARTIAL_FILE).exists() else []
@@ -206,7 +205,7 @@ def replay_to_dir(log: Path, out_dir: Path, model, options, rerun_sink=None, rec
     atomic_write(out_dir / INCOMPLETE_FILE, _text(json.dumps(marker, indent=2)))
     for stale in (SUMMARY_FILE,):  # a finished-looking file must not survive beside an unfinished run
         (out_dir / stale).unlink(missing_ok=True)
-    rows: list = []
+    rows = FrameResultStore()
     saved = [0]
 
     def progress(done: int, total: int | None) -> None:

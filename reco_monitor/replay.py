@@ -72,6 +72,7 @@ from reco.geometry import AXES, AXIS_UNITS, offset_to_display
 from reco.model.checkpoint import load_model
 from reco.model.reco import RECO
 from reco_monitor.estimators import HomographyConfig, HomographyEstimator, fuse
+from reco_monitor.frame_results import FrameResult, FrameResultStore
 from reco_monitor.logs.reader import LogError, LogFrame, LogReader
 from reco_monitor.tracking import nanmedian_columns
 from reco_monitor.validation import calibration_problem
@@ -136,24 +137,6 @@ class ReplayOptions:
 
 
 @dataclass
-class FrameResult:
-    """One camera frame's row of estimates.parquet."""
-
-    camera: str
-    frame: int
-    t_s: float
-    status: str
-    near: np.ndarray | None = None  # (6,) degrees / metres
-    far: np.ndarray | None = None
-    boundaries_m: np.ndarray | None = None
-    detections: dict | None = None
-    truth: np.ndarray | None = None  # (6,) degrees / metres
-    estimator_status: str | None = None  # homography / fused: the homography's status of this frame
-    model_near: np.ndarray | None = None  # homography / fused: RECO's own near offset (near/far are the estimator's)
-    model_far: np.ndarray | None = None
-
-
-@dataclass
 class CameraRun:
     name: str
     K: np.ndarray | None = None
@@ -178,7 +161,7 @@ class CameraRun:
 class LogRun:
     path: Path
     cameras: dict[str, CameraRun]
-    rows: list[FrameResult]
+    rows: FrameResultStore | list[FrameResult]
     warnings: list[str]
     duration_s: float
     has_ground_truth: bool
@@ -187,47 +170,62 @@ class LogRun:
     estimator: str = "reco"
     estimator_seconds: float = 0.0  # time spent in the classical estimator and the fusion (0 for "reco")
 
+    def _blocks(self):
+        store = self.rows if isinstance(self.rows, FrameResultStore) else FrameResultStore(self.rows)
+        return list(store.blocks())
+
     def estimates_frame(self, regions: int) -> pd.DataFrame:
         """The estimates table: one row per camera frame (see the README for the columns)."""
-        nan6 = np.full(6, np.nan)
-        records = []
-        for r in self.rows:
-            rec = {"camera": r.camera, "frame": r.frame, "t_s": r.t_s, "status": r.status}
-            for prefix, values in (("near", r.near), ("far", r.far)):
-                vals = nan6 if values is None else values
-                rec.update({f"{prefix}_{n}": float(v) for n, v in zip(DISPLAY_NAMES, vals)})
-            b = r.boundaries_m if r.boundaries_m is not None else np.full(max(regions - 1, 0), np.nan)
-            if regions == 2:
-                rec["boundary_m"] = float(b[0]) if len(b) else float("nan")
-            else:
-                rec.update({f"boundary_{i + 1}_m": float(v) for i, v in enumerate(b)})
-            rec["detections"] = 0 if r.detections is None else int(len(r.detections["scores"]))
-            if self.estimator != "reco":
-                rec["estimator_status"] = r.estimator_status
-                for prefix, values in (("reco_near", r.model_near), ("reco_far", r.model_far)):
-                    vals = nan6 if values is None else values
-                    rec.update({f"{prefix}_{n}": float(v) for n, v in zip(DISPLAY_NAMES, vals)})
-            if self.has_ground_truth:
-                vals = nan6 if r.truth is None else r.truth
-                rec.update({f"true_{n}": float(v) for n, v in zip(DISPLAY_NAMES, vals)})
-            records.append(rec)
-        return pd.DataFrame.from_records(records)
+        blocks = self._blocks()
+
+        def column(get) -> np.ndarray:
+            parts = [get(b) for b in blocks]
+            return np.concatenate(parts) if parts else np.zeros(0)
+
+        def offsets(prefix: str, field_name: str) -> dict:
+            values = column(lambda b: b.matrix(field_name, 6)).reshape(-1, 6)
+            return {f"{prefix}_{n}": values[:, i] for i, n in enumerate(DISPLAY_NAMES)}
+
+        table = {name: column(lambda b, name=name: b.scalars[name]) for name in ("camera", "frame", "t_s", "status")}
+        table["frame"] = table["frame"].astype(np.int64)
+        table["t_s"] = table["t_s"].astype(np.float64)
+        table.update(offsets("near", "near"))
+        table.update(offsets("far", "far"))
+        width = max(regions - 1, 0)
+        bounds = column(lambda b: b.matrix("boundaries_m", max(width, 1))).reshape(-1, max(width, 1))
+        if regions == 2:
+            table["boundary_m"] = bounds[:, 0]
+        else:
+            table.update({f"boundary_{i + 1}_m": bounds[:, i] for i in range(width)})
+        table["detections"] = column(lambda b: b.detection_counts()).astype(np.int64)
+        if self.estimator != "reco":
+            table["estimator_status"] = column(lambda b: b.scalars["estimator_status"])
+            table.update(offsets("reco_near", "model_near"))
+            table.update(offsets("reco_far", "model_far"))
+        if self.has_ground_truth:
+            table.update(offsets("true", "truth"))
+        return pd.DataFrame(table)
 
     def detections_frame(self) -> pd.DataFrame:
         """Every detection: camera, frame, t_s, class, score and the box (ego frame, metres / radians)."""
         box_columns = ("x_m", "y_m", "z_m", "w_m", "h_m", "l_m", "yaw_rad")
-        rows = [r for r in self.rows if r.detections and len(r.detections["scores"])]
         # Built column by column: a log of hours holds millions of detections, far too many for a dict each.
-        counts = np.array([len(r.detections["scores"]) for r in rows], np.int64)
-        boxes = (np.concatenate([np.asarray(r.detections["boxes_3d"], np.float64).reshape(-1, 7) for r in rows])
-                 if rows else np.zeros((0, 7)))
+        blocks = self._blocks()
+        arrays = [b.detection_arrays() for b in blocks]  # (counts, boxes, scores, classes) per block
+
+        def joined(parts: list, empty: np.ndarray) -> np.ndarray:
+            return np.concatenate(parts) if parts else empty
+
+        def repeated(name: str, empty: np.ndarray) -> np.ndarray:
+            return joined([np.repeat(b.scalars[name], a[0]) for b, a in zip(blocks, arrays)], empty)
+
+        boxes = joined([a[1] for a in arrays], np.zeros((0, 7)))
         table = {
-            "camera": np.repeat(np.array([r.camera for r in rows], dtype=object), counts),
-            "frame": np.repeat(np.array([r.frame for r in rows], np.int64), counts),
-            "t_s": np.repeat(np.array([r.t_s for r in rows], np.float64), counts),
-            "class": np.array([str(c) for r in rows for c in r.detections["classes"]], dtype=object),
-            "score": (np.concatenate([np.asarray(r.detections["scores"], np.float64) for r in rows])
-                      if rows else np.zeros(0)),
+            "camera": repeated("camera", np.zeros(0, dtype=object)),
+            "frame": repeated("frame", np.zeros(0, np.int64)).astype(np.int64),
+            "t_s": repeated("t_s", np.zeros(0)).astype(np.float64),
+            "class": joined([a[3] for a in arrays], np.zeros(0, dtype=object)),
+            "score": joined([a[2] for a in arrays], np.zeros(0)),
         }
         table.update({name: boxes[:, i] for i, name in enumerate(box_columns)})
         return pd.DataFrame(table)
@@ -637,7 +635,7 @@ def replay_frames(
     expected = sum((c.image_count or 0) for c in reader.cameras) or None
     target = tuple(model.cfg.image_size)
     variant = options.variant or model.cfg.variant
-    rows = [] if rows is None else rows
+    rows = FrameResultStore() if rows is None else rows
     done = 0
     model_seconds = 0.0
     model_frames = 0

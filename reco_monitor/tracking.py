@@ -42,8 +42,8 @@ Near and far episodes of the same kind on the same axis that overlap in time are
 region "both". Tolerances come from :func:`tolerances_from_geometry` (metres of ground displacement at a
 working range, turned into display units per axis), overridable per axis in :class:`TrackerConfig`.
 
-Memory: per-frame output rows are kept (for :meth:`DriftTracker.tracks`); every window is a bounded deque,
-and the reference buffer is bounded by ``reference_s``. Cost per update is a few small sorts.
+Memory: per-frame output rows are kept (for :meth:`DriftTracker.tracks`, in blocks of 1024 rows); every window
+is a bounded deque, and the reference buffer is bounded by ``reference_s``. Cost per update is a few small sorts.
 """
 
 from __future__ import annotations
@@ -227,6 +227,38 @@ class _Window:
         return np.asarray(self.rows)
 
 
+_OUTPUT_BLOCK_ROWS = 1024
+
+
+class _OutputRows:
+    """Per-frame output rows of ``width`` float64 values, in blocks of :data:`_OUTPUT_BLOCK_ROWS`: a log of hours
+    is a few large arrays, not one small array per frame (those pin heap pages; see frame_results)."""
+
+    def __init__(self, width: int):
+        self.width = width
+        self._blocks: list[np.ndarray] = []
+        self._n = 0  # rows in the last block
+
+    def append(self, row) -> None:
+        if not self._blocks or self._n == _OUTPUT_BLOCK_ROWS:
+            self._blocks.append(np.empty((_OUTPUT_BLOCK_ROWS, self.width)))
+            self._n = 0
+        self._blocks[-1][self._n] = row
+        self._n += 1
+
+    def __len__(self) -> int:
+        return (len(self._blocks) - 1) * _OUTPUT_BLOCK_ROWS + self._n if self._blocks else 0
+
+    def last(self) -> np.ndarray:
+        return self._blocks[-1][self._n - 1].copy()
+
+    def array(self) -> np.ndarray:
+        """(n, width) every row so far."""
+        if not self._blocks:
+            return np.zeros((0, self.width))
+        return np.concatenate([*self._blocks[:-1], self._blocks[-1][:self._n]])
+
+
 class DriftTracker:
     """Online estimator of one camera's persistent drift and transient jitter (see the module docstring).
 
@@ -299,10 +331,10 @@ class DriftTracker:
         self._tr_sq = np.zeros(_NCH)
         self._tr_n = np.zeros(_NCH)
         # per-frame output rows
-        self._out_t: list[float] = []
-        self._out_raw: list[np.ndarray] = []
-        self._out_clean: list[np.ndarray] = []
-        self._out_level: list[np.ndarray] = []
+        self._out_t = _OutputRows(1)
+        self._out_raw = _OutputRows(_NCH)
+        self._out_clean = _OutputRows(_NCH)
+        self._out_level = _OutputRows(_NCH)
         # detector state, near and far channels
         n = _DETECT
         self._state = np.zeros(n, dtype=int)
@@ -747,9 +779,9 @@ class DriftTracker:
 
     def current_level(self) -> dict[str, np.ndarray] | None:
         """The latest tracked level per region ("near", "far", "both"; (6,) display units), None before any frame."""
-        if not self._out_level:
+        if not len(self._out_level):
             return None
-        level = self._out_level[-1]
+        level = self._out_level.last()
         return {r: level[i * _NA:(i + 1) * _NA].copy() for i, r in enumerate(REGIONS)}
 
     def tracks(self) -> pd.DataFrame:
@@ -758,14 +790,14 @@ class DriftTracker:
         if n == 0:
             return pd.DataFrame({k: pd.Series(dtype=float) for k in ("t_s", "value", "filtered", "level", "transient",
                                                                         "reference")}).assign(axis=[], region=[])
-        raw = np.asarray(self._out_raw)
-        clean = np.asarray(self._out_clean)
-        level = np.asarray(self._out_level)
+        raw = self._out_raw.array()
+        clean = self._out_clean.array()
+        level = self._out_level.array()
         ref = self._provisional_reference()
         axes = np.array(AXES * len(REGIONS))
         regions = np.repeat(np.array(REGIONS), _NA)
         return pd.DataFrame({
-            "t_s": np.repeat(np.asarray(self._out_t), _NCH),
+            "t_s": np.repeat(self._out_t.array()[:, 0], _NCH),
             "axis": np.tile(axes, n),
             "region": np.tile(regions, n),
             "value": raw.reshape(-1),
