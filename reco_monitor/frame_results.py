@@ -2,9 +2,9 @@
 
 A log of hours yields hundreds of thousands of :class:`FrameResult` rows, each with half a dozen (6,) offset
 arrays and a detections dict. Held as they are, those are millions of small allocations made between the
-pipeline's large transient buffers (decoded images, activations, image pyramids); each pins its page of the
-heap, and the process grew by about 40 MB a minute of log (measured on the 10-min benchmark log: 640 -> 900
-MB resident with the rows kept as objects, 640 -> 715 MB over the first half without them).
+pipeline's large transient buffers (decoded images, activations, image pyramids), scattered over heap pages
+that then stay resident (measured on the 6000-frame benchmark log: resident size rose from about 700 to 950
+MB over the replay with the rows kept as objects, from about 690 to 800 MB with this store).
 :class:`FrameResultStore` packs every :data:`BLOCK_ROWS` appended rows into one block of column arrays, and
 gives back equal :class:`FrameResult` rows (views into the block) when read.
 """

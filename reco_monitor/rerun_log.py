@@ -73,6 +73,8 @@ DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
 _EDGES = np.array(BOX_EDGES + ((0, 5), (1, 4)), dtype=np.int64)
 _MIN_DEPTH_M = 0.1
 _CLOSE_TIMEOUT_S = 10.0
+#: The periodic flush waits at most this long for a viewer (seconds; an .rrd file is waited for).
+_STREAM_FLUSH_TIMEOUT_S = 2.0
 _SCALAR_DESCR = rr.Scalars.descriptor_scalars()
 _STRIPS_DESCR = rr.LineStrips2D.descriptor_strips()
 _STRIPS_TYPE = rr.components.LineStrip2DBatch._ARROW_DATATYPE
@@ -234,6 +236,11 @@ class RerunLogger:
         series_batch_frames: scalar series are queued and sent as columns every this many ``log_frame`` calls
             (and on :meth:`flush` / :meth:`close`): a live viewer's plots trail by at most that many frames, and
             per-frame cost drops several-fold. 1 sends every frame.
+        stream_flush_frames: every this many ``log_frame`` calls, wait until the SDK has written everything
+            logged so far (0: never): the SDK's queues stay short when its writer threads get little CPU, and an
+            interrupted replay's .rrd holds its frames up to the last flush (measured logging 3200 frames of the
+            benchmark log alone: resident size +13 MB over the last 2400 frames with a flush every 100, +30 MB
+            without).
 
     Attributes:
         warnings: human-readable warnings (e.g. the spawn fallback); the library never prints.
@@ -251,6 +258,7 @@ class RerunLogger:
         recording_name: str | None = None,
         application_id: str = APPLICATION_ID,
         series_batch_frames: int = 16,
+        stream_flush_frames: int = 100,
     ) -> None:
         if not isinstance(sink, RerunSink):
             sink = RerunSink(kind="rrd", path=sink)
@@ -267,6 +275,8 @@ class RerunLogger:
         self._calibration: dict[str, tuple[np.ndarray, np.ndarray, tuple[int, int]]] = {}
         self._last_frame: dict[str, int] = {}
         self.series_batch_frames = max(1, int(series_batch_frames))
+        self.stream_flush_frames = max(0, int(stream_flush_frames))
+        self._frames_since_flush = 0
         self._pending: dict[str, tuple[list, list, list]] = {}
         self._pending_frames = 0
         self._now: tuple[int | None, float | None] = (None, None)
@@ -523,6 +533,19 @@ class RerunLogger:
         self._pending_frames += 1
         if self._pending_frames >= self.series_batch_frames:
             self.flush_series()
+        self._frames_since_flush += 1
+        if self.stream_flush_frames and self._frames_since_flush >= self.stream_flush_frames:
+            self._flush_stream()
+
+    def _flush_stream(self) -> None:
+        """Wait until the SDK has written what was logged (at most :data:`_STREAM_FLUSH_TIMEOUT_S`)."""
+        self._frames_since_flush = 0
+        try:
+            self.rec.flush(timeout_sec=_STREAM_FLUSH_TIMEOUT_S if self.sink_used != "rrd" else 1e38)
+        except Exception as exc:  # noqa: BLE001 - a slow viewer must not stop the replay
+            text = f"the Rerun stream to {self.url or self.sink_used} lags: {exc}"
+            if text not in self.warnings:
+                self.warnings.append(text)
 
     def log_maps(self, camera: str, frame: int, t_s: float, maps: dict[str, np.ndarray], grid, max_m: float = 2.0) -> None:
         """Displacement maps (H, W) metres (rows along ego x, columns along ego y, as

@@ -205,3 +205,17 @@ def test_sink_validation():
         RerunSink("bogus")
     with pytest.raises(ValueError):
         RerunSink("rrd")
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # read while still open: no footer yet
+def test_the_stream_is_written_as_the_replay_goes(tmp_path):
+    # A long replay flushes the SDK's queues every few frames: they must not hold the log until the end.
+    path = tmp_path / "live.rrd"
+    logger = RerunLogger(RerunSink("rrd", path=path), "live", stream_flush_frames=4)
+    try:
+        write_replay(logger, frames=4)  # 8 frames, two cameras: flushed twice
+        images = sum(chunk.to_record_batch().num_rows for chunk in RrdReader(path).stream()
+                     if chunk.entity_path.endswith("/image"))
+        assert images == 8
+    finally:
+        logger.close()
