@@ -73,6 +73,7 @@ from reco.model.checkpoint import load_model
 from reco.model.reco import RECO
 from reco_monitor.estimators import HomographyConfig, HomographyEstimator, fuse
 from reco_monitor.frame_results import FrameResult, FrameResultStore
+from reco_monitor.heap import release_free_heap
 from reco_monitor.logs.reader import LogError, LogFrame, LogReader
 from reco_monitor.tracking import nanmedian_columns
 from reco_monitor.validation import calibration_problem
@@ -279,6 +280,10 @@ OVERLAP_MODEL = True
 #: the network's thread waited for the GIL at every operator while the per-frame work ran Python (measured
 #: at one torch thread: 39 ms per frame, 32 ms at 0.1 ms). Restored when the replay ends.
 GIL_SWITCH_INTERVAL_S: float | None = 1e-4
+
+#: Every this many frames the replay gives the heap's free pages back to the OS (see reco_monitor.heap): about
+#: 2 s of replay; a call takes about 5 ms.
+HEAP_TRIM_EVERY_FRAMES = 50
 
 #: Nice value of the decode thread (Linux; see :func:`_yield_to_model`); 0 leaves its priority alone.
 DECODE_THREAD_NICE = 19
@@ -696,6 +701,8 @@ def replay_frames(
                 if on_frame is not None:
                     on_frame(result, f)
                 done += 1
+                if HEAP_TRIM_EVERY_FRAMES and done % HEAP_TRIM_EVERY_FRAMES == 0:
+                    release_free_heap()
             if on_progress is not None:
                 on_progress(done, expected)
     return LogRun(Path(reader.path), cameras, rows, list(reader.warnings), reader.duration_s,

@@ -1,4 +1,4 @@
-"""The compact store of a replay's rows gives back exactly the rows appended to it."""
+"""The compact store of a replay's rows gives back exactly the rows appended to it; the heap trim runs."""
 
 import numpy as np
 import pytest
@@ -72,3 +72,15 @@ def test_the_column_views_of_a_block_match_its_rows():
     counts, boxes, scores, classes = block.detection_arrays()
     assert list(counts) == [0 if r.detections is None else len(r.detections["scores"]) for r in rows]
     assert boxes.shape == (counts.sum(), 7) and scores.dtype == np.float64 and len(classes) == counts.sum()
+
+
+def test_free_heap_pages_are_given_back_where_glibc_runs():
+    import platform
+
+    from reco_monitor.heap import release_free_heap
+
+    gave_back = release_free_heap()
+    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        assert gave_back is True
+    else:
+        assert gave_back is False
