@@ -90,7 +90,8 @@ class _Block:
 
     def __init__(self, rows: Sequence[FrameResult]):
         self.n = len(rows)
-        self.scalars = {name: np.array([getattr(r, name) for r in rows], dtype=object) for name in _SCALARS}
+        self.scalars = {name: np.array([getattr(r, name) for r in rows], dtype=object)
+                        for name in ("camera", "status", "estimator_status")}
         self.scalars["frame"] = np.array([r.frame for r in rows], dtype=np.int64)
         self.scalars["t_s"] = np.array([r.t_s for r in rows], dtype=np.float64)
         self.vectors = {name: _pack_vectors([getattr(r, name) for r in rows]) for name in _VECTORS}
