@@ -32,6 +32,7 @@ static calibration is re-sent only when it changes.
 
 from __future__ import annotations
 
+import datetime
 import math
 import os
 import shutil
@@ -73,6 +74,13 @@ DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
 _EDGES = np.array(BOX_EDGES + ((0, 5), (1, 4)), dtype=np.int64)
 _MIN_DEPTH_M = 0.1
 _CLOSE_TIMEOUT_S = 10.0
+#: Frames of scalar series sent per column batch, to a viewer (short lag) and to a file. Every batch is a chunk
+#: per series, and the SDK keeps an index entry per chunk until the file is closed: measured on the 10-min
+#: benchmark log, the SDK's own heap peaked at 229 MB with 16 frames and the 0.2 s batching tick, 38 MB with
+#: 100 frames and a long tick, as on the 1-min log (2862 chunks in the file instead of 21060).
+LIVE_SERIES_BATCH_FRAMES = 16
+FILE_SERIES_BATCH_FRAMES = 100
+_FILE_FLUSH_TICK_S = 60.0
 #: The periodic flush waits at most this long for a viewer (seconds; an .rrd file is waited for).
 _STREAM_FLUSH_TIMEOUT_S = 2.0
 _SCALAR_DESCR = rr.Scalars.descriptor_scalars()
@@ -235,7 +243,8 @@ class RerunLogger:
         application_id: defaults to ``reco-monitor``.
         series_batch_frames: scalar series are queued and sent as columns every this many ``log_frame`` calls
             (and on :meth:`flush` / :meth:`close`): a live viewer's plots trail by at most that many frames, and
-            per-frame cost drops several-fold. 1 sends every frame.
+            per-frame cost drops several-fold. 1 sends every frame. None: :data:`FILE_SERIES_BATCH_FRAMES` for
+            an .rrd file, :data:`LIVE_SERIES_BATCH_FRAMES` for a viewer.
         stream_flush_frames: every this many ``log_frame`` calls, wait until the SDK has written everything
             logged so far (0: never): the SDK's queues stay short when its writer threads get little CPU, and an
             interrupted replay's .rrd holds its frames up to the last flush (measured logging 3200 frames of the
@@ -257,7 +266,7 @@ class RerunLogger:
         outputs_dir: str | Path | None = None,
         recording_name: str | None = None,
         application_id: str = APPLICATION_ID,
-        series_batch_frames: int = 16,
+        series_batch_frames: int | None = None,
         stream_flush_frames: int = 100,
     ) -> None:
         if not isinstance(sink, RerunSink):
@@ -274,6 +283,9 @@ class RerunLogger:
         self._styled: set[str] = set()
         self._calibration: dict[str, tuple[np.ndarray, np.ndarray, tuple[int, int]]] = {}
         self._last_frame: dict[str, int] = {}
+        to_file = sink.kind == "rrd"
+        if series_batch_frames is None:
+            series_batch_frames = FILE_SERIES_BATCH_FRAMES if to_file else LIVE_SERIES_BATCH_FRAMES
         self.series_batch_frames = max(1, int(series_batch_frames))
         self.stream_flush_frames = max(0, int(stream_flush_frames))
         self._frames_since_flush = 0
@@ -281,7 +293,10 @@ class RerunLogger:
         self._pending_frames = 0
         self._now: tuple[int | None, float | None] = (None, None)
 
-        self.rec = rr.RecordingStream(application_id, recording_id=self.recording_id)
+        # A file has no one waiting: its chunks are cut by the periodic flush and the size threshold alone, not
+        # every 0.2 s (each chunk costs the SDK an index entry held until the file is closed).
+        batcher = rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=_FILE_FLUSH_TICK_S)) if to_file else None
+        self.rec = rr.RecordingStream(application_id, recording_id=self.recording_id, batcher_config=batcher)
         # Our own "log_time" is seconds from the log's start; Rerun's wall clock one would clash with it.
         self.rec.set_log_time_enabled(False)
         self.rec.set_log_tick_enabled(False)

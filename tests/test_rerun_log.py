@@ -219,3 +219,18 @@ def test_the_stream_is_written_as_the_replay_goes(tmp_path):
         assert images == 8
     finally:
         logger.close()
+
+
+def test_a_file_gets_few_large_chunks_a_viewer_short_ones(tmp_path):
+    # Every chunk costs the SDK an index entry until the file is closed: a file's series go out in long batches.
+    path = tmp_path / "chunks.rrd"
+    with RerunLogger(RerunSink("rrd", path=path), "chunks", stream_flush_frames=0) as logger:
+        write_replay(logger, frames=20)  # 40 log_frame calls
+    assert logger.series_batch_frames == 100
+    series = "/cameras/cam_a/offsets/near/yaw_deg"
+    temporal = [c for c in RrdReader(path).stream() if c.entity_path == series and not c.is_static]
+    assert len(temporal) == 1 and temporal[0].to_record_batch().num_rows == 20
+    live = RerunLogger(RerunSink("connect", url="rerun+http://127.0.0.1:1/proxy", timeout_s=0.1), "live-chunks",
+                       outputs_dir=tmp_path)
+    live.close()
+    assert live.series_batch_frames == 16  # asked for a viewer, even where it fell back to a file
