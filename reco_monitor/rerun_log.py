@@ -283,7 +283,7 @@ class RerunLogger:
         self._styled: set[str] = set()
         self._calibration: dict[str, tuple[np.ndarray, np.ndarray, tuple[int, int]]] = {}
         self._last_frame: dict[str, int] = {}
-        to_file = sink.kind == "rrd"
+        to_file = sink.kind == "rrd"  # as asked: a viewer that falls back to a file keeps the viewer's batching
         if series_batch_frames is None:
             series_batch_frames = FILE_SERIES_BATCH_FRAMES if to_file else LIVE_SERIES_BATCH_FRAMES
         self.series_batch_frames = max(1, int(series_batch_frames))
