@@ -16,7 +16,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-__all__ = ["FrameResult", "FrameResultStore", "BLOCK_ROWS"]
+__all__ = ["FrameResult", "FrameResultStore", "BLOCK_ROWS", "joined"]
 
 #: Rows per packed block: large enough that a block's arrays are few large allocations, small enough that the
 #: unpacked tail stays small.
@@ -45,6 +45,11 @@ _SCALARS = ("camera", "frame", "t_s", "status", "estimator_status")
 _VECTORS = ("near", "far", "boundaries_m", "truth", "model_near", "model_far")
 _DETECTION_KEYS = ("boxes_3d", "scores", "classes")
 assert {f.name for f in fields(FrameResult)} == {*_SCALARS, *_VECTORS, "detections"}
+
+
+def joined(parts: list, empty: np.ndarray) -> np.ndarray:
+    """``parts`` concatenated along the first axis, or ``empty`` when there are none."""
+    return np.concatenate(parts) if parts else empty
 
 
 def _pack_vectors(values: list) -> tuple[np.ndarray, np.ndarray] | list:
@@ -149,10 +154,8 @@ class _Block:
             parts = (([np.asarray(packed["boxes_3d"], np.float64).reshape(-1, 7)],
                       [np.asarray(packed["scores"], np.float64)], [packed["classes"]]) if "boxes_3d" in packed
                      else ([], [], []))
-        boxes = np.concatenate(parts[0]) if parts[0] else np.zeros((0, 7))
-        scores = np.concatenate(parts[1]) if parts[1] else np.zeros(0)
-        classes = np.concatenate(parts[2]) if parts[2] else np.zeros(0, dtype=object)
-        return counts, boxes, scores, classes
+        return (counts, joined(parts[0], np.zeros((0, 7))), joined(parts[1], np.zeros(0)),
+                joined(parts[2], np.zeros(0, dtype=object)))
 
     def row(self, i: int) -> FrameResult:
         s = self.scalars

@@ -72,7 +72,7 @@ from reco.geometry import AXES, AXIS_UNITS, offset_to_display
 from reco.model.checkpoint import load_model
 from reco.model.reco import RECO
 from reco_monitor.estimators import HomographyConfig, HomographyEstimator, fuse
-from reco_monitor.frame_results import FrameResult, FrameResultStore
+from reco_monitor.frame_results import FrameResult, FrameResultStore, joined
 from reco_monitor.heap import release_free_heap
 from reco_monitor.logs.reader import LogError, LogFrame, LogReader
 from reco_monitor.tracking import nanmedian_columns
@@ -180,8 +180,7 @@ class LogRun:
         blocks = self._blocks()
 
         def column(get) -> np.ndarray:
-            parts = [get(b) for b in blocks]
-            return np.concatenate(parts) if parts else np.zeros(0)
+            return joined([get(b) for b in blocks], np.zeros(0))
 
         def offsets(prefix: str, field_name: str) -> dict:
             values = column(lambda b: b.matrix(field_name, 6)).reshape(-1, 6)
@@ -213,9 +212,6 @@ class LogRun:
         # Built column by column: a log of hours holds millions of detections, far too many for a dict each.
         blocks = self._blocks()
         arrays = [b.detection_arrays() for b in blocks]  # (counts, boxes, scores, classes) per block
-
-        def joined(parts: list, empty: np.ndarray) -> np.ndarray:
-            return np.concatenate(parts) if parts else empty
 
         def repeated(name: str, empty: np.ndarray) -> np.ndarray:
             return joined([np.repeat(b.scalars[name], a[0]) for b, a in zip(blocks, arrays)], empty)

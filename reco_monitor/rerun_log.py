@@ -552,11 +552,16 @@ class RerunLogger:
         if self.stream_flush_frames and self._frames_since_flush >= self.stream_flush_frames:
             self._flush_stream()
 
+    def _wait_written(self, viewer_timeout_s: float) -> None:
+        """Block until the SDK has written what was logged: an .rrd file without limit, a viewer at most
+        ``viewer_timeout_s`` (the SDK raises when it takes longer)."""
+        self.rec.flush(timeout_sec=viewer_timeout_s if self.sink_used != "rrd" else 1e38)
+
     def _flush_stream(self) -> None:
-        """Wait until the SDK has written what was logged (at most :data:`_STREAM_FLUSH_TIMEOUT_S`)."""
+        """Wait until the SDK has written what was logged (a viewer at most :data:`_STREAM_FLUSH_TIMEOUT_S`)."""
         self._frames_since_flush = 0
         try:
-            self.rec.flush(timeout_sec=_STREAM_FLUSH_TIMEOUT_S if self.sink_used != "rrd" else 1e38)
+            self._wait_written(_STREAM_FLUSH_TIMEOUT_S)
         except Exception as exc:  # noqa: BLE001 - a slow viewer must not stop the replay
             text = f"the Rerun stream to {self.url or self.sink_used} lags: {exc}"
             if text not in self.warnings:
@@ -658,7 +663,7 @@ class RerunLogger:
         self._closed = True
         try:
             self.flush_series()
-            self.rec.flush(timeout_sec=_CLOSE_TIMEOUT_S if self.sink_used != "rrd" else 1e38)
+            self._wait_written(_CLOSE_TIMEOUT_S)
         except RuntimeError as exc:
             self.warnings.append(f"flushing the Rerun stream to {self.url or self.sink_used} failed: {exc}")
         finally:
