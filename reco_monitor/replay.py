@@ -62,6 +62,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator
 
+import cv2
 import numpy as np
 import pandas as pd
 import torch
@@ -276,6 +277,12 @@ OVERLAP_MODEL = True
 #: the network's thread waited for the GIL at every operator while the per-frame work ran Python (measured
 #: at one torch thread: 39 ms per frame, 32 ms at 0.1 ms). Restored when the replay ends.
 GIL_SWITCH_INTERVAL_S: float | None = 1e-4
+
+#: OpenCV's threads while a replay runs (None leaves them alone). Its per-frame work (the homography's LK
+#: tracking above all) runs beside the network, which takes the cores; spread over two threads, the same
+#: estimator calls took 25 % more CPU (14.2 against 11.4 ms per frame on two cores) for work the replay is
+#: bound by. Results do not depend on it. Restored when the replay ends.
+OPENCV_THREADS: int | None = 1
 
 #: Every this many frames the replay gives the heap's free pages back to the OS (see reco_monitor.heap): about
 #: 2 s of replay; a call takes about 5 ms.
@@ -600,6 +607,18 @@ def _gil_switch_interval(seconds: float | None):
         sys.setswitchinterval(old)
 
 
+@contextlib.contextmanager
+def _opencv_threads(threads: int | None):
+    """OpenCV's thread count set to ``threads`` (None: unchanged) for the block."""
+    old = cv2.getNumThreads()
+    if threads:
+        cv2.setNumThreads(threads)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(old)
+
+
 def _reference_window(options: ReplayOptions, reader: LogReader) -> float:
     if options.reference_s is not None:
         return float(options.reference_s)
@@ -649,7 +668,8 @@ def replay_frames(
     inferred = _inferred_batches(batches, model, variant)
     if OVERLAP_MODEL:
         inferred = _in_background(inferred, 1, "reco-monitor-model")
-    with contextlib.closing(inferred), _gil_switch_interval(GIL_SWITCH_INTERVAL_S if OVERLAP_MODEL else None):
+    with (contextlib.closing(inferred), _gil_switch_interval(GIL_SWITCH_INTERVAL_S if OVERLAP_MODEL else None),
+          _opencv_threads(OPENCV_THREADS)):
         for item in inferred:
             batch, ready = item.batch, item.ready
             outputs = {}

@@ -182,3 +182,30 @@ def test_the_overlapped_pipeline_gives_exactly_what_one_stage_after_the_other_gi
     serial = monitor_log(open_log(step_log), model,
                          MonitorOptions(ReplayOptions(batch_size=4, estimator="fused"), maps_every=0))
     pd.testing.assert_frame_equal(serial.run.estimates_frame(serial.regions), runs["fused"][1])
+
+
+def test_opencv_runs_on_one_thread_during_a_replay_and_the_results_do_not_depend_on_it(runs, model, step_log,
+                                                                                       monkeypatch):
+    from reco_monitor import replay
+
+    before = cv2.getNumThreads()
+    seen = []
+    step = replay._ClassicalCamera.step
+
+    def step_noting_threads(self, *args):
+        seen.append(cv2.getNumThreads())
+        return step(self, *args)
+
+    monkeypatch.setattr(replay._ClassicalCamera, "step", step_noting_threads)
+    one_thread = monitor_log(open_log(step_log), model,
+                             MonitorOptions(ReplayOptions(batch_size=4, estimator="fused"), maps_every=0))
+    assert set(seen) == {1} and cv2.getNumThreads() == before  # restored afterwards
+    monkeypatch.setattr(replay, "OPENCV_THREADS", None)
+    cv2.setNumThreads(2)
+    try:
+        two_threads = monitor_log(open_log(step_log), model,
+                                  MonitorOptions(ReplayOptions(batch_size=4, estimator="fused"), maps_every=0))
+    finally:
+        cv2.setNumThreads(before)
+    pd.testing.assert_frame_equal(two_threads.run.estimates_frame(two_threads.regions),
+                                  one_thread.run.estimates_frame(one_thread.regions))

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from reco.evaluation.iou import bev_polygon, iou_3d, rotated_bev_iou
+from reco.evaluation.iou import bev_polygon, iou_3d, rotated_bev_iou, rotated_bev_iou_pairs
 
 
 def box(x=0.0, y=0.0, z=0.0, w=2.0, h=1.5, l=4.0, yaw=0.0) -> np.ndarray:
@@ -151,6 +151,19 @@ def test_matches_sutherland_hodgman_reference_on_random_pairs():
     want = np.array([[reference_bev_iou(ai, bj) for bj in b] for ai in a])
     assert (want > 0).sum() > 100  # the sample really exercises overlaps
     np.testing.assert_allclose(got, want, atol=1e-10)
+
+
+def test_pairwise_iou_equals_the_matrix_entries_bit_for_bit():
+    rng = np.random.default_rng(3)
+    a, b = random_boxes(rng, 40), random_boxes(rng, 40)
+    matrix = rotated_bev_iou(a, b)
+    first, second = np.nonzero(np.ones((40, 40), bool))
+    pairs = rotated_bev_iou_pairs(a[first], b[second])
+    assert (pairs > 0).sum() > 100
+    assert np.array_equal(pairs, matrix[first, second])  # NMS keeps the same boxes as with the full matrix
+    assert rotated_bev_iou_pairs(np.zeros((0, 7)), np.zeros((0, 7))).shape == (0,)
+    with pytest.raises(ValueError, match="as many boxes"):
+        rotated_bev_iou_pairs(a[:3], b[:2])
 
 
 def test_symmetric_in_its_arguments():

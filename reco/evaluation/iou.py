@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["as_boxes", "bev_polygon", "rotated_bev_iou", "iou_3d"]
+__all__ = ["as_boxes", "bev_polygon", "rotated_bev_iou", "rotated_bev_iou_pairs", "iou_3d"]
 
 #: Pairs processed per vectorised chunk (bounds the temporary memory to a few tens of MB).
 _CHUNK_PAIRS = 32_768
@@ -210,6 +210,39 @@ def rotated_bev_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     inter = _bev_intersection(a, b)
     union = (a[:, 3] * a[:, 5])[:, None] + (b[:, 3] * b[:, 5])[None, :] - inter
     return np.clip(inter / union, 0.0, 1.0)
+
+
+def rotated_bev_iou_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Exact IoU of the ground-plane rectangles of ``a[k]`` and ``b[k]``, pair by pair.
+
+    The same value as ``rotated_bev_iou(a, b)[k, k]``, without the other ``Na * Nb - P`` pairs (NMS needs a
+    few pairs of many boxes).
+
+    Args:
+        a: ``(P, 7)`` boxes; b: ``(P, 7)`` boxes (``BOX_FIELDS``, metres / radians).
+
+    Returns:
+        ``(P,)`` IoU in [0, 1].
+
+    Raises:
+        ValueError: on malformed boxes (see ``as_boxes``) or a different number of boxes in ``a`` and ``b``.
+    """
+    a = as_boxes(a, "a")
+    b = as_boxes(b, "b")
+    if len(a) != len(b):
+        raise ValueError(f"a and b must hold as many boxes, got {len(a)} and {len(b)}")
+    inter = np.zeros(len(a), dtype=np.float64)
+    delta = b[:, 0:2] - a[:, 0:2]
+    overlapping = np.hypot(delta[:, 0], delta[:, 1]) < 0.5 * np.hypot(a[:, 3], a[:, 5]) + 0.5 * np.hypot(b[:, 3], b[:, 5])
+    k = np.nonzero(overlapping)[0]
+    extent = np.maximum(np.maximum(a[k, 3], a[k, 5]), np.maximum(b[k, 3], b[k, 5]))
+    for start in range(0, len(k), _CHUNK_PAIRS):
+        sl = slice(start, start + _CHUNK_PAIRS)
+        i = k[sl]
+        inter[i] = _pair_intersection_area(_corner_offsets(a[i]), _corner_offsets(b[i]), delta[i], _REL_TOL * extent[sl])
+    area_a, area_b = a[:, 3] * a[:, 5], b[:, 3] * b[:, 5]
+    inter = np.minimum(inter, np.minimum(area_a, area_b))  # exact arithmetic bounds it by the smaller rectangle
+    return np.clip(inter / (area_a + area_b - inter), 0.0, 1.0)
 
 
 def iou_3d(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from reco.evaluation.iou import rotated_bev_iou
+from reco.evaluation.iou import rotated_bev_iou_pairs
 
 __all__ = ["CenterHead", "build_targets", "focal_loss", "decode_detections", "detection_candidates",
            "select_detections", "REG_CHANNELS"]
@@ -129,20 +129,19 @@ def _nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, classes: n
     if classes is not None:
         ranked_classes = np.asarray(classes)[order]
         near &= ranked_classes[:, None] == ranked_classes[None, :]
-    np.fill_diagonal(near, False)
-    crowded = np.nonzero(near.any(axis=1))[0]
-    if len(crowded) == 0:
+    # Greedy suppression only looks from a box to the lower-ranked ones: one IoU per near pair i < j.
+    first, second = np.nonzero(np.triu(near, 1))
+    if len(first) == 0:
         return order.astype(np.int64)
-    iou = np.zeros((len(order), len(order)))
-    iou[np.ix_(crowded, crowded)] = np.where(near[np.ix_(crowded, crowded)],
-                                             rotated_bev_iou(ranked[crowded], ranked[crowded]), 0.0)
+    overlaps = np.zeros((len(order), len(order)), bool)
+    overlaps[first, second] = rotated_bev_iou_pairs(ranked[first], ranked[second]) > iou_threshold
     keep = []
     suppressed = np.zeros(len(order), bool)
     for a in range(len(order)):
         if suppressed[a]:
             continue
         keep.append(order[a])
-        suppressed |= iou[a] > iou_threshold
+        suppressed |= overlaps[a]
     return np.array(keep, np.int64)
 
 
