@@ -52,6 +52,7 @@ import numpy as np
 import pandas as pd
 
 from reco.geometry import AXES, AXIS_UNITS
+from reco_monitor.frame_results import joined
 from reco_monitor.replay import ESTIMATORS
 from reco_monitor.scenario import Scenario, parse_scenario
 
@@ -243,7 +244,7 @@ def _debiased_errors(estimates: pd.DataFrame, duration_s: dict[str, float]) -> d
                     ref = err[(t < t.min() + min(60.0, dur / 4.0)) & np.isfinite(err)] if len(t) else err[:0]
                     bias = float(np.median(ref)) if len(ref) else 0.0
                     parts.append(np.abs(err - bias))
-            out[(region, axis)] = np.concatenate(parts) if parts else np.zeros(0)
+            out[(region, axis)] = joined(parts, np.zeros(0))
     return out
 
 
@@ -283,7 +284,8 @@ def compare_estimators(
             ``work_dir/runs/<scenario>/<estimator>``; None: a temporary folder, removed afterwards.
         on_progress: called as ``on_progress(stage, done, total)``, stage "simulate <scenario>" or
             "<scenario>/<estimator>", with frames done and the total.
-        threads: torch (and OpenCV) threads; None: the checkpoint's setting.
+        threads: torch threads, and OpenCV's outside the replays (which run it on one thread); None: the
+            checkpoint's setting.
         batch_size: frames per model batch.
         tracker: a :class:`~reco_monitor.tracking.TrackerConfig` (None: the replay defaults).
 

@@ -126,7 +126,7 @@ class ReplayOptions:
     end_s: float | None = None
     batch_size: int = 8
     prefetch_batches: int = 4
-    threads: int | None = None  # torch threads (None: the checkpoint's training setting)
+    threads: int | None = None  # torch threads while the replay runs (None: as set, by load_replay_model)
     maps_every: int = 10  # log displacement maps to Rerun every N frames per camera
     variant: str | None = None
     estimator: str = "fused"  # "reco" | "homography" | "fused" (see the module docstring)
@@ -608,6 +608,18 @@ def _gil_switch_interval(seconds: float | None):
 
 
 @contextlib.contextmanager
+def _torch_threads(threads: int | None):
+    """Torch's intra-op thread count set to ``threads`` (None: unchanged) for the block."""
+    old = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+@contextlib.contextmanager
 def _opencv_threads(threads: int | None):
     """OpenCV's thread count set to ``threads`` (None: unchanged) for the block."""
     old = cv2.getNumThreads()
@@ -668,8 +680,8 @@ def replay_frames(
     inferred = _inferred_batches(batches, model, variant)
     if OVERLAP_MODEL:
         inferred = _in_background(inferred, 1, "reco-monitor-model")
-    with (contextlib.closing(inferred), _gil_switch_interval(GIL_SWITCH_INTERVAL_S if OVERLAP_MODEL else None),
-          _opencv_threads(OPENCV_THREADS)):
+    with (_torch_threads(options.threads), contextlib.closing(inferred),
+          _gil_switch_interval(GIL_SWITCH_INTERVAL_S if OVERLAP_MODEL else None), _opencv_threads(OPENCV_THREADS)):
         for item in inferred:
             batch, ready = item.batch, item.ready
             outputs = {}

@@ -184,28 +184,35 @@ def test_the_overlapped_pipeline_gives_exactly_what_one_stage_after_the_other_gi
     pd.testing.assert_frame_equal(serial.run.estimates_frame(serial.regions), runs["fused"][1])
 
 
-def test_opencv_runs_on_one_thread_during_a_replay_and_the_results_do_not_depend_on_it(runs, model, step_log,
-                                                                                       monkeypatch):
+def test_a_replay_runs_opencv_on_one_thread_and_torch_on_the_threads_asked_and_restores_both(runs, model, step_log,
+                                                                                            monkeypatch):
+    import torch
+
     from reco_monitor import replay
 
-    before = cv2.getNumThreads()
+    opencv_before, torch_before = cv2.getNumThreads(), torch.get_num_threads()
     seen = []
     step = replay._ClassicalCamera.step
 
     def step_noting_threads(self, *args):
-        seen.append(cv2.getNumThreads())
+        seen.append((cv2.getNumThreads(), torch.get_num_threads()))
         return step(self, *args)
 
     monkeypatch.setattr(replay._ClassicalCamera, "step", step_noting_threads)
-    one_thread = monitor_log(open_log(step_log), model,
-                             MonitorOptions(ReplayOptions(batch_size=4, estimator="fused"), maps_every=0))
-    assert set(seen) == {1} and cv2.getNumThreads() == before  # restored afterwards
+    torch.set_num_threads(2)
+    try:
+        one_thread = monitor_log(open_log(step_log), model,
+                                 MonitorOptions(ReplayOptions(batch_size=4, estimator="fused", threads=1), maps_every=0))
+        assert set(seen) == {(1, 1)} and torch.get_num_threads() == 2 and cv2.getNumThreads() == opencv_before
+    finally:
+        torch.set_num_threads(torch_before)
+    # OpenCV's thread count does not change the results
     monkeypatch.setattr(replay, "OPENCV_THREADS", None)
     cv2.setNumThreads(2)
     try:
         two_threads = monitor_log(open_log(step_log), model,
-                                  MonitorOptions(ReplayOptions(batch_size=4, estimator="fused"), maps_every=0))
+                                  MonitorOptions(ReplayOptions(batch_size=4, estimator="fused", threads=1), maps_every=0))
     finally:
-        cv2.setNumThreads(before)
+        cv2.setNumThreads(opencv_before)
     pd.testing.assert_frame_equal(two_threads.run.estimates_frame(two_threads.regions),
                                   one_thread.run.estimates_frame(one_thread.regions))
