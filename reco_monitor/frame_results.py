@@ -6,13 +6,18 @@ pipeline's large transient buffers (decoded images, activations, image pyramids)
 that then stay resident (measured on the 6000-frame benchmark log: resident size rose from about 700 to 950
 MB over the replay with the rows kept as objects, from about 690 to 800 MB with this store).
 :class:`FrameResultStore` packs every :data:`BLOCK_ROWS` appended rows into one block of column arrays, and
-gives back equal :class:`FrameResult` rows (views into the block) when read.
+gives back equal :class:`FrameResult` rows (views into the block) when read. Given a folder, it writes each
+block there as soon as it is packed and holds none in memory: what a replay holds then does not grow with
+the log (measured on the same log: the replay's peak 730 MB without the rows, 781-797 MB with them in
+memory, though they are only 16 MB of arrays: kept, they pin scattered heap pages).
 """
 
 from __future__ import annotations
 
+import pickle
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, fields
+from pathlib import Path
 
 import numpy as np
 
@@ -169,13 +174,17 @@ class FrameResultStore(Sequence):
     """The rows of a replay in append order, packed into column blocks (see the module docstring).
 
     A list-like sequence: ``append``, ``len``, iteration, indexing and slicing give :class:`FrameResult` rows
-    equal to those appended (once packed, their arrays are views into the store's blocks).
+    equal to those appended (once packed, their arrays are views into the store's blocks). With
+    ``spill_dir`` every packed block is written to a file there (``block-000000.pkl``, ...) and read back
+    when needed, one block at a time; the folder is the caller's to create and remove.
     """
 
-    def __init__(self, rows: Iterable[FrameResult] = ()):
-        self._blocks: list[_Block] = []  # every block holds BLOCK_ROWS rows
+    def __init__(self, rows: Iterable[FrameResult] = (), spill_dir: Path | None = None):
+        self._blocks: list[_Block | Path] = []  # every block holds BLOCK_ROWS rows (a Path: spilled to that file)
         self._tail: list[FrameResult] = []
         self._len = 0
+        self._spill_dir = None if spill_dir is None else Path(spill_dir)
+        self._loaded: tuple[int, _Block] | None = None  # the spilled block read last
         for r in rows:
             self.append(r)
 
@@ -183,14 +192,30 @@ class FrameResultStore(Sequence):
         self._tail.append(row)
         self._len += 1
         if len(self._tail) >= BLOCK_ROWS:
-            self._blocks.append(_Block(self._tail))
+            block = _Block(self._tail)
             self._tail = []
+            if self._spill_dir is not None:
+                path = self._spill_dir / f"block-{len(self._blocks):06d}.pkl"
+                with open(path, "wb") as f:
+                    pickle.dump(block, f, protocol=pickle.HIGHEST_PROTOCOL)
+                block = path
+            self._blocks.append(block)
+
+    def _block(self, k: int) -> _Block:
+        block = self._blocks[k]
+        if not isinstance(block, Path):
+            return block
+        if self._loaded is None or self._loaded[0] != k:
+            with open(block, "rb") as f:
+                self._loaded = (k, pickle.load(f))  # our own file, written by append above
+        return self._loaded[1]
 
     def __len__(self) -> int:
         return self._len
 
     def __iter__(self) -> Iterator[FrameResult]:
-        for block in self._blocks:
+        for k in range(len(self._blocks)):
+            block = self._block(k)
             for i in range(block.n):
                 yield block.row(i)
         yield from list(self._tail)
@@ -206,10 +231,11 @@ class FrameResultStore(Sequence):
         packed = len(self._blocks) * BLOCK_ROWS
         if i >= packed:
             return self._tail[i - packed]
-        return self._blocks[i // BLOCK_ROWS].row(i % BLOCK_ROWS)
+        return self._block(i // BLOCK_ROWS).row(i % BLOCK_ROWS)
 
     def blocks(self) -> Iterator[_Block]:
         """The rows as column blocks, in order (the unpacked tail packed for the occasion)."""
-        yield from self._blocks
+        for k in range(len(self._blocks)):
+            yield self._block(k)
         if self._tail:
             yield _Block(self._tail)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Callable
@@ -30,6 +31,9 @@ INCOMPLETE_FILE = "INCOMPLETE.json"
 #: the previous save: what a save holds in memory does not grow with the log).
 PARTIAL_DIR = "partial_results"
 PARTIAL_FILE = "partial_results.parquet"  # the single file of earlier versions, still read by --resume
+#: While a replay runs, its rows are kept here (FrameResultStore blocks) rather than in memory; removed when
+#: the run ends, however it ends (the partial results above are what --resume reads).
+ROWS_DIR = "rows_in_progress"
 _PARTIAL_EVERY = 500  # frames between saves of the partial results (a SIGKILL loses at most this many)
 RESULT_FILES = ("estimates.parquet", "detections.parquet", "tracks.parquet", "episodes.csv", "alerts.jsonl",
                 "ground_truth_episodes.csv", SUMMARY_FILE)
@@ -205,7 +209,10 @@ def replay_to_dir(log: Path, out_dir: Path, model, options, rerun_sink=None, rec
     atomic_write(out_dir / INCOMPLETE_FILE, _text(json.dumps(marker, indent=2)))
     for stale in (SUMMARY_FILE,):  # a finished-looking file must not survive beside an unfinished run
         (out_dir / stale).unlink(missing_ok=True)
-    rows = FrameResultStore()
+    rows_dir = out_dir / ROWS_DIR
+    shutil.rmtree(rows_dir, ignore_errors=True)  # a killed run's
+    rows_dir.mkdir()
+    rows = FrameResultStore(spill_dir=rows_dir)
     saved = [0]
 
     def progress(done: int, total: int | None) -> None:
@@ -218,18 +225,21 @@ def replay_to_dir(log: Path, out_dir: Path, model, options, rerun_sink=None, rec
     if rerun_sink is not None:
         logger = RerunLogger(rerun_sink, recording_id=recording_id or Path(log).stem, outputs_dir=out_dir)
     try:
-        result = monitor_log(reader, model, options, logger, progress, precomputed, rows)
-    except BaseException:
-        save_partial(out_dir, rows, saved[0])
-        marker.update(frames_done=len(rows), interrupted=True)
-        atomic_write(out_dir / INCOMPLETE_FILE, _text(json.dumps(marker, indent=2)))
-        raise
-    finally:
+        try:
+            result = monitor_log(reader, model, options, logger, progress, precomputed, rows)
+        except BaseException:
+            save_partial(out_dir, rows, saved[0])
+            marker.update(frames_done=len(rows), interrupted=True)
+            atomic_write(out_dir / INCOMPLETE_FILE, _text(json.dumps(marker, indent=2)))
+            raise
+        finally:
+            if logger is not None:
+                logger.close()
         if logger is not None:
-            logger.close()
-    if logger is not None:
-        result.rerun_warnings = list(logger.warnings)
-    summary = write_outputs(result, out_dir)
+            result.rerun_warnings = list(logger.warnings)
+        summary = write_outputs(result, out_dir)
+    finally:
+        shutil.rmtree(rows_dir, ignore_errors=True)
     (out_dir / INCOMPLETE_FILE).unlink(missing_ok=True)
     remove_partial(out_dir)
     return summary

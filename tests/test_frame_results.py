@@ -1,5 +1,7 @@
 """The compact store of a replay's rows gives back exactly the rows appended to it; the heap trim runs."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -60,6 +62,25 @@ def test_rows_of_mixed_shapes_are_kept_as_they_are():
     store = FrameResultStore(rows)
     for a, b in zip(rows, store, strict=True):
         _assert_same(a, b)
+
+
+def test_a_store_with_a_folder_keeps_its_packed_blocks_there_and_gives_back_the_same_rows(tmp_path):
+    rng = np.random.default_rng(3)
+    rows = [_row(i, rng) for i in range(3 * BLOCK_ROWS + 5)]
+    store = FrameResultStore(rows, spill_dir=tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["block-000000.pkl", "block-000001.pkl", "block-000002.pkl"]
+    assert all(isinstance(b, Path) for b in store._blocks)  # nothing of the packed blocks held in memory
+    for a, b in zip(rows, store, strict=True):
+        _assert_same(a, b)
+    for i in (0, BLOCK_ROWS + 1, 3 * BLOCK_ROWS + 4, 2 * BLOCK_ROWS - 1, 5):  # back and forth across blocks
+        _assert_same(rows[i], store[i])
+    in_memory = list(FrameResultStore(rows).blocks())
+    spilled = list(store.blocks())
+    assert len(spilled) == len(in_memory) == 4
+    for a, b in zip(in_memory, spilled):
+        assert np.array_equal(a.matrix("near", 6), b.matrix("near", 6), equal_nan=True)
+        for x, y in zip(a.detection_arrays(), b.detection_arrays()):
+            assert np.array_equal(x, y)
 
 
 def test_the_column_views_of_a_block_match_its_rows():

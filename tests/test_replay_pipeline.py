@@ -91,6 +91,27 @@ def test_every_frame_is_accounted_for_and_every_file_is_written(tiny_checkpoint,
     assert {"camera", "t_s", "axis", "region", "level", "transient"} <= set(tracks.columns)
 
 
+def test_a_replay_keeps_its_rows_on_disk_while_it_runs_and_removes_them_when_done(tiny_checkpoint, two_camera_log,
+                                                                                  tmp_path, monkeypatch):
+    from reco_monitor import frame_results
+    from reco_monitor.outputs import ROWS_DIR, replay_to_dir
+    from reco_monitor.replay import load_replay_model
+
+    monkeypatch.setattr(frame_results, "BLOCK_ROWS", 8)  # 60 frames: 7 blocks
+    model = load_replay_model(tiny_checkpoint, threads=1)
+    options = MonitorOptions(ReplayOptions(batch_size=4), maps_every=0)
+    spilled = tmp_path / "spilled"
+    blocks_on_disk = []
+    replay_to_dir(two_camera_log, spilled, model, options,
+                  on_progress=lambda done, total: blocks_on_disk.append(len(list((spilled / ROWS_DIR).glob("*.pkl")))))
+    assert max(blocks_on_disk) >= 6 and not (spilled / ROWS_DIR).exists()
+    in_memory = tmp_path / "in_memory"
+    in_memory.mkdir()
+    write_outputs(monitor_log(open_log(two_camera_log), model, options), in_memory)
+    for name in ("estimates.parquet", "detections.parquet", "tracks.parquet"):
+        pd.testing.assert_frame_equal(pd.read_parquet(spilled / name), pd.read_parquet(in_memory / name))
+
+
 def test_cli_replay_writes_a_readable_rerun_recording(tiny_checkpoint, two_camera_log, tmp_path):
     from rerun.chunk import RrdReader
 
