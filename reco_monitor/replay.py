@@ -279,9 +279,10 @@ OVERLAP_MODEL = True
 GIL_SWITCH_INTERVAL_S: float | None = 1e-4
 
 #: OpenCV's threads while a replay runs (None leaves them alone). Its per-frame work (the homography's LK
-#: tracking above all) runs beside the network, which takes the cores; spread over two threads, the same
-#: estimator calls took 25 % more CPU (14.2 against 11.4 ms per frame on two cores) for work the replay is
-#: bound by. Results do not depend on it. Restored when the replay ends.
+#: tracking above all) runs beside the network, which takes the cores: measured alone on two cores, the
+#: estimator's calls took 25 % more CPU on two OpenCV threads than on one (14.2 against 11.4 ms per frame);
+#: in whole replays the difference was within the machine's noise (three interleaved pairs: 24.6 against
+#: 24.1 frames/s). Results do not depend on it. Restored when the replay ends.
 OPENCV_THREADS: int | None = 1
 
 #: Every this many frames the replay gives the heap's free pages back to the OS (see reco_monitor.heap): about
