@@ -192,14 +192,15 @@ class FrameResultStore(Sequence):
         self._tail.append(row)
         self._len += 1
         if len(self._tail) >= BLOCK_ROWS:
-            block = _Block(self._tail)
-            self._tail = []
+            block = _Block(self._tail[:BLOCK_ROWS])
             if self._spill_dir is not None:
                 path = self._spill_dir / f"block-{len(self._blocks):06d}.pkl"
                 with open(path, "wb") as f:
                     pickle.dump(block, f, protocol=pickle.HIGHEST_PROTOCOL)
                 block = path
+            # only now: interrupted while writing, the rows stay in the tail (the file is written again)
             self._blocks.append(block)
+            self._tail = self._tail[BLOCK_ROWS:]
 
     def _block(self, k: int) -> _Block:
         block = self._blocks[k]

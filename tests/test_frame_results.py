@@ -83,6 +83,30 @@ def test_a_store_with_a_folder_keeps_its_packed_blocks_there_and_gives_back_the_
             assert np.array_equal(x, y)
 
 
+def test_a_block_interrupted_while_written_keeps_its_rows(tmp_path, monkeypatch):
+    import pickle
+
+    rng = np.random.default_rng(4)
+    rows = [_row(i, rng) for i in range(BLOCK_ROWS + 1)]
+    store = FrameResultStore(rows[:BLOCK_ROWS - 1], spill_dir=tmp_path)
+    dump = pickle.dump
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pickle, "dump", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        store.append(rows[BLOCK_ROWS - 1])  # Ctrl-C while the block's file is written
+    assert len(store) == BLOCK_ROWS and len(store[:]) == BLOCK_ROWS  # nothing lost for the partial results
+    monkeypatch.setattr(pickle, "dump", dump)
+    store.append(rows[BLOCK_ROWS])  # the next append writes the block after all
+    assert [p.name for p in tmp_path.iterdir()] == ["block-000000.pkl"]
+    for a, b in zip(rows, store, strict=True):
+        _assert_same(a, b)
+    for i in (0, BLOCK_ROWS - 1, BLOCK_ROWS):
+        _assert_same(rows[i], store[i])
+
+
 def test_the_column_views_of_a_block_match_its_rows():
     rng = np.random.default_rng(2)
     rows = [_row(i, rng) for i in range(50)]
