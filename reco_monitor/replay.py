@@ -597,39 +597,16 @@ class _ClassicalCamera:
 
 
 @contextlib.contextmanager
-def _gil_switch_interval(seconds: float | None):
-    """Python's thread switch interval set to ``seconds`` (None: unchanged) for the block."""
-    old = sys.getswitchinterval()
-    if seconds:
-        sys.setswitchinterval(seconds)
+def _setting(get: Callable[[], object], put: Callable[[object], None], value):
+    """``put(value)`` for the block (None: unchanged) and the value ``get()`` gave put back afterwards: the
+    GIL switch interval, torch's and OpenCV's thread counts during a replay."""
+    old = get()
+    if value:
+        put(value)
     try:
         yield
     finally:
-        sys.setswitchinterval(old)
-
-
-@contextlib.contextmanager
-def _torch_threads(threads: int | None):
-    """Torch's intra-op thread count set to ``threads`` (None: unchanged) for the block."""
-    old = torch.get_num_threads()
-    if threads:
-        torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
-
-
-@contextlib.contextmanager
-def _opencv_threads(threads: int | None):
-    """OpenCV's thread count set to ``threads`` (None: unchanged) for the block."""
-    old = cv2.getNumThreads()
-    if threads:
-        cv2.setNumThreads(threads)
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(old)
+        put(old)
 
 
 def _reference_window(options: ReplayOptions, reader: LogReader) -> float:
@@ -681,8 +658,9 @@ def replay_frames(
     inferred = _inferred_batches(batches, model, variant)
     if OVERLAP_MODEL:
         inferred = _in_background(inferred, 1, "reco-monitor-model")
-    with (_torch_threads(options.threads), contextlib.closing(inferred),
-          _gil_switch_interval(GIL_SWITCH_INTERVAL_S if OVERLAP_MODEL else None), _opencv_threads(OPENCV_THREADS)):
+    with (_setting(torch.get_num_threads, torch.set_num_threads, options.threads), contextlib.closing(inferred),
+          _setting(sys.getswitchinterval, sys.setswitchinterval, GIL_SWITCH_INTERVAL_S if OVERLAP_MODEL else None),
+          _setting(cv2.getNumThreads, cv2.setNumThreads, OPENCV_THREADS)):
         for item in inferred:
             batch, ready = item.batch, item.ready
             outputs = {}
