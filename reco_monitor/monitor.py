@@ -285,7 +285,7 @@ def monitor_log(
     if replay_options.reference_s is None:
         replay_options = dataclasses.replace(replay_options, reference_s=reference_s)
     run = replay_frames(reader, model, replay_options, monitor, on_progress, precomputed, rows)
-    monitor.finish(max(run.duration_s, max((r.t_s for r in run.rows), default=0.0)))
+    monitor.finish(max(run.duration_s, run.latest_t_s()))
     truth = pd.DataFrame.from_records(monitor.truth_rows, columns=["camera", "kind", "axis", "start_s", "end_s",
                                                                    "source", "amplitude"])
     damage = {"damaged": bool(reader.damaged), "lost_bytes": reader.lost_bytes, "lost_frames": reader.lost_frames,

@@ -172,13 +172,18 @@ class LogRun:
     estimator: str = "reco"
     estimator_seconds: float = 0.0  # time spent in the classical estimator and the fusion (0 for "reco")
 
-    def _blocks(self):
+    def _blocks(self) -> Iterator:
+        """The rows as column blocks, one at a time (a spilled store reads each from its file)."""
         store = self.rows if isinstance(self.rows, FrameResultStore) else FrameResultStore(self.rows)
-        return list(store.blocks())
+        return store.blocks()
+
+    def latest_t_s(self) -> float:
+        """The latest frame time among the rows (0 without any), from the blocks' time columns."""
+        return max((float(b.scalars["t_s"].max()) for b in self._blocks()), default=0.0)
 
     def estimates_frame(self, regions: int) -> pd.DataFrame:
         """The estimates table: one row per camera frame (see the README for the columns)."""
-        blocks = self._blocks()
+        blocks = list(self._blocks())
 
         def column(get) -> np.ndarray:
             return joined([get(b) for b in blocks], np.zeros(0))
@@ -211,7 +216,7 @@ class LogRun:
         """Every detection: camera, frame, t_s, class, score and the box (ego frame, metres / radians)."""
         box_columns = ("x_m", "y_m", "z_m", "w_m", "h_m", "l_m", "yaw_rad")
         # Built column by column: a log of hours holds millions of detections, far too many for a dict each.
-        blocks = self._blocks()
+        blocks = list(self._blocks())
         arrays = [b.detection_arrays() for b in blocks]  # (counts, boxes, scores, classes) per block
 
         def repeated(name: str, empty: np.ndarray) -> np.ndarray:

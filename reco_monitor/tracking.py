@@ -250,7 +250,8 @@ class _OutputRows:
         return (len(self._blocks) - 1) * _OUTPUT_BLOCK_ROWS + self._n if self._blocks else 0
 
     def last(self) -> np.ndarray:
-        return self._blocks[-1][self._n - 1].copy()
+        """The last row (a view: copy what you keep)."""
+        return self._blocks[-1][self._n - 1]
 
     def array(self) -> np.ndarray:
         """(n, width) every row so far."""
