@@ -350,7 +350,12 @@ def _print_summary(summary: dict) -> None:
 @click.option("--spawn", is_flag=True, help="Stream to a spawned Rerun viewer (falls back to a file without one).")
 @click.option("--connect", "connect_url", default=None, help="Stream to a running viewer, e.g. "
               "rerun+http://127.0.0.1:9876/proxy")
-@click.option("--serve", is_flag=True, help="Serve the Rerun web viewer while replaying.")
+@click.option("--serve", is_flag=True,
+              help="Serve the Rerun web viewer (and its gRPC proxy) during the replay and after it, until Ctrl-C; "
+                   "prints the URL to open. Listens on --bind.")
+@click.option("--bind", "bind", default=None, metavar="ADDRESS",
+              help="Address --serve listens on. Default 127.0.0.1 (this machine only); 0.0.0.0 exposes the "
+                   "camera images to the network, on purpose.")
 @click.option("--no-rerun", is_flag=True, help="No Rerun recording at all.")
 @click.option("--maps-every", type=click.IntRange(0), default=10, show_default=True,
               help="Log the BEV displacement maps every N frames per camera (0: never).")
@@ -378,7 +383,7 @@ def _print_summary(summary: dict) -> None:
               help=f"Exit with status {EXIT_RECALIBRATE} when any camera needs recalibration.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resume, rrd_path, spawn, connect_url, serve,
-           no_rerun, maps_every, reference_s, reference_path, tolerance_m, range_m, hold_s, batch_size, threads,
+           bind, no_rerun, maps_every, reference_s, reference_path, tolerance_m, range_m, hold_s, batch_size, threads,
            precision, score, estimator, fail_on_alert, quiet) -> None:
     """Replay MCAP logs through RECO and report each camera's calibration health.
 
@@ -414,6 +419,8 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
             raise UserError(f"{p}: is a folder; give the .mcap files in it")
     if sum([spawn, connect_url is not None, serve, no_rerun, rrd_path is not None]) > 1:
         raise UserError("give at most one of --rrd, --spawn, --connect, --serve, --no-rerun")
+    if bind is not None and not serve:
+        raise UserError("--bind is the address of --serve; give --serve too")
     if rrd_path and len(paths) > 1:
         raise UserError("--rrd names one file; with several logs each recording goes into its log's folder")
     several = len(paths) > 1
@@ -467,6 +474,7 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_sigterm)
+    server = _start_server(bind) if serve else None
     for path, out_dir in zip(paths, out_dirs):
         if out_dir in finished:
             click.echo(f"{path}: already finished in {out_dir}, skipped")
@@ -478,8 +486,8 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
                 sink = RerunSink("spawn", path=rrd)
             elif connect_url:
                 sink = RerunSink("connect", url=connect_url, path=rrd)
-            elif serve:
-                sink = RerunSink("serve", path=rrd)
+            elif server is not None:
+                sink = RerunSink("connect", url=server.grpc_url, path=rrd)
             else:
                 sink = RerunSink("rrd", path=rrd)
         bar = tqdm(desc=path.name, unit="frame", disable=not interactive, file=sys.stderr)
@@ -504,6 +512,8 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
         except KeyboardInterrupt:
             click.echo(f"\ninterrupted: {out_dir} is marked incomplete (INCOMPLETE.json); run the same command "
                        "with --resume to continue", err=True)
+            if server is not None:
+                server.stop()
             sys.exit(130)
         finally:
             bar.close()
@@ -522,8 +532,40 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
                 click.echo(f"{path}: no ground truth to score against", err=True)
             else:
                 _score_dir(out_dir)
+    if server is not None:
+        _serve_until_interrupted(server)
     if fail_on_alert and any_drift:
         sys.exit(EXIT_RECALIBRATE)
+
+
+def _start_server(bind: str | None):
+    """The Rerun web viewer for --serve, listening on ``bind`` (loopback by default)."""
+    from reco_monitor.rerun_server import LOOPBACK, RerunServer, RerunServerConfig, RerunServerError, is_loopback
+
+    config = RerunServerConfig(bind=bind or LOOPBACK)
+    if not is_loopback(config.bind):
+        click.echo(f"warning: --bind {config.bind}: the web viewer (port {config.web_port}) and its gRPC proxy "
+                   f"(port {config.grpc_port}) accept anyone who can reach this machine there, and show them the "
+                   "camera images of this replay", err=True)
+    try:
+        server = RerunServer(config).start()
+    except RerunServerError as exc:
+        raise UserError(f"--serve: {exc}") from None
+    import atexit
+
+    atexit.register(server.stop)  # whatever ends the command, the server process ends with it
+    click.echo(f"Rerun web viewer: {server.viewer_url}")
+    return server
+
+
+def _serve_until_interrupted(server) -> None:
+    click.echo(f"replay finished; still serving {server.viewer_url} (Ctrl-C to stop)")
+    try:
+        server.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.stop()
 
 
 def _bundled_recordings() -> list[Path]:

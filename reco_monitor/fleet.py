@@ -34,7 +34,6 @@ import dataclasses
 import json
 import logging
 import multiprocessing
-import re
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -44,6 +43,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 import pandas as pd
 
 from reco_monitor.monitor import MonitorOptions
+from reco_monitor.names import safe_file_name
 from reco_monitor.outputs import atomic_write, has_results
 from reco_monitor.replay import DISPLAY_NAMES
 
@@ -137,17 +137,12 @@ def expand_inputs(inputs: Iterable[str | Path]) -> list[Path]:
     return logs
 
 
-def _safe_name(name: str) -> str:
-    """A camera or log name as one path component."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "unnamed"
-
-
 def _unique(name: str, taken: set[str]) -> str:
     candidate, n = name, 1
-    while candidate in taken:
+    while candidate.lower() in taken:
         n += 1
         candidate = f"{name}-{n}"
-    taken.add(candidate)
+    taken.add(candidate.lower())
     return candidate
 
 
@@ -163,7 +158,7 @@ def plan_jobs(logs: Sequence[str | Path], out_dir: Path, per_camera: bool = True
     jobs: list[FleetJob] = []
     names: set[str] = set()
     for log in map(Path, logs):
-        name = _unique(_safe_name(log.stem), names)
+        name = _unique(safe_file_name(log.stem), names)
         log_dir = out_dir / name
         if not per_camera:
             jobs.append(FleetJob(log, name, None, log_dir, name))
@@ -175,7 +170,7 @@ def plan_jobs(logs: Sequence[str | Path], out_dir: Path, per_camera: bool = True
             continue
         folders: set[str] = set()
         for camera in cameras:
-            jobs.append(FleetJob(log, name, camera, log_dir / _unique(_safe_name(camera), folders), name))
+            jobs.append(FleetJob(log, name, camera, log_dir / _unique(safe_file_name(camera), folders), name))
     return jobs
 
 

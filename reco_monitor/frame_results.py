@@ -14,7 +14,6 @@ memory, though they are only 16 MB of arrays: kept, they pin scattered heap page
 
 from __future__ import annotations
 
-import pickle
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -162,6 +161,48 @@ class _Block:
         return (counts, joined(parts[0], np.zeros((0, 7))), joined(parts[1], np.zeros(0)),
                 joined(parts[2], np.zeros(0, dtype=object)))
 
+    def spillable(self) -> bool:
+        """True when every column is a plain array (a block with rows of mixed layouts stays in memory)."""
+        return not isinstance(self.detections, list) and not any(isinstance(v, list) for v in self.vectors.values())
+
+    def save(self, path: Path) -> None:
+        """Write the block as ``.npz`` of plain arrays: data only, read back without pickle."""
+        arrays: dict[str, np.ndarray] = {"n": np.array(self.n)}
+        for name, values in self.scalars.items():
+            if values.dtype == object:  # str or None: strings plus a mask, never object arrays on disk
+                present = np.array([v is not None for v in values], dtype=bool)
+                arrays[f"scalar.{name}.present"] = present
+                arrays[f"scalar.{name}"] = np.array(["" if v is None else str(v) for v in values], dtype=str)
+            else:
+                arrays[f"scalar.{name}"] = values
+        for name, (rows, present) in self.vectors.items():
+            arrays[f"vector.{name}.rows"], arrays[f"vector.{name}.present"] = rows, present
+        for key, values in self.detections.items():
+            arrays[f"detections.{key}"] = values.astype(str) if values.dtype == object else values
+        with open(path, "wb") as f:
+            np.savez(f, **arrays)
+
+    @classmethod
+    def load(cls, path: Path) -> "_Block":
+        """The block written by :meth:`save`; a file holding anything but plain arrays is refused."""
+        block = cls.__new__(cls)
+        with np.load(path, allow_pickle=False) as z:
+            block.n = int(z["n"])
+            block.scalars, block.vectors, block.detections = {}, {}, {}
+            for name in ("camera", "status", "estimator_status"):
+                present = z[f"scalar.{name}.present"]
+                block.scalars[name] = np.array([str(v) if p else None for v, p in zip(z[f"scalar.{name}"], present)],
+                                               dtype=object)
+            block.scalars["frame"] = z["scalar.frame"].astype(np.int64)
+            block.scalars["t_s"] = z["scalar.t_s"].astype(np.float64)
+            for name in _VECTORS:
+                block.vectors[name] = (z[f"vector.{name}.rows"], z[f"vector.{name}.present"])
+            for key in ("present", "start", *_DETECTION_KEYS):
+                if f"detections.{key}" in z:
+                    values = z[f"detections.{key}"]
+                    block.detections[key] = values.astype(object) if values.dtype.kind == "U" else values
+        return block
+
     def row(self, i: int) -> FrameResult:
         s = self.scalars
         return FrameResult(str(s["camera"][i]), int(s["frame"][i]), float(s["t_s"][i]), s["status"][i],
@@ -175,8 +216,9 @@ class FrameResultStore(Sequence):
 
     A list-like sequence: ``append``, ``len``, iteration, indexing and slicing give :class:`FrameResult` rows
     equal to those appended (once packed, their arrays are views into the store's blocks). With
-    ``spill_dir`` every packed block is written to a file there (``block-000000.pkl``, ...) and read back
-    when needed, one block at a time; the folder is the caller's to create and remove.
+    ``spill_dir`` every packed block is written to a file there (``block-000000.npz``, plain arrays, loaded
+    without pickle) and read back when needed, one block at a time; the folder is the caller's to create and
+    remove. A block whose rows do not share one layout (never in a replay) stays in memory.
     """
 
     def __init__(self, rows: Iterable[FrameResult] = (), spill_dir: Path | None = None):
@@ -193,10 +235,9 @@ class FrameResultStore(Sequence):
         self._len += 1
         if len(self._tail) >= BLOCK_ROWS:
             block = _Block(self._tail[:BLOCK_ROWS])
-            if self._spill_dir is not None:
-                path = self._spill_dir / f"block-{len(self._blocks):06d}.pkl"
-                with open(path, "wb") as f:
-                    pickle.dump(block, f, protocol=pickle.HIGHEST_PROTOCOL)
+            if self._spill_dir is not None and block.spillable():
+                path = self._spill_dir / f"block-{len(self._blocks):06d}.npz"
+                block.save(path)
                 block = path
             # only now: interrupted while writing, the rows stay in the tail (the file is written again)
             self._blocks.append(block)
@@ -207,8 +248,7 @@ class FrameResultStore(Sequence):
         if not isinstance(block, Path):
             return block
         if self._loaded is None or self._loaded[0] != k:
-            with open(block, "rb") as f:
-                self._loaded = (k, pickle.load(f))  # our own file, written by append above
+            self._loaded = (k, _Block.load(block))
         return self._loaded[1]
 
     def __len__(self) -> int:

@@ -4,7 +4,8 @@ Files (see the README, "Outputs"): ``estimates.parquet``, ``detections.parquet``
 ``episodes.csv``, ``alerts.jsonl``, ``summary.json``, ``ground_truth_episodes.csv`` (logs with ground truth),
 and per drifting camera ``corrected/<camera>.json`` (DAIR-V2X-I extrinsic form: ``rotation`` 3x3,
 ``translation`` 3x1, ego -> camera) and ``corrected/<camera>.mcap`` (one ``foxglove.FrameTransform``).
-``summary.json`` is written last: a folder without it is not a finished run.
+``<camera>`` is :func:`reco_monitor.names.safe_file_name` of the camera's name (``summary.json`` maps the
+original names to the files). ``summary.json`` is written last: a folder without it is not a finished run.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 
 from reco_monitor.frame_results import FrameResult, FrameResultStore
 from reco_monitor.monitor import MonitorResult, summary_dict
+from reco_monitor.names import safe_file_names
 
 __all__ = ["write_outputs", "atomic_write", "RESULT_FILES", "SUMMARY_FILE", "INCOMPLETE_FILE", "has_results",
            "is_incomplete", "replay_to_dir", "save_partial", "load_partial", "remove_partial"]
@@ -164,12 +166,14 @@ def write_outputs(result: MonitorResult, out_dir: Path) -> dict:
                      lambda p: result.truth_episodes.to_csv(p, index=False))
     summary = summary_dict(result)
     corrected = {}
-    for camera in result.needs_recalibration():
+    recalibrate = result.needs_recalibration()
+    file_names = safe_file_names(recalibrate)  # camera names come from the log: never a path as they are
+    for camera in recalibrate:
         seg = result.current(camera)
         T = seg.corrected_extrinsic()
-        json_path = out_dir / "corrected" / f"{camera}.json"
+        json_path = out_dir / "corrected" / f"{file_names[camera]}.json"
         atomic_write(json_path, _text(json.dumps(_dair_extrinsic(T), indent=2)))
-        mcap_path = out_dir / "corrected" / f"{camera}.mcap"
+        mcap_path = out_dir / "corrected" / f"{file_names[camera]}.mcap"
         t_ns = int(round(run.duration_s * 1e9))
         atomic_write(mcap_path, lambda p, c=camera, s=seg, T=T: _write_corrected_mcap(p, c, s.K, s.image_size,
                                                                                           T, t_ns))

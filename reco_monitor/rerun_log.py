@@ -1,6 +1,7 @@
 """Stream one replay to Rerun 0.41 through its own ``rr.RecordingStream`` (never the global one).
 
-Entity layout (``{c}`` = camera name; units in the names)::
+Entity layout (``{c}`` = the camera name as one path part, :func:`reco_monitor.names.entity_path_part`; units in
+the names)::
 
     /world                                   ViewCoordinates RIGHT_HAND_Z_UP (static; the ego frame, z up)
     /world/{c}                               Transform3D camera pose inv(T) + Pinhole (RDF), static per calibration
@@ -51,11 +52,12 @@ import rerun.blueprint as rrb
 from reco.boxes import BOX_EDGES, box_corners
 from reco.geometry import AXES, AXIS_UNITS
 from reco.visualize import CLASS_COLORS
+from reco_monitor.names import entity_path_part
 
-__all__ = ["RerunSink", "RerunLogger", "SINK_KINDS", "SERIES_NAMES", "series_path"]
+__all__ = ["RerunSink", "RerunLogger", "SINK_KINDS", "SERIES_NAMES", "series_path", "find_viewer_binary"]
 
 APPLICATION_ID = "reco-monitor"
-SINK_KINDS: tuple[str, ...] = ("rrd", "spawn", "connect", "serve")
+SINK_KINDS: tuple[str, ...] = ("rrd", "spawn", "connect")
 #: Offset series leaf names, storage order: roll_deg, pitch_deg, yaw_deg, tx_m, ty_m, tz_m.
 SERIES_NAMES: tuple[str, ...] = tuple(f"{a}_{AXIS_UNITS[a]}" for a in AXES)
 SERIES_GROUPS: tuple[str, ...] = ("near", "far", "truth", "level", "reco_near", "reco_far")
@@ -116,7 +118,7 @@ def _segments_batch(seg: np.ndarray) -> _ArrowBatch:
 
 def series_path(camera: str, group: str, axis: str) -> str:
     """Entity path of one offset series, e.g. ``series_path("cam0", "near", "yaw")``."""
-    return f"/cameras/{camera}/offsets/{group}/{axis}_{AXIS_UNITS[axis]}"
+    return f"/cameras/{entity_path_part(camera)}/offsets/{group}/{axis}_{AXIS_UNITS[axis]}"
 
 
 @dataclass
@@ -124,8 +126,8 @@ class RerunSink:
     """Where a replay's Rerun stream goes.
 
     kind: ``rrd`` (write ``path``; always possible headless), ``spawn`` (start a local viewer on ``port``, or reuse
-    the one listening there), ``connect`` (gRPC to ``url``, default the local viewer), ``serve`` (gRPC server on
-    ``port`` plus the web viewer on ``web_port``).
+    the one listening there), ``connect`` (gRPC to ``url``, default the local viewer; a :class:`RerunServer`'s
+    ``grpc_url`` to serve the web viewer).
 
     Data is never dropped silently: when ``spawn`` cannot bring a viewer up (no display, no viewer binary, nothing
     listening on ``port`` within ``timeout_s``) or ``connect`` finds nothing listening at ``url`` within
@@ -137,8 +139,6 @@ class RerunSink:
     path: str | Path | None = None
     url: str | None = None
     port: int = 9876
-    web_port: int | None = None
-    open_browser: bool = False
     timeout_s: float = 5.0
     executable_path: str | None = None
 
@@ -203,7 +203,8 @@ def _display_available() -> bool:
     return True
 
 
-def _find_viewer(executable_path: str | None) -> str | None:
+def find_viewer_binary(executable_path: str | None = None) -> str | None:
+    """The ``rerun`` binary: ``executable_path`` if it is executable, else the one beside this Python, else on PATH."""
     if executable_path is not None:
         return executable_path if os.path.isfile(executable_path) and os.access(executable_path, os.X_OK) else None
     beside = Path(sys.executable).parent / ("rerun.exe" if os.name == "nt" else "rerun")
@@ -339,16 +340,13 @@ class RerunLogger:
                 path = self._fallback_path()
                 self._save(path)
                 self.warnings.append(f"nothing listens at {url} (tried {sink.timeout_s:g} s); writing {path} instead")
-        else:  # serve
-            self.url = self.rec.serve_grpc(grpc_port=sink.port)
-            rr.serve_web_viewer(web_port=sink.web_port, open_browser=sink.open_browser, connect_to=self.url)
 
     def _spawn(self, sink: RerunSink) -> str | None:
         """Start (or reuse) a viewer and connect; the reason it failed, or None."""
         # rr.spawn itself does not fail without a display: the viewer dies and the data is dropped silently.
         if not _display_available():
             return "no display: neither DISPLAY nor WAYLAND_DISPLAY is set"
-        exe = _find_viewer(sink.executable_path)
+        exe = find_viewer_binary(sink.executable_path)
         if exe is None:
             return f"no viewer binary found ({sink.executable_path or 'rerun'})"
         try:
@@ -425,7 +423,7 @@ class RerunLogger:
         width, height = int(image_size[0]), int(image_size[1])
         rot_cam_to_ego = T[:3, :3].T
         self.rec.log(
-            f"/world/{camera}",
+            f"/world/{entity_path_part(camera)}",
             rr.Transform3D(translation=-rot_cam_to_ego @ T[:3, 3], mat3x3=rot_cam_to_ego),
             rr.Pinhole(image_from_camera=K, resolution=[width, height], camera_xyz=rr.ViewCoordinates.RDF,
                        image_plane_distance=5.0),
@@ -491,7 +489,7 @@ class RerunLogger:
         K, T = self._ensure_camera(camera, K, T_nominal, image_size)
         size = (int(image_size[0]), int(image_size[1]))
         self._at(camera, frame, t_s)
-        base = f"/cameras/{camera}"
+        base = f"/cameras/{entity_path_part(camera)}"
         if image_bytes is not None:
             self.rec.log(f"{base}/image", rr.EncodedImage(contents=image_bytes, media_type=media_type))
 
@@ -516,7 +514,7 @@ class RerunLogger:
                 rr.components.RadiusBatch(-1.5).described(_STRIP_RADII_DESCR),
             ])
             self.rec.log(
-                f"/world/detections/{camera}",
+                f"/world/detections/{entity_path_part(camera)}",
                 rr.Boxes3D(
                     centers=boxes[:, :3], half_sizes=boxes[:, [5, 3, 4]] * 0.5, quaternions=_yaw_quaternions(boxes[:, 6]),
                     colors=colors, labels=[f"{c} {s:.2f}" for c, s in zip(classes, scores)], fill_mode="MajorWireframe",
@@ -525,7 +523,7 @@ class RerunLogger:
         if truth_boxes is not None:
             gt = np.asarray(truth_boxes, dtype=np.float64).reshape(-1, 7)
             self.rec.log(
-                f"/world/ground_truth/{camera}",
+                f"/world/ground_truth/{entity_path_part(camera)}",
                 rr.Boxes3D(centers=gt[:, :3], half_sizes=gt[:, [5, 3, 4]] * 0.5, quaternions=_yaw_quaternions(gt[:, 6]),
                            colors=np.tile(np.array(TRUTH_BOX_COLOR, np.uint8), (len(gt), 1)), fill_mode="MajorWireframe"),
             )
@@ -569,7 +567,7 @@ class RerunLogger:
 
     def log_maps(self, camera: str, frame: int, t_s: float, maps: dict[str, np.ndarray], grid, max_m: float = 2.0) -> None:
         """Displacement maps (H, W) metres (rows along ego x, columns along ego y, as
-        :func:`reco_monitor.displacement.displacement_maps`) as DepthImages at ``/cameras/{camera}/bev/{name}``.
+        :func:`reco_monitor.displacement.displacement_maps`) as DepthImages at ``/cameras/{entity_path_part(camera)}/bev/{name}``.
 
         Shown as seen from above: forward (+x) up, left (+y) left, one pixel per grid cell; viridis over the fixed
         range 0..``max_m`` metres (hovering reads metres). NaN (undefined) cells are left empty.
@@ -578,12 +576,12 @@ class RerunLogger:
         for name, arr in maps.items():
             img = np.ascontiguousarray(np.asarray(arr, dtype=np.float32)[::-1, ::-1])
             self.rec.log(
-                f"/cameras/{camera}/bev/{name}",
+                f"/cameras/{entity_path_part(camera)}/bev/{name}",
                 rr.DepthImage(img, meter=1.0, colormap="viridis", depth_range=[0.0, float(max_m)]),
             )
 
     def log_gate_profile(self, camera: str, frame: int, t_s: float, ranges_m, weights) -> None:
-        """Region weights (R, k) over ground range (R,) metres as bar charts at ``/cameras/{camera}/gate/{region}``
+        """Region weights (R, k) over ground range (R,) metres as bar charts at ``/cameras/{entity_path_part(camera)}/gate/{region}``
         (``near``/``far`` for k = 2, ``region_{j}`` otherwise)."""
         self._at(camera, frame, t_s)
         r = np.asarray(ranges_m, dtype=np.float64).reshape(-1)
@@ -592,15 +590,15 @@ class RerunLogger:
         names = ["near", "far"] if k == 2 else [f"region_{j}" for j in range(k)]
         for j, name in enumerate(names):
             color = GROUP_COLORS.get(name, (148, 103, 189))
-            self.rec.log(f"/cameras/{camera}/gate/{name}", rr.BarChart(w[:, j], abscissa=r, color=color))
+            self.rec.log(f"/cameras/{entity_path_part(camera)}/gate/{name}", rr.BarChart(w[:, j], abscissa=r, color=color))
 
     def log_event(self, camera: str, t_s: float, level: str, text: str, frame: int | None = None) -> None:
-        """A text event (``INFO`` | ``WARN`` | ``ERROR``) at ``/cameras/{camera}/events``; it is placed on the
+        """A text event (``INFO`` | ``WARN`` | ``ERROR``) at ``/cameras/{entity_path_part(camera)}/events``; it is placed on the
         ``frame`` timeline at ``frame`` or else at the camera's last logged frame."""
         if frame is None:
             frame = self._last_frame.get(camera)
         self._at(camera, frame, t_s)
-        self.rec.log(f"/cameras/{camera}/events", rr.TextLog(str(text), level=str(level)))
+        self.rec.log(f"/cameras/{entity_path_part(camera)}/events", rr.TextLog(str(text), level=str(level)))
 
     def blueprint(self, cameras: list[str], max_m: float = 2.0, map_names: tuple[str, ...] = MAP_NAMES,
                   max_boundaries: int = 4) -> rrb.Blueprint:
@@ -608,12 +606,12 @@ class RerunLogger:
         and level, boundary, events) beside a 3D world view."""
         tabs = []
         for cam in cameras:
-            base = f"/cameras/{cam}"
+            base = f"/cameras/{entity_path_part(cam)}"
 
             def series(axis: str, cam=cam) -> rrb.TimeSeriesView:
                 leaf = f"{axis}_{AXIS_UNITS[axis]}"
                 return rrb.TimeSeriesView(
-                    origin=f"/cameras/{cam}/offsets", name=f"{axis} ({AXIS_UNITS[axis]})",
+                    origin=f"/cameras/{entity_path_part(cam)}/offsets", name=f"{axis} ({AXIS_UNITS[axis]})",
                     contents=[f"$origin/{g}/{leaf}" for g in SERIES_GROUPS + ("level_near", "level_far")],
                 )
 

@@ -64,11 +64,21 @@ def test_rows_of_mixed_shapes_are_kept_as_they_are():
         _assert_same(a, b)
 
 
+def test_a_block_of_mixed_layouts_is_not_spilled_and_comes_back_equal(tmp_path):
+    rng = np.random.default_rng(2)
+    rows = [_row(i, rng) for i in range(BLOCK_ROWS)]
+    rows[6].detections = {"boxes_3d": np.zeros((1, 7)), "scores": np.ones(1)}  # no classes: no plain-array form
+    store = FrameResultStore(rows, spill_dir=tmp_path)
+    assert list(tmp_path.iterdir()) == []
+    for a, b in zip(rows, store, strict=True):
+        _assert_same(a, b)
+
+
 def test_a_store_with_a_folder_keeps_its_packed_blocks_there_and_gives_back_the_same_rows(tmp_path):
     rng = np.random.default_rng(3)
     rows = [_row(i, rng) for i in range(3 * BLOCK_ROWS + 5)]
     store = FrameResultStore(rows, spill_dir=tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["block-000000.pkl", "block-000001.pkl", "block-000002.pkl"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["block-000000.npz", "block-000001.npz", "block-000002.npz"]
     assert all(isinstance(b, Path) for b in store._blocks)  # nothing of the packed blocks held in memory
     for a, b in zip(rows, store, strict=True):
         _assert_same(a, b)
@@ -84,23 +94,21 @@ def test_a_store_with_a_folder_keeps_its_packed_blocks_there_and_gives_back_the_
 
 
 def test_a_block_interrupted_while_written_keeps_its_rows(tmp_path, monkeypatch):
-    import pickle
-
     rng = np.random.default_rng(4)
     rows = [_row(i, rng) for i in range(BLOCK_ROWS + 1)]
     store = FrameResultStore(rows[:BLOCK_ROWS - 1], spill_dir=tmp_path)
-    dump = pickle.dump
+    savez = np.savez
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(pickle, "dump", interrupted)
+    monkeypatch.setattr(np, "savez", interrupted)
     with pytest.raises(KeyboardInterrupt):
         store.append(rows[BLOCK_ROWS - 1])  # Ctrl-C while the block's file is written
     assert len(store) == BLOCK_ROWS and len(store[:]) == BLOCK_ROWS  # nothing lost for the partial results
-    monkeypatch.setattr(pickle, "dump", dump)
+    monkeypatch.setattr(np, "savez", savez)
     store.append(rows[BLOCK_ROWS])  # the next append writes the block after all
-    assert [p.name for p in tmp_path.iterdir()] == ["block-000000.pkl"]
+    assert [p.name for p in tmp_path.iterdir()] == ["block-000000.npz"]
     for a, b in zip(rows, store, strict=True):
         _assert_same(a, b)
     for i in (0, BLOCK_ROWS - 1, BLOCK_ROWS):
@@ -129,3 +137,34 @@ def test_free_heap_pages_are_given_back_where_glibc_runs():
         assert gave_back is True
     else:
         assert gave_back is False
+
+
+class _RunsCode:
+    """Unpickling this calls ``open(marker, "w")``: a stand-in for ``os.system`` that a test can observe."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_planted_spill_file_runs_no_code(tmp_path):
+    spill, marker = tmp_path / "rows_in_progress", tmp_path / "code-ran"
+    spill.mkdir()
+    rng = np.random.default_rng(5)
+    store = FrameResultStore([_row(i, rng) for i in range(BLOCK_ROWS)], spill_dir=spill)
+    planted = spill / "block-000000.npz"
+    assert planted.is_file()
+    # a stranger swaps the block for one whose arrays are pickled objects
+    np.savez(planted, n=np.array([_RunsCode(marker)], dtype=object))
+    with pytest.raises(ValueError):  # numpy refuses object arrays without allow_pickle
+        store[0]
+    assert not marker.exists()
+    # and a pickle file with the block's name is refused the same way
+    import pickle
+
+    planted.write_bytes(pickle.dumps(_RunsCode(marker)))
+    with pytest.raises((ValueError, OSError)):
+        list(store)
+    assert not marker.exists()

@@ -1,8 +1,14 @@
-"""Checkpoint files: the model's weights with its config, written atomically, checked when read."""
+"""Checkpoint files: the model's weights with its config, written atomically, checked when read.
+
+A checkpoint is data, never code: files come from colleagues and the internet, so they are read with torch's
+``weights_only`` unpickler, which builds tensors, numbers, strings, lists and dicts and refuses anything else
+(a pickle that would call a function is rejected before it runs).
+"""
 
 from __future__ import annotations
 
 import os
+import pickle
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -40,11 +46,15 @@ def save_checkpoint(path: Path, model: RECO, cfg: Config, extra: dict[str, Any] 
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
+    """The checkpoint's payload (``format``, ``model_version``, ``config``, ``state_dict``, extras), checked."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else "forbidden content"
+        raise CheckpointError(f"{path}: refused, it holds more than weights and settings ({first[:200]})") from None
     except Exception as exc:  # torch raises many types for a damaged file
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from None
     if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
