@@ -130,7 +130,7 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
     from reco_monitor.monitor import MonitorOptions
     from reco_monitor.outputs import replay_to_dir
     from reco_monitor.replay import ReplayOptions, load_replay_model
-    from reco_monitor.rerun_log import RerunSink
+    from reco_monitor.rerun_log import RECORDING_FILE, RerunSink
     from reco_monitor.tracking import DriftTracker, TrackerConfig
 
     model = load_replay_model(checkpoint, precision=precision)
@@ -148,7 +148,7 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
     def timed_replay(out: Path, options: MonitorOptions) -> tuple[float, float, dict]:
         """(wall s, process CPU s, summary) of one whole replay of ``log`` into ``out``, with Rerun."""
         start, cpu_start = time.perf_counter(), time.process_time()
-        summary = replay_to_dir(Path(log), out, model, options, RerunSink("rrd", path=out / "recording.rrd"))
+        summary = replay_to_dir(Path(log), out, model, options, RerunSink.for_run(out))
         return time.perf_counter() - start, time.process_time() - cpu_start, summary
 
     model_ms = 1000 * min(soft) / frames
@@ -210,7 +210,7 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
         "outside_model_cpu_ms_per_frame": replay_cpu_ms - forward_cpu_ms,
         "replay_over_forward_floor": max(1.0, replay_cpu_ms / cores / model_ms),
         "frames_accounted": accounted, "spare_core": spare,
-        "rrd_mb": float(np.round((first / "recording.rrd").stat().st_size / 1e6, 2)),
+        "rrd_mb": float(np.round((first / RECORDING_FILE).stat().st_size / 1e6, 2)),
     }
 
 

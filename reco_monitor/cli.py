@@ -300,13 +300,6 @@ def info(log: str) -> None:
 EXIT_RECALIBRATE = 3
 
 
-def _default_out_dir(log: Path, out: str | None, several: bool) -> Path:
-    """One folder per log: --out itself for one log, --out/<log name> for several, else ./<log name>.monitor."""
-    if out is None:
-        return Path(f"{log.stem}.monitor")
-    return Path(out) / log.stem if several else Path(out)
-
-
 def _print_summary(summary: dict) -> None:
     from reco.geometry import AXES, AXIS_UNITS
 
@@ -404,7 +397,7 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
     from reco.model.checkpoint import CheckpointError
     from reco_monitor.logs import LogError
     from reco_monitor.monitor import MonitorOptions
-    from reco_monitor.outputs import has_results, is_incomplete, replay_to_dir
+    from reco_monitor.outputs import OutputError, plan_runs, reference_from_summary, replay_to_dir
     from reco_monitor.replay import ReplayOptions, load_replay_model
     from reco_monitor.rerun_log import RerunSink
     from reco_monitor.tracking import TrackerConfig
@@ -423,33 +416,16 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
         raise UserError("--bind is the address of --serve; give --serve too")
     if rrd_path and len(paths) > 1:
         raise UserError("--rrd names one file; with several logs each recording goes into its log's folder")
-    several = len(paths) > 1
-    out_dirs = [_default_out_dir(p, out, several) for p in paths]
-    if resume and overwrite:
-        raise UserError("give --resume or --overwrite, not both")
-    finished = set()
-    for d in out_dirs:
-        if d.exists() and not d.is_dir():
-            raise UserError(f"{d}: exists and is not a folder")
-        if resume and has_results(d) and not is_incomplete(d):
-            finished.add(d)
-        elif has_results(d) and not (overwrite or (resume and is_incomplete(d))):
-            hint = "--resume to continue it" if is_incomplete(d) else "--overwrite or another --out"
-            raise UserError(f"{d}: already holds {'an interrupted run' if is_incomplete(d) else 'results'}; use {hint}")
-    reference = None
     if estimator is None:  # an earlier run's reference levels are the model's, measured from the calibration
         estimator = "reco" if reference_path else "fused"
     if reference_path and estimator != "reco":
         raise UserError(f"--reference needs --estimator reco: {estimator} offsets are measured from this log's "
                         "first frame, not from the calibration")
-    if reference_path:
-        try:
-            earlier = json.loads(Path(reference_path).read_text())
-            # a fused / homography run's own levels are relative to its first frame: take the model's
-            key = "reference" if earlier.get("estimator", "reco") == "reco" else "model_reference"
-            reference = {name: cam[key] for name, cam in earlier["cameras"].items() if cam.get(key)}
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise UserError(f"{reference_path}: not a reco-monitor summary.json ({exc})") from None
+    try:
+        plans = plan_runs(paths, Path(out) if out is not None else None, resume=resume, overwrite=overwrite)
+        reference = reference_from_summary(Path(reference_path)) if reference_path else None
+    except OutputError as exc:
+        raise UserError(str(exc)) from None
     from reco_monitor.logs import open_log
 
     for p in paths:  # bad logs fail fast, before the model loads
@@ -475,21 +451,14 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
 
     signal.signal(signal.SIGTERM, on_sigterm)
     server = _start_server(bind) if serve else None
-    for path, out_dir in zip(paths, out_dirs):
-        if out_dir in finished:
+    for plan in plans:
+        path, out_dir = plan.log, plan.out_dir
+        if plan.state == "finished":
             click.echo(f"{path}: already finished in {out_dir}, skipped")
             continue
-        sink = None
-        if not no_rerun:
-            rrd = Path(rrd_path) if rrd_path else out_dir / "recording.rrd"
-            if spawn:
-                sink = RerunSink("spawn", path=rrd)
-            elif connect_url:
-                sink = RerunSink("connect", url=connect_url, path=rrd)
-            elif server is not None:
-                sink = RerunSink("connect", url=server.grpc_url, path=rrd)
-            else:
-                sink = RerunSink("rrd", path=rrd)
+        sink = None if no_rerun else RerunSink.for_run(
+            out_dir, Path(rrd_path) if rrd_path else None, spawn=spawn,
+            url=server.grpc_url if server is not None else connect_url)
         bar = tqdm(desc=path.name, unit="frame", disable=not interactive, file=sys.stderr)
         last_echo = [0.0]
 
@@ -506,7 +475,7 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
 
         try:
             summary = replay_to_dir(path, out_dir, model, options, sink, path.stem, on_progress,
-                                    resume=resume and is_incomplete(out_dir))
+                                    resume=plan.state == "resume")
         except LogError as exc:
             raise UserError(str(exc)) from None
         except KeyboardInterrupt:

@@ -43,7 +43,8 @@ from typing import Callable, Iterable, Iterator, Sequence
 import pandas as pd
 
 from reco_monitor.monitor import MonitorOptions
-from reco_monitor.names import safe_file_name
+from reco_monitor.names import unique_file_name
+from reco_monitor.rerun_log import RECORDING_FILE
 from reco_monitor.outputs import atomic_write, has_results
 from reco_monitor.replay import DISPLAY_NAMES
 
@@ -53,7 +54,6 @@ __all__ = ["FleetError", "FleetJob", "JobResult", "ENGINES", "TABLE_COLUMNS", "S
 ENGINES: tuple[str, ...] = ("local", "ray")
 SUMMARY_PARQUET = "fleet_summary.parquet"
 SUMMARY_CSV = "fleet_summary.csv"
-RECORDING_FILE = "recording.rrd"
 RAY_INSTALL_HINT = 'the ray engine needs Ray, which is not installed: pip install -e ".[fleet]"'
 
 #: Columns of the fleet table, in order. One row per camera of each log (one row per failed job);
@@ -137,15 +137,6 @@ def expand_inputs(inputs: Iterable[str | Path]) -> list[Path]:
     return logs
 
 
-def _unique(name: str, taken: set[str]) -> str:
-    candidate, n = name, 1
-    while candidate.lower() in taken:
-        n += 1
-        candidate = f"{name}-{n}"
-    taken.add(candidate.lower())
-    return candidate
-
-
 def plan_jobs(logs: Sequence[str | Path], out_dir: Path, per_camera: bool = True) -> list[FleetJob]:
     """The jobs for ``logs`` (already expanded, see :func:`expand_inputs`), in log then camera order.
 
@@ -158,7 +149,7 @@ def plan_jobs(logs: Sequence[str | Path], out_dir: Path, per_camera: bool = True
     jobs: list[FleetJob] = []
     names: set[str] = set()
     for log in map(Path, logs):
-        name = _unique(safe_file_name(log.stem), names)
+        name = unique_file_name(log.stem, names)
         log_dir = out_dir / name
         if not per_camera:
             jobs.append(FleetJob(log, name, None, log_dir, name))
@@ -170,7 +161,7 @@ def plan_jobs(logs: Sequence[str | Path], out_dir: Path, per_camera: bool = True
             continue
         folders: set[str] = set()
         for camera in cameras:
-            jobs.append(FleetJob(log, name, camera, log_dir / _unique(safe_file_name(camera), folders), name))
+            jobs.append(FleetJob(log, name, camera, log_dir / unique_file_name(camera, folders), name))
     return jobs
 
 

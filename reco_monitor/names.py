@@ -14,7 +14,7 @@ import hashlib
 import re
 from collections.abc import Iterable
 
-__all__ = ["safe_file_name", "safe_file_names", "entity_path_part", "MAX_NAME_CHARS"]
+__all__ = ["safe_file_name", "safe_file_names", "unique_file_name", "entity_path_part", "MAX_NAME_CHARS"]
 
 #: Longest slug kept from a name (file systems allow 255 bytes; room is left for a hash and an extension).
 MAX_NAME_CHARS = 64
@@ -46,20 +46,25 @@ def safe_file_name(name: str) -> str:
     return f"{slug or 'unnamed'}-{_digest(name)}"
 
 
+def unique_file_name(name: str, taken: set[str]) -> str:
+    """:func:`safe_file_name` of ``name``, with ``-2``, ``-3``, ... when already in ``taken`` (compared without
+    case, for case-insensitive file systems); the result is added to ``taken``."""
+    candidate = base = safe_file_name(name)
+    n = 1
+    while candidate.lower() in taken:
+        n += 1
+        candidate = f"{base}-{n}"
+    taken.add(candidate.lower())
+    return candidate
+
+
 def safe_file_names(names: Iterable[str]) -> dict[str, str]:
     """Original name -> safe file name for a set of names, unique even on case-insensitive file systems."""
     out: dict[str, str] = {}
     taken: set[str] = set()
     for name in names:
-        if name in out:
-            continue
-        candidate = base = safe_file_name(name)
-        n = 1
-        while candidate.lower() in taken:
-            n += 1
-            candidate = f"{base}-{n}"
-        taken.add(candidate.lower())
-        out[name] = candidate
+        if name not in out:
+            out[name] = unique_file_name(name, taken)
     return out
 
 

@@ -14,6 +14,8 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -21,10 +23,11 @@ import numpy as np
 
 from reco_monitor.frame_results import FrameResult, FrameResultStore
 from reco_monitor.monitor import MonitorResult, summary_dict
-from reco_monitor.names import safe_file_names
+from reco_monitor.names import safe_file_names, unique_file_name
 
 __all__ = ["write_outputs", "atomic_write", "RESULT_FILES", "SUMMARY_FILE", "INCOMPLETE_FILE", "has_results",
-           "is_incomplete", "replay_to_dir", "save_partial", "load_partial", "remove_partial"]
+           "is_incomplete", "replay_to_dir", "save_partial", "load_partial", "remove_partial", "OutputError",
+           "PlannedRun", "plan_runs", "reference_from_summary"]
 
 SUMMARY_FILE = "summary.json"
 #: Present while a run is in progress or after it was interrupted: the folder's results are not finished.
@@ -39,6 +42,70 @@ ROWS_DIR = "rows_in_progress"
 _PARTIAL_EVERY = 500  # frames between saves of the partial results (a SIGKILL loses at most this many)
 RESULT_FILES = ("estimates.parquet", "detections.parquet", "tracks.parquet", "episodes.csv", "alerts.jsonl",
                 "ground_truth_episodes.csv", SUMMARY_FILE)
+
+
+class OutputError(ValueError):
+    """An output folder that cannot be used as asked; the message names it and says what to do."""
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """One log of a replay command and its output folder; ``state``: ``new``, ``resume`` or ``finished``."""
+
+    log: Path
+    out_dir: Path
+    state: str
+
+
+def plan_runs(logs: Sequence[Path], out: Path | None, resume: bool = False, overwrite: bool = False) -> list[PlannedRun]:
+    """The output folder of each log and what to do with it, checked before anything runs.
+
+    One log: ``out`` itself; several: ``out/<log name>`` (names made unique); no ``out``: ``./<log
+    name>.monitor``. A folder that holds results is refused unless ``overwrite``, or ``resume`` and it holds an
+    interrupted run (a finished one is then skipped). Raises :class:`OutputError`.
+    """
+    if resume and overwrite:
+        raise OutputError("give --resume or --overwrite, not both")
+    logs = [Path(p) for p in logs]
+    several = len(logs) > 1
+    # logs of one name from different folders must not share (and overwrite) one output folder
+    taken: set[str] = set()
+    plans = []
+    for log in logs:
+        name = unique_file_name(log.stem, taken)
+        if out is None:
+            out_dir = Path(f"{name}.monitor")
+        else:
+            out_dir = Path(out) / name if several else Path(out)
+        if out_dir.exists() and not out_dir.is_dir():
+            raise OutputError(f"{out_dir}: exists and is not a folder")
+        state = "new"
+        if has_results(out_dir):
+            if resume and not is_incomplete(out_dir):
+                state = "finished"
+            elif resume:
+                state = "resume"
+            elif not overwrite:
+                hint = "--resume to continue it" if is_incomplete(out_dir) else "--overwrite or another --out"
+                what = "an interrupted run" if is_incomplete(out_dir) else "results"
+                raise OutputError(f"{out_dir}: already holds {what}; use {hint}")
+        plans.append(PlannedRun(log, out_dir, state))
+    return plans
+
+
+def reference_from_summary(path: Path) -> dict[str, dict]:
+    """Camera -> reference level (display units) from an earlier run's ``summary.json``.
+
+    A RECO-only run's levels are the model's, measured from the calibration; a fused or homography run's
+    own levels are relative to its first frame, so its ``model_reference`` is taken instead. Raises
+    :class:`OutputError` for a file that is not such a summary.
+    """
+    try:
+        earlier = json.loads(Path(path).read_text())
+        key = "reference" if earlier.get("estimator", "reco") == "reco" else "model_reference"
+        return {name: cam[key] for name, cam in earlier["cameras"].items() if cam.get(key)}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise OutputError(f"{path}: not a reco-monitor summary.json ({exc})") from None
 
 
 def has_results(out_dir: Path) -> bool:

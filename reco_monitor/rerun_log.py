@@ -57,6 +57,8 @@ from reco_monitor.names import entity_path_part
 __all__ = ["RerunSink", "RerunLogger", "SINK_KINDS", "SERIES_NAMES", "series_path", "find_viewer_binary"]
 
 APPLICATION_ID = "reco-monitor"
+#: A replay's recording inside its output folder.
+RECORDING_FILE = "recording.rrd"
 SINK_KINDS: tuple[str, ...] = ("rrd", "spawn", "connect")
 #: Offset series leaf names, storage order: roll_deg, pitch_deg, yaw_deg, tx_m, ty_m, tz_m.
 SERIES_NAMES: tuple[str, ...] = tuple(f"{a}_{AXIS_UNITS[a]}" for a in AXES)
@@ -141,6 +143,18 @@ class RerunSink:
     port: int = 9876
     timeout_s: float = 5.0
     executable_path: str | None = None
+
+    @classmethod
+    def for_run(cls, out_dir: Path, rrd_path: Path | None = None, spawn: bool = False,
+                url: str | None = None) -> "RerunSink":
+        """The sink of one replay: a spawned viewer, or the viewer / server at ``url``, else the file ``rrd_path``
+        (default ``<out_dir>/recording.rrd``), which is also where a viewer that cannot be reached falls back."""
+        path = Path(rrd_path) if rrd_path else Path(out_dir) / RECORDING_FILE
+        if spawn:
+            return cls("spawn", path=path)
+        if url:
+            return cls("connect", url=url, path=path)
+        return cls("rrd", path=path)
 
     def __post_init__(self) -> None:
         if self.kind not in SINK_KINDS:

@@ -11,10 +11,15 @@ def test_replay_benchmark_reports_ratios_and_cpu_accounting(tiny_checkpoint, tmp
     assert figures["frames"] == 40 and figures["frames_accounted"]
     assert figures["replay_over_forward"] > 0 and figures["soft_over_none"] > 0
     assert figures["cores"] >= 1
-    assert figures["replay_over_forward_floor"] >= 1.0
     assert figures["forward_cpu_ms_per_frame"] > 0 and figures["replay_cpu_ms_per_frame"] > 0
-    assert abs(figures["outside_model_cpu_ms_per_frame"]
-               - (figures["replay_cpu_ms_per_frame"] - figures["forward_cpu_ms_per_frame"])) < 1e-9
+    # CPU time is this process's own, all threads: no more than every core busy for the whole wall time
+    # (a figure read from another process, or from one thread, breaks these)
+    replay_wall_ms = 1000.0 / figures["replay_fps"]
+    assert figures["replay_cpu_ms_per_frame"] <= figures["cores"] * replay_wall_ms * 1.05
+    assert 0 < figures["forward_cores_busy"] <= figures["cores"] * 1.05
+    # the bound on the ratio is what the replay's CPU time allows on these cores: the measured ratio is not below it
+    assert figures["replay_over_forward"] >= 0.95 * figures["replay_cpu_ms_per_frame"] / figures["cores"] / \
+        figures["model_ms_per_frame"]
     assert set(figures["by_estimator"]) == {"fused", "reco"} and figures["estimator"] == "fused"
     assert figures["replay_fps"] == figures["by_estimator"]["fused"]["replay_fps"]
     assert figures["by_estimator"]["fused"]["estimator_ms_per_frame"] > 0  # the homography and the fusion

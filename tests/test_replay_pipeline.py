@@ -7,6 +7,7 @@ accounted for, every file written, the recording readable), not accuracy (see te
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pandas as pd
@@ -103,7 +104,7 @@ def test_a_replay_keeps_its_rows_on_disk_while_it_runs_and_removes_them_when_don
     spilled = tmp_path / "spilled"
     blocks_on_disk = []
     replay_to_dir(two_camera_log, spilled, model, options,
-                  on_progress=lambda done, total: blocks_on_disk.append(len(list((spilled / ROWS_DIR).glob("*.pkl")))))
+                  on_progress=lambda done, total: blocks_on_disk.append(len(list((spilled / ROWS_DIR).glob("*.npz")))))
     assert max(blocks_on_disk) >= 6 and not (spilled / ROWS_DIR).exists()
     in_memory = tmp_path / "in_memory"
     in_memory.mkdir()
@@ -166,7 +167,8 @@ def test_bad_input_gives_a_one_line_error(tmp_path, tiny_checkpoint):
 def test_fail_on_alert_exit_status_is_documented():
     assert EXIT_RECALIBRATE == 3
     help_text = CliRunner().invoke(main, ["replay", "--help"]).output
-    assert "--fail-on-alert" in help_text and "3" in help_text
+    assert "--fail-on-alert" in help_text
+    assert re.search(r"Exit with status\s+3\s+when any camera needs\s+recalibration", help_text), help_text
 
 
 def test_score_command_reads_a_finished_run(tiny_checkpoint, two_camera_log, tmp_path):
