@@ -1,6 +1,6 @@
 """Read MCAP logs of roadside cameras: real recorders' logs and the simulator's.
 
-What is read (see :mod:`reco_monitor.logs.schemas`):
+What is read (see :mod:`reco_monitor.logs.schemas`; the fields of each message: :mod:`reco_monitor.logs.messages`):
 
 * cameras are the image channels (``foxglove.CompressedImage`` protobuf or JSON,
   ``sensor_msgs/msg/CompressedImage`` CDR); a camera's name is the frame id of its images;
@@ -17,47 +17,70 @@ yielded lazily in log-time order; memory does not grow with the log (at most a c
 
 An image that comes before the first calibration (or transform) of its camera is still yielded, with
 ``status`` "no_calibration" (or "no_transform") and ``usable`` False; ``decode()`` refuses it. A camera whose
-calibration or transform never appears is a :class:`LogError` at open time.
+calibration or transform never appears is a :class:`LogError` at open time. A calibration with nonsense
+intrinsics (not finite, focal length <= 0 or above ``validation.MAX_FOCAL_PX``, principal point far outside
+the image, image size 0 or above the image limits) is in force like any other, and its frames carry the
+reason as their status (``usable`` False), so one broken camera does not stop the others.
 
-Damage: a log whose summary is missing or unreadable (a recorder that died) is read linearly record by
-record; every complete chunk before the damage is used, then reading stops and a warning is recorded in
-``reader.warnings`` with the bytes lost (``lost_bytes``) and, since the summary is gone, frames lost
-unknown (``lost_frames`` None). A chunk that fails to decompress or fails its CRC is treated the same way
-(with a summary the frames not read are counted). Garbage, empty files, files without an image channel,
-and cameras without any calibration raise :class:`LogError`, a ``ValueError`` with a one-line message
-naming the file.
+Damage (see :mod:`reco_monitor.logs.salvage`): a log whose summary is missing or unreadable (a recorder that
+died) is read linearly record by record; every complete chunk before the damage is used, then reading stops
+and a warning is recorded in ``reader.warnings`` with the bytes lost (``lost_bytes``) and, since the summary
+is gone, frames lost unknown (``lost_frames`` None). A chunk that fails to decompress or fails its CRC is
+treated the same way (with a summary the frames not read are counted). Garbage, empty files, files without
+an image channel, and cameras without any calibration raise :class:`LogError`, a ``ValueError`` with a
+one-line message naming the file.
+
+Bounds on hostile logs (:class:`~reco_monitor.logs.types.ReaderLimits`, ``open_log(limits=...)``):
+
+* an image whose header declares more than 16384 px a side or 64 Mpixel is not decoded: status
+  "image_too_large";
+* a chunk that declares more than 1 GiB uncompressed is damage, refused before it is decompressed (a summary
+  whose chunks declare so is not used: the file is scanned up to that chunk);
+* at most 10,000 transforms of one tf message are read; the rest are counted in ``ignored_transforms``.
 """
 
 from __future__ import annotations
 
-import base64
-import heapq
 import io
-import json
 import math
 import os
-import struct
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Iterator, Sequence
 
-import cv2
 import numpy as np
-import torch
-import zstandard
-from mcap.decoder import DecoderFactory
-from mcap.exceptions import McapError
-from mcap.opcode import Opcode
+import cv2
 from mcap.reader import FOOTER_SIZE, SeekingReader
-from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
-from mcap.data_stream import ReadDataStream
-from mcap.stream_reader import breakup_chunk
+from mcap.records import Channel, Message, Schema
 
-from reco.geometry import quaternion_to_rotation
-from reco.sample import Sample
 from reco_monitor.logs import schemas as S
-from reco_monitor.scenario import Episode
+from reco_monitor.logs.messages import (
+    Decoders,
+    boxes_from_scene,
+    calibration_fields,
+    extrinsic_from_pose,
+    image_fields,
+    image_header_size,
+    offset_truth,
+    transform_items,
+)
+from reco_monitor.logs.salvage import DAMAGE_ERRORS, MAGIC, LinearScan, read_chunk_problem
+from reco_monitor.logs.types import (
+    DEFAULT_LIMITS,
+    STATUS_IMAGE_TOO_LARGE,
+    STATUS_NO_CALIBRATION,
+    STATUS_NO_TRANSFORM,
+    STATUS_OK,
+    CameraInfo,
+    ChannelInfo,
+    GroundTruth,
+    LogError,
+    LogFrame,
+    ReaderLimits,
+    short_error,
+)
+from reco_monitor.validation import intrinsics_problem
 
 __all__ = [
     "LogError",
@@ -66,544 +89,15 @@ __all__ = [
     "GroundTruth",
     "LogFrame",
     "LogReader",
+    "ReaderLimits",
     "open_log",
     "STATUS_OK",
     "STATUS_NO_CALIBRATION",
     "STATUS_NO_TRANSFORM",
+    "STATUS_IMAGE_TOO_LARGE",
 ]
 
-MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
 _UNIT_QUATERNION_TOL = 1e-2  # |norm - 1| beyond this is not a rotation (float32 senders stay far below)
-STATUS_OK = "ok"
-STATUS_NO_CALIBRATION = "no_calibration"
-STATUS_NO_TRANSFORM = "no_transform"
-_REDUCE_FLAGS = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-                 8: cv2.IMREAD_REDUCED_COLOR_8}
-# What a damaged chunk or record can raise inside mcap (and its decompressors): not only McapError.
-_DAMAGE_ERRORS = (McapError, zstandard.ZstdError, ValueError, struct.error, EOFError, KeyError, IndexError,
-                  RuntimeError, OverflowError, MemoryError, UnicodeDecodeError)
-_DISPLAY_KEYS = ("roll_deg", "pitch_deg", "yaw_deg", "tx_m", "ty_m", "tz_m")
-
-
-class LogError(ValueError):
-    """A log that cannot be used; one line, naming the file and what is missing."""
-
-
-# ----------------------------------------------------------------------------- public data types
-
-
-@dataclass(frozen=True)
-class ChannelInfo:
-    """One channel of the log: topic, schema name, encodings, and its message count (None when unknown)."""
-
-    topic: str
-    schema: str
-    schema_encoding: str
-    message_encoding: str
-    message_count: int | None
-
-
-@dataclass
-class CameraInfo:
-    """A camera found in a log.
-
-    Attributes:
-        name: camera name (the frame id of its images).
-        frame_id: frame id of its images, calibration and transform child.
-        image_topic, image_schema: where its images are.
-        encoding: "protobuf", "json" or "ros2" (of the image channel).
-        image_count: images in the log (None when unknown: damaged log without summary).
-        image_format: format of the first image ("jpeg", "png").
-        image_size: ``(width, height)`` of the first image, decoded, pixels.
-        calibration_topics, transform_topics: channels its calibration and extrinsic come from.
-        calibration_count, transform_count: messages on those channels (None when unknown).
-        transform_source: e.g. "/tf (foxglove.FrameTransforms)".
-        parent_frame: parent frame of its transform (normally "ego").
-        calibration_size: ``(width, height)`` of the first calibration.
-        K: (3, 3) first calibration intrinsics, pixels.  T_nominal: (4, 4) first nominal extrinsic (ego -> camera).
-        first_calibration_s, first_transform_s: when they first appear, seconds from the log start.
-        offset_topic, boxes_topic: ground-truth topics, or None.
-    """
-
-    name: str
-    frame_id: str
-    image_topic: str
-    image_schema: str
-    encoding: str
-    image_count: int | None = None
-    image_format: str = ""
-    image_size: tuple[int, int] | None = None
-    calibration_topics: tuple[str, ...] = ()
-    transform_topics: tuple[str, ...] = ()
-    calibration_count: int | None = None
-    transform_count: int | None = None
-    transform_source: str = ""
-    parent_frame: str = ""
-    calibration_size: tuple[int, int] | None = None
-    K: np.ndarray | None = None
-    T_nominal: np.ndarray | None = None
-    first_calibration_s: float | None = None
-    first_transform_s: float | None = None
-    offset_topic: str | None = None
-    boxes_topic: str | None = None
-
-    @property
-    def calibration_topic(self) -> str:
-        return self.calibration_topics[0] if self.calibration_topics else ""
-
-    @property
-    def has_ground_truth(self) -> bool:
-        return self.offset_topic is not None
-
-
-@dataclass(frozen=True)
-class GroundTruth:
-    """Ground truth of one frame (simulated logs).
-
-    Attributes:
-        offset_true: (6,) true offset from the calibration in force, radians / metres.
-        episodes: scenario episodes in progress at this frame.
-        frame_index: the frame's index in the scenario (None when not written).
-        boxes: ``Sample``-style arrays (``boxes_3d`` (N, 7) ego frame, ``classes``, ``boxes_2d`` pixels at the
-            full image size, ``truncation``, ``occlusion``), or None without a boxes topic.
-    """
-
-    offset_true: np.ndarray | None
-    episodes: tuple[Episode, ...] = ()
-    frame_index: int | None = None
-    boxes: dict[str, np.ndarray] | None = None
-
-
-@dataclass
-class LogFrame:
-    """One image of a log with everything paired to it; the image stays compressed until :meth:`decode`.
-
-    Attributes:
-        camera: camera name.  index: position among this camera's frames in this iteration (0-based).
-        t_s: seconds from the log start.  log_time_ns: MCAP log time.
-        topic: image topic.  data: compressed image bytes.  format: "jpeg" or "png".
-        K: (3, 3) intrinsics of the calibration in force (at ``image_size``), or None.
-        image_size: ``(width, height)`` of that calibration, or None.
-        T_nominal: (4, 4) ego -> camera extrinsic in force, or None.
-        calibration_t_s, transform_t_s: when they were published, seconds from the log start.
-        status: "ok", "no_calibration" or "no_transform" (nothing yet published for this camera).
-        truth: ground truth of this frame, or None.
-        source: the log file.
-    """
-
-    camera: str
-    index: int
-    t_s: float
-    log_time_ns: int
-    topic: str
-    data: bytes = field(repr=False)
-    format: str
-    K: np.ndarray | None
-    image_size: tuple[int, int] | None
-    T_nominal: np.ndarray | None
-    calibration_t_s: float | None
-    transform_t_s: float | None
-    status: str
-    truth: GroundTruth | None
-    source: str = ""
-
-    @property
-    def usable(self) -> bool:
-        return self.status == STATUS_OK
-
-    @property
-    def offset_true(self) -> np.ndarray | None:
-        return None if self.truth is None else self.truth.offset_true
-
-    @property
-    def episodes(self) -> tuple[Episode, ...]:
-        return () if self.truth is None else self.truth.episodes
-
-    def decode(self, reduce: int = 1) -> Sample:
-        """Decode the image into a :class:`reco.sample.Sample`.
-
-        Args:
-            reduce: 1, 2, 4 or 8: decode at 1/reduce of the size (JPEG decodes directly at the reduced size,
-                ``cv2.IMREAD_REDUCED_COLOR_N``); K and the 2D boxes are scaled to the decoded image with the
-                pixel-corner convention of the renderer (pixel i spans [i, i + 1)), i.e. ``K' = diag(s, s, 1) K``.
-
-        Raises:
-            LogError: the frame is not usable (no calibration yet) or the image does not decode.
-        """
-        if reduce not in _REDUCE_FLAGS:
-            raise ValueError(f"reduce must be 1, 2, 4 or 8, got {reduce}")
-        name = Path(self.source).name
-        if not self.usable:
-            what = "calibration" if self.status == STATUS_NO_CALIBRATION else "extrinsic (transform)"
-            raise LogError(f"{name}: frame {self.index} of camera {self.camera!r} at {self.t_s:.3f} s "
-                           f"has no {what} published before it")
-        bgr = cv2.imdecode(np.frombuffer(self.data, np.uint8), _REDUCE_FLAGS[reduce])
-        if bgr is None:
-            raise LogError(f"{name}: image {self.index} of camera {self.camera!r} at {self.t_s:.3f} s "
-                           f"({self.format}, {len(self.data)} bytes) does not decode")
-        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        height, width = rgb.shape[:2]
-        assert self.K is not None and self.T_nominal is not None
-        cal_w, cal_h = self.image_size if self.image_size else (0, 0)
-        if reduce > 1 and self.format == "jpeg":
-            sx = sy = 1.0 / reduce  # libjpeg's scaled DCT: output pixel i covers input [N i, N i + N)
-            if cal_w and cal_h:
-                full_w, full_h = math.ceil(cal_w / reduce), math.ceil(cal_h / reduce)
-                if (full_w, full_h) != (width, height):  # the calibration is for another size: rescale
-                    sx, sy = width / cal_w, height / cal_h
-        elif cal_w and cal_h:
-            sx, sy = width / cal_w, height / cal_h
-        else:
-            sx = sy = 1.0 / reduce
-        K = np.diag([sx, sy, 1.0]) @ self.K
-        kwargs: dict[str, Any] = {}
-        if self.truth is not None and self.truth.boxes is not None:
-            boxes = self.truth.boxes
-            kwargs = {k: v.copy() for k, v in boxes.items()}
-            kwargs["boxes_2d"] = boxes["boxes_2d"] * np.array([sx, sy, sx, sy])
-        return Sample(
-            image=rgb,
-            K=K,
-            T_nominal=self.T_nominal.copy(),
-            offset_true=None if self.offset_true is None else self.offset_true.copy(),
-            timestamp_s=self.t_s,
-            camera=self.camera,
-            sample_id=f"{name}:{self.camera}:{self.index}",
-            **kwargs,
-        )
-
-
-# ----------------------------------------------------------------------------- decoding helpers
-
-
-class _JsonDecoderFactory(DecoderFactory):
-    def decoder_for(self, message_encoding: str, schema: Schema | None) -> Callable[[bytes], Any] | None:
-        if message_encoding == "json":
-            return json.loads
-        return None
-
-
-def _decoder_factories() -> list[DecoderFactory]:
-    from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
-    from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
-
-    return [ProtobufDecoderFactory(), Ros2DecoderFactory(), _JsonDecoderFactory()]
-
-
-class _Decoders:
-    """Per-channel decoders (protobuf, CDR, JSON), built on first use."""
-
-    def __init__(self) -> None:
-        self._factories = _decoder_factories()
-        self._by_channel: dict[int, Callable[[bytes], Any] | None] = {}
-
-    def decode(self, schema: Schema | None, channel: Channel, data: bytes) -> Any:
-        if channel.id not in self._by_channel:
-            decoder = None
-            for factory in self._factories:
-                decoder = factory.decoder_for(channel.message_encoding, schema)
-                if decoder is not None:
-                    break
-            self._by_channel[channel.id] = decoder
-        decoder = self._by_channel[channel.id]
-        if decoder is None:
-            raise ValueError(f"no decoder for {channel.message_encoding} / {schema.name if schema else 'no schema'}")
-        return decoder(data)
-
-
-def _get(obj: Any, name: str, default: Any = None) -> Any:
-    if isinstance(obj, Mapping):
-        return obj.get(name, default)
-    return getattr(obj, name, default)
-
-
-def _image_fields(msg: Any) -> tuple[str, str, bytes]:
-    """``(frame_id, format, data)`` of a CompressedImage (foxglove protobuf / JSON, ROS 2)."""
-    header = _get(msg, "header")
-    frame_id = _get(header, "frame_id", "") if header is not None else _get(msg, "frame_id", "")
-    data = _get(msg, "data", b"")
-    if isinstance(data, str):  # Foxglove JSON carries bytes as base64
-        data = base64.b64decode(data)
-    return str(frame_id), _normalise_format(str(_get(msg, "format", ""))), bytes(data)
-
-
-def _normalise_format(fmt: str) -> str:
-    low = fmt.lower()
-    if "png" in low:
-        return "png"
-    if "jpeg" in low or "jpg" in low or low == "":
-        return "jpeg"
-    return low
-
-
-def _calibration_fields(msg: Any) -> tuple[str, int, int, np.ndarray]:
-    """``(frame_id, width, height, K (3, 3))`` of a CameraCalibration / CameraInfo."""
-    header = _get(msg, "header")
-    frame_id = _get(header, "frame_id", "") if header is not None else _get(msg, "frame_id", "")
-    k = _get(msg, "K")
-    if k is None:
-        k = _get(msg, "k")
-    K = np.asarray(list(k) if k is not None else [], dtype=np.float64)
-    if K.size != 9:
-        raise ValueError(f"calibration K has {K.size} values, not 9")
-    return str(frame_id), int(_get(msg, "width", 0) or 0), int(_get(msg, "height", 0) or 0), K.reshape(3, 3)
-
-
-def _transform_items(msg: Any) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
-    """``[(parent, child, translation (3,), quaternion (4,) xyzw)]`` of FrameTransform(s) / TFMessage."""
-    items = _get(msg, "transforms")
-    if items is None:
-        items = [msg]
-    out = []
-    for item in items:
-        header = _get(item, "header")
-        if header is not None:  # geometry_msgs/TransformStamped
-            parent = _get(header, "frame_id", "")
-            tf = _get(item, "transform")
-            translation, rotation = _get(tf, "translation"), _get(tf, "rotation")
-        else:
-            parent = _get(item, "parent_frame_id", "")
-            translation, rotation = _get(item, "translation"), _get(item, "rotation")
-        t = np.array([float(_get(translation, k, 0.0) or 0.0) for k in "xyz"]) if translation is not None else np.zeros(3)
-        q = np.array([float(_get(rotation, k, 0.0) or 0.0) for k in "xyzw"]) if rotation is not None else np.zeros(4)
-        out.append((str(parent), str(_get(item, "child_frame_id", "")), t, q))
-    return out
-
-
-def _extrinsic_from_pose(translation: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
-    """(4, 4) ego -> camera ``T = inv(C)`` from the camera pose in ego (translation, quaternion xyzw)."""
-    rot_cam_to_ego = quaternion_to_rotation(torch.from_numpy(np.asarray(quaternion, dtype=np.float64))).numpy()
-    T = np.eye(4)
-    T[:3, :3] = rot_cam_to_ego.T
-    T[:3, 3] = -rot_cam_to_ego.T @ np.asarray(translation, dtype=np.float64)
-    return T
-
-
-def _offset_truth(msg: Any) -> tuple[np.ndarray, tuple[Episode, ...], int | None]:
-    values = [float(msg[k]) for k in _DISPLAY_KEYS]
-    offset = np.array([math.radians(v) for v in values[:3]] + values[3:])
-    episodes = tuple(Episode.from_dict(e) for e in msg.get("episodes", []))
-    index = msg.get("frame_index")
-    return offset, episodes, None if index is None else int(index)
-
-
-def _boxes_from_scene(msg: Any) -> dict[str, np.ndarray]:
-    """``Sample``-style box arrays from a SceneUpdate (our writer's ``box_3d`` metadata, or the cube itself)."""
-    boxes_3d, classes, boxes_2d, truncation, occlusion = [], [], [], [], []
-    for entity in _get(msg, "entities", []) or []:
-        meta = {str(_get(kv, "key")): str(_get(kv, "value")) for kv in (_get(entity, "metadata", []) or [])}
-        cubes = list(_get(entity, "cubes", []) or [])
-        if "box_3d" in meta:
-            box = [float(v) for v in meta["box_3d"].split(",")]
-        elif cubes:
-            cube = cubes[0]
-            pose, size = _get(cube, "pose"), _get(cube, "size")
-            pos, ori = _get(pose, "position"), _get(pose, "orientation")
-            qz, qw = float(_get(ori, "z", 0.0) or 0.0), float(_get(ori, "w", 1.0) or 0.0)
-            box = [float(_get(pos, "x", 0.0) or 0.0), float(_get(pos, "y", 0.0) or 0.0),
-                   float(_get(pos, "z", 0.0) or 0.0), float(_get(size, "y", 0.0) or 0.0),
-                   float(_get(size, "z", 0.0) or 0.0), float(_get(size, "x", 0.0) or 0.0), 2 * math.atan2(qz, qw)]
-        else:
-            continue
-        boxes_3d.append(box)
-        classes.append(meta.get("class", ""))
-        b2 = meta.get("box_2d")
-        boxes_2d.append([float(v) for v in b2.split(",")] if b2 else [math.nan] * 4)
-        truncation.append(float(meta.get("truncation", 0.0)))
-        occlusion.append(int(meta.get("occlusion", 0)))
-    return {
-        "boxes_3d": np.asarray(boxes_3d, dtype=np.float64).reshape(-1, 7),
-        "classes": np.asarray(classes, dtype=object).reshape(-1),
-        "boxes_2d": np.asarray(boxes_2d, dtype=np.float64).reshape(-1, 4),
-        "truncation": np.asarray(truncation, dtype=np.float64).reshape(-1),
-        "occlusion": np.asarray(occlusion, dtype=np.int64).reshape(-1),
-    }
-
-
-def _short(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-    text = text if len(text) <= 100 else text[:97] + "..."
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
-
-
-# ----------------------------------------------------------------------------- linear (salvage) scan
-
-
-@dataclass
-class _Damage:
-    offset: int  # byte offset of the first record that could not be used (= end of the last complete one)
-    reason: str
-    clean_end: bool = False  # ended exactly at a record boundary (only the summary is missing)
-    salvaged: int = 0  # complete messages recovered from a chunk cut short at the damage
-
-
-def _salvage_chunk(body: bytes) -> list[Any]:
-    """Schemas, channels and the complete messages at the start of a chunk record cut short by truncation.
-
-    The compressed data is a prefix of a valid stream: zstd and lz4 decode it incrementally up to the
-    last complete block; the records whose bytes are all there are kept (no CRC can be checked).
-    """
-    import lz4.frame
-
-    stream = ReadDataStream(io.BytesIO(body))
-    try:
-        stream.read(8 + 8 + 8 + 4)  # start, end, uncompressed size, crc
-        compression = stream.read_prefixed_string()
-        stream.read8()  # declared data length (longer than what is left)
-    except (McapError, struct.error, UnicodeDecodeError):
-        return []
-    data = body[stream.count:]
-    try:
-        if compression == "zstd":
-            raw = zstandard.ZstdDecompressor().decompressobj().decompress(data)
-        elif compression == "lz4":
-            raw = lz4.frame.LZ4FrameDecompressor().decompress(data)
-        elif compression == "":
-            raw = data
-        else:
-            return []
-    except (zstandard.ZstdError, RuntimeError):
-        return []
-    records: list[Any] = []
-    pos = 0
-    while pos + 9 <= len(raw):
-        opcode, length = struct.unpack_from("<BQ", raw, pos)
-        if pos + 9 + length > len(raw):
-            break
-        rec = ReadDataStream(io.BytesIO(raw[pos + 9: pos + 9 + length]))
-        try:
-            if opcode == Opcode.SCHEMA:
-                records.append(Schema.read(rec))
-            elif opcode == Opcode.CHANNEL:
-                records.append(Channel.read(rec))
-            elif opcode == Opcode.MESSAGE:
-                records.append(Message.read(rec, length))
-        except _DAMAGE_ERRORS:
-            break
-        pos += 9 + length
-    return records
-
-
-class _LinearScan:
-    """Reads an MCAP record by record without its index, yielding ``(schema, channel, message)`` in log-time order.
-
-    Chunks are decompressed one at a time (CRC-checked); messages are released in log-time order
-    through a small buffer (what is left of the previous chunk). Reading stops at the first damaged
-    record, which is reported in ``damage``; everything before it has been yielded.
-    """
-
-    def __init__(self, f: io.BufferedReader, file_size: int):
-        self._f = f
-        self.file_size = file_size
-        self.schemas: dict[int, Schema] = {}
-        self.channels: dict[int, Channel] = {}
-        self.metadata: list[Metadata] = []
-        self.damage: _Damage | None = None
-        self.last_good_offset = len(MAGIC)
-        self.finished = False  # reached DataEnd / Footer
-
-    def messages(self) -> Iterator[tuple[Schema | None, Channel, Message]]:
-        heap: list[tuple[int, int, Message]] = []
-        seq = 0
-        for kind, payload in self._records():
-            if kind == "chunk":
-                start_ns, records = payload
-                while heap and heap[0][0] <= start_ns:
-                    yield self._resolve(heapq.heappop(heap)[2])
-                for record in records:
-                    if isinstance(record, Message):
-                        heapq.heappush(heap, (record.log_time, seq, record))
-                        seq += 1
-            elif kind == "message":
-                heapq.heappush(heap, (payload.log_time, seq, payload))
-                seq += 1
-                while len(heap) > 64:  # unchunked files: a small reorder window
-                    yield self._resolve(heapq.heappop(heap)[2])
-        while heap:
-            yield self._resolve(heapq.heappop(heap)[2])
-
-    def _resolve(self, message: Message) -> tuple[Schema | None, Channel, Message]:
-        channel = self.channels[message.channel_id]
-        return self.schemas.get(channel.schema_id), channel, message
-
-    def _records(self) -> Iterator[tuple[str, Any]]:
-        f = self._f
-        f.seek(len(MAGIC))
-        offset = len(MAGIC)
-        while True:
-            head = f.read(9)
-            if len(head) == 0:
-                self.damage = _Damage(offset, "the file ends without its summary", clean_end=True)
-                return
-            if len(head) < 9:
-                self.damage = _Damage(offset, "the last record is cut short")
-                return
-            opcode, length = struct.unpack("<BQ", head)
-            if offset + 9 + length > self.file_size:
-                self.damage = _Damage(offset, "the last record is cut short")
-                if opcode == Opcode.CHUNK and length < 4 * 2**30:
-                    # A chunk cut by truncation: keep the messages that are entirely there.
-                    records = _salvage_chunk(f.read(self.file_size - offset - 9))
-                    for record in records:
-                        if isinstance(record, Schema):
-                            self.schemas[record.id] = record
-                        elif isinstance(record, Channel):
-                            self.channels[record.id] = record
-                    messages = [r for r in records if isinstance(r, Message) and r.channel_id in self.channels]
-                    if messages:
-                        self.damage.salvaged = len(messages)
-                        yield "chunk", (min(m.log_time for m in messages), messages)
-                return
-            if opcode in (Opcode.DATA_END, Opcode.FOOTER):
-                self.finished = True
-                self.last_good_offset = offset
-                return
-            if opcode in (Opcode.CHUNK, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA):
-                body = f.read(length)
-                try:
-                    item = self._parse(opcode, body, length)
-                except _DAMAGE_ERRORS as exc:
-                    self.damage = _Damage(offset, _short(exc))
-                    return
-                offset += 9 + length
-                self.last_good_offset = offset
-                if item is not None:
-                    yield item
-            else:  # indexes, attachments, unknown records: skipped without reading them
-                f.seek(length, io.SEEK_CUR)
-                offset += 9 + length
-                self.last_good_offset = offset
-
-    def _parse(self, opcode: int, body: bytes, length: int) -> tuple[str, Any] | None:
-        stream = ReadDataStream(io.BytesIO(body))
-        if opcode == Opcode.SCHEMA:
-            schema = Schema.read(stream)
-            self.schemas[schema.id] = schema
-        elif opcode == Opcode.CHANNEL:
-            channel = Channel.read(stream)
-            self.channels[channel.id] = channel
-        elif opcode == Opcode.METADATA:
-            self.metadata.append(Metadata.read(stream))
-        elif opcode == Opcode.MESSAGE:
-            message = Message.read(stream, length)
-            if message.channel_id not in self.channels:
-                raise McapError(f"message on unknown channel {message.channel_id}")
-            return "message", message
-        elif opcode == Opcode.CHUNK:
-            chunk = Chunk.read(stream)
-            records = breakup_chunk(chunk, validate_crc=True)
-            for record in records:
-                if isinstance(record, Schema):
-                    self.schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    self.channels[record.id] = record
-                elif isinstance(record, Message) and record.channel_id not in self.channels:
-                    raise McapError(f"message on unknown channel {record.channel_id}")
-            return "chunk", (chunk.message_start_time, records)
-        return None
-
-
-# ----------------------------------------------------------------------------- the reader
 
 
 @dataclass
@@ -678,71 +172,10 @@ class LogReader:
         return None if record is None else record.get("toml")
 
     def describe(self) -> str:
-        """A human-readable summary (what ``reco-monitor info`` prints): cameras, topics, calibration, ground truth."""
-        from datetime import datetime, timezone
+        """A human-readable summary (what ``reco-monitor info`` prints); see :func:`reco_monitor.logs.describe.describe_log`."""
+        from reco_monitor.logs.describe import describe_log
 
-        from reco.geometry import camera_height_and_depression
-
-        def stamp(t_ns: int) -> str:
-            return datetime.fromtimestamp(t_ns / 1e9, tz=timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3] + " UTC"
-
-        def count(n: int | None) -> str:
-            return "?" if n is None else str(n)
-
-        lines = [f"{self.path}: {self.file_size / 1e6:.2f} MB, {self.duration_s:.1f} s "
-                 f"({stamp(self.start_ns)} .. {stamp(self.end_ns)})"]
-        if self.used_summary:
-            lines.append("index: MCAP summary used (counts from its statistics)")
-        else:
-            lines.append("index: no usable summary: the whole file was scanned (counts are what could be read)")
-        lines.append(f"cameras ({len(self.all_cameras)}):")
-        for cam in self.all_cameras:
-            size = f"{cam.image_size[0]}x{cam.image_size[1]}" if cam.image_size else "size unknown"
-            rate = ""
-            if cam.image_count and self.duration_s > 0 and cam.image_count > 1:
-                rate = f" ({(cam.image_count - 1) / self.duration_s:.1f} fps)"
-            lines.append(f"  {cam.name}: {size} {cam.image_format}, {count(cam.image_count)} images{rate}, "
-                         f"{cam.encoding} on {cam.image_topic} ({cam.image_schema})")
-            if cam.K is not None:
-                K = cam.K
-                csize = f"{cam.calibration_size[0]}x{cam.calibration_size[1]}" if cam.calibration_size else "?"
-                lines.append(f"    calibration: {cam.calibration_topic} ({count(cam.calibration_count)} messages, first at "
-                             f"{cam.first_calibration_s:.2f} s), {csize}, fx {K[0, 0]:.1f} fy {K[1, 1]:.1f} "
-                             f"cx {K[0, 2]:.1f} cy {K[1, 2]:.1f} px")
-            else:
-                lines.append("    calibration: none")
-            if cam.T_nominal is not None:
-                height, depression = camera_height_and_depression(torch.from_numpy(cam.T_nominal))
-                axis = cam.T_nominal[2, :3]  # optical axis in ego
-                heading = math.degrees(math.atan2(axis[1], axis[0]))
-                lines.append(f"    extrinsic: {cam.transform_source} ({count(cam.transform_count)} messages, first at "
-                             f"{cam.first_transform_s:.2f} s), {cam.parent_frame} -> {cam.frame_id}: height "
-                             f"{float(height):.2f} m above ground, depression {math.degrees(float(depression)):.2f} deg, "
-                             f"heading {heading:.2f} deg")
-            else:
-                lines.append("    extrinsic: none")
-            if cam.has_ground_truth:
-                boxes = f", boxes on {cam.boxes_topic}" if cam.boxes_topic else ""
-                lines.append(f"    ground truth: offsets on {cam.offset_topic}{boxes}")
-            else:
-                lines.append("    ground truth: none")
-        lines.append(f"topics ({len(self.channels)}):")
-        width = max(len(c.topic) for c in self.channels)
-        swidth = max(len(c.schema) for c in self.channels)
-        for c in self.channels:
-            lines.append(f"  {c.topic:<{width}}  {c.schema:<{swidth}}  {c.message_encoding:<8}  "
-                         f"{count(c.message_count):>6} messages")
-        gt = [c.name for c in self.all_cameras if c.has_ground_truth]
-        lines.append(f"ground truth: {'yes (' + ', '.join(gt) + ')' if gt else 'no'}")
-        if self._metadata:
-            names = []
-            for name, record in self._metadata.items():
-                label = record.get("name")
-                names.append(f"{name} ({label})" if label and name == "scenario" else name)
-            lines.append(f"metadata: {', '.join(names)}")
-        for warning in self.warnings:
-            lines.append(f"warning: {warning}")
-        return "\n".join(lines)
+        return describe_log(self)
 
     def camera(self, name: str) -> CameraInfo:
         for cam in self.all_cameras:
@@ -819,8 +252,8 @@ class LogReader:
         try:
             f.seek(0)
             summary = SeekingReader(f).get_summary()
-        except _DAMAGE_ERRORS as exc:
-            self._warn(f"{self.name}: the summary (index) is unreadable ({_short(exc)}); the file was scanned")
+        except DAMAGE_ERRORS as exc:
+            self._warn(f"{self.name}: the summary (index) is unreadable ({short_error(exc)}); the file was scanned")
             return None
         if summary is None or not summary.chunk_indexes:
             return None  # no summary or unchunked messages: a linear read is what the reader would do anyway
@@ -846,16 +279,16 @@ class LogReader:
         try:
             for record in reader.iter_metadata():
                 self._metadata[record.name] = dict(record.metadata)
-        except _DAMAGE_ERRORS as exc:
-            self._warn(f"{self.name}: metadata unreadable ({_short(exc)})")
+        except DAMAGE_ERRORS as exc:
+            self._warn(f"{self.name}: metadata unreadable ({short_error(exc)})")
         self._classify_channels()
-        decoders = _Decoders()
+        decoders = Decoders()
 
         def first_messages(topics: Sequence[str]) -> Iterator[tuple[Schema | None, Channel, Message]]:
             try:
                 yield from self._seeking(f).iter_messages(topics=list(topics))
-            except _DAMAGE_ERRORS as exc:
-                self._warn(f"{self.name}: damaged data while looking for cameras ({_short(exc)})")
+            except DAMAGE_ERRORS as exc:
+                self._warn(f"{self.name}: damaged data while looking for cameras ({short_error(exc)})")
 
         for channel in self._image_channels:
             for schema, ch, message in first_messages([channel.topic]):
@@ -876,8 +309,8 @@ class LogReader:
 
     def _open_by_scanning(self, f: io.BufferedReader) -> None:
         self.used_summary, self.scanned = False, True
-        scan = _LinearScan(f, self.file_size)
-        decoders = _Decoders()
+        scan = LinearScan(f, self.file_size)
+        decoders = Decoders()
         counts: dict[int, int] = defaultdict(int)
         start_ns = end_ns = None
         self._first_images: dict[int, tuple[str, str, tuple[int, int] | None]] = {}
@@ -963,19 +396,19 @@ class LogReader:
                                  f"complete image: no image channel ({known}) in what can be read")
             raise self._fail(f"no image channel ({known}) among its {len(self._channels)} channels")
 
-    def _decode_or_warn(self, decoders: _Decoders, schema: Schema | None, channel: Channel, data: bytes) -> Any:
+    def _decode_or_warn(self, decoders: Decoders, schema: Schema | None, channel: Channel, data: bytes) -> Any:
         try:
             return decoders.decode(schema, channel, data)
         except Exception as exc:  # any decoder failure is one bad message, not a bad log
             self.undecodable_messages += 1
-            self._warn(f"{self.name}: messages on {channel.topic} could not be decoded ({_short(exc)}); skipped")
+            self._warn(f"{self.name}: messages on {channel.topic} could not be decoded ({short_error(exc)}); skipped")
             return None
 
-    def _note_first_image(self, decoders: _Decoders, schema: Schema | None, channel: Channel, message: Message) -> None:
+    def _note_first_image(self, decoders: Decoders, schema: Schema | None, channel: Channel, message: Message) -> None:
         msg = self._decode_or_warn(decoders, schema, channel, message.data)
         if msg is None:
             return
-        frame_id, fmt, data = _image_fields(msg)
+        frame_id, fmt, data = image_fields(msg)
         size = None
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_COLOR_8 if fmt == "jpeg" else cv2.IMREAD_COLOR)
         if img is not None:
@@ -983,7 +416,7 @@ class LogReader:
             size = (int(full.shape[1]), int(full.shape[0])) if full is not None else None
         self._first_images[channel.id] = (frame_id, fmt, size)
 
-    def _note_calibration(self, decoders: _Decoders, schema: Schema | None, channel: Channel, message: Message) -> None:
+    def _note_calibration(self, decoders: Decoders, schema: Schema | None, channel: Channel, message: Message) -> None:
         msg = self._decode_or_warn(decoders, schema, channel, message.data)
         if msg is None:
             return
@@ -991,7 +424,7 @@ class LogReader:
         if cal is not None and cal[0] not in self._first_cal:
             self._first_cal[cal[0]] = (channel.topic, cal[1])
 
-    def _note_transform(self, decoders: _Decoders, schema: Schema | None, channel: Channel, message: Message) -> None:
+    def _note_transform(self, decoders: Decoders, schema: Schema | None, channel: Channel, message: Message) -> None:
         msg = self._decode_or_warn(decoders, schema, channel, message.data)
         if msg is None:
             return
@@ -1001,9 +434,9 @@ class LogReader:
 
     def _calibration_from(self, msg: Any, channel: Channel, t_ns: int) -> tuple[str, _Cal] | None:
         try:
-            frame_id, width, height, K = _calibration_fields(msg)
+            frame_id, width, height, K = calibration_fields(msg)
         except (TypeError, ValueError) as exc:
-            self._warn(f"{self.name}: a calibration on {channel.topic} is malformed ({_short(exc)}); skipped")
+            self._warn(f"{self.name}: a calibration on {channel.topic} is malformed ({short_error(exc)}); skipped")
             return None
         if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             self._warn(f"{self.name}: a calibration on {channel.topic} for {frame_id!r} has no focal length; skipped")
@@ -1013,9 +446,9 @@ class LogReader:
     def _transforms_from(self, msg: Any, channel: Channel, t_ns: int) -> list[tuple[str, _Tf]]:
         out = []
         try:
-            items = _transform_items(msg)
+            items = transform_items(msg)
         except (TypeError, ValueError) as exc:
-            self._warn(f"{self.name}: a transform on {channel.topic} is malformed ({_short(exc)}); skipped")
+            self._warn(f"{self.name}: a transform on {channel.topic} is malformed ({short_error(exc)}); skipped")
             return out
         for parent, child, t, q in items:
             if not np.all(np.isfinite(t)) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
@@ -1027,7 +460,7 @@ class LogReader:
                 self._warn(f"{self.name}: transform {parent} -> {child} on {channel.topic} has a rotation that is "
                            f"not a unit quaternion (norm {np.linalg.norm(q):.3f}); skipped")
                 continue
-            out.append((child, _Tf(t_ns, _extrinsic_from_pose(t, q), parent)))
+            out.append((child, _Tf(t_ns, extrinsic_from_pose(t, q), parent)))
         return out
 
     def _make_cameras(self) -> None:
@@ -1135,7 +568,7 @@ class LogReader:
             have_cal: set[str] = set()
             have_tf: set[str] = set()
             primed: list[tuple[Schema | None, Channel, Message]] = []
-            decoders = _Decoders()
+            decoders = Decoders()
             reader = self._seeking(f)
             try:
                 # Newest first: stop as soon as each camera has its latest calibration and transform.
@@ -1144,7 +577,7 @@ class LogReader:
                     self._prime_bookkeeping(decoders, schema, channel, message, have_cal, have_tf)
                     if needed <= have_cal and needed <= have_tf:
                         break
-            except _DAMAGE_ERRORS as exc:
+            except DAMAGE_ERRORS as exc:
                 self._damage_in_summary_mode(f, exc, None)
             yield from reversed(primed)
         reader = self._seeking(f)
@@ -1155,14 +588,14 @@ class LogReader:
                 item = next(iterator)
             except StopIteration:
                 return
-            except _DAMAGE_ERRORS as exc:
+            except DAMAGE_ERRORS as exc:
                 self._damage_in_summary_mode(f, exc, last_ns)
                 yield None  # tells the consumer that reading stopped at damage
                 return
             last_ns = item[2].log_time
             yield item
 
-    def _prime_bookkeeping(self, decoders: _Decoders, schema: Schema | None, channel: Channel, message: Message,
+    def _prime_bookkeeping(self, decoders: Decoders, schema: Schema | None, channel: Channel, message: Message,
                            have_cal: set[str], have_tf: set[str]) -> None:
         msg = self._decode_or_warn(decoders, schema, channel, message.data)
         if msg is None:
@@ -1187,13 +620,13 @@ class LogReader:
             where = f"at byte {bad.chunk_start_offset:,}"
         else:
             where = "near the end"
-        self._pending_summary_damage = (where, _short(exc))
+        self._pending_summary_damage = (where, short_error(exc))
 
     def _scan_messages(self, f: io.BufferedReader) -> Iterator[tuple[Schema | None, Channel, Message] | None]:
         images, state, gt = self._topics()
         image_set, state_set, gt_set = set(images), set(state), set(gt)
         start, end = self._window_start_ns, self._window_end_ns
-        scan = _LinearScan(f, self.file_size)
+        scan = LinearScan(f, self.file_size)
         for schema, channel, message in scan.messages():
             t = message.log_time
             if end is not None and t >= end:
@@ -1207,7 +640,7 @@ class LogReader:
             yield None
 
     def _frames(self, messages: Iterator[tuple[Schema | None, Channel, Message] | None]) -> Iterator[LogFrame]:
-        decoders = _Decoders()
+        decoders = Decoders()
         images = {c.image_topic: c for c in self.cameras}
         by_frame = {c.frame_id: c for c in self.cameras}
         start = self._window_start_ns
@@ -1228,7 +661,7 @@ class LogReader:
                 msg = self._decode_or_warn(decoders, schema, channel, message.data)
                 if msg is None:
                     continue
-                _, fmt, data = _image_fields(msg)
+                _, fmt, data = image_fields(msg)
                 frame = self._make_frame(cam, message.log_time, channel.topic, data, fmt, counters[cam.name],
                                          cal.get(cam.frame_id), tf.get(cam.frame_id), gt_offset.get(cam.frame_id),
                                          gt_boxes.get(cam.frame_id))
@@ -1288,13 +721,13 @@ class LogReader:
         truth = None
         if offset is not None and offset[0] == t_ns:
             try:
-                off, episodes, frame_index = _offset_truth(offset[1])
-                box_arrays = _boxes_from_scene(boxes[1]) if boxes is not None and boxes[0] == t_ns else None
+                off, episodes, frame_index = offset_truth(offset[1])
+                box_arrays = boxes_from_scene(boxes[1]) if boxes is not None and boxes[0] == t_ns else None
                 truth = GroundTruth(off, episodes, frame_index, box_arrays)
             except (KeyError, TypeError, ValueError) as exc:
-                self._warn(f"{self.name}: ground truth of {cam.name!r} is malformed ({_short(exc)}); ignored")
+                self._warn(f"{self.name}: ground truth of {cam.name!r} is malformed ({short_error(exc)}); ignored")
         elif boxes is not None and boxes[0] == t_ns:
-            truth = GroundTruth(None, (), None, _boxes_from_scene(boxes[1]))
+            truth = GroundTruth(None, (), None, boxes_from_scene(boxes[1]))
         return LogFrame(
             camera=cam.name, index=index, t_s=(t_ns - self.start_ns) / 1e9, log_time_ns=t_ns, topic=topic, data=data,
             format=fmt, K=None if cal is None else cal.K.copy(), image_size=None if cal is None else cal.size,
