@@ -105,6 +105,7 @@ class _Cal:
     t_ns: int
     K: np.ndarray
     size: tuple[int, int]
+    problem: str | None = None  # why its intrinsics cannot be used (a validation.INTRINSICS_REASONS), or None
 
 
 @dataclass
@@ -128,13 +129,18 @@ class LogReader:
         lost_bytes: bytes after the damage that could not be used (None: no damage or unknown).
         lost_frames: images not read because of damage (None: no damage, or unknown without a summary).
         damaged: whether damage was found.
+        limits: the bounds on images, chunks and transforms this reader keeps to (:class:`ReaderLimits`).
+        ignored_transforms: transforms beyond ``limits.max_transforms_per_message`` in one message, not read.
         frames_yielded, frames_unusable: counts of the last :meth:`iter_frames` run.
     """
 
     def __init__(self, path: Path, camera: str | None, topic: str | None, start_s: float | None,
-                 end_s: float | None):
+                 end_s: float | None, limits: ReaderLimits = DEFAULT_LIMITS):
         self.path = path
         self.name = path.name
+        self.limits = limits
+        self.ignored_transforms = 0
+        self._truncated_messages: set[tuple[int, int]] = set()
         self.warnings: list[str] = []
         self.lost_bytes: int | None = None
         self.lost_frames: int | None = None
@@ -260,6 +266,14 @@ class LogReader:
         if any(ci.chunk_start_offset + ci.chunk_length > self.file_size for ci in summary.chunk_indexes):
             self._warn(f"{self.name}: the summary points past the end of the file; the file was scanned")
             return None
+        bound = self.limits.max_chunk_uncompressed_bytes
+        for ci in summary.chunk_indexes:  # the index's declared size, then the record's own (a few bytes each)
+            problem = (f"a chunk declares {ci.uncompressed_size:,} bytes uncompressed, above the limit of {bound:,}"
+                       if ci.uncompressed_size > bound else read_chunk_problem(f, ci.chunk_start_offset, bound))
+            if problem is not None:
+                self._warn(f"{self.name}: {problem} (at byte {ci.chunk_start_offset:,}); the summary was not "
+                           f"used and the file was scanned up to that chunk")
+                return None
         return summary
 
     def _open_with_summary(self, f: io.BufferedReader, summary: Any) -> None:
@@ -309,7 +323,7 @@ class LogReader:
 
     def _open_by_scanning(self, f: io.BufferedReader) -> None:
         self.used_summary, self.scanned = False, True
-        scan = LinearScan(f, self.file_size)
+        scan = LinearScan(f, self.file_size, self.limits.max_chunk_uncompressed_bytes)
         decoders = Decoders()
         counts: dict[int, int] = defaultdict(int)
         start_ns = end_ns = None
@@ -409,6 +423,10 @@ class LogReader:
         if msg is None:
             return
         frame_id, fmt, data = image_fields(msg)
+        declared = image_header_size(data)
+        if self.limits.image_too_large(declared):  # reported as it is, never decoded
+            self._first_images[channel.id] = (frame_id, fmt, declared)
+            return
         size = None
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_COLOR_8 if fmt == "jpeg" else cv2.IMREAD_COLOR)
         if img is not None:
@@ -438,18 +456,25 @@ class LogReader:
         except (TypeError, ValueError) as exc:
             self._warn(f"{self.name}: a calibration on {channel.topic} is malformed ({short_error(exc)}); skipped")
             return None
-        if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            self._warn(f"{self.name}: a calibration on {channel.topic} for {frame_id!r} has no focal length; skipped")
-            return None
-        return frame_id, _Cal(t_ns, K, (width, height))
+        size = (width, height)
+        problem = intrinsics_problem(K, None if size == (0, 0) else size, self.limits.max_image_side_px)
+        if problem is not None:
+            self._warn(f"{self.name}: a calibration on {channel.topic} for {frame_id!r} is nonsense ({problem}); "
+                       f"the frames it applies to are skipped")
+        return frame_id, _Cal(t_ns, K, size, problem)
 
     def _transforms_from(self, msg: Any, channel: Channel, t_ns: int) -> list[tuple[str, _Tf]]:
         out = []
         try:
-            items = transform_items(msg)
+            items, ignored = transform_items(msg, self.limits.max_transforms_per_message)
         except (TypeError, ValueError) as exc:
             self._warn(f"{self.name}: a transform on {channel.topic} is malformed ({short_error(exc)}); skipped")
             return out
+        if ignored and (channel.id, t_ns) not in self._truncated_messages:  # counted once per message
+            self._truncated_messages.add((channel.id, t_ns))
+            self.ignored_transforms += ignored
+            self._warn(f"{self.name}: transform messages on {channel.topic} hold more than "
+                       f"{self.limits.max_transforms_per_message:,} transforms; the rest are ignored")
         for parent, child, t, q in items:
             if not np.all(np.isfinite(t)) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
                 self._warn(f"{self.name}: transform {parent} -> {child} on {channel.topic} has an unset or invalid "
@@ -626,7 +651,7 @@ class LogReader:
         images, state, gt = self._topics()
         image_set, state_set, gt_set = set(images), set(state), set(gt)
         start, end = self._window_start_ns, self._window_end_ns
-        scan = LinearScan(f, self.file_size)
+        scan = LinearScan(f, self.file_size, self.limits.max_chunk_uncompressed_bytes)
         for schema, channel, message in scan.messages():
             t = message.log_time
             if end is not None and t >= end:
@@ -718,6 +743,10 @@ class LogReader:
                     boxes: tuple[int, Any] | None) -> LogFrame:
         status = STATUS_OK if cal is not None and tf is not None else (
             STATUS_NO_CALIBRATION if cal is None else STATUS_NO_TRANSFORM)
+        if status == STATUS_OK and cal is not None and cal.problem is not None:
+            status = cal.problem
+        elif status == STATUS_OK and self.limits.image_too_large(image_header_size(data)):
+            status = STATUS_IMAGE_TOO_LARGE
         truth = None
         if offset is not None and offset[0] == t_ns:
             try:
@@ -739,7 +768,8 @@ class LogReader:
 
 
 def open_log(path: str | os.PathLike, camera: str | None = None, topic: str | None = None,
-             start_s: float | None = None, end_s: float | None = None) -> LogReader:
+             start_s: float | None = None, end_s: float | None = None,
+             limits: ReaderLimits = DEFAULT_LIMITS) -> LogReader:
     """Open an MCAP log of roadside cameras.
 
     Args:
@@ -747,6 +777,7 @@ def open_log(path: str | os.PathLike, camera: str | None = None, topic: str | No
         camera: only this camera (its name / frame id).  topic: only the camera of this image topic.
         start_s, end_s: time window in seconds from the log start (``[start_s, end_s)``); only the chunks it
             needs are read (plus the latest calibration and transform before it).
+        limits: bounds on image sizes, chunk sizes and transforms per message (:class:`ReaderLimits`).
 
     Returns:
         a :class:`LogReader`; nothing is held open between calls.
@@ -755,4 +786,4 @@ def open_log(path: str | os.PathLike, camera: str | None = None, topic: str | No
         LogError: not an MCAP log, empty, no image channel, a camera without calibration or extrinsic,
             an unknown camera/topic, or an empty window.
     """
-    return LogReader(Path(path), camera, topic, start_s, end_s)
+    return LogReader(Path(path), camera, topic, start_s, end_s, limits)
