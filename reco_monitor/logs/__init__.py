@@ -1,12 +1,14 @@
 """MCAP logs of roadside cameras: the writer the simulator uses and the reader for real logs.
 
 See :mod:`reco_monitor.logs.schemas` for the formats and topics, :mod:`reco_monitor.logs.reader` for how
-cameras are found and paired with their calibration, and how damaged logs are handled.
+cameras are found and paired with their calibration, and how damaged and hostile logs are handled
+(:mod:`reco_monitor.logs.salvage`, :class:`ReaderLimits`).
 """
 
 from reco_monitor.logs.reader import (
     STATUS_NO_CALIBRATION,
     STATUS_NO_TRANSFORM,
+    STATUS_IMAGE_TOO_LARGE,
     STATUS_OK,
     CameraInfo,
     ChannelInfo,
@@ -14,6 +16,7 @@ from reco_monitor.logs.reader import (
     LogError,
     LogFrame,
     LogReader,
+    ReaderLimits,
     open_log,
 )
 from reco_monitor.logs.writer import COMPRESSIONS, ENCODINGS, LogWriter
@@ -32,4 +35,6 @@ __all__ = [
     "STATUS_OK",
     "STATUS_NO_CALIBRATION",
     "STATUS_NO_TRANSFORM",
+    "STATUS_IMAGE_TOO_LARGE",
+    "ReaderLimits",
 ]
