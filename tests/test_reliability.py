@@ -206,6 +206,40 @@ def test_fuzzed_logs_never_crash_and_always_account_for_their_frames(model, scen
     assert outcomes["replayed"] > 30 and outcomes["error"] > 30, outcomes
 
 
+def test_fuzzed_sizes_never_crash_or_allocate_what_they_declare(model, scene, tmp_path):
+    """60 logs with one 2-, 4- or 8-byte field set to a huge size (record lengths, chunk sizes, image
+    headers in uncompressed chunks): each is refused with a one-line error or replayed with its frames
+    accounted for."""
+    sample, jpeg = scene
+    path = tmp_path / "clean.mcap"
+    with LogWriter(path, compression="none") as w:  # image headers visible in the file
+        w.add_camera("cam0", SIZE[0], SIZE[1], sample.K, sample.T_nominal)
+        w.write_calibration(0, "cam0")
+        w.write_transform(0)
+        for i in range(4):
+            w.write_image("cam0", int(0.2 * i * NS) + 1, jpeg, "jpeg")
+    clean = path.read_bytes()
+    sof = [i for i in range(len(clean) - 1) if clean[i:i + 2] == b"\xff\xc0"]
+    rng = np.random.default_rng(25)
+    for i in range(60):
+        data = bytearray(clean)
+        if i % 3 == 0 and sof:  # an image claiming up to 65535 pixels a side
+            pos = sof[int(rng.integers(0, len(sof)))]
+            data[pos + 5: pos + 9] = bytes(int(v) for v in rng.integers(0xC0, 0x100, 4))
+        else:
+            width = 8 if i % 3 == 1 else 4
+            pos = int(rng.integers(8, len(data) - width))
+            data[pos: pos + width] = (2**62 if width == 8 else 2**31 + 7).to_bytes(width, "little")
+        fuzzed = tmp_path / "sizes.mcap"
+        fuzzed.write_bytes(bytes(data))
+        try:
+            summary = run(model, fuzzed)
+        except LogError as exc:
+            assert "sizes.mcap" in str(exc) and "\n" not in str(exc)
+            continue
+        accounted(summary)
+
+
 def test_a_channel_with_an_unknown_schema_is_ignored(model, scene, tmp_path):
     sample, jpeg = scene
     path = tmp_path / "unknown.mcap"
