@@ -82,6 +82,7 @@ class Decoders:
 
 
 def field_of(obj: Any, name: str, default: Any = None) -> Any:
+    """A field of a decoded message: a key of a JSON dict, an attribute of a protobuf or CDR object."""
     if isinstance(obj, Mapping):
         return obj.get(name, default)
     return getattr(obj, name, default)

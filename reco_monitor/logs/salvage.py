@@ -85,6 +85,8 @@ def read_chunk_problem(f: BinaryIO, offset: int, max_uncompressed: int) -> str |
 
 @dataclass
 class Damage:
+    """Where a linear scan stopped and why."""
+
     offset: int  # byte offset of the first record that could not be used (= end of the last complete one)
     reason: str
     clean_end: bool = False  # ended exactly at a record boundary (only the summary is missing)
