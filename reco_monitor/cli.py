@@ -287,12 +287,13 @@ def info(log: str) -> None:
     calibration (camera height above ground, depression angle), ground truth. Uses the MCAP summary when
     there is one and says when it had to scan the file."""
     from reco_monitor.logs import LogError, open_log
+    from reco_monitor.logs.describe import describe_log
 
     try:
         reader = open_log(log)
     except LogError as exc:
         raise UserError(str(exc)) from None
-    click.echo(reader.describe())
+    click.echo(describe_log(reader))
 
 
 

@@ -177,12 +177,6 @@ class LogReader:
         record = self._metadata.get("scenario")
         return None if record is None else record.get("toml")
 
-    def describe(self) -> str:
-        """A human-readable summary (what ``reco-monitor info`` prints); see :func:`reco_monitor.logs.describe.describe_log`."""
-        from reco_monitor.logs.describe import describe_log
-
-        return describe_log(self)
-
     def camera(self, name: str) -> CameraInfo:
         for cam in self.all_cameras:
             if cam.name == name:
