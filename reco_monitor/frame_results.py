@@ -1,15 +1,11 @@
 """A replay's per-frame results, and the compact store that holds a whole log of them.
 
 A log of hours yields hundreds of thousands of :class:`FrameResult` rows, each with half a dozen (6,) offset
-arrays and a detections dict. Held as they are, those are millions of small allocations made between the
-pipeline's large transient buffers (decoded images, activations, image pyramids), scattered over heap pages
-that then stay resident (measured on the 6000-frame benchmark log: resident size rose from about 700 to 950
-MB over the replay with the rows kept as objects, from about 690 to 800 MB with this store).
-:class:`FrameResultStore` packs every :data:`BLOCK_ROWS` appended rows into one block of column arrays, and
-gives back equal :class:`FrameResult` rows (views into the block) when read. Given a folder, it writes each
-block there as soon as it is packed and holds none in memory: what a replay holds then does not grow with
-the log (measured on the same log: the replay's peak 730 MB without the rows, 781-797 MB with them in
-memory, though they are only 16 MB of arrays: kept, they pin scattered heap pages).
+arrays and a detections dict. Held as objects, those are millions of small allocations scattered between the
+pipeline's large transient buffers, and the heap pages they pin stay resident. :class:`FrameResultStore` packs
+every :data:`BLOCK_ROWS` appended rows into one block of column arrays and gives back equal rows (views into
+the block) when read. Given a folder, it writes each block there (``.npz`` of plain arrays) as soon as it is
+packed and holds none in memory, so what a replay holds does not grow with the log (README, "Benchmarks").
 """
 
 from __future__ import annotations
