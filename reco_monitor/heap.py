@@ -1,11 +1,9 @@
 """Giving freed heap memory back to the operating system during a long replay (glibc only).
 
 glibc keeps freed memory in its arenas (one per thread that allocates: decode, network, the per-frame work and
-Rerun's writers), and a long replay's resident size crept up as they fragmented. ``malloc_trim`` returns
-every free page of every arena. Called every 50 frames, it flattened the middle of a 10-minute replay
-(resident size sampled every 0.5 s: highest 20-s sample 767 MB against 831 MB without); its peak, set by
-transient allocations that coincide, moved less (802 and 823 MB in two runs with it, 813-839 MB in three
-without). A call took about 5 ms in a fresh process. Elsewhere (macOS, musl, Windows) it does nothing.
+Rerun's writers), and a long replay's resident size creeps up as they fragment. ``malloc_trim`` returns every
+free page of every arena; the replay calls it every few dozen frames (its effect is in the README's
+"Benchmarks"). Elsewhere (macOS, musl, Windows) it does nothing.
 """
 
 from __future__ import annotations
