@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from reco import geometry
+from reco import geometry, geometry_np
 
 __all__ = ["DisplacementGrid", "VARIANTS", "displacement_maps", "gate_profile"]
 
@@ -71,6 +71,7 @@ class DisplacementGrid:
         self.range_m = np.hypot(self.xs[:, None], self.ys[None, :])
         self._gx = np.repeat(self.xs, len(self.ys))  # (N,) flattened row-major like the maps
         self._gy = np.tile(self.ys, len(self.xs))
+        self._ground = np.stack([self._gx, self._gy, np.zeros_like(self._gx)], axis=1)  # (N, 3) ego, z = 0
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -124,19 +125,12 @@ def _as6(name: str, value) -> np.ndarray:
 
 def _corrected_extrinsics(T_nominal: np.ndarray, offsets_display: np.ndarray) -> np.ndarray:
     """(n, 4, 4) ``apply_offset(T_nominal, offset)`` for display-unit offsets (n, 6)."""
-    offs = geometry.offset_from_display(torch.from_numpy(offsets_display))
-    return geometry.apply_offset(torch.from_numpy(T_nominal).expand(len(offsets_display), 4, 4), offs).numpy()
+    return geometry_np.apply_offset(T_nominal, geometry_np.offset_from_display(offsets_display))
 
 
 def _project(grid: DisplacementGrid, K: np.ndarray, T: np.ndarray, image_size) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (n, N, 2) and validity (n, N) of the grid's ground points under extrinsics T (n, 4, 4)."""
-    R, t = T[:, :3, :3], T[:, :3, 3]
-    cam = grid._gx[None, :, None] * R[:, None, :, 0] + grid._gy[None, :, None] * R[:, None, :, 1] + t[:, None, :]
-    depth = cam[..., 2]
-    valid = depth > 1e-6
-    safe = np.where(valid, depth, 1.0)
-    uvw = cam @ K.T
-    pix = uvw[..., :2] / safe[..., None]
+    pix, _, valid = geometry_np.project(grid._ground, K, T)
     return pix, valid & _inside(pix, image_size)
 
 

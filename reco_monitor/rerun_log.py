@@ -50,6 +50,7 @@ import rerun.blueprint as rrb
 
 from reco.boxes import BOX_EDGES, box_corners
 from reco.geometry import AXES, AXIS_UNITS
+from reco.geometry_np import apply_offset, offset_from_display, project
 from reco.visualize import CLASS_COLORS
 
 __all__ = ["RerunSink", "RerunLogger", "SINK_KINDS", "SERIES_NAMES", "series_path"]
@@ -150,29 +151,6 @@ class RerunSink:
 
 
 # ----------------------------------------------------------------------------- small numpy geometry
-
-
-def _rot_zyx(d_rad: np.ndarray) -> np.ndarray:
-    """``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` for an offset's rotation part (radians)."""
-    (cr, cp, cy), (sr, sp, sy) = np.cos(d_rad[:3]), np.sin(d_rad[:3])
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
-
-
-def _apply_offset_display(T: np.ndarray, offset_display: np.ndarray) -> np.ndarray:
-    """numpy ``reco.geometry.apply_offset`` for one (4, 4) extrinsic and a display-unit (deg, m) offset."""
-    d = np.asarray(offset_display, dtype=np.float64)
-    d = np.concatenate([np.deg2rad(d[:3]), d[3:]])
-    rot_cam_to_ego = T[:3, :3].T
-    center = -rot_cam_to_ego @ T[:3, 3]
-    rot = _rot_zyx(d) @ rot_cam_to_ego
-    out = np.eye(4)
-    out[:3, :3] = rot.T
-    out[:3, 3] = -rot.T @ (center + d[3:])
-    return out
 
 
 def _yaw_quaternions(yaw: np.ndarray) -> np.ndarray:
@@ -448,11 +426,9 @@ class RerunLogger:
         corners = box_corners(boxes)  # (N, 8, 3)
         far = np.ones(len(boxes), dtype=bool) if boundary_m is None else np.hypot(boxes[:, 0], boxes[:, 1]) >= boundary_m
         T = np.where(far[:, None, None], T_far[None], T_near[None])  # (N, 4, 4)
-        cam = np.einsum("nij,nkj->nki", T[:, :3, :3], corners) + T[:, None, :3, 3]
-        depth = cam[..., 2]
-        uv = (cam @ K.T)[..., :2] / np.where(depth > _MIN_DEPTH_M, depth, 1.0)[..., None]
+        uv, _, front = project(corners, K, T, min_depth_m=_MIN_DEPTH_M)
         seg = uv[:, _EDGES]  # (N, E, 2, 2)
-        ok = (depth[:, _EDGES] > _MIN_DEPTH_M).all(-1)
+        ok = front[:, _EDGES].all(-1)
         # Drop segments entirely far outside the image (numerically huge after near-plane projection).
         lim = 4.0 * max(image_size)
         ok &= (np.abs(seg) < lim).all(axis=(-1, -2))
@@ -504,8 +480,8 @@ class RerunLogger:
             colors = _class_colors(classes)
             if len(boxes):
                 box_near, box_far = (near, far) if model_near is None else (model_near, model_far)
-                T_near = _apply_offset_display(T, box_near) if box_near is not None else T
-                T_far = _apply_offset_display(T, box_far) if box_far is not None else T_near
+                T_near = apply_offset(T, offset_from_display(box_near)) if box_near is not None else T
+                T_far = apply_offset(T, offset_from_display(box_far)) if box_far is not None else T_near
                 seg, owner = self._project_boxes(boxes, K, T_near, T_far, None if b is None or not b.size else b[0], size)
                 strip_colors = colors[owner]
             else:

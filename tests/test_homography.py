@@ -143,7 +143,6 @@ def test_numpy_model_matches_reco_geometry():
     rng = np.random.default_rng(1)
     d = np.r_[np.radians(rng.normal(0, 1, 3)), rng.normal(0, 0.3, 3)]
     R = geometry.offset_to_rotation(torch.from_numpy(d)).numpy()
-    np.testing.assert_allclose(hmod._rot_xyz(*d[:3]), R, atol=1e-12)
     np.testing.assert_allclose(hmod._euler(R), d[:3], atol=1e-12)
     _, est, ref = world_and_estimator("junction-d")
     pix = np.array([[100.0, 300.0], [320.0, 200.0], [600.0, 250.0]])

@@ -14,7 +14,7 @@ from rerun.chunk import RrdReader
 
 from reco import geometry as g
 from reco_monitor.displacement import DisplacementGrid, displacement_maps, gate_profile
-from reco_monitor.rerun_log import SERIES_NAMES, RerunLogger, RerunSink, _apply_offset_display
+from reco_monitor.rerun_log import SERIES_NAMES, RerunLogger, RerunSink
 
 CAMERAS = ("cam_a", "cam_b")
 FRAMES = 5
@@ -139,12 +139,6 @@ def test_boxes_and_projection_follow_the_box_convention(tmp_path):
 
     pix, _ = g.project(torch.from_numpy(box_corners(det["boxes_3d"][:1])), torch.from_numpy(K), torch.from_numpy(T))
     np.testing.assert_allclose(segs[0], pix[0, [0, 1]].numpy(), atol=1e-2)
-
-
-def test_numpy_apply_offset_matches_reco_geometry():
-    d = np.array([0.4, -0.7, 1.3, 0.2, -0.1, 0.3])
-    ref = g.apply_offset(torch.from_numpy(T), g.offset_from_display(torch.from_numpy(d))).numpy()
-    np.testing.assert_allclose(_apply_offset_display(T, d), ref, atol=1e-12)
 
 
 def test_level_series_names(tmp_path):

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from reco import geometry
+from reco.geometry_np import offset_to_rotation
 
 __all__ = [
     "HomographyConfig",
@@ -192,17 +193,9 @@ class HomographyEstimate:
 # ----------------------------------------------------------------------------- small numpy geometry
 
 
-def _rot_xyz(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (the rotation of ``reco.geometry.offset_to_rotation``), float64."""
-    cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-    return rz @ ry @ rx
-
-
 def _rot_xyz_derivatives(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """(3, 3, 3): the derivatives of :func:`_rot_xyz` by roll, pitch and yaw (the first index), float64."""
+    """(3, 3, 3): the derivatives of ``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (``offset_to_rotation``) by roll, pitch
+    and yaw (the first index), float64."""
     cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
     rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
     ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
@@ -214,7 +207,7 @@ def _rot_xyz_derivatives(roll: float, pitch: float, yaw: float) -> np.ndarray:
 
 
 def _euler(r: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`_rot_xyz`: ``[roll, pitch, yaw]`` radians."""
+    """Inverse of ``offset_to_rotation``: ``[roll, pitch, yaw]`` radians (``math.hypot``, one frame at a time)."""
     yaw = math.atan2(r[1, 0], r[0, 0])
     pitch = math.atan2(-r[2, 0], math.hypot(r[0, 0], r[1, 0]))
     roll = math.atan2(r[2, 1], r[2, 2])
@@ -656,7 +649,7 @@ class HomographyEstimator:
         A feature is ``X = c + ray / w`` (``w`` its inverse depth, 0 at infinity); the moved camera sees
         ``C'_R^T (X - c - t) = C'_R^T (ray - w t) / w``, whose projection does not depend on the scale ``1 / w``.
         """
-        r_d = _rot_xyz(d[0], d[1], d[2])
+        r_d = offset_to_rotation(d)
         rot_cam_to_ego = r_d @ T_ref[:3, :3].T
         cam = (rays - inv_depth[:, None] * d[3:][None, :]) @ rot_cam_to_ego  # rows: (C'_R^T v)^T = v^T C'_R
         uvw = cam @ K.T
@@ -669,7 +662,7 @@ class HomographyEstimator:
     def _predict_with_jacobian(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, K: np.ndarray,
                                T_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`_predict` (N, 2) and its Jacobian (N, 2, 6) by the offset ``d`` (per radian, per metre)."""
-        rot_cam_to_ego = _rot_xyz(d[0], d[1], d[2]) @ T_ref[:3, :3].T
+        rot_cam_to_ego = offset_to_rotation(d) @ T_ref[:3, :3].T
         v = rays - inv_depth[:, None] * d[3:][None, :]
         uvw = v @ (rot_cam_to_ego @ K.T)
         # d uvw / d angle_k = v dR_k C K^T; d uvw / d t_j = -w (row j of R_d C K^T)
