@@ -15,12 +15,13 @@ from typing import Callable
 import numpy as np
 import torch
 
-from reco.data.training import FrameCache, load_or_render, make_batch, resize_sample
+from reco.data.training import FrameCache, load_or_render, make_batch
 from reco.evaluation.kitti import evaluate_detections
 from reco.geometry import AXES, AXIS_UNITS
 from reco.model.config import Config, PerturbConfig
 from reco.model.reco import RECO
 from reco.perturb import PAPER_PITCH_ROLL, paper_setting
+from reco.sample import resize_sample
 
 __all__ = ["Setting", "evaluate", "validation_frames", "frames_from_source", "predict"]
 

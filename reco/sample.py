@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["BOX_FIELDS", "CLASSES", "Sample", "empty_boxes"]
+__all__ = ["BOX_FIELDS", "CLASSES", "Sample", "empty_boxes", "resize_sample"]
 
 #: Column order of ``Sample.boxes_3d``: centre (ego frame, metres), size (metres), heading (radians).
 #: ``l`` runs along the heading, ``w`` across it, ``h`` is vertical; ``z`` is the centre height.
@@ -87,3 +88,20 @@ class Sample:
     @property
     def num_objects(self) -> int:
         return int(len(self.boxes_3d))
+
+
+def resize_sample(sample: Sample, image_size: tuple[int, int]) -> Sample:
+    """The sample at ``image_size`` (width, height) pixels, K and the 2D boxes scaled with it (INTER_AREA); the
+    sample itself when the size is already that. Data-set frames and decoded log frames go through it."""
+    import cv2
+
+    width, height = image_size
+    sx, sy = width / sample.image.shape[1], height / sample.image.shape[0]
+    if math.isclose(sx, 1.0) and math.isclose(sy, 1.0):
+        return sample
+    scale = np.diag([sx, sy, 1.0])
+    image = cv2.resize(sample.image, (width, height), interpolation=cv2.INTER_AREA)
+    return Sample(image=image, K=scale @ sample.K, T_nominal=sample.T_nominal, boxes_3d=sample.boxes_3d,
+                  classes=sample.classes, boxes_2d=sample.boxes_2d * np.array([sx, sy, sx, sy]),
+                  truncation=sample.truncation, occlusion=sample.occlusion, offset_true=sample.offset_true,
+                  timestamp_s=sample.timestamp_s, camera=sample.camera, sample_id=sample.sample_id)

@@ -77,7 +77,7 @@ def _decoded_batches(log, model, batch_size: int):
     import numpy as np
 
     from reco_monitor.logs import open_log
-    from reco_monitor.replay import frame_batches
+    from reco_monitor.pipeline import frame_batches
 
     reader = open_log(log)
     batches = []

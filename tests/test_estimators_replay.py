@@ -17,7 +17,9 @@ from click.testing import CliRunner
 from reco_monitor.cli import main
 from reco_monitor.logs import open_log
 from reco_monitor.monitor import MonitorOptions, monitor_log
-from reco_monitor.replay import ReplayOptions, detection_boxes_2d, load_replay_model
+from reco_monitor.estimators import FusedEstimator, FusionConfig, detection_boxes_2d
+from reco_monitor.pipeline import PipelineConfig
+from reco_monitor.replay import ReplayOptions, load_replay_model
 from reco_monitor.scenario import parse_scenario
 from reco_monitor.simulate import simulate
 
@@ -128,11 +130,11 @@ def test_detection_masks_are_capped_and_projected():
     behind = [-10.0, 0.0, 0.0, 2.0, 1.5, 4.5, 0.0]
     huge = [3.0, 0.0, 0.0, 20.0, 20.0, 4.0, 0.0]  # fills the image: would blind the homography
     det = {"boxes_3d": np.array([car, behind, huge]), "scores": np.array([0.5, 0.9, 0.95]), "classes": ["car"] * 3}
-    boxes = detection_boxes_2d(det, K, T, (480, 272))
+    boxes = detection_boxes_2d(det, K, T, (480, 272), FusionConfig().max_mask_fraction)
     assert boxes.shape == (1, 4)  # behind the camera: dropped; the huge one exceeds the mask budget
     x1, y1, x2, y2 = boxes[0]
     assert x1 < 240 < x2 and 136 < y2 and 0 <= x1 and x2 <= 480
-    assert detection_boxes_2d(None, K, T, (480, 272)).shape == (0, 4)
+    assert detection_boxes_2d(None, K, T, (480, 272), FusionConfig().max_mask_fraction).shape == (0, 4)
 
 
 def test_cli_replay_takes_the_estimator(checkpoint, step_log, tmp_path):
@@ -174,13 +176,11 @@ def test_cli_replay_defaults_to_fused_and_to_reco_with_an_earlier_reference(chec
         assert later["cameras"]["cam0"]["reference"][region] == pytest.approx(model_reference[region])
 
 
-def test_the_overlapped_pipeline_gives_exactly_what_one_stage_after_the_other_gives(runs, model, step_log,
-                                                                                    monkeypatch):
-    from reco_monitor import replay
-
-    monkeypatch.setattr(replay, "OVERLAP_MODEL", False)
+def test_the_overlapped_pipeline_gives_exactly_what_one_stage_after_the_other_gives(runs, model, step_log):
+    serial_pipeline = PipelineConfig(overlap_model=False)
     serial = monitor_log(open_log(step_log), model,
-                         MonitorOptions(ReplayOptions(batch_size=4, estimator="fused"), maps_every=0))
+                         MonitorOptions(ReplayOptions(batch_size=4, estimator="fused", pipeline=serial_pipeline),
+                                        maps_every=0))
     pd.testing.assert_frame_equal(serial.run.estimates_frame(serial.regions), runs["fused"][1])
 
 
@@ -188,17 +188,15 @@ def test_a_replay_runs_opencv_on_one_thread_and_torch_on_the_threads_asked_and_r
                                                                                             monkeypatch):
     import torch
 
-    from reco_monitor import replay
-
     opencv_before, torch_before = cv2.getNumThreads(), torch.get_num_threads()
     seen = []
-    step = replay._ClassicalCamera.step
+    step = FusedEstimator.step
 
     def step_noting_threads(self, *args):
         seen.append((cv2.getNumThreads(), torch.get_num_threads()))
         return step(self, *args)
 
-    monkeypatch.setattr(replay._ClassicalCamera, "step", step_noting_threads)
+    monkeypatch.setattr(FusedEstimator, "step", step_noting_threads)
     torch.set_num_threads(2)
     try:
         one_thread = monitor_log(open_log(step_log), model,
@@ -207,11 +205,12 @@ def test_a_replay_runs_opencv_on_one_thread_and_torch_on_the_threads_asked_and_r
     finally:
         torch.set_num_threads(torch_before)
     # OpenCV's thread count does not change the results
-    monkeypatch.setattr(replay, "OPENCV_THREADS", None)
     cv2.setNumThreads(2)
     try:
+        opencv_as_set = PipelineConfig(opencv_threads=None)
         two_threads = monitor_log(open_log(step_log), model,
-                                  MonitorOptions(ReplayOptions(batch_size=4, estimator="fused", threads=1), maps_every=0))
+                                  MonitorOptions(ReplayOptions(batch_size=4, estimator="fused", threads=1,
+                                                               pipeline=opencv_as_set), maps_every=0))
     finally:
         cv2.setNumThreads(opencv_before)
     pd.testing.assert_frame_equal(two_threads.run.estimates_frame(two_threads.regions),

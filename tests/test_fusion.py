@@ -1,4 +1,4 @@
-"""Inverse-variance fusion of per-axis estimates (reco_monitor.estimators.fusion)."""
+"""Inverse-variance fusion of per-axis estimates and the replay's fused estimator (reco_monitor.estimators.fused)."""
 
 import numpy as np
 import pytest
@@ -58,10 +58,9 @@ REPORTED = np.full(6, 0.02)  # the homography's reported 1-sigma (its floor at t
 
 
 def fused_camera(reference_s=10.0):
-    from reco_monitor.replay import _ClassicalCamera
-    from reco_monitor.estimators import HomographyConfig
+    from reco_monitor.estimators import FusedEstimator
 
-    return _ClassicalCamera("fused", HomographyConfig(), reference_s, np.eye(3), np.eye(4))
+    return FusedEstimator(np.eye(3), np.eye(4), reference_s)
 
 
 def feed(camera, t, reco, hom, hom_ok=True):

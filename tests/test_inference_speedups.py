@@ -14,7 +14,7 @@ from reco.model.config import PerturbConfig, load_config
 from reco.model.inference import fold_batchnorm
 from reco.model.reco import RECO
 from reco_monitor.logs.reader import LogFrame
-from reco_monitor.replay import DECODE_THREAD_NICE, _reduction_for, frame_batches
+from reco_monitor.pipeline import PipelineConfig, frame_batches, in_background, reduction_for
 
 
 @pytest.fixture(scope="module")
@@ -98,12 +98,12 @@ def _jpeg_frame(width, height, fmt="jpeg"):
 
 
 def test_jpeg_decodes_at_the_cheapest_reduction_that_still_covers_the_input():
-    assert _reduction_for(_jpeg_frame(1920, 1080), (480, 272)) == 4  # 480x270: 2 rows short, within the slack
-    assert _reduction_for(_jpeg_frame(1920, 1080), (960, 540)) == 2
-    assert _reduction_for(_jpeg_frame(3840, 2160), (480, 272)) == 8
-    assert _reduction_for(_jpeg_frame(1600, 900), (480, 272)) == 2  # 400x225 would be far too small
-    assert _reduction_for(_jpeg_frame(480, 272), (480, 272)) == 1
-    assert _reduction_for(_jpeg_frame(1920, 1080, "png"), (480, 272)) == 1
+    assert reduction_for(_jpeg_frame(1920, 1080), (480, 272)) == 4  # 480x270: 2 rows short, within the slack
+    assert reduction_for(_jpeg_frame(1920, 1080), (960, 540)) == 2
+    assert reduction_for(_jpeg_frame(3840, 2160), (480, 272)) == 8
+    assert reduction_for(_jpeg_frame(1600, 900), (480, 272)) == 2  # 400x225 would be far too small
+    assert reduction_for(_jpeg_frame(480, 272), (480, 272)) == 1
+    assert reduction_for(_jpeg_frame(1920, 1080, "png"), (480, 272)) == 1
 
 
 def test_the_samplers_grid_projection_equals_projecting_every_point(cfg, batch):
@@ -139,7 +139,7 @@ def test_the_decode_thread_runs_at_a_lower_priority_than_the_model():
 
     before = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
     assert list(frame_batches(frames(), (480, 272), 4, 2)) == []
-    assert seen["decode"] == DECODE_THREAD_NICE
+    assert seen["decode"] == PipelineConfig().decode_thread_nice
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == before  # the model's thread is untouched
 
 
@@ -208,7 +208,7 @@ def test_the_pose_fits_analytic_jacobian_equals_finite_differences():
 
 
 def test_column_medians_ignore_nan_and_inf_exactly_as_numpy_median():
-    from reco_monitor.replay import _nanmedian
+    from reco_monitor.estimators.fused import finite_medians
 
     rng = np.random.default_rng(2)
     for n in (0, 1, 2, 3, 10, 101):
@@ -218,20 +218,18 @@ def test_column_medians_ignore_nan_and_inf_exactly_as_numpy_median():
             a[:, 3] = np.nan
             a[0, 4] = np.inf
         expected = [float(np.median(c[np.isfinite(c)])) if np.isfinite(c).any() else np.nan for c in a.T]
-        np.testing.assert_array_equal(_nanmedian(a), np.array(expected))
+        np.testing.assert_array_equal(finite_medians(a), np.array(expected))
 
 
 def test_a_background_stage_keeps_order_raises_here_and_stops_its_source_when_closed():
-    from reco_monitor.replay import _in_background
-
-    assert list(_in_background(iter(range(50)), 2, "test")) == list(range(50))
+    assert list(in_background(iter(range(50)), 2, "test")) == list(range(50))
 
     def failing():
         yield 1
         raise RuntimeError("decoder broke")
 
     with pytest.raises(RuntimeError, match="decoder broke"):
-        list(_in_background(failing(), 2, "test"))
+        list(in_background(failing(), 2, "test"))
 
     closed = threading.Event()
 
@@ -244,7 +242,7 @@ def test_a_background_stage_keeps_order_raises_here_and_stops_its_source_when_cl
         finally:
             closed.set()
 
-    stage = _in_background(endless(), 2, "test")
+    stage = in_background(endless(), 2, "test")
     assert next(stage) == 0
     stage.close()
     assert closed.wait(5.0)  # the source generator was closed, not left blocked on a full queue

@@ -19,7 +19,6 @@ rather than memorise one site.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -33,7 +32,7 @@ from reco.model.config import DataConfig, PerturbConfig
 from reco.perturb import calibration_error, sample_offsets
 from reco.sample import Sample
 
-__all__ = ["FrameCache", "render_synthetic_frames", "load_or_render", "Batch", "make_batch", "resize_sample"]
+__all__ = ["FrameCache", "render_synthetic_frames", "load_or_render", "Batch", "make_batch"]
 
 _FRAMES_PER_RANDOM_SITE = 10
 _BUNDLED_SHARE = 0.3
@@ -145,22 +144,6 @@ def load_or_render(path: Path, cfg: DataConfig, count: int, image_size, seed: in
     path.parent.mkdir(parents=True, exist_ok=True)
     cache.save(path)
     return cache
-
-
-def resize_sample(sample: Sample, image_size: tuple[int, int]) -> Sample:
-    """The sample at another image size (K, 2D boxes scaled with it); used for data-set frames."""
-    import cv2
-
-    width, height = image_size
-    sx, sy = width / sample.image.shape[1], height / sample.image.shape[0]
-    if math.isclose(sx, 1.0) and math.isclose(sy, 1.0):
-        return sample
-    scale = np.diag([sx, sy, 1.0])
-    image = cv2.resize(sample.image, (width, height), interpolation=cv2.INTER_AREA)
-    return Sample(image=image, K=scale @ sample.K, T_nominal=sample.T_nominal, boxes_3d=sample.boxes_3d,
-                  classes=sample.classes, boxes_2d=sample.boxes_2d * np.array([sx, sy, sx, sy]),
-                  truncation=sample.truncation, occlusion=sample.occlusion, offset_true=sample.offset_true,
-                  timestamp_s=sample.timestamp_s, camera=sample.camera, sample_id=sample.sample_id)
 
 
 @dataclass

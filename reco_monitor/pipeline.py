@@ -1,0 +1,238 @@
+"""The replay's stages: decoding in a low-priority thread, the network in its own thread, in batches.
+
+A reader thread (at a low scheduling priority, so that it fills the model's idle gaps rather than stalling
+its parallel regions) decodes JPEG frames at the cheapest reduced scale that still covers the network input
+(``cv2.IMREAD_REDUCED_COLOR_N``), resizes them to it, and fills a bounded queue (:func:`frame_batches`); a
+model thread runs the network on batches under ``torch.inference_mode`` up to the tensor half of decoding
+the detections (:func:`inferred_batches`); the caller's thread, one batch behind, does the rest. Nothing is
+held per frame beyond the batches in flight. :class:`PipelineConfig` holds the thread and priority settings.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
+import numpy as np
+import torch
+
+from reco.geometry import offset_to_display
+from reco.model.reco import RECO
+from reco.sample import resize_sample
+from reco_monitor.logs.reader import LogError, LogFrame
+from reco_monitor.validation import calibration_problem
+
+__all__ = ["PipelineConfig", "Prepared", "Inferred", "PRECOMPUTED", "reduction_for", "frame_batches",
+           "inferred_batches", "in_background", "setting"]
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Threads, priorities and decoding of a replay (none of them changes its results)."""
+
+    #: Run the network in its own thread, beside the per-frame work of the previous batch (False: one after
+    #: the other, on the caller's thread). Where the network leaves a core free the two overlap; where it
+    #: takes every core the replay is bound by its total CPU time either way.
+    overlap_model: bool = True
+    #: Python's GIL switch interval while the stages overlap (seconds; None leaves it alone). At the default
+    #: 5 ms the network's thread waits for the GIL at every operator while the per-frame work runs Python.
+    #: Restored when the replay ends.
+    gil_switch_interval_s: float | None = 1e-4
+    #: OpenCV's threads while a replay runs (None leaves them alone). Its per-frame work (the homography's LK
+    #: tracking above all) runs beside the network, which takes the cores, and costs more CPU on two threads
+    #: than on one. Restored when the replay ends.
+    opencv_threads: int | None = 1
+    #: Every this many frames the replay gives the heap's free pages back to the OS (see reco_monitor.heap;
+    #: 0: never): about 2 s of replay; a call takes about 5 ms.
+    heap_trim_every_frames: int = 50
+    #: Nice value of the decode thread (Linux; see :func:`_yield_to_model`); 0 leaves its priority alone.
+    decode_thread_nice: int = 19
+    #: A reduced JPEG decode may be this much smaller than the network input (the resize then stretches it a
+    #: little): 1920x1080 decodes at 1/4 to 480x270 for a 480x272 input, much faster than at 1/2 and resized.
+    reduced_decode_slack: float = 0.02
+
+
+_REDUCTIONS = (8, 4, 2, 1)
+#: The status of a frame whose result an interrupted run already has (it is neither decoded nor inferred).
+PRECOMPUTED = "precomputed"
+
+
+@dataclass
+class Prepared:
+    """One log frame after decoding: its image at the network size, the intrinsics scaled with it, and
+    "ok" or the reason it is skipped (then image and K are None)."""
+
+    frame: LogFrame
+    image: np.ndarray | None  # (H, W, 3) uint8 at the network size, None when skipped
+    K: np.ndarray | None
+    status: str
+
+
+def reduction_for(frame: LogFrame, target: tuple[int, int], slack: float = PipelineConfig.reduced_decode_slack) -> int:
+    """The largest JPEG reduction (8, 4, 2 or 1) that still decodes the network size ``target`` (width,
+    height), less ``slack`` of it; 1 for other formats."""
+    if frame.format != "jpeg" or frame.image_size is None:
+        return 1
+    width, height = frame.image_size
+    need_w, need_h = (math.floor(t * (1.0 - slack)) for t in target)
+    for r in _REDUCTIONS:
+        if math.ceil(width / r) >= need_w and math.ceil(height / r) >= need_h:
+            return r
+    return 1
+
+
+def _prepare(frame: LogFrame, target: tuple[int, int], skip: frozenset, slack: float) -> Prepared:
+    if (frame.camera, frame.index) in skip:  # a resumed run already has this frame's result
+        return Prepared(frame, None, None, PRECOMPUTED)
+    if not frame.usable:
+        return Prepared(frame, None, None, frame.status)
+    problem = calibration_problem(frame.K, frame.T_nominal, frame.image_size)
+    if problem is not None:
+        return Prepared(frame, None, None, problem)
+    try:
+        sample = frame.decode(reduction_for(frame, target, slack))
+    except LogError:
+        return Prepared(frame, None, None, "undecodable_image")
+    resized = resize_sample(sample, target)
+    return Prepared(frame, resized.image, resized.K, "ok")
+
+
+def _yield_to_model(nice: int) -> None:
+    """Lower the calling thread's scheduling priority to ``nice`` (Linux: a per-thread nice value; elsewhere
+    nothing).
+
+    The model's convolutions run as OpenMP parallel regions over every core, each as slow as its slowest
+    thread, so a decode that takes a core for a full time slice stalls the whole region. At a low priority the
+    decode runs mostly in the forward's single-threaded stretches; when it falls behind, the model waits on the
+    queue, which frees the cores for it, so nothing starves.
+    """
+    if nice and hasattr(os, "setpriority") and hasattr(threading, "get_native_id"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+        except OSError:  # not permitted or not supported: the normal priority
+            pass
+
+
+def in_background(items: Iterator, maxsize: int, name: str, nice: int = 0) -> Iterator:
+    """Iterate ``items`` in a daemon thread into a bounded queue of ``maxsize`` and yield them here, in order.
+
+    An exception in the thread is raised here; closing this generator early stops the thread. A non-zero
+    ``nice`` lowers the thread's priority so that it yields to the model (:func:`_yield_to_model`).
+    """
+    q: queue.Queue = queue.Queue(maxsize=max(1, maxsize))
+    stop = threading.Event()
+    done = object()
+
+    def produce() -> None:
+        if nice:
+            _yield_to_model(nice)
+        try:
+            for item in items:
+                if stop.is_set():
+                    return
+                q.put(item)
+            q.put(done)
+        except BaseException as exc:  # handed to the consumer, raised there
+            q.put(exc)
+        finally:
+            close = getattr(items, "close", None)
+            if close is not None:  # an upstream background stage stops with this one
+                close()
+
+    worker = threading.Thread(target=produce, name=name, daemon=True)
+    worker.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        while worker.is_alive():  # drain so the producer can finish
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                worker.join(timeout=0.05)
+
+
+def _decoded_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_size: int,
+                     skip: frozenset, slack: float) -> Iterator[list[Prepared]]:
+    batch: list[Prepared] = []
+    last_t: dict[str, float] = {}
+    for frame in frames:
+        if frame.camera in last_t and frame.t_s <= last_t[frame.camera]:
+            # a duplicated or out-of-order timestamp: time must increase per camera for the tracker
+            batch.append(Prepared(frame, None, None, "duplicate_or_out_of_order_timestamp"))
+        else:
+            last_t[frame.camera] = frame.t_s
+            batch.append(_prepare(frame, target, skip, slack))
+        if len(batch) >= batch_size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def frame_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_size: int, prefetch: int,
+                  skip: frozenset = frozenset(), config: PipelineConfig | None = None) -> Iterator[list[Prepared]]:
+    """Batches of decoded frames at the network size ``target`` (width, height), decoded in a background
+    thread (OpenCV releases the GIL) at a low priority (so that it fills the model's idle gaps) into a queue
+    of ``prefetch`` batches. Frames ``(camera, index)`` in ``skip`` come back as :data:`PRECOMPUTED`."""
+    config = config or PipelineConfig()
+    return in_background(_decoded_batches(frames, target, batch_size, skip, config.reduced_decode_slack), prefetch,
+                         "reco-monitor-decode", nice=config.decode_thread_nice)
+
+
+@dataclass
+class Inferred:
+    """One batch after the network: its usable frames, their offsets (B, R, 6) display units, boundaries
+    (B, R - 1) m and detection candidates before NMS (see ``RECO.detection_candidates``)."""
+
+    batch: list[Prepared]
+    ready: list[Prepared]
+    offsets: np.ndarray | None = None
+    boundaries: np.ndarray | None = None
+    candidates: list | None = None
+    seconds: float = 0.0
+
+
+def inferred_batches(batches: Iterator[list[Prepared]], model: RECO, variant: str) -> Iterator[Inferred]:
+    """The network over each batch's usable frames, up to the tensor half of the detections' decoding (the
+    NumPy half, NMS, is left to the consumer, so that this stage is torch alone)."""
+    for batch in batches:
+        ready = [p for p in batch if p.status == "ok"]
+        if not ready:
+            yield Inferred(batch, ready)
+            continue
+        images = torch.from_numpy(np.stack([p.image for p in ready]))
+        K = torch.from_numpy(np.stack([p.K for p in ready])).float()
+        T = torch.from_numpy(np.stack([p.frame.T_nominal for p in ready])).float()
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            out = model(model.preprocess(images), K, T, variant)
+            candidates = model.detection_candidates(out)
+            offsets = offset_to_display(out.offsets.double()).numpy()
+            boundaries = out.boundaries.double().numpy()
+        yield Inferred(batch, ready, offsets, boundaries, candidates, time.perf_counter() - t0)
+
+
+@contextlib.contextmanager
+def setting(get: Callable[[], object], put: Callable[[object], None], value):
+    """``put(value)`` for the block (None: unchanged) and the value ``get()`` gave put back afterwards: the
+    GIL switch interval, torch's and OpenCV's thread counts during a replay."""
+    old = get()
+    if value:
+        put(value)
+    try:
+        yield
+    finally:
+        put(old)
