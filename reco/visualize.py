@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 
 from reco.boxes import BOX_EDGES, box_corners
+from reco.geometry_np import project
 
 __all__ = ["CLASS_COLORS", "draw_boxes_3d", "draw_boxes_2d"]
 
@@ -18,6 +19,9 @@ CLASS_COLORS: dict[str, tuple[int, int, int]] = {
     "Cyclist": (255, 60, 200),
     "Big Vehicle": (130, 255, 80),
 }
+#: Box corners nearer than this to the camera (metres along the optical axis) are not drawn: their edges
+#: would project far outside the image.
+_MIN_DEPTH_M = 0.1
 
 def draw_boxes_3d(
     image: np.ndarray,
@@ -32,22 +36,19 @@ def draw_boxes_3d(
     out = image.copy()
     if len(boxes) == 0:
         return out
-    corners = box_corners(boxes)
-    cam = corners.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
-    depth = cam[:, 2].reshape(-1, 8)
-    uvw = cam @ K.T
-    pix = (uvw[:, :2] / np.where(np.abs(uvw[:, 2:]) < 1e-6, 1e-6, uvw[:, 2:])).reshape(-1, 8, 2)
+    pix, _, front = project(box_corners(boxes).reshape(-1, 3), K, T, min_depth_m=_MIN_DEPTH_M)
+    pix, front = pix.reshape(-1, 8, 2), front.reshape(-1, 8)
     for i in range(len(boxes)):
         col = color or CLASS_COLORS.get(str(classes[i]) if classes is not None else "Car", (255, 255, 255))
         for a, b in BOX_EDGES:
-            if depth[i, a] <= 0.1 or depth[i, b] <= 0.1:
+            if not (front[i, a] and front[i, b]):
                 continue
             pa, pb = pix[i, a], pix[i, b]
             if not (np.all(np.isfinite(pa)) and np.all(np.isfinite(pb))) or max(np.abs(pa).max(), np.abs(pb).max()) > 1e5:
                 continue
             cv2.line(out, tuple(int(round(v)) for v in pa), tuple(int(round(v)) for v in pb), col, thickness, cv2.LINE_AA)
         # Mark the heading with the front face's diagonal cross.
-        if depth[i, [0, 5]].min() > 0.1 and depth[i, [1, 4]].min() > 0.1:
+        if front[i, [0, 5, 1, 4]].all():
             for a, b in ((0, 5), (1, 4)):
                 cv2.line(out, tuple(int(round(v)) for v in pix[i, a]), tuple(int(round(v)) for v in pix[i, b]),
                          col, max(1, thickness // 2), cv2.LINE_AA)

@@ -70,7 +70,7 @@ class ReplayOptions:
     estimator: str = "fused"  # "reco" | "homography" | "fused" (see the module docstring)
     reference_s: float | None = None  # fused: RECO's reference window (None: min(60 s, a quarter of the log))
     homography: HomographyConfig | None = None  # None: HomographyConfig() defaults
-    fusion: FusionConfig | None = None  # "fused": None: FusionConfig() defaults
+    fusion: FusionConfig | None = None  # "homography" / "fused": masks and weights (None: FusionConfig() defaults)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)  # threads and priorities
 
     def __post_init__(self) -> None:
@@ -179,8 +179,9 @@ def replay_frames(
     inferred = inferred_batches(batches, model, variant)
     if pipe.overlap_model:
         inferred = in_background(inferred, 1, "reco-monitor-model")
+    switch_interval = pipe.gil_switch_interval_s if pipe.overlap_model else None
     with (setting(torch.get_num_threads, torch.set_num_threads, options.threads), contextlib.closing(inferred),
-          setting(sys.getswitchinterval, sys.setswitchinterval, pipe.gil_switch_interval_s if pipe.overlap_model else None),
+          setting(sys.getswitchinterval, sys.setswitchinterval, switch_interval),
           setting(cv2.getNumThreads, cv2.setNumThreads, pipe.opencv_threads)):
         for item in inferred:
             batch, ready = item.batch, item.ready
