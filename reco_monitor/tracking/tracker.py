@@ -3,7 +3,8 @@
 The model gives, per frame, a near-range and a far-range offset ``[roll, pitch, yaw, tx, ty, tz]`` in
 display units (degrees, metres; see the project conventions). Those estimates are noisy, now and then wild,
 sometimes missing (NaN) and carry a site-dependent constant bias, so every change is measured against a
-*reference*: the robust level of the first ``reference_s`` seconds, or one passed in from an earlier run
+*reference*: the robust level of the first seconds of the log (:meth:`TrackerConfig.reference_window`: the
+first minute, or a quarter of a shorter log), or one passed in from an earlier run
 (:meth:`DriftTracker.reference_level`).
 
 Per channel (region near / far / both = mean of the two, times axis; 18 channels, all vectorised):
@@ -18,11 +19,11 @@ Per channel (region near / far / both = mean of the two, times axis; 18 channels
    leaves it by more than ``segment_k`` sigmas; it is what a persistent episode reports (precise once the
    camera has stopped moving), except that a segment younger than ``hold_s`` (a wobble at the end of the log)
    does not replace the last one since the episode's onset that held that long (if it ended within ``hold_s``).
-4. **Noise sigma** per channel: from the first differences of the filtered values in the reference period
-   (lower quartile of ``|diff|``, so a jitter burst inside the reference inflates it little).
+4. **Noise sigma** per channel: from the median ``|diff|`` of the first differences of the filtered values
+   on calm frames (no transient or excursion under way on the axis), up to ``noise_max_samples`` of them.
 
-Detectors run on the near and far channels (the "both" channel only supplies the level that a merged
-episode reports):
+Detectors (:mod:`reco_monitor.tracking.detectors`, one object per job) run on the near and far channels
+(the "both" channel only supplies the level that a merged episode reports):
 
 * **Persistent** (tolerance band with debounce): the level leaves ``reference +- thr`` with
   ``thr = max(tolerance, level_noise_k * sigma(level - reference))``; a *warn* alert fires at once
@@ -43,21 +44,39 @@ region "both". Tolerances come from :func:`tolerances_from_geometry` (metres of 
 working range, turned into display units per axis), overridable per axis in :class:`TrackerConfig`.
 
 Memory: per-frame output rows are kept (for :meth:`DriftTracker.tracks`, in blocks of 1024 rows); every window
-is a bounded deque, and the reference buffer is bounded by ``reference_s``. Cost per update is a few small sorts.
+is a bounded deque, and the reference buffer is bounded by the reference window. Cost per update is a few small sorts.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
-from functools import lru_cache
 from typing import Mapping
 
 import numpy as np
 import pandas as pd
 
-from reco.geometry import AXES, AXIS_UNITS, ROTATION_AXES
+from reco.geometry import AXES, AXIS_UNITS
+from reco_monitor.tracking.detectors import (
+    REGIONS,
+    AlertConfig,
+    AlertRules,
+    Burst,
+    PersistentConfig,
+    PersistentDetector,
+    RegionEpisode,
+    TransientConfig,
+    TransientDetector,
+    confidence,
+)
+from reco_monitor.tracking.robust import (
+    MAD_TO_SIGMA,
+    MEDIAN_EFFICIENCY,
+    MEDIAN_HALFNORMAL,
+    Window,
+    nanmedian_columns,
+    oscillation_amplitude,
+)
 
 __all__ = [
     "REGIONS",
@@ -65,26 +84,22 @@ __all__ = [
     "TrackedEpisode",
     "TrackerAlert",
     "DriftTracker",
-    "tolerances_from_geometry",
+    "reference_seconds",
 ]
 
-#: Regions of the per-frame channels, in storage order ("both" = mean of near and far).
-REGIONS: tuple[str, ...] = ("near", "far", "both")
 _NA = len(AXES)
 _NCH = len(REGIONS) * _NA  # channel index = region * 6 + axis
 _DETECT = 2 * _NA  # near and far channels carry detectors
-_MEDIAN_EFF = math.sqrt(math.pi / 2.0)  # sd of a median / sd of a mean, Gaussian noise
-_MEDIAN_HALFNORMAL = 0.67448975  # median of |N(0, 1)|
-_MAX_RATE_HZ = 200.0  # hard bound on window lengths (samples per second)
-
-_IDLE, _EXCURSION, _PERSISTENT = 0, 1, 2
 
 
 @dataclass
 class TrackerConfig:
     """Every threshold of :class:`DriftTracker` (times in seconds, display units: degrees / metres)."""
 
-    reference_s: float = 60.0  # the reference is the robust level of the first reference_s seconds
+    reference_s: float | None = None  # the reference window; None: see reference_window
+    reference_max_s: float = 60.0  # the automatic reference window: at most this (the "first healthy minute") ...
+    reference_fraction: float = 0.25  # ... or this fraction of a shorter log (its faults need the rest) ...
+    reference_min_s: float = 1.0  # ... but at least this
     hold_s: float = 5.0  # a level beyond tolerance this long is persistent (and coming back this long closes it)
     displacement_m: float = 0.3  # tolerance: this much ground displacement ...
     range_m: float = 50.0  # ... at this range (see tolerances_from_geometry)
@@ -107,6 +122,34 @@ class TrackerConfig:
     noise_max_samples: int = 600  # noise sigma from up to this many first differences of calm frames per channel
     min_noise_samples: int = 10  # differences needed before the noise sigma (and detection) is used
     min_transient_s: float = 0.5  # shorter excursions of the transient amplitude are noise, not jitter
+
+    def reference_window(self, duration_s: float | None = None) -> float:
+        """The reference window in seconds: ``reference_s`` when set; else the first ``reference_max_s`` of a log
+        of ``duration_s`` seconds, or ``reference_fraction`` of a shorter one (a 30 s log cannot spare a whole
+        minute before its faults), at least ``reference_min_s``; ``reference_max_s`` when the length is unknown."""
+        if self.reference_s is not None:
+            return float(self.reference_s)
+        if duration_s is None:
+            return float(self.reference_max_s)
+        return float(min(self.reference_max_s, max(duration_s * self.reference_fraction, self.reference_min_s)))
+
+    def transient(self) -> TransientConfig:
+        return TransientConfig(clear_s=self.transient_clear_s, min_duration_s=self.min_transient_s)
+
+    def persistent(self) -> PersistentConfig:
+        return PersistentConfig(hold_s=self.hold_s, clear_s=self.clear_s, level_noise_k=self.level_noise_k,
+                                band_k=self.band_k, onset_lag_s=0.5 * self.level_window_s,
+                                merge_gap_s=self.merge_gap_s)
+
+    def alert(self) -> AlertConfig:
+        return AlertConfig(warn_fraction=self.warn_fraction, warn_after_s=self.warn_after_s, clear_s=self.clear_s,
+                           hold_s=self.hold_s)
+
+
+def reference_seconds(duration_s: float | None, requested_s: float | None = None) -> float:
+    """The reference window of a log of ``duration_s`` seconds: ``requested_s`` when given, else the default
+    policy of :meth:`TrackerConfig.reference_window`."""
+    return TrackerConfig(reference_s=requested_s).reference_window(duration_s)
 
 
 @dataclass
@@ -139,92 +182,6 @@ class TrackerAlert:
     magnitude: float  # signed level minus reference at t_s, display units
     unit: str
     message: str
-
-
-@dataclass
-class _RawEpisode:
-    kind: str
-    axis: int
-    region: int  # 0 near, 1 far
-    start_s: float
-    end_s: float | None
-    peak: float
-    level: float
-    level_sigma: float
-    level_both: float
-    level_both_sigma: float
-    confidence: float
-    confirmed_s: float | None = None
-
-
-def nanmedian_columns(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Column medians ignoring NaN (NaN where a column has none) and the finite counts; no warnings."""
-    s = np.sort(a, axis=0)  # NaN sort last
-    n = np.isfinite(a).sum(axis=0)
-    cols = np.arange(a.shape[1])
-    lo = np.maximum((n - 1) // 2, 0)
-    hi = np.maximum(n // 2, 0)
-    med = 0.5 * (s[lo, cols] + s[hi, cols])
-    return np.where(n > 0, med, np.nan), n
-
-
-def _keep_count(n: np.ndarray | int, trim: float) -> np.ndarray:
-    return np.maximum(np.asarray(n) - np.ceil(trim * np.asarray(n)).astype(int), 1)
-
-
-@lru_cache(maxsize=64)
-def _trim_constants(trim: float, n_max: int = 64, draws: int = 4000) -> tuple[np.ndarray, np.ndarray]:
-    """E[trimmed mean of z^2] for n = 0..n_max samples: z ~ N(0, 1) (noise) and z = sin(uniform phase) (an
-    oscillation of unit amplitude); Monte Carlo with a fixed seed, so deterministic."""
-    rng = np.random.default_rng(12345)
-    noise = np.ones(n_max + 1)
-    sine = np.full(n_max + 1, 0.5)
-    for n in range(1, n_max + 1):
-        keep = int(_keep_count(n, trim))
-        z = np.sort(rng.standard_normal((draws, n)) ** 2, axis=1)[:, :keep]
-        s = np.sort(np.sin(rng.uniform(0, 2 * np.pi, (draws, n))) ** 2, axis=1)[:, :keep]
-        noise[n], sine[n] = z.mean(), s.mean()
-    return noise, sine
-
-
-def _transient_amplitude(a: np.ndarray, trim: float, sigma: np.ndarray) -> np.ndarray:
-    """Amplitude of the oscillation whose trimmed mean square (the largest ``trim`` of the finite squares
-    dropped, so that a few outliers do not count) matches that of the columns of ``a``, noise ``sigma`` removed."""
-    sq = np.where(np.isfinite(a), a * a, np.inf)
-    sq.sort(axis=0)
-    n = np.isfinite(sq).sum(axis=0)
-    keep = _keep_count(n, trim)
-    cs = np.cumsum(np.where(np.isfinite(sq), sq, 0.0), axis=0)
-    tm = cs[np.minimum(keep, len(a)) - 1, np.arange(a.shape[1])] / keep
-    noise, sine = _trim_constants(float(trim))
-    idx = np.minimum(n, len(noise) - 1)
-    amp = np.sqrt(np.maximum(tm - noise[idx] * sigma**2, 0.0) / sine[idx])
-    return np.where(n > 0, amp, np.nan)
-
-
-def _confidence(ratio: float) -> float:
-    if not math.isfinite(ratio):
-        return 0.0
-    return float(min(1.0, max(0.0, 0.5 * ratio)))
-
-
-class _Window:
-    """Trailing time window of (18,) rows, bounded in time and in length."""
-
-    def __init__(self, seconds: float):
-        self.seconds = float(seconds)
-        self.t: deque[float] = deque(maxlen=max(2, int(math.ceil(seconds * _MAX_RATE_HZ)) + 1))
-        self.rows: deque[np.ndarray] = deque(maxlen=self.t.maxlen)
-
-    def push(self, t: float, row: np.ndarray) -> None:
-        self.t.append(t)
-        self.rows.append(row)
-        while self.t and self.t[0] <= t - self.seconds:
-            self.t.popleft()
-            self.rows.popleft()
-
-    def array(self) -> np.ndarray:
-        return np.asarray(self.rows)
 
 
 _OUTPUT_BLOCK_ROWS = 1024
@@ -268,7 +225,7 @@ class DriftTracker:
         tolerances: axis -> tolerance in display units (e.g. :func:`tolerances_from_geometry`);
             ``config.tolerance_overrides`` take precedence.
         reference: an earlier run's :meth:`reference_level` (``{"near": {axis: v}, "far": {...}}``, optionally
-            "both" and "noise"); None: measured over the first ``config.reference_s`` seconds.
+            "both" and "noise"); None: measured over the first ``config.reference_window()`` seconds.
     """
 
     def __init__(
@@ -305,13 +262,14 @@ class DriftTracker:
                 self._noise_fixed = True
 
         c = config
-        self._hampel = _Window(c.hampel_window_s)
-        self._levelw = _Window(c.level_window_s)
-        self._energy = _Window(c.transient_window_s)
+        self._reference_s = c.reference_window()
+        self._hampel = Window(c.hampel_window_s)
+        self._levelw = Window(c.level_window_s)
+        self._energy = Window(c.transient_window_s)
         self._t0: float | None = None
         self._t_last: float | None = None
         self._finished = False
-        # reference-period buffers (bounded by reference_s)
+        # reference-period buffers (bounded by the reference window)
         self._ref_rows: list[np.ndarray] = []
         self._noise_buf = np.full((max(c.min_noise_samples, c.noise_max_samples), _NCH), np.nan)
         self._noise_n = np.zeros(_NCH, dtype=int)
@@ -336,27 +294,11 @@ class DriftTracker:
         self._out_raw = _OutputRows(_NCH)
         self._out_clean = _OutputRows(_NCH)
         self._out_level = _OutputRows(_NCH)
-        # detector state, near and far channels
-        n = _DETECT
-        self._state = np.zeros(n, dtype=int)
-        self._last_in_band = np.full(n, np.nan)
-        self._exc_cross = np.full(n, np.nan)
-        self._exc_onset = np.full(n, np.nan)
-        self._exc_peak = np.zeros(n)
-        self._last_beyond = np.full(n, np.nan)
-        self._open_persistent: list[_RawEpisode | None] = [None] * n
-        self._pending: list[list[_RawEpisode]] = [[] for _ in range(n)]
-        self._tr_active = np.zeros(n, dtype=bool)
-        self._tr_start = np.full(n, np.nan)
-        self._tr_last_above = np.full(n, np.nan)
-        self._tr_peak = np.zeros(n)
-        self._tr_amp_max = np.zeros(n)
-        self._raw_episodes: list[_RawEpisode] = []
-        # alerts, per axis
-        self._alerts: list[TrackerAlert] = []
-        self._axis_warned = np.zeros(_NA, dtype=bool)
-        self._axis_over_since: dict[int, float] = {}  # axis -> since when its level is beyond the warn threshold
-        self._axis_last_warn_level = np.full(_NA, np.nan)
+        # detectors on the near and far channels, and the episodes they found (in the order found)
+        self._transient = TransientDetector(c.transient(), _DETECT)
+        self._persistent = PersistentDetector(c.persistent(), _NA)
+        self._alert_rules = AlertRules(c.alert(), self.tolerances, TrackerAlert, _NA)
+        self._raw_episodes: list[RegionEpisode] = []
 
     # ------------------------------------------------------------------ construction helpers
 
@@ -412,6 +354,7 @@ class DriftTracker:
         x = np.concatenate([near, far, both])
         if self._t0 is None:
             self._t0 = t
+            self._persistent.fit(t)
         self._t_last = t
         c = self.config
         elapsed = t - self._t0
@@ -421,7 +364,7 @@ class DriftTracker:
         h = self._hampel.array()
         med, _ = nanmedian_columns(h)
         mad, _ = nanmedian_columns(np.abs(h - med))
-        scale = 1.4826 * mad
+        scale = MAD_TO_SIGMA * mad
         scale = np.where(np.isfinite(self._sigma), np.maximum(scale, self._sigma), scale)
         beyond = np.isfinite(x) & (np.abs(x - med) > c.hampel_k * scale) & (scale > 0)
         outlier = beyond & (t - self._last_beyond_t > c.hampel_window_s)  # two within the window are motion
@@ -429,7 +372,7 @@ class DriftTracker:
         clean = np.where(outlier, med, x)
 
         # noise and reference from the reference period
-        in_reference = elapsed < c.reference_s
+        in_reference = elapsed < self._reference_s
         d = clean - self._prev_clean
         self._prev_clean = np.where(np.isfinite(clean), clean, self._prev_clean)
         if not self._noise_fixed:
@@ -445,8 +388,8 @@ class DriftTracker:
         level, n_level = nanmedian_columns(self._levelw.array())
         tr = clean - level
         self._energy.push(t, tr)
-        amp = _transient_amplitude(self._energy.array(), c.transient_trim, self._sigma)
-        sigma_level = _MEDIAN_EFF * self._sigma / np.sqrt(np.maximum(n_level, 1))
+        amp = oscillation_amplitude(self._energy.array(), c.transient_trim, self._sigma)
+        sigma_level = MEDIAN_EFFICIENCY * self._sigma / np.sqrt(np.maximum(n_level, 1))
         self._n_level = n_level
 
         # 3. settled level
@@ -465,13 +408,13 @@ class DriftTracker:
 
         if not np.isfinite(self._sigma).any() or not warm:
             return
-        self._detect_transients(t, tr, amp, level)
+        self._detect_transients(t, tr, amp)
         if self._ref_fixed:
             self._detect_persistent(t, level, sigma_level)
 
     def _collect_noise(self, d: np.ndarray) -> None:
         """Keep first differences of calm frames (no transient or excursion on the axis) until the buffer is full."""
-        busy = (self._tr_active | (self._state != _IDLE)).reshape(2, _NA).any(axis=0)
+        busy = (self._transient.active | self._persistent.busy).reshape(2, _NA).any(axis=0)
         take = np.isfinite(d) & ~np.tile(busy, len(REGIONS)) & (self._noise_n < self._noise_buf.shape[0])
         if not take.any():
             return
@@ -485,7 +428,7 @@ class DriftTracker:
 
     def _update_noise(self) -> None:
         med, n = nanmedian_columns(np.abs(self._noise_buf))
-        sigma = med / (_MEDIAN_HALFNORMAL * math.sqrt(2.0))
+        sigma = med / (MEDIAN_HALFNORMAL * math.sqrt(2.0))
         ok = (n >= self.config.min_noise_samples) & np.isfinite(sigma)
         self._sigma = np.where(ok, np.maximum(sigma, 1e-9), self._sigma)
 
@@ -494,7 +437,7 @@ class DriftTracker:
         ref, n = nanmedian_columns(rows)
         self._ref = ref
         sigma = np.where(np.isfinite(self._sigma), self._sigma, 0.0)
-        self._ref_sigma = _MEDIAN_EFF * sigma / np.sqrt(np.maximum(n, 1))
+        self._ref_sigma = MEDIAN_EFFICIENCY * sigma / np.sqrt(np.maximum(n, 1))
         self._ref_fixed = True
         self._ref_rows = []
 
@@ -553,150 +496,34 @@ class DriftTracker:
 
     # ------------------------------------------------------------------ detectors
 
-    def _detect_transients(self, t: float, tr: np.ndarray, amp: np.ndarray, level: np.ndarray) -> None:
-        c = self.config
-        thr = np.maximum(self._tol[:_DETECT], c.transient_noise_k * self._sigma[:_DETECT])
-        for ch in range(_DETECT):
-            a = amp[ch]
-            if not np.isfinite(a):
-                continue
-            above = a > thr[ch]
-            if not self._tr_active[ch]:
-                if above:
-                    self._tr_active[ch] = True
-                    self._tr_start[ch] = t
-                    self._tr_last_above[ch] = t
-                    self._tr_peak[ch] = abs(tr[ch]) if np.isfinite(tr[ch]) else 0.0
-                    self._tr_amp_max[ch] = a
-                continue
-            if np.isfinite(tr[ch]):
-                self._tr_peak[ch] = max(self._tr_peak[ch], abs(tr[ch]))
-            self._tr_amp_max[ch] = max(self._tr_amp_max[ch], a)
-            if above:
-                self._tr_last_above[ch] = t
-            elif t - self._tr_last_above[ch] >= c.transient_clear_s:
-                self._close_transient(ch, float(self._tr_last_above[ch]), float(thr[ch]))
+    def _detect_transients(self, t: float, tr: np.ndarray, amp: np.ndarray) -> None:
+        thr = np.maximum(self._tol[:_DETECT], self.config.transient_noise_k * self._sigma[:_DETECT])
+        for burst in self._transient.update(t, tr, amp, thr):
+            self._record_transient(burst)
 
-    def _close_transient(self, ch: int, end_s: float, thr: float) -> None:
-        self._tr_active[ch] = False
-        if end_s - self._tr_start[ch] < self.config.min_transient_s:
-            return
+    def _record_transient(self, burst: Burst) -> None:
+        """A finished burst -> a transient episode, recorded unless the persistent detector holds or drops it."""
+        ch = burst.channel
         region, axis = divmod(ch, _NA)
         ref = self._provisional_reference()
         lvl = self._levelw.array()
         level = nanmedian_columns(lvl)[0] if len(lvl) else np.full(_NCH, np.nan)
-        ep = _RawEpisode(
-            kind="transient", axis=axis, region=region, start_s=float(self._tr_start[ch]), end_s=end_s,
-            peak=float(self._tr_peak[ch]), level=float(level[ch] - ref[ch]), level_sigma=0.0,
+        ep = RegionEpisode(
+            kind="transient", axis=axis, region=region, start_s=burst.start_s, end_s=burst.end_s,
+            peak=burst.peak, level=float(level[ch] - ref[ch]), level_sigma=0.0,
             level_both=float(level[2 * _NA + axis] - ref[2 * _NA + axis]), level_both_sigma=0.0,
-            confidence=_confidence(self._tr_amp_max[ch] / thr),
+            confidence=confidence(burst.amp_max / burst.threshold),
         )
-        if self._state[ch] == _EXCURSION:
-            self._pending[ch].append(ep)  # decided when the excursion is confirmed or dropped
-            return
-        op = self._open_persistent[ch]
-        if op is not None and ep.start_s <= (op.confirmed_s or op.start_s) and ep.end_s >= op.start_s - self.config.merge_gap_s:
-            return  # the blip of the step that started this persistent episode
-        self._raw_episodes.append(ep)
+        self._raw_episodes.extend(self._persistent.admit(ep))
 
     def _detect_persistent(self, t: float, level: np.ndarray, sigma_level: np.ndarray) -> None:
-        c = self.config
         dev = level - self._ref
         sd = np.sqrt(sigma_level**2 + self._ref_sigma**2)
-        thr = np.maximum(self._tol, c.level_noise_k * sd)
-        band = c.band_k * sd
-        lag = 0.5 * c.level_window_s
-        for ch in range(_DETECT):
-            dv = dev[ch]
-            if not np.isfinite(dv):
-                continue
-            beyond = abs(dv) > thr[ch]
-            state = self._state[ch]
-            if state == _IDLE:
-                if abs(dv) <= band[ch] or not np.isfinite(self._last_in_band[ch]):
-                    self._last_in_band[ch] = t
-                if beyond:
-                    self._state[ch] = _EXCURSION
-                    self._exc_cross[ch] = t
-                    self._exc_onset[ch] = min(t, max(self._last_in_band[ch] - lag, self._t0))
-                    self._exc_peak[ch] = abs(dv)
-                    self._last_beyond[ch] = t
-            elif state == _EXCURSION:
-                if beyond:
-                    self._last_beyond[ch] = t
-                    self._exc_peak[ch] = max(self._exc_peak[ch], abs(float(dv)))
-                    if t - self._exc_cross[ch] >= c.hold_s:
-                        self._confirm(ch, t, dv, thr[ch])
-                elif t - self._last_beyond[ch] >= c.clear_s:
-                    self._state[ch] = _IDLE
-                    self._last_in_band[ch] = t
-                    self._raw_episodes.extend(self._pending[ch])
-                    self._pending[ch] = []
-            else:  # persistent
-                ep = self._open_persistent[ch]
-                if beyond:
-                    self._last_beyond[ch] = t
-                    ep.peak = float(max(ep.peak, abs(dv)))
-                    self._refresh_level(ep, ch)
-                    ep.confidence = max(ep.confidence, _confidence(abs(ep.level) / thr[ch]))
-                elif t - self._last_beyond[ch] >= c.hold_s:
-                    ep.end_s = float(self._last_beyond[ch])
-                    self._open_persistent[ch] = None
-                    self._state[ch] = _IDLE
-                    self._last_in_band[ch] = t
-        self._alerts_for_axes(t, dev, thr)
-
-    def _refresh_level(self, ep: _RawEpisode, ch: int) -> None:
-        ep.level, ep.level_sigma = self._settled(ch, ep.start_s)
-        ep.level_both, ep.level_both_sigma = self._settled(2 * _NA + ep.axis, ep.start_s)
-
-    def _confirm(self, ch: int, t: float, dev: float, thr: float) -> None:
-        region, axis = divmod(ch, _NA)
-        other = ch + _NA if region == 0 else ch - _NA
-        ep = _RawEpisode(
-            kind="persistent", axis=axis, region=region, start_s=float(self._exc_onset[ch]), end_s=None,
-            peak=float(self._exc_peak[ch]), level=float(dev), level_sigma=0.0, level_both=float(dev),
-            level_both_sigma=0.0, confidence=0.0, confirmed_s=t,
-        )
-        self._refresh_level(ep, ch)
-        ep.confidence = _confidence(abs(ep.level) / thr)
-        self._raw_episodes.append(ep)
-        self._open_persistent[ch] = ep
-        self._state[ch] = _PERSISTENT
-        self._pending[ch] = []  # blips of the change itself
-        if self._state[other] != _PERSISTENT:
-            name = AXES[axis]
-            unit = AXIS_UNITS[name]
-            self._alerts.append(TrackerAlert(
-                t_s=t, severity="recalibrate", axis=name, magnitude=float(dev), unit=unit,
-                message=(f"{name} moved {dev:+.3g} {unit} from the reference since {ep.start_s:.1f} s "
-                         f"(tolerance {self.tolerances[name]:.3g} {unit}, held {self.config.hold_s:g} s): recalibrate"),
-            ))
-
-    def _alerts_for_axes(self, t: float, dev: np.ndarray, thr: np.ndarray) -> None:
-        c = self.config
-        for axis in range(_NA):
-            chans = (axis, axis + _NA)
-            if any(self._state[ch] == _PERSISTENT for ch in chans):
-                continue
-            over = [ch for ch in chans if np.isfinite(dev[ch]) and abs(dev[ch]) > c.warn_fraction * thr[ch]]
-            if over:
-                self._axis_last_warn_level[axis] = t
-                since = self._axis_over_since.setdefault(axis, t)
-                if not self._axis_warned[axis] and t - since >= c.warn_after_s:
-                    self._axis_warned[axis] = True
-                    ch = max(over, key=lambda k: abs(dev[k]))
-                    name = AXES[axis]
-                    unit = AXIS_UNITS[name]
-                    self._alerts.append(TrackerAlert(
-                        t_s=t, severity="warn", axis=name, magnitude=float(dev[ch]), unit=unit,
-                        message=(f"{name} level {dev[ch]:+.3g} {unit} from the reference ({REGIONS[ch // _NA]}), "
-                                 f"beyond {c.warn_fraction * thr[ch]:.3g} {unit}; not yet confirmed"),
-                    ))
-            else:
-                self._axis_over_since.pop(axis, None)
-                if self._axis_warned[axis] and t - self._axis_last_warn_level[axis] >= c.clear_s:
-                    self._axis_warned[axis] = False
+        record, confirmed = self._persistent.update(t, dev, sd, self._tol, self._settled)
+        self._raw_episodes.extend(record)
+        for conf in confirmed:
+            self._alert_rules.recalibrate(t, conf)
+        self._alert_rules.update(t, dev, self._persistent.threshold, self._persistent.persistent)
 
     # ------------------------------------------------------------------ end of log
 
@@ -707,14 +534,9 @@ class DriftTracker:
         if not self._ref_fixed and self._ref_rows:
             self._fix_reference()
         thr = np.maximum(self._tol[:_DETECT], self.config.transient_noise_k * self._sigma[:_DETECT])
-        for ch in range(_DETECT):
-            if self._tr_active[ch]:
-                self._close_transient(ch, float(max(t_end_s, self._tr_last_above[ch])), float(thr[ch]))
-            # an excursion still undecided never came back: not a transient; its blips go with it
-            self._pending[ch] = []
-            ep = self._open_persistent[ch]
-            if ep is not None:
-                self._refresh_level(ep, ch)
+        for burst in self._transient.finish(t_end_s, thr):
+            self._record_transient(burst)
+        self._persistent.finish(self._settled)
         self._finished = True
 
     # ------------------------------------------------------------------ results
@@ -724,12 +546,12 @@ class DriftTracker:
         """Detected episodes, near/far overlaps on one axis merged into region "both", by start time."""
         gap = self.config.merge_gap_s
         out: list[TrackedEpisode] = []
-        groups: dict[tuple[str, int], list[_RawEpisode]] = {}
+        groups: dict[tuple[str, int], list[RegionEpisode]] = {}
         for ep in self._raw_episodes:
             groups.setdefault((ep.kind, ep.axis), []).append(ep)
         for (kind, axis), eps in groups.items():
             eps = sorted(eps, key=lambda e: e.start_s)
-            clusters: list[list[_RawEpisode]] = []
+            clusters: list[list[RegionEpisode]] = []
             cluster_end = -math.inf
             for ep in eps:
                 end = math.inf if ep.end_s is None else ep.end_s
@@ -745,7 +567,7 @@ class DriftTracker:
         return out
 
     @staticmethod
-    def _merge(kind: str, axis: int, cl: list[_RawEpisode]) -> TrackedEpisode:
+    def _merge(kind: str, axis: int, cl: list[RegionEpisode]) -> TrackedEpisode:
         regions = {ep.region for ep in cl}
         both = len(regions) > 1
         ends = [ep.end_s for ep in cl]
@@ -765,7 +587,7 @@ class DriftTracker:
     @property
     def alerts(self) -> list[TrackerAlert]:
         """Alerts in time order: recalibrate once per persistent episode, warn at most once per excursion."""
-        return list(self._alerts)
+        return list(self._alert_rules.alerts)
 
     def persistent_offset(self) -> tuple[np.ndarray, np.ndarray]:
         """(6,) level minus reference of the open persistent episode per axis (0 where none) and (6,) 1-sigma."""
@@ -829,7 +651,7 @@ class DriftTracker:
 
     def thresholds(self) -> dict[str, np.ndarray]:
         """(3, 6) effective thresholds per region and axis right now: persistent (level) and transient."""
-        sigma_level = _MEDIAN_EFF * self._sigma / np.sqrt(np.maximum(self._n_level, 1))
+        sigma_level = MEDIAN_EFFICIENCY * self._sigma / np.sqrt(np.maximum(self._n_level, 1))
         sd = np.sqrt(sigma_level**2 + self._ref_sigma**2)
         persistent = np.maximum(self._tol, self.config.level_noise_k * sd)
         transient = np.maximum(self._tol, self.config.transient_noise_k * self._sigma)
@@ -844,93 +666,3 @@ class DriftTracker:
         out["noise"] = {region: {axis: float(self._sigma[r * _NA + a]) for a, axis in enumerate(AXES)}
                         for r, region in enumerate(REGIONS)}
         return out
-
-
-# ----------------------------------------------------------------------------- tolerances
-
-
-def tolerances_from_geometry(
-    K,
-    T_nominal,
-    image_size: tuple[int, int] | None,
-    displacement_m: float = 0.3,
-    range_m: float = 50.0,
-    overrides: Mapping[str, float] | None = None,
-    # The lower bounds are the resolution of the per-frame estimators: below about 0.1 deg / 0.03 m the tracked
-    # level of the bundled model wanders with the traffic on a calm log (pitch of a low-depression camera would
-    # otherwise get 0.05 deg at 50 m).
-    rotation_bounds_deg: tuple[float, float] = (0.1, 2.0),
-    translation_bounds_m: tuple[float, float] = (0.03, 1.0),
-    # Height is the bundled model's noisiest axis: with passing traffic its tracked tz level wanders by up to
-    # 0.11-0.15 m on calm logs (measured with the stage-4 model; 0.06 m for stage 3), so smaller height
-    # changes cannot be confirmed; 0.12 still let a 20 s calm log read as a -0.11 m drift (5 s reference).
-    min_height_m: float = 0.15,
-    half_width_m: float = 10.0,
-) -> dict[str, float]:
-    """Per-axis tolerance (display units) that moves the ground by ``displacement_m`` at ``range_m``.
-
-    For each axis a small offset is applied to the nominal pose and the ground displacement field
-    (:func:`reco.geometry.ground_displacement`, image taken at the moved pose, read with the nominal one) is
-    evaluated on the visible ground cells at ``range_m +- 2.5 m`` ahead and up to ``half_width_m`` to either
-    side (the road at the working range; ego x is the viewing direction); the 90th percentile of the
-    displacement per unit offset gives the sensitivity and ``tolerance = displacement_m / sensitivity``. The
-    width matters for roll, which barely moves the ground straight ahead but moves it to the sides (1 deg of
-    roll shifts a point 10 m off-centre at 50 m by about a metre). Where no cell there is visible the visible
-    cells closest in range are used; an axis that does not move the ground there (zero sensitivity) gets the
-    upper bound. Each tolerance is clamped to
-    ``rotation_bounds_deg`` / ``translation_bounds_m`` (``tz`` at least ``min_height_m``); ``overrides`` (axis ->
-    display units) win.
-
-    Args:
-        K: (3, 3) intrinsics (numpy or torch). T_nominal: (4, 4) ego->camera extrinsic.
-        image_size: ``(width, height)`` pixels (None: the image is unbounded).
-    """
-    import torch
-
-    from reco.geometry import apply_offset, ground_displacement
-
-    if displacement_m <= 0 or range_m <= 0:
-        raise ValueError(f"displacement_m and range_m must be positive, got {displacement_m}, {range_m}")
-    K_t = torch.as_tensor(np.asarray(K, dtype=np.float64))
-    T_t = torch.as_tensor(np.asarray(T_nominal, dtype=np.float64))
-    step = 0.5  # m, cell spacing
-    xs = torch.arange(max(step / 2, range_m - 30.0), range_m + 30.0 + 1e-9, step, dtype=torch.float64)
-    if half_width_m <= 0:
-        raise ValueError(f"half_width_m must be positive, got {half_width_m}")
-    ys = torch.arange(-half_width_m + step / 2, half_width_m, step, dtype=torch.float64)
-    gx, gy = torch.meshgrid(xs, ys, indexing="ij")
-    rng = torch.sqrt(gx**2 + gy**2)
-    near_point = (gx - range_m).abs() <= 2.5
-    deltas = {"deg": math.radians(0.1), "m": 0.02}
-    out: dict[str, float] = {}
-    for a, axis in enumerate(AXES):
-        unit = AXIS_UNITS[axis]
-        delta = deltas[unit]
-        offset = torch.zeros(6, dtype=torch.float64)
-        offset[a] = delta
-        field_m = ground_displacement(K_t, apply_offset(T_t, offset), T_t, xs, ys, image_size)
-        visible = torch.isfinite(field_m)
-        pick = visible & near_point
-        if not bool(pick.any()) and bool(visible.any()):
-            dist = torch.where(visible, (rng - range_m).abs(), torch.full_like(rng, math.inf))
-            pick = visible & (dist <= dist[visible].min() + 2.5)
-        if bool(pick.any()):
-            per_rad_or_m = float(torch.quantile(field_m[pick], 0.9)) / delta
-        else:
-            per_rad_or_m = 0.0
-        lo, hi = rotation_bounds_deg if axis in ROTATION_AXES else translation_bounds_m
-        if axis == "tz":
-            lo = max(lo, min_height_m)
-        if per_rad_or_m <= 1e-12 or not math.isfinite(per_rad_or_m):
-            tol = hi
-        else:
-            tol = displacement_m / per_rad_or_m
-            if axis in ROTATION_AXES:
-                tol = math.degrees(tol)
-        out[axis] = float(min(hi, max(lo, tol)))
-    if overrides:
-        for axis, value in overrides.items():
-            if axis not in AXES:
-                raise ValueError(f"unknown axis {axis!r} in overrides")
-            out[axis] = float(value)
-    return out

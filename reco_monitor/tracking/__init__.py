@@ -1,0 +1,28 @@
+"""Drift tracking: per-frame offsets of one camera -> persistent drift and transient jitter episodes, alerts.
+
+``robust`` (medians, MAD, trimmed statistics, windows), ``tolerances`` (per-axis tolerances from the camera's
+geometry; the only torch user), ``detectors`` (persistent, transient, alerts) and ``tracker``
+(:class:`DriftTracker`, which composes them). The names below are the package's public interface.
+"""
+
+from reco_monitor.tracking.robust import nanmedian_columns
+from reco_monitor.tracking.tolerances import tolerances_from_geometry
+from reco_monitor.tracking.tracker import (
+    REGIONS,
+    DriftTracker,
+    TrackedEpisode,
+    TrackerAlert,
+    TrackerConfig,
+    reference_seconds,
+)
+
+__all__ = [
+    "REGIONS",
+    "TrackerConfig",
+    "TrackedEpisode",
+    "TrackerAlert",
+    "DriftTracker",
+    "reference_seconds",
+    "tolerances_from_geometry",
+    "nanmedian_columns",
+]

@@ -1,0 +1,107 @@
+"""Robust statistics for the drift tracker: NaN-aware column medians, trimmed mean squares, trailing windows.
+
+Everything works on columns (one column per channel) so that the tracker's 18 channels are one call.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from functools import lru_cache
+
+import numpy as np
+
+__all__ = [
+    "MEDIAN_EFFICIENCY",
+    "MEDIAN_HALFNORMAL",
+    "MAD_TO_SIGMA",
+    "nanmedian_columns",
+    "keep_count",
+    "oscillation_amplitude",
+    "Window",
+]
+
+#: sd of a median / sd of a mean of the same samples, Gaussian noise.
+MEDIAN_EFFICIENCY = math.sqrt(math.pi / 2.0)
+#: median of |N(0, 1)|.
+MEDIAN_HALFNORMAL = 0.67448975
+#: median absolute deviation -> sigma, Gaussian noise.
+MAD_TO_SIGMA = 1.4826
+
+
+def nanmedian_columns(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column medians ignoring NaN (NaN where a column has none) and the finite counts; no warnings.
+
+    ``a`` (n, m) -> medians (m,), counts (m,) int.
+    """
+    s = np.sort(a, axis=0)  # NaN sort last
+    n = np.isfinite(a).sum(axis=0)
+    cols = np.arange(a.shape[1])
+    lo = np.maximum((n - 1) // 2, 0)
+    hi = np.maximum(n // 2, 0)
+    med = 0.5 * (s[lo, cols] + s[hi, cols])
+    return np.where(n > 0, med, np.nan), n
+
+
+def keep_count(n: np.ndarray | int, trim: float) -> np.ndarray:
+    """How many of ``n`` sorted samples a trimmed statistic keeps: the largest ``ceil(trim * n)`` dropped, >= 1."""
+    return np.maximum(np.asarray(n) - np.ceil(trim * np.asarray(n)).astype(int), 1)
+
+
+@lru_cache(maxsize=64)
+def _trim_constants(trim: float, n_max: int = 64, draws: int = 4000) -> tuple[np.ndarray, np.ndarray]:
+    """E[trimmed mean of z^2] for n = 0..n_max samples: z ~ N(0, 1) (noise) and z = sin(uniform phase) (an
+    oscillation of unit amplitude); Monte Carlo with a fixed seed, so deterministic."""
+    rng = np.random.default_rng(12345)
+    noise = np.ones(n_max + 1)
+    sine = np.full(n_max + 1, 0.5)
+    for n in range(1, n_max + 1):
+        keep = int(keep_count(n, trim))
+        z = np.sort(rng.standard_normal((draws, n)) ** 2, axis=1)[:, :keep]
+        s = np.sort(np.sin(rng.uniform(0, 2 * np.pi, (draws, n))) ** 2, axis=1)[:, :keep]
+        noise[n], sine[n] = z.mean(), s.mean()
+    return noise, sine
+
+
+def oscillation_amplitude(a: np.ndarray, trim: float, sigma: np.ndarray) -> np.ndarray:
+    """Amplitude of the oscillation whose trimmed mean square matches that of the columns of ``a``.
+
+    The largest ``trim`` of the finite squares are dropped (a few outliers do not count) and the noise
+    ``sigma`` (m,) is removed. ``a`` (n, m) -> (m,), NaN where a column has no finite sample.
+    """
+    sq = np.where(np.isfinite(a), a * a, np.inf)
+    sq.sort(axis=0)
+    n = np.isfinite(sq).sum(axis=0)
+    keep = keep_count(n, trim)
+    cs = np.cumsum(np.where(np.isfinite(sq), sq, 0.0), axis=0)
+    tm = cs[np.minimum(keep, len(a)) - 1, np.arange(a.shape[1])] / keep
+    noise, sine = _trim_constants(float(trim))
+    idx = np.minimum(n, len(noise) - 1)
+    amp = np.sqrt(np.maximum(tm - noise[idx] * sigma**2, 0.0) / sine[idx])
+    return np.where(n > 0, amp, np.nan)
+
+
+class Window:
+    """Trailing time window of rows: those newer than ``seconds`` before the latest push.
+
+    Bounded in length too (``max_rate_hz`` samples per second), so a burst of frames cannot grow it.
+    """
+
+    def __init__(self, seconds: float, max_rate_hz: float = 200.0):
+        self.seconds = float(seconds)
+        self.t: deque[float] = deque(maxlen=max(2, int(math.ceil(seconds * max_rate_hz)) + 1))
+        self.rows: deque[np.ndarray] = deque(maxlen=self.t.maxlen)
+
+    def push(self, t: float, row: np.ndarray) -> None:
+        self.t.append(t)
+        self.rows.append(row)
+        while self.t and self.t[0] <= t - self.seconds:
+            self.t.popleft()
+            self.rows.popleft()
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def array(self) -> np.ndarray:
+        """(n, m) the rows in the window, oldest first."""
+        return np.asarray(self.rows)

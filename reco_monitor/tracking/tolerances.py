@@ -1,0 +1,102 @@
+"""Per-axis tolerances from the camera's geometry: the offset on each axis that moves the ground by a given
+distance at the working range (display units: degrees / metres).
+
+The only part of the tracker that uses torch (:mod:`reco.geometry` is torch); it runs once per calibration.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+import numpy as np
+
+from reco.geometry import AXES, AXIS_UNITS, ROTATION_AXES
+
+__all__ = ["tolerances_from_geometry"]
+
+
+def tolerances_from_geometry(
+    K,
+    T_nominal,
+    image_size: tuple[int, int] | None,
+    displacement_m: float = 0.3,
+    range_m: float = 50.0,
+    overrides: Mapping[str, float] | None = None,
+    # The lower bounds are the resolution of the per-frame estimators: below them the tracked level of the
+    # bundled model wanders with the traffic on a calm log (a low-depression camera's pitch would otherwise get
+    # a tolerance of a few hundredths of a degree at 50 m).
+    rotation_bounds_deg: tuple[float, float] = (0.1, 2.0),
+    translation_bounds_m: tuple[float, float] = (0.03, 1.0),
+    # Height is the bundled model's noisiest axis: with passing traffic its tracked tz level wanders by about
+    # this much on calm logs, so smaller height changes cannot be confirmed.
+    min_height_m: float = 0.15,
+    half_width_m: float = 10.0,
+) -> dict[str, float]:
+    """Per-axis tolerance (display units) that moves the ground by ``displacement_m`` at ``range_m``.
+
+    For each axis a small offset is applied to the nominal pose and the ground displacement field
+    (:func:`reco.geometry.ground_displacement`, image taken at the moved pose, read with the nominal one) is
+    evaluated on the visible ground cells at ``range_m +- 2.5 m`` ahead and up to ``half_width_m`` to either
+    side (the road at the working range; ego x is the viewing direction); the 90th percentile of the
+    displacement per unit offset gives the sensitivity and ``tolerance = displacement_m / sensitivity``. The
+    width matters for roll, which barely moves the ground straight ahead but moves it to the sides (1 deg of
+    roll shifts a point 10 m off-centre at 50 m by about a metre). Where no cell there is visible the visible
+    cells closest in range are used; an axis that does not move the ground there (zero sensitivity) gets the
+    upper bound. Each tolerance is clamped to
+    ``rotation_bounds_deg`` / ``translation_bounds_m`` (``tz`` at least ``min_height_m``); ``overrides`` (axis ->
+    display units) win.
+
+    Args:
+        K: (3, 3) intrinsics (numpy or torch). T_nominal: (4, 4) ego->camera extrinsic.
+        image_size: ``(width, height)`` pixels (None: the image is unbounded).
+    """
+    import torch
+
+    from reco.geometry import apply_offset, ground_displacement
+
+    if displacement_m <= 0 or range_m <= 0:
+        raise ValueError(f"displacement_m and range_m must be positive, got {displacement_m}, {range_m}")
+    K_t = torch.as_tensor(np.asarray(K, dtype=np.float64))
+    T_t = torch.as_tensor(np.asarray(T_nominal, dtype=np.float64))
+    step = 0.5  # m, cell spacing
+    xs = torch.arange(max(step / 2, range_m - 30.0), range_m + 30.0 + 1e-9, step, dtype=torch.float64)
+    if half_width_m <= 0:
+        raise ValueError(f"half_width_m must be positive, got {half_width_m}")
+    ys = torch.arange(-half_width_m + step / 2, half_width_m, step, dtype=torch.float64)
+    gx, gy = torch.meshgrid(xs, ys, indexing="ij")
+    rng = torch.sqrt(gx**2 + gy**2)
+    near_point = (gx - range_m).abs() <= 2.5
+    deltas = {"deg": math.radians(0.1), "m": 0.02}
+    out: dict[str, float] = {}
+    for a, axis in enumerate(AXES):
+        unit = AXIS_UNITS[axis]
+        delta = deltas[unit]
+        offset = torch.zeros(6, dtype=torch.float64)
+        offset[a] = delta
+        field_m = ground_displacement(K_t, apply_offset(T_t, offset), T_t, xs, ys, image_size)
+        visible = torch.isfinite(field_m)
+        pick = visible & near_point
+        if not bool(pick.any()) and bool(visible.any()):
+            dist = torch.where(visible, (rng - range_m).abs(), torch.full_like(rng, math.inf))
+            pick = visible & (dist <= dist[visible].min() + 2.5)
+        if bool(pick.any()):
+            per_rad_or_m = float(torch.quantile(field_m[pick], 0.9)) / delta
+        else:
+            per_rad_or_m = 0.0
+        lo, hi = rotation_bounds_deg if axis in ROTATION_AXES else translation_bounds_m
+        if axis == "tz":
+            lo = max(lo, min_height_m)
+        if per_rad_or_m <= 1e-12 or not math.isfinite(per_rad_or_m):
+            tol = hi
+        else:
+            tol = displacement_m / per_rad_or_m
+            if axis in ROTATION_AXES:
+                tol = math.degrees(tol)
+        out[axis] = float(min(hi, max(lo, tol)))
+    if overrides:
+        for axis, value in overrides.items():
+            if axis not in AXES:
+                raise ValueError(f"unknown axis {axis!r} in overrides")
+            out[axis] = float(value)
+    return out
