@@ -457,8 +457,8 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
     options = MonitorOptions(
         ReplayOptions(camera=camera, topic=topic, start_s=start_s, end_s=end_s, batch_size=batch_size,
                       estimator=estimator),
-        TrackerConfig(hold_s=hold_s, displacement_m=tolerance_m, range_m=range_m),
-        reference_s=reference_s, reference=reference, maps_every=maps_every)
+        TrackerConfig(reference_s=reference_s, hold_s=hold_s, displacement_m=tolerance_m, range_m=range_m),
+        reference=reference, maps_every=maps_every)
     interactive = sys.stderr.isatty() and not quiet
     any_drift = False
     import signal

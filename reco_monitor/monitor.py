@@ -34,29 +34,15 @@ from reco_monitor.logs.reader import LogFrame, LogReader
 from reco_monitor.replay import DISPLAY_NAMES, FrameResult, LogRun, ReplayOptions, replay_frames
 from reco_monitor.tracking import DriftTracker, TrackedEpisode, TrackerConfig, tolerances_from_geometry
 
-__all__ = ["MonitorOptions", "CameraSegment", "MonitorResult", "monitor_log", "reference_seconds"]
-
-#: The reference window never exceeds this (the "first healthy minute").
-REFERENCE_MAX_S = 60.0
+__all__ = ["MonitorOptions", "CameraSegment", "MonitorResult", "monitor_log"]
 
 
 @dataclass
 class MonitorOptions:
     replay: ReplayOptions = field(default_factory=ReplayOptions)
-    tracker: TrackerConfig = field(default_factory=TrackerConfig)
-    reference_s: float | None = None  # None: min(60 s, a quarter of the log), see reference_seconds
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)  # its reference window applies to the replay too
     reference: dict[str, dict] | None = None  # camera -> DriftTracker.reference_level() of an earlier run
     maps_every: int = 10  # displacement maps to Rerun every N frames per camera (0: never)
-
-
-def reference_seconds(duration_s: float, requested_s: float | None = None) -> float:
-    """The reference window: the first minute of the log, or a quarter of a log shorter than four minutes.
-
-    A short log (the bundled ones are 20-40 s) cannot spare a whole minute of reference before its faults.
-    """
-    if requested_s is not None:
-        return float(requested_s)
-    return float(min(REFERENCE_MAX_S, max(duration_s / 4.0, 1.0)))
 
 
 @dataclass
@@ -196,7 +182,7 @@ class _Monitor:
         reference = None
         if not segs and self.options.reference:  # an earlier run's reference applies to the first calibration
             reference = self.options.reference.get(result.camera)
-        cfg = type(cfg)(**{**cfg.__dict__, "reference_s": self.reference_s})
+        cfg = dataclasses.replace(cfg, reference_s=self.reference_s)
         tracker = DriftTracker(cfg, tolerances, reference)
         seg = CameraSegment(result.camera, result.t_s, frame.K.copy(), frame.T_nominal.copy(), frame.image_size,
                             tolerances, tracker)
@@ -277,14 +263,12 @@ def monitor_log(
 
     ``precomputed`` and ``rows``: see :func:`reco_monitor.replay.replay_frames` (resuming interrupted runs).
     """
-    reference_s = reference_seconds(reader.duration_s, options.reference_s)
+    reference_s = options.tracker.reference_window(reader.duration_s)  # once per run: trackers and replay
     monitor = _Monitor(model, options, reader, rerun, reference_s)
     if rerun is not None:
         rerun.send_blueprint([c.name for c in reader.cameras])
-    replay_options = options.replay
-    if replay_options.reference_s is None:
-        replay_options = dataclasses.replace(replay_options, reference_s=reference_s)
-    run = replay_frames(reader, model, replay_options, monitor, on_progress, precomputed, rows)
+    run = replay_frames(reader, model, options.replay, monitor, on_progress, precomputed, rows,
+                        reference_s=reference_s)
     monitor.finish(max(run.duration_s, run.latest_t_s()))
     truth = pd.DataFrame.from_records(monitor.truth_rows, columns=["camera", "kind", "axis", "start_s", "end_s",
                                                                    "source", "amplitude"])

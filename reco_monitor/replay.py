@@ -43,9 +43,10 @@ unchanged, and RECO always runs (its detections are an output, and they mask mov
   a third of the weight, reading a height step as 0.2 deg of pitch, lifted a homography at 0.1 deg over the
   tolerance on the compare height-step scenario).
 
-The reference window is the tracker's (``ReplayOptions.reference_s``; ``monitor_log`` passes its own, and
-without one it is ``min(60 s, a quarter of the log)``). A resumed run with a classical estimator recomputes
-every frame: its offsets are relative to the first frame, which a resumed run has not decoded.
+The reference window is the tracker's (``replay_frames(reference_s=...)``, which ``monitor_log`` resolves once
+per run; without one, :func:`reco_monitor.tracking.reference_seconds` of the log's duration). A resumed run
+with a classical estimator recomputes every frame: its offsets are relative to the first frame, which a
+resumed run has not decoded.
 """
 
 from __future__ import annotations
@@ -119,7 +120,6 @@ MIN_NOISE_SAMPLES = 10
 
 @dataclass
 class ReplayOptions:
-    checkpoint: Path | None = None  # None: the bundled default model
     camera: str | None = None
     topic: str | None = None
     start_s: float | None = None
@@ -127,10 +127,8 @@ class ReplayOptions:
     batch_size: int = 8
     prefetch_batches: int = 4
     threads: int | None = None  # torch threads while the replay runs (None: as set, by load_replay_model)
-    maps_every: int = 10  # log displacement maps to Rerun every N frames per camera
     variant: str | None = None
     estimator: str = "fused"  # "reco" | "homography" | "fused" (see the module docstring)
-    reference_s: float | None = None  # fused: RECO's reference window (None: min(60 s, a quarter of the log))
     homography: HomographyConfig | None = None  # None: HomographyConfig() defaults
 
     def __post_init__(self) -> None:
@@ -614,12 +612,10 @@ def _setting(get: Callable[[], object], put: Callable[[object], None], value):
         put(old)
 
 
-def _reference_window(options: ReplayOptions, reader: LogReader) -> float:
-    if options.reference_s is not None:
-        return float(options.reference_s)
-    from reco_monitor.monitor import reference_seconds  # the tracker's default window
+def _reference_window(requested_s: float | None, reader: LogReader) -> float:
+    from reco_monitor.tracking import reference_seconds  # the tracker's window
 
-    return reference_seconds(reader.duration_s)
+    return reference_seconds(reader.duration_s, requested_s)
 
 
 def replay_frames(
@@ -630,6 +626,7 @@ def replay_frames(
     on_progress: Callable[[int, int | None], None] | None = None,
     precomputed: dict[tuple[str, int], FrameResult] | None = None,
     rows: list[FrameResult] | None = None,
+    reference_s: float | None = None,
 ) -> LogRun:
     """Run the model over every frame of an open log, in log-time order.
 
@@ -637,6 +634,8 @@ def replay_frames(
     the log yields exactly one result, ``status`` "ok" or the reason it was skipped. ``precomputed`` results
     (camera, frame index) of an interrupted run are used as they are, without decoding or inference.
     ``rows`` (appended to as the run goes) lets a caller save partial results if the run is interrupted.
+    ``reference_s``: the tracker's reference window, over which the fused estimator measures RECO's reference
+    level and noise (None: :func:`reco_monitor.tracking.reference_seconds` of the log's duration).
     """
     precomputed = precomputed or {}
     classical = options.estimator != "reco"
@@ -644,7 +643,7 @@ def replay_frames(
         precomputed = {}
     states: dict[str, _ClassicalCamera] = {}
     hom_config = options.homography or HomographyConfig()
-    reference_s = _reference_window(options, reader) if classical else 0.0
+    reference_s = _reference_window(reference_s, reader) if classical else 0.0
     estimator_seconds = 0.0
     cameras = {c.name: CameraRun(c.name) for c in reader.cameras}
     expected = sum((c.image_count or 0) for c in reader.cameras) or None

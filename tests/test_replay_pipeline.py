@@ -15,7 +15,7 @@ from click.testing import CliRunner
 
 from reco_monitor.cli import EXIT_RECALIBRATE, main
 from reco_monitor.logs import open_log
-from reco_monitor.monitor import MonitorOptions, monitor_log, reference_seconds
+from reco_monitor.monitor import MonitorOptions, monitor_log
 from reco_monitor.outputs import write_outputs
 from reco_monitor.replay import ReplayOptions
 from reco_monitor.scenario import parse_scenario
@@ -55,12 +55,6 @@ def two_camera_log(tmp_path_factory):
     path = tmp_path_factory.mktemp("logs") / "two.mcap"
     simulate(scenario, path, jpeg_quality=70)
     return path
-
-
-def test_reference_window_is_the_first_minute_or_a_quarter_of_a_short_log():
-    assert reference_seconds(3600.0) == 60.0
-    assert reference_seconds(40.0) == 10.0
-    assert reference_seconds(40.0, requested_s=5.0) == 5.0
 
 
 def test_every_frame_is_accounted_for_and_every_file_is_written(tiny_checkpoint, two_camera_log, tmp_path):

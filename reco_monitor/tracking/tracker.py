@@ -350,7 +350,8 @@ class DriftTracker:
             raise ValueError(f"t_s must increase: {t} after {self._t_last}")
         near = np.asarray(near, dtype=float).reshape(_NA)
         far = np.asarray(far, dtype=float).reshape(_NA)
-        both = np.where(np.isfinite(near) & np.isfinite(far), 0.5 * (near + far), np.where(np.isfinite(near), near, far))
+        both = np.where(np.isfinite(near) & np.isfinite(far), 0.5 * (near + far),
+                        np.where(np.isfinite(near), near, far))
         x = np.concatenate([near, far, both])
         if self._t0 is None:
             self._t0 = t
