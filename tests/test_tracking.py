@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from reco.geometry import AXES, nominal_extrinsic
 from reco_monitor.tracking import (
@@ -13,8 +17,11 @@ from reco_monitor.tracking import (
     TrackedEpisode,
     TrackerAlert,
     TrackerConfig,
+    nanmedian_columns,
+    reference_seconds,
     tolerances_from_geometry,
 )
+from reco_monitor.tracking.detectors import TransientConfig, TransientDetector
 
 FPS = 10.0
 NOISE_SD = np.array([0.2, 0.2, 0.2, 0.05, 0.05, 0.05])  # deg, deg, deg, m, m, m
@@ -76,11 +83,15 @@ def test_tolerances_from_geometry_typical_pole(tolerances):
     assert tolerances["yaw"] == pytest.approx(0.34, abs=0.02)  # 0.3 m / 50 m in degrees
     for axis, value in tolerances.items():
         assert math.isfinite(value) and value > 0, axis
-    assert 0.05 <= tolerances["pitch"] <= 2.0
+    # pitch of a camera 6 m high seen at 50 m (depression a = atan(6 / 50)): the ground moves h / sin(a)^2 per
+    # radian, so geometry alone asks for about 0.04 deg; the tolerance is raised to the estimators' floor
+    geometric_pitch = tolerances_from_geometry(*typical_pole(), rotation_bounds_deg=(0.0, 2.0))["pitch"]
+    expected = math.degrees(0.3 * math.sin(math.atan2(6.0, 50.0)) ** 2 / 6.0)
+    assert geometric_pitch == pytest.approx(expected, rel=0.2)
+    assert tolerances["pitch"] == pytest.approx(0.1)  # the lower rotation bound
     # roll barely moves the ground straight ahead but moves the road's edges: 10 m off-centre at 50 m, about
     # 1 m per degree, so a third of a degree (not the upper bound, as a tolerance taken on the centre line gave)
     assert 0.15 <= tolerances["roll"] <= 0.4
-    assert 0.02 <= tolerances["tz"] <= 1.0
     # a height change of 1 m moves the ground at 50 m by ~50/6 m: tolerance ~0.036 m, raised to the height floor
     geometric = tolerances_from_geometry(*typical_pole(), min_height_m=0.0)
     assert geometric["tz"] == pytest.approx(0.3 * 6.0 / 50.0, rel=0.2)
@@ -256,3 +267,88 @@ def test_update_api_and_reference_roundtrip(tolerances):
         tracker.update(100.0, near[0], far[0])
     with pytest.raises(ValueError):
         DriftTracker(TrackerConfig(), {"yaw": 0.3})  # tolerances for every axis are required
+
+
+# ----------------------------------------------------------------------------- reference window
+
+
+def test_reference_window_is_the_first_minute_or_a_quarter_of_a_short_log():
+    assert reference_seconds(3600.0) == 60.0
+    assert reference_seconds(40.0) == 10.0
+    assert reference_seconds(2.0) == 1.0  # at least a second
+    assert reference_seconds(40.0, requested_s=5.0) == 5.0
+    assert TrackerConfig().reference_window() == 60.0  # length unknown (an online tracker): the first minute
+    assert TrackerConfig(reference_max_s=30.0).reference_window(3600.0) == 30.0
+    assert TrackerConfig(reference_s=7.0).reference_window(3600.0) == 7.0
+
+
+def test_the_reference_is_measured_over_the_reference_window(tolerances):
+    t, near, far = noisy_series(40.0, seed=12, outlier_rate=0.0)
+    near[t >= 8.0] += 1.0  # everything after the first 8 s is shifted: only a 5 s window misses it
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=5.0), tolerances)
+    ref = tracker.reference_level()
+    np.testing.assert_allclose([ref["near"][a] for a in AXES], np.median(near[t < 5.0], axis=0), atol=0.1)
+
+
+# ----------------------------------------------------------------------------- detectors
+
+
+def test_transient_detector_reports_a_burst_once_it_has_stayed_below_threshold():
+    detector = TransientDetector(TransientConfig(clear_s=0.5, min_duration_s=0.5), n_channels=2)
+    assert detector.fit() is detector
+    threshold = np.array([1.0, 1.0])
+    bursts = []
+    for i in range(40):
+        t = i / FPS
+        amp = np.array([2.0 if 1.0 <= t < 2.0 else 0.1, 2.0 if t == 3.0 else 0.1])  # channel 1: one frame only
+        bursts += detector.update(t, amp, amp, threshold)
+    assert [(b.channel, b.start_s) for b in bursts] == [(0, 1.0)]
+    assert bursts[0].end_s == pytest.approx(1.9) and bursts[0].amp_max == 2.0
+    assert not detector.active.any()
+
+
+# ----------------------------------------------------------------------------- properties
+
+
+@settings(max_examples=60, deadline=None)
+@given(hnp.arrays(np.float64, hnp.array_shapes(min_dims=2, max_dims=2, max_side=9),
+                  elements=st.one_of(st.floats(-1e6, 1e6), st.just(np.nan))))
+def test_nanmedian_columns_is_numpys_nanmedian(a):
+    med, n = nanmedian_columns(a)
+    np.testing.assert_array_equal(n, np.isfinite(a).sum(axis=0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # numpy warns about all-NaN columns
+        expected = np.nanmedian(a, axis=0)
+    np.testing.assert_allclose(med, expected, rtol=1e-12, atol=1e-9, equal_nan=True)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.lists(st.floats(-3.0, 3.0), min_size=6, max_size=6), st.lists(st.floats(-3.0, 3.0), min_size=6, max_size=6),
+       st.integers(20, 400))
+def test_a_constant_signal_never_opens_an_episode(tolerances, near_value, far_value, frames):
+    t = np.arange(frames) / FPS
+    near = np.tile(near_value, (frames, 1))
+    far = np.tile(far_value, (frames, 1))
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=5.0), tolerances)
+    assert tracker.episodes == [] and tracker.alerts == [] and tracker.verdict() == "healthy"
+
+
+def _quantised(x: np.ndarray) -> np.ndarray:
+    return np.round(x * 1024.0) / 1024.0  # dyadic values: sums and differences stay exact
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**16), st.lists(st.integers(-64, 64), min_size=6, max_size=6))
+def test_shifting_every_input_by_a_constant_changes_nothing(tolerances, seed, shift_steps):
+    t, near, far = noisy_series(30.0, seed=seed)
+    add(near, far, YAW, np.where(t >= 12.0, 1.0, 0.0))
+    add(near, far, PITCH, damped_jitter(t, 20.0, 3.0, 1.5, 2.0))
+    near, far = _quantised(near), _quantised(far)
+    shift = np.array(shift_steps) / 32.0  # up to 2 display units, exact
+    a = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=8.0), tolerances)
+    b = DriftTracker.fit(t, near + shift, far + shift, TrackerConfig(reference_s=8.0), tolerances)
+    key = [(e.kind, e.axis, e.region, e.start_s, e.end_s, e.confirmed_s) for e in a.episodes]
+    assert key == [(e.kind, e.axis, e.region, e.start_s, e.end_s, e.confirmed_s) for e in b.episodes]
+    np.testing.assert_allclose([e.level for e in a.episodes], [e.level for e in b.episodes], atol=1e-9)
+    assert [(x.t_s, x.severity, x.axis) for x in a.alerts] == [(x.t_s, x.severity, x.axis) for x in b.alerts]
+    np.testing.assert_allclose(a.persistent_offset()[0], b.persistent_offset()[0], atol=1e-9)
