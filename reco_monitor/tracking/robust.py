@@ -19,6 +19,7 @@ __all__ = [
     "keep_count",
     "oscillation_amplitude",
     "Window",
+    "SettledLevel",
 ]
 
 #: sd of a median / sd of a mean of the same samples, Gaussian noise.
@@ -105,3 +106,68 @@ class Window:
     def array(self) -> np.ndarray:
         """(n, m) the rows in the window, oldest first."""
         return np.asarray(self.rows)
+
+
+class SettledLevel:
+    """Per channel, a winsorised running mean of the samples that restarts whenever the level leaves it.
+
+    Samples beyond ``clip_k`` noise sigmas of the running mean are clipped there; when the level (a trailing
+    median) leaves the mean by more than ``segment_k`` sigmas a new segment starts from the level window's
+    samples. The last segment that lasted at least ``hold_s`` is remembered, so that a short wobble at the end
+    of a log need not replace the level the camera sat at (:meth:`mean`).
+    """
+
+    def __init__(self, n_channels: int, segment_k: float, hold_s: float, clip_k: float = 3.0):
+        self.segment_k = segment_k
+        self.hold_s = hold_s
+        self.clip_k = clip_k
+        self._sum = np.zeros(n_channels)
+        self._n = np.zeros(n_channels)
+        self._t0 = np.full(n_channels, np.nan)  # when the current segment began
+        self._stable_sum = np.zeros(n_channels)
+        self._stable_n = np.zeros(n_channels)
+        self._stable_t0 = np.full(n_channels, np.nan)
+        self._stable_end = np.full(n_channels, np.nan)
+
+    def update(self, t: float, x: np.ndarray, level: np.ndarray, sigma_level: np.ndarray, sigma: np.ndarray,
+               window: Window) -> None:
+        """One frame: samples ``x``, ``level`` with its 1-sigma ``sigma_level``, per-sample noise ``sigma`` (each
+        (n_channels,), NaN where unknown) and the level's ``window`` (its samples start a new segment)."""
+        self._t0 = np.where(np.isnan(self._t0), t, self._t0)
+        have = self._n > 0
+        mean = np.where(have, self._sum / np.maximum(self._n, 1), np.nan)
+        clip = have & np.isfinite(sigma)
+        k = self.clip_k
+        x = np.where(clip, np.clip(x, mean - k * np.where(clip, sigma, 0), mean + k * np.where(clip, sigma, 0)), x)
+        ok = np.isfinite(x)
+        self._sum += np.where(ok, x, 0.0)
+        self._n += ok
+        mean = np.where(self._n > 0, self._sum / np.maximum(self._n, 1), np.nan)
+        spread = self.segment_k * np.sqrt(sigma_level**2 + sigma**2 / np.maximum(self._n, 1))
+        restart = np.isfinite(spread) & np.isfinite(level) & (np.abs(level - mean) > spread)
+        if restart.any():
+            held = restart & (t - self._t0 >= self.hold_s)
+            self._stable_sum = np.where(held, self._sum, self._stable_sum)
+            self._stable_n = np.where(held, self._n, self._stable_n)
+            self._stable_t0 = np.where(held, self._t0, self._stable_t0)
+            self._stable_end = np.where(held, t, self._stable_end)
+            w = window.array()
+            fin = np.isfinite(w)
+            self._sum = np.where(restart, np.where(fin, w, 0.0).sum(axis=0), self._sum)
+            self._n = np.where(restart, fin.sum(axis=0), self._n)
+            self._t0 = np.where(restart, window.t[0], self._t0)
+
+    def mean(self, ch: int, t_last: float | None, since_s: float = -math.inf) -> tuple[float, float]:
+        """(mean, samples) of channel ``ch`` at time ``t_last``; (NaN, 0) before any sample.
+
+        The current segment's, unless it is younger than ``hold_s`` and a segment that held at least that long
+        began at or after ``since_s`` and ended less than ``hold_s`` before ``t_last``.
+        """
+        n, total = self._n[ch], self._sum[ch]
+        recent = t_last is not None and t_last - self._stable_end[ch] < self.hold_s
+        young = t_last is not None and t_last - self._t0[ch] < self.hold_s
+        if young and recent and self._stable_n[ch] > 0 and self._stable_t0[ch] >= since_s:
+            n, total = self._stable_n[ch], self._stable_sum[ch]
+        if n <= 0:
+            return float("nan"), 0.0
+        return total / n, n

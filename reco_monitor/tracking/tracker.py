@@ -73,6 +73,7 @@ from reco_monitor.tracking.robust import (
     MAD_TO_SIGMA,
     MEDIAN_EFFICIENCY,
     MEDIAN_HALFNORMAL,
+    SettledLevel,
     Window,
     nanmedian_columns,
     oscillation_amplitude,
@@ -115,6 +116,7 @@ class TrackerConfig:
     level_noise_k: float = 5.0  # persistent threshold >= this many sigmas of (level - reference)
     band_k: float = 2.0  # onset: last time the level was within band_k sigmas of the reference
     segment_k: float = 4.0  # settled level restarts when the level leaves it by this many sigmas
+    settle_clip_k: float = 3.0  # settled level: samples are clipped this many noise sigmas from its mean
     clear_s: float = 1.0  # an unconfirmed excursion is dropped after this long back within tolerance
     warn_fraction: float = 1.0  # warn when the level passes this fraction of the persistent threshold ...
     warn_after_s: float = 2.0  # ... and stays beyond it this long (a brief wander of the level is not news)
@@ -277,15 +279,7 @@ class DriftTracker:
         self._prev_clean = np.full(_NCH, np.nan)
         self._last_beyond_t = np.full(_NCH, -math.inf)  # when each channel last stood out of the Hampel band
         self._n_level = np.zeros(_NCH, dtype=int)
-        # settled level (winsorised running mean that restarts on level changes)
-        self._seg_sum = np.zeros(_NCH)
-        self._seg_n = np.zeros(_NCH)
-        self._seg_t0 = np.full(_NCH, np.nan)  # when the current segment began
-        # the last segment that lasted at least hold_s (what a short wobble at the end must not replace)
-        self._stable_sum = np.zeros(_NCH)
-        self._stable_n = np.zeros(_NCH)
-        self._stable_t0 = np.full(_NCH, np.nan)
-        self._stable_end = np.full(_NCH, np.nan)
+        self._settle = SettledLevel(_NCH, c.segment_k, c.hold_s, c.settle_clip_k)
         # jitter RMS accumulators
         self._tr_sq = np.zeros(_NCH)
         self._tr_n = np.zeros(_NCH)
@@ -394,7 +388,7 @@ class DriftTracker:
         self._n_level = n_level
 
         # 3. settled level
-        self._update_segment(t, clean, level, sigma_level)
+        self._settle.update(t, clean, level, sigma_level, self._sigma, self._levelw)
 
         ok = np.isfinite(tr)
         warm = elapsed >= c.level_window_s
@@ -449,33 +443,6 @@ class DriftTracker:
             return np.full(_NCH, np.nan)
         return nanmedian_columns(np.asarray(self._ref_rows))[0]
 
-    def _update_segment(self, t: float, clean: np.ndarray, level: np.ndarray, sigma_level: np.ndarray) -> None:
-        c = self.config
-        self._seg_t0 = np.where(np.isnan(self._seg_t0), t, self._seg_t0)
-        have = self._seg_n > 0
-        mean = np.where(have, self._seg_sum / np.maximum(self._seg_n, 1), np.nan)
-        sig = self._sigma
-        x = clean
-        clip = have & np.isfinite(sig)
-        x = np.where(clip, np.clip(x, mean - 3 * np.where(clip, sig, 0), mean + 3 * np.where(clip, sig, 0)), x)
-        ok = np.isfinite(x)
-        self._seg_sum += np.where(ok, x, 0.0)
-        self._seg_n += ok
-        mean = np.where(self._seg_n > 0, self._seg_sum / np.maximum(self._seg_n, 1), np.nan)
-        spread = c.segment_k * np.sqrt(sigma_level**2 + sig**2 / np.maximum(self._seg_n, 1))
-        restart = np.isfinite(spread) & np.isfinite(level) & (np.abs(level - mean) > spread)
-        if restart.any():
-            held = restart & (t - self._seg_t0 >= c.hold_s)
-            self._stable_sum = np.where(held, self._seg_sum, self._stable_sum)
-            self._stable_n = np.where(held, self._seg_n, self._stable_n)
-            self._stable_t0 = np.where(held, self._seg_t0, self._stable_t0)
-            self._stable_end = np.where(held, t, self._stable_end)
-            w = self._levelw.array()
-            fin = np.isfinite(w)
-            self._seg_sum = np.where(restart, np.where(fin, w, 0.0).sum(axis=0), self._seg_sum)
-            self._seg_n = np.where(restart, fin.sum(axis=0), self._seg_n)
-            self._seg_t0 = np.where(restart, self._levelw.t[0], self._seg_t0)
-
     def _settled(self, ch: int, since_s: float = -math.inf) -> tuple[float, float]:
         """Settled level minus reference of channel ``ch`` and its 1-sigma uncertainty.
 
@@ -483,15 +450,9 @@ class DriftTracker:
         began at or after ``since_s`` (the episode's onset) and ended less than ``hold_s`` ago: a wobble at the
         end of a log then does not replace the level the camera sat at.
         """
-        n, total = self._seg_n[ch], self._seg_sum[ch]
-        hold = self.config.hold_s
-        recent = self._t_last is not None and self._t_last - self._stable_end[ch] < hold
-        young = self._t_last is not None and self._t_last - self._seg_t0[ch] < hold
-        if young and recent and self._stable_n[ch] > 0 and self._stable_t0[ch] >= since_s:
-            n, total = self._stable_n[ch], self._stable_sum[ch]
+        mean, n = self._settle.mean(ch, self._t_last, since_s)
         if n <= 0:
             return float("nan"), float("nan")
-        mean = total / n
         sig = self._sigma[ch] if np.isfinite(self._sigma[ch]) else 0.0
         return float(mean - self._ref[ch]), float(math.hypot(sig / math.sqrt(n), self._ref_sigma[ch]))
 
