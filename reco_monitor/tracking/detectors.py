@@ -28,6 +28,7 @@ __all__ = [
     "PersistentConfig",
     "Confirmation",
     "PersistentDetector",
+    "TrackerAlert",
     "AlertConfig",
     "AlertRules",
 ]
@@ -316,6 +317,18 @@ class PersistentDetector:
 # ----------------------------------------------------------------------------- alerts
 
 
+@dataclass
+class TrackerAlert:
+    """One alert (a line of alerts.jsonl; the replay adds the camera and the corrected extrinsic)."""
+
+    t_s: float
+    severity: str  # warn | recalibrate
+    axis: str
+    magnitude: float  # signed level minus reference at t_s, display units
+    unit: str
+    message: str
+
+
 @dataclass(frozen=True)
 class AlertConfig:
     warn_fraction: float  # warn when the level passes this fraction of the persistent threshold ...
@@ -325,28 +338,25 @@ class AlertConfig:
 
 
 class AlertRules:
-    """Per axis: one *recalibrate* alert per confirmed persistent episode, at most one *warn* per excursion.
+    """Per axis: one *recalibrate* alert per confirmed persistent episode, at most one *warn* per excursion;
+    ``tolerances`` (axis -> display units) are quoted in the messages."""
 
-    ``alert_type`` builds the alerts (the tracker's TrackerAlert: t_s, severity, axis, magnitude, unit, message).
-    """
-
-    def __init__(self, config: AlertConfig, tolerances: Mapping[str, float], alert_type, n_axes: int = _NA):
+    def __init__(self, config: AlertConfig, tolerances: Mapping[str, float], n_axes: int = _NA):
         self.config = config
         self.tolerances = dict(tolerances)
-        self.alert_type = alert_type
         self.n_axes = n_axes
         self.fit()
 
     def fit(self) -> "AlertRules":
         """Start (again) with no alerts."""
-        self._alerts: list = []
+        self._alerts: list[TrackerAlert] = []
         self._warned = np.zeros(self.n_axes, dtype=bool)
         self._over_since: dict[int, float] = {}  # axis -> since when its level is beyond the warn threshold
         self._last_warn_level = np.full(self.n_axes, np.nan)
         return self
 
     @property
-    def alerts(self) -> list:
+    def alerts(self) -> list[TrackerAlert]:
         """Every alert so far, in time order."""
         return self._alerts
 
@@ -357,7 +367,7 @@ class AlertRules:
         name = AXES[confirmation.episode.axis]
         unit = AXIS_UNITS[name]
         dev = confirmation.deviation
-        self._alerts.append(self.alert_type(
+        self._alerts.append(TrackerAlert(
             t_s=t, severity="recalibrate", axis=name, magnitude=float(dev), unit=unit,
             message=(f"{name} moved {dev:+.3g} {unit} from the reference since {confirmation.episode.start_s:.1f} s "
                      f"(tolerance {self.tolerances[name]:.3g} {unit}, held {self.config.hold_s:g} s): recalibrate"),
@@ -382,7 +392,7 @@ class AlertRules:
                     name = AXES[axis]
                     unit = AXIS_UNITS[name]
                     dv = deviation[ch]
-                    self._alerts.append(self.alert_type(
+                    self._alerts.append(TrackerAlert(
                         t_s=t, severity="warn", axis=name, magnitude=float(dv), unit=unit,
                         message=(f"{name} level {dv:+.3g} {unit} from the reference ({REGIONS[ch // self.n_axes]}), "
                                  f"beyond {c.warn_fraction * threshold[ch]:.3g} {unit}; not yet confirmed"),

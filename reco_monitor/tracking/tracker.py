@@ -65,6 +65,7 @@ from reco_monitor.tracking.detectors import (
     PersistentConfig,
     PersistentDetector,
     RegionEpisode,
+    TrackerAlert,
     TransientConfig,
     TransientDetector,
     confidence,
@@ -174,18 +175,6 @@ class TrackedEpisode:
         return AXIS_UNITS[self.axis]
 
 
-@dataclass
-class TrackerAlert:
-    """One alert (a line of alerts.jsonl; the replay adds the camera and the corrected extrinsic)."""
-
-    t_s: float
-    severity: str  # warn | recalibrate
-    axis: str
-    magnitude: float  # signed level minus reference at t_s, display units
-    unit: str
-    message: str
-
-
 _OUTPUT_BLOCK_ROWS = 1024
 
 
@@ -291,7 +280,7 @@ class DriftTracker:
         # detectors on the near and far channels, and the episodes they found (in the order found)
         self._transient = TransientDetector(c.transient(), _DETECT)
         self._persistent = PersistentDetector(c.persistent(), _NA)
-        self._alert_rules = AlertRules(c.alert(), self.tolerances, TrackerAlert, _NA)
+        self._alert_rules = AlertRules(c.alert(), self.tolerances, _NA)
         self._raw_episodes: list[RegionEpisode] = []
 
     # ------------------------------------------------------------------ construction helpers
