@@ -19,9 +19,10 @@ unchanged, and RECO always runs (its detections are an output, and they mask mov
   reference window, weighed by their measured uncertainties (:class:`~reco_monitor.estimators.FusedEstimator`,
   tuned by ``ReplayOptions.fusion``).
 
-The reference window is the tracker's (``ReplayOptions.reference_s``; ``monitor_log`` passes its own, and
-without one it is ``min(60 s, a quarter of the log)``). A resumed run with a classical estimator recomputes
-every frame: its offsets are relative to the first frame, which a resumed run has not decoded.
+The reference window is the tracker's (``replay_frames(reference_s=...)``, which ``monitor_log`` resolves once
+per run; without one, :func:`reco_monitor.tracking.reference_seconds` of the log's duration). A resumed run
+with a classical estimator recomputes every frame: its offsets are relative to the first frame, which a
+resumed run has not decoded.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from reco_monitor.heap import release_free_heap
 from reco_monitor.logs.reader import LogFrame, LogReader
 from reco_monitor.pipeline import PRECOMPUTED, PipelineConfig, frame_batches, in_background, inferred_batches, setting
 from reco_monitor.tables import DISPLAY_NAMES, detections_table, estimates_table
+from reco_monitor.tracking import reference_seconds
 
 __all__ = ["ReplayOptions", "FrameResult", "CameraRun", "LogRun", "replay_frames", "load_replay_model", "DISPLAY_NAMES",
            "ESTIMATORS"]
@@ -57,7 +59,6 @@ ESTIMATORS: tuple[str, ...] = ("reco", "homography", "fused")
 
 @dataclass
 class ReplayOptions:
-    checkpoint: Path | None = None  # None: the bundled default model
     camera: str | None = None
     topic: str | None = None
     start_s: float | None = None
@@ -65,10 +66,8 @@ class ReplayOptions:
     batch_size: int = 8
     prefetch_batches: int = 4
     threads: int | None = None  # torch threads while the replay runs (None: as set, by load_replay_model)
-    maps_every: int = 10  # log displacement maps to Rerun every N frames per camera
     variant: str | None = None
     estimator: str = "fused"  # "reco" | "homography" | "fused" (see the module docstring)
-    reference_s: float | None = None  # fused: RECO's reference window (None: min(60 s, a quarter of the log))
     homography: HomographyConfig | None = None  # None: HomographyConfig() defaults
     fusion: FusionConfig | None = None  # "homography" / "fused": masks and weights (None: FusionConfig() defaults)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)  # threads and priorities
@@ -130,14 +129,6 @@ class LogRun:
         return detections_table(self._blocks())
 
 
-def _reference_window(options: ReplayOptions, reader: LogReader) -> float:
-    if options.reference_s is not None:
-        return float(options.reference_s)
-    from reco_monitor.monitor import reference_seconds  # the tracker's default window
-
-    return reference_seconds(reader.duration_s)
-
-
 def replay_frames(
     reader: LogReader,
     model: RECO,
@@ -146,6 +137,7 @@ def replay_frames(
     on_progress: Callable[[int, int | None], None] | None = None,
     precomputed: dict[tuple[str, int], FrameResult] | None = None,
     rows: list[FrameResult] | None = None,
+    reference_s: float | None = None,
 ) -> LogRun:
     """Run the model over every frame of an open log, in log-time order.
 
@@ -153,6 +145,8 @@ def replay_frames(
     the log yields exactly one result, ``status`` "ok" or the reason it was skipped. ``precomputed`` results
     (camera, frame index) of an interrupted run are used as they are, without decoding or inference.
     ``rows`` (appended to as the run goes) lets a caller save partial results if the run is interrupted.
+    ``reference_s``: the tracker's reference window, over which the fused estimator measures RECO's reference
+    level and noise (None: :func:`reco_monitor.tracking.reference_seconds` of the log's duration).
     """
     precomputed = precomputed or {}
     classical = options.estimator != "reco"
@@ -160,7 +154,7 @@ def replay_frames(
         precomputed = {}
     states: dict[str, FusedEstimator] = {}
     pipe = options.pipeline
-    reference_s = _reference_window(options, reader) if classical else 0.0
+    reference_s = reference_seconds(reader.duration_s, reference_s) if classical else 0.0
     estimator_seconds = 0.0
     cameras = {c.name: CameraRun(c.name) for c in reader.cameras}
     expected = sum((c.image_count or 0) for c in reader.cameras) or None
