@@ -8,9 +8,11 @@ import click
 
 from reco.model.config import PRECISIONS
 from reco_monitor import __version__
+from reco_monitor.monitor import MonitorOptions
+from reco_monitor.replay import ESTIMATORS, ReplayOptions
+from reco_monitor.tracking import TrackerConfig
 
-#: reco_monitor.replay.ESTIMATORS, spelled out so that the CLI starts without importing torch and OpenCV.
-ESTIMATOR_CHOICES = ("reco", "homography", "fused")
+# The options' defaults are the library's config dataclasses' own, read here, never restated.
 
 
 class UserError(click.ClickException):
@@ -351,25 +353,27 @@ def _print_summary(summary: dict) -> None:
               help="Address --serve listens on. Default 127.0.0.1 (this machine only); 0.0.0.0 exposes the "
                    "camera images to the network, on purpose.")
 @click.option("--no-rerun", is_flag=True, help="No Rerun recording at all.")
-@click.option("--maps-every", type=click.IntRange(0), default=10, show_default=True,
+@click.option("--maps-every", type=click.IntRange(0), default=MonitorOptions.maps_every, show_default=True,
               help="Log the BEV displacement maps every N frames per camera (0: never).")
 @click.option("--reference-s", type=float, default=None,
               help="Reference window in seconds from the start (default: the first minute, or a quarter of a "
                    "log shorter than four minutes).")
 @click.option("--reference", "reference_path", type=click.Path(dir_okay=False), default=None,
               help="Take each camera's reference level from an earlier run's summary.json instead.")
-@click.option("--tolerance-m", type=float, default=0.3, show_default=True,
+@click.option("--tolerance-m", type=float, default=TrackerConfig.displacement_m, show_default=True,
               help="Tolerance: metres of ground displacement at --range-m, converted per axis.")
-@click.option("--range-m", type=float, default=50.0, show_default=True, help="Working range for the tolerance.")
-@click.option("--hold-s", type=float, default=5.0, show_default=True,
+@click.option("--range-m", type=float, default=TrackerConfig.range_m, show_default=True,
+              help="Working range for the tolerance.")
+@click.option("--hold-s", type=float, default=TrackerConfig.hold_s, show_default=True,
               help="A shift is persistent once it stays beyond tolerance this long.")
-@click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True)
+@click.option("--batch-size", type=click.IntRange(1), default=ReplayOptions.batch_size, show_default=True,
+              help="Frames per network batch.")
 @click.option("--threads", type=click.IntRange(1), default=None, help="Torch threads (default: the checkpoint's).")
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
               help="Convolutions in bfloat16 (about 2x faster where the CPU has AMX / AVX-512 BF16; the pose "
                    "heads stay float32) or float32. auto: bfloat16 where native.")
 @click.option("--score", is_flag=True, help="Score against the log's ground truth (simulated logs) too.")
-@click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default=None,
+@click.option("--estimator", type=click.Choice(ESTIMATORS), default=None,
               help="Offsets from RECO alone (fastest; the bundled model confuses pitch and height), from a "
                    "reference-frame homography (RECO's detections mask moving objects), or both fused per "
                    "axis by their uncertainties. Default: fused; reco with --reference.")
@@ -397,11 +401,9 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
 
     from reco.model.checkpoint import CheckpointError
     from reco_monitor.logs import LogError
-    from reco_monitor.monitor import MonitorOptions
     from reco_monitor.outputs import OutputError, plan_runs, reference_from_summary, replay_to_dir
-    from reco_monitor.replay import ReplayOptions, load_replay_model
+    from reco_monitor.replay import load_replay_model
     from reco_monitor.rerun_log import RerunSink
-    from reco_monitor.tracking import TrackerConfig
 
     paths = [Path(p) for p in logs] or _bundled_recordings()
     if not paths:
@@ -623,7 +625,7 @@ def _print_fleet(table) -> None:
 @click.option("--no-rerun", is_flag=True, help="No Rerun recordings.")
 @click.option("--overwrite", is_flag=True, help="Replace results already in the fleet folder.")
 @click.option("--threads", type=click.IntRange(1), default=1, show_default=True, help="Torch threads per worker.")
-@click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="fused", show_default=True,
+@click.option("--estimator", type=click.Choice(ESTIMATORS), default=ReplayOptions.estimator, show_default=True,
               help="As in reco-monitor replay.")
 @click.option("-q", "--quiet", is_flag=True, help="No line per finished job.")
 def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_rerun, overwrite, threads,
@@ -638,8 +640,6 @@ def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_reru
     input.
     """
     from reco_monitor.fleet import SUMMARY_CSV, SUMMARY_PARQUET, FleetError, run_fleet
-    from reco_monitor.monitor import MonitorOptions
-    from reco_monitor.replay import ReplayOptions
 
     if address and engine != "ray":
         raise UserError("--address needs --engine ray")
@@ -686,7 +686,6 @@ def compare(checkpoint, estimators, out, scenario_paths, threads, quiet) -> None
 
     from reco.model.checkpoint import CheckpointError
     from reco_monitor.compare import compare_estimators, format_comparison, write_comparison
-    from reco_monitor.replay import ESTIMATORS
     from reco_monitor.scenario import ScenarioError, load_scenario
 
     names = [e.strip() for e in estimators.split(",") if e.strip()]

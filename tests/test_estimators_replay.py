@@ -115,10 +115,6 @@ def test_the_default_estimator_is_fused_and_the_model_offsets_are_kept(runs, mod
         np.testing.assert_allclose(fused[[f"reco_{c}" for c in columns]].to_numpy(), est[columns].to_numpy())
     with pytest.raises(ValueError, match="estimator"):
         ReplayOptions(estimator="magic")
-    from reco_monitor.cli import ESTIMATOR_CHOICES
-    from reco_monitor.replay import ESTIMATORS
-
-    assert ESTIMATOR_CHOICES == ESTIMATORS  # the CLI's copy, kept free of the torch import
 
 
 def test_detection_masks_are_capped_and_projected():
