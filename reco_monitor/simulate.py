@@ -11,6 +11,11 @@ the unit believes in, as a real roadside unit would. What is written, at each fr
 3. the ground truth of each camera: the true offset from the calibration in force (degrees / metres) with
    the episodes in progress, and the 3D boxes of the traffic.
 
+With ``bag_folder=True`` the log is a ROS 2 bag folder (``metadata.yaml`` beside ``<name>_0.mcap``), as
+``ros2 bag record -s mcap`` writes it. With ``transform_chain="mount"`` each camera hangs under a two-link
+tree, ``ego -> <camera>_mount`` (the mount at the camera's optical centre, axes of ego) and
+``<camera>_mount -> <camera>``, whose product is the camera's extrinsic (:data:`TRANSFORM_CHAINS`).
+
 Log times start at :data:`BASE_TIME_NS` (fixed, so the output is byte-for-byte deterministic for a given
 scenario, seed and options). The scenario TOML is stored in the metadata record ``scenario``
 (key ``toml``), and every camera's episode list in the record ``episodes`` (one JSON list per camera).
@@ -18,8 +23,10 @@ scenario, seed and options). The scenario TOML is stored in the metadata record 
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -30,13 +37,16 @@ import torch
 
 from reco.geometry import apply_offset, relative_offset
 from reco_monitor import __version__
+from reco_monitor.logs.bags import write_bag_metadata
 from reco_monitor.logs.writer import COMPRESSIONS, ENCODINGS, LogWriter
 from reco_monitor.scenario import Scenario
 
-__all__ = ["BASE_TIME_NS", "SimulationResult", "simulate", "encode_image"]
+__all__ = ["BASE_TIME_NS", "TRANSFORM_CHAINS", "SimulationResult", "simulate", "encode_image"]
 
 #: Log time of the first frame: 2026-01-01T00:00:00Z.
 BASE_TIME_NS = 1_767_225_600 * 1_000_000_000
+#: How each camera's extrinsic is published: "direct" (ego -> camera) or "mount" (ego -> mount -> camera).
+TRANSFORM_CHAINS = ("direct", "mount")
 
 
 @dataclass(frozen=True)
@@ -85,6 +95,8 @@ def simulate(
     chunk_duration_s: float = 1.0,
     progress: Callable[[int, int], None] | None = None,
     world_factory: Callable[[Any, tuple[int, int]], Any] | None = None,
+    bag_folder: bool = False,
+    transform_chain: str = "direct",
 ) -> SimulationResult:
     """Render a scenario into an MCAP log.
 
@@ -100,6 +112,8 @@ def simulate(
         progress: called as ``progress(frames_done, frames_total)`` after every frame time (all cameras).
         world_factory: ``(CameraScenario, (width, height)) -> world`` with ``K``, ``T_nominal`` and
             ``render(time_s, offset_true)``; default the synthetic world of ``reco.data.synthetic``.
+        bag_folder: write a ROS 2 bag folder at ``out_path`` (encoding "ros2"; the folder must not exist).
+        transform_chain: "direct" or "mount" (see the module docstring).
 
     Returns:
         a :class:`SimulationResult`.
@@ -112,9 +126,21 @@ def simulate(
         raise ValueError(f"jpeg_quality must be in 1..100, got {jpeg_quality}")
     if republish_s is not None and republish_s <= 0:
         raise ValueError(f"republish_s must be positive or None, got {republish_s}")
+    if transform_chain not in TRANSFORM_CHAINS:
+        raise ValueError(f"unknown transform chain {transform_chain!r}; use one of {', '.join(TRANSFORM_CHAINS)}")
+    if bag_folder and encoding != "ros2":
+        raise ValueError(f"a ROS 2 bag folder holds ROS 2 messages: use encoding 'ros2', not {encoding!r}")
     factory = world_factory or _default_world_factory
     out = Path(out_path)
     part = out.with_name(out.name + ".part")
+    if bag_folder:
+        if out.exists():
+            raise FileExistsError(errno.EEXIST, "exists; a bag folder is not overwritten", str(out))
+        shutil.rmtree(part, ignore_errors=True)
+        part.mkdir(parents=True)
+        part_file = part / f"{out.name}_0.mcap"
+    else:
+        part_file = part
     n = scenario.n_frames
     times_ns = [BASE_TIME_NS + int(round(i * 1e9 / scenario.fps)) for i in range(n)]
     cams = []
@@ -126,19 +152,37 @@ def simulate(
     republish_every = None if republish_s is None else max(1, int(round(republish_s * scenario.fps)))
 
     try:
-        messages = _write(scenario, part, cams, times_ns, encoding, compression, jpeg_quality, image_format,
-                          republish_every, chunk_duration_s, progress)
+        messages = _write(scenario, part_file, cams, times_ns, encoding, compression, jpeg_quality, image_format,
+                          republish_every, chunk_duration_s, progress, transform_chain)
+        if bag_folder:
+            write_bag_metadata(part, [(part_file.name, times_ns[0], times_ns[-1], messages)])
     except BaseException:
-        part.unlink(missing_ok=True)  # no half-written log left behind (Ctrl-C included)
+        if bag_folder:
+            shutil.rmtree(part, ignore_errors=True)
+        else:
+            part.unlink(missing_ok=True)  # no half-written log left behind (Ctrl-C included)
         raise
     os.replace(part, out)
+    size = sum(f.stat().st_size for f in out.iterdir()) if bag_folder else out.stat().st_size
     return SimulationResult(out, scenario, encoding, compression, tuple(c.name for c in scenario.cameras), n,
-                            out.stat().st_size, messages)
+                            size, messages)
+
+
+def _mount_links(camera: str, T: np.ndarray) -> list[tuple[str, str, np.ndarray]]:
+    """``ego -> <camera>_mount -> <camera>`` for extrinsic ``T`` (4, 4): the mount at the optical centre with
+    the ego frame's axes, so that ``T_mount_cam @ T_ego_mount == T``."""
+    mount = f"{camera}_mount"
+    centre = -T[:3, :3].T @ T[:3, 3]
+    T_ego_mount = np.eye(4)
+    T_ego_mount[:3, 3] = -centre
+    T_mount_cam = T.copy()
+    T_mount_cam[:3, 3] = T[:3, 3] + T[:3, :3] @ centre  # T @ inv(T_ego_mount)
+    return [("ego", mount, T_ego_mount), (mount, camera, T_mount_cam)]
 
 
 def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], encoding: str, compression: str,
            jpeg_quality: int, image_format: str, republish_every: int | None, chunk_duration_s: float,
-           progress: Callable[[int, int], None] | None) -> int:
+           progress: Callable[[int, int], None] | None, transform_chain: str = "direct") -> int:
     n = len(times_ns)
     with LogWriter(part, encoding=encoding, compression=compression, chunk_duration_s=chunk_duration_s) as writer:
         writer.add_metadata("scenario", {"toml": scenario.text, "name": scenario.name, "source": scenario.source,
@@ -163,7 +207,9 @@ def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], enco
                 if republish or i in changes:
                     nominal_now[cam.name] = apply_offset(T0, torch.from_numpy(timeline.nominal_rad_m(i))).numpy()
                     writer.write_calibration(t_ns, cam.name)
-            if nominal_now:  # one transforms message for every camera due
+            if nominal_now and transform_chain == "mount":
+                writer.write_links(t_ns, [link for name, T in nominal_now.items() for link in _mount_links(name, T)])
+            elif nominal_now:  # one transforms message for every camera due
                 writer.write_transform(t_ns, list(nominal_now), T_nominal=nominal_now)
             for cam, world, timeline, T0, _ in cams:
                 offset_render = timeline.offset_rad_m(i)

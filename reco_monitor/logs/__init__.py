@@ -8,6 +8,7 @@ cameras are found and paired with their calibration, and how damaged and hostile
 from reco_monitor.logs.reader import (
     STATUS_NO_CALIBRATION,
     STATUS_NO_TRANSFORM,
+    STATUS_NO_TRANSFORM_CHAIN,
     STATUS_IMAGE_TOO_LARGE,
     STATUS_OK,
     CameraInfo,
@@ -35,6 +36,7 @@ __all__ = [
     "STATUS_OK",
     "STATUS_NO_CALIBRATION",
     "STATUS_NO_TRANSFORM",
+    "STATUS_NO_TRANSFORM_CHAIN",
     "STATUS_IMAGE_TOO_LARGE",
     "ReaderLimits",
 ]

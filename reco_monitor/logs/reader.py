@@ -65,12 +65,14 @@ from reco_monitor.logs.messages import (
     offset_truth,
     transform_items,
 )
+from reco_monitor.logs.transforms import Chain, TransformTree, is_static_topic
 from reco_monitor.logs.salvage import DAMAGE_ERRORS, MAGIC, LinearScan, read_chunk_problem
 from reco_monitor.logs.types import (
     DEFAULT_LIMITS,
     STATUS_IMAGE_TOO_LARGE,
     STATUS_NO_CALIBRATION,
     STATUS_NO_TRANSFORM,
+    STATUS_NO_TRANSFORM_CHAIN,
     STATUS_OK,
     CameraInfo,
     ChannelInfo,
@@ -94,6 +96,7 @@ __all__ = [
     "STATUS_OK",
     "STATUS_NO_CALIBRATION",
     "STATUS_NO_TRANSFORM",
+    "STATUS_NO_TRANSFORM_CHAIN",
     "STATUS_IMAGE_TOO_LARGE",
 ]
 
@@ -113,6 +116,21 @@ class _Tf:
     t_ns: int
     T: np.ndarray
     parent: str
+    static: bool = False
+
+
+@dataclass
+class _FrameState:
+    """What pairing carries from message to message (and from file to file of a bag): the calibrations in
+    force, the transform tree, and the frames counted per camera."""
+
+    cal: dict[str, _Cal]
+    tree: TransformTree
+    counters: dict[str, int]
+
+    @classmethod
+    def empty(cls) -> "_FrameState":
+        return cls({}, TransformTree(), defaultdict(int))
 
 
 class LogReader:
@@ -135,10 +153,16 @@ class LogReader:
     """
 
     def __init__(self, path: Path, camera: str | None, topic: str | None, start_s: float | None,
-                 end_s: float | None, limits: ReaderLimits = DEFAULT_LIMITS):
+                 end_s: float | None, limits: ReaderLimits = DEFAULT_LIMITS, ego_frame: str | None = None,
+                 part_of_bag: bool = False):
         self.path = path
         self.name = path.name
         self.limits = limits
+        self.ego_frame = ego_frame or None
+        self._part_of_bag = part_of_bag  # a file of a bag folder: cameras may get their state from other files
+        self._roots: dict[str, str] = {}
+        self._bag_start_ns: int | None = None
+        self._chain_warned: set[str] = set()
         self.ignored_transforms = 0
         self._truncated_messages: set[tuple[int, int]] = set()
         self.warnings: list[str] = []
@@ -187,11 +211,14 @@ class LogReader:
         """Yield the selected cameras' frames in the time window, lazily, in log-time order."""
         self.frames_yielded = 0
         self.frames_unusable = 0
+        yield from self._iter_frames(_FrameState.empty())
+
+    def _iter_frames(self, state: _FrameState) -> Iterator[LogFrame]:
         with open(self.path, "rb") as f:
             if self.used_summary:
-                yield from self._frames(self._summary_messages(f))
+                yield from self._frames(self._summary_messages(f, state), state)
             else:
-                yield from self._frames(self._scan_messages(f))
+                yield from self._frames(self._scan_messages(f), state)
 
     def __enter__(self) -> "LogReader":
         return self
@@ -311,7 +338,8 @@ class LogReader:
                 break
         for schema, ch, message in first_messages([c.topic for c in self._transform_channels]):
             self._note_transform(decoders, schema, ch, message)
-            if needed_tf <= set(self._first_tf):
+            if needed_tf <= set(self._first_tf) and all(
+                    isinstance(self._open_chain(frame_id), Chain) for frame_id in needed_tf):
                 break
         self._make_cameras()
 
@@ -324,6 +352,7 @@ class LogReader:
         self._first_images: dict[int, tuple[str, str, tuple[int, int] | None]] = {}
         self._first_cal: dict[str, tuple[str, _Cal]] = {}
         self._first_tf: dict[str, tuple[str, str, _Tf]] = {}
+        self._open_tree = TransformTree()
         for schema, channel, message in scan.messages():
             counts[channel.id] += 1
             start_ns = message.log_time if start_ns is None else min(start_ns, message.log_time)
@@ -381,6 +410,7 @@ class LogReader:
             self._first_images = {}
             self._first_cal = {}
             self._first_tf = {}
+            self._open_tree = TransformTree()
         for cid in sorted(self._channels):
             ch = self._channels[cid]
             schema = self._schemas.get(ch.schema_id)
@@ -443,6 +473,11 @@ class LogReader:
         for child, tf in self._transforms_from(msg, channel, message.log_time):
             if child not in self._first_tf:
                 self._first_tf[child] = (channel.topic, schema.name if schema is not None else "", tf)
+                self._open_tree.add(tf.parent, child, tf.T, tf.t_ns, static=True)  # the first value of each link
+
+    def _open_chain(self, frame_id: str) -> Chain | str:
+        """The chain to ``frame_id`` from the first transform of each link (what ``info`` shows)."""
+        return self._open_tree.lookup(self._open_tree.root_for(frame_id, self.ego_frame), frame_id)
 
     def _calibration_from(self, msg: Any, channel: Channel, t_ns: int) -> tuple[str, _Cal] | None:
         try:
@@ -479,7 +514,7 @@ class LogReader:
                 self._warn(f"{self.name}: transform {parent} -> {child} on {channel.topic} has a rotation that is "
                            f"not a unit quaternion (norm {np.linalg.norm(q):.3f}); skipped")
                 continue
-            out.append((child, _Tf(t_ns, extrinsic_from_pose(t, q), parent)))
+            out.append((child, _Tf(t_ns, extrinsic_from_pose(t, q), parent, is_static_topic(channel.topic))))
         return out
 
     def _make_cameras(self) -> None:
@@ -510,10 +545,15 @@ class LogReader:
             if frame_id in self._first_tf:
                 topic, schema_name, tf = self._first_tf[frame_id]
                 cam.transform_topics = (topic,) + tuple(t for t in cam.transform_topics if t != topic)
-                cam.T_nominal, cam.parent_frame = tf.T, tf.parent
-                cam.first_transform_s = (tf.t_ns - self.start_ns) / 1e9
                 cam.transform_source = f"{topic} ({schema_name})"
                 cam.transform_count = self._count_topic(topic)
+                chain = self._open_chain(frame_id)
+                if isinstance(chain, Chain):
+                    cam.T_nominal, cam.parent_frame, cam.transform_chain = chain.T, chain.frames[0], chain.frames
+                    cam.first_transform_s = (chain.t_ns - self.start_ns) / 1e9
+                    self._roots[frame_id] = chain.frames[0]
+                else:
+                    cam.parent_frame, cam.transform_problem = tf.parent, chain
             gt_offset = self._gt_channels.get((frame_id, "offset"))
             gt_boxes = self._gt_channels.get((frame_id, "boxes"))
             cam.offset_topic = gt_offset.topic if gt_offset is not None else None
@@ -543,6 +583,9 @@ class LogReader:
             if not selected:
                 names = ", ".join(c.name for c in self.all_cameras)
                 raise self._fail(f"no camera {camera!r} (cameras: {names})")
+        if self._part_of_bag:  # the bag selects, and checks calibrations and extrinsics across its files
+            self.cameras = selected
+            return
         for cam in selected:
             if cam.K is None:
                 if not self._calibration_channels:
@@ -550,13 +593,22 @@ class LogReader:
                                      f"foxglove.CameraCalibration or sensor_msgs/msg/CameraInfo channel")
                 raise self._fail(f"camera {cam.name!r} ({cam.image_topic}) has no calibration: no "
                                  f"CameraCalibration/CameraInfo with frame_id {cam.frame_id!r}")
-            if cam.T_nominal is None:
+            if cam.frame_id not in self._first_tf:
                 raise self._fail(f"camera {cam.name!r} ({cam.image_topic}) has no extrinsic: no FrameTransform/"
-                                 f"TFMessage from {S.EGO_FRAME!r} to {cam.frame_id!r}")
-            if cam.parent_frame != S.EGO_FRAME:
-                self._warn(f"{self.name}: the transform of camera {cam.name!r} has parent {cam.parent_frame!r}, "
-                           f"not {S.EGO_FRAME!r}; it is taken as the camera's ground frame")
+                                 f"TFMessage from {self.ego_frame or S.EGO_FRAME!r} to {cam.frame_id!r}")
+            if cam.transform_problem is not None:  # a per-camera skip: its frames say why
+                self._warn_chain(cam, cam.transform_problem)
         self.cameras = selected
+
+    def _warn_chain(self, cam: CameraInfo, reason: str) -> None:
+        if cam.name not in self._chain_warned:
+            self._chain_warned.add(cam.name)
+            self._warn(f"{self.name}: {cam.name}: {reason}; its frames are skipped ({STATUS_NO_TRANSFORM_CHAIN})")
+
+    @property
+    def _origin_ns(self) -> int:
+        """Log time that ``t_s`` and the window count from: this file's start, or its bag's."""
+        return self.start_ns if self._bag_start_ns is None else self._bag_start_ns
 
     def _resolve_window(self, start_s: float | None, end_s: float | None) -> None:
         if start_s is not None and not math.isfinite(start_s):
@@ -566,8 +618,9 @@ class LogReader:
         if start_s is not None and end_s is not None and end_s <= start_s:
             raise self._fail(f"the end of the window ({end_s:g} s) is not after its start ({start_s:g} s)")
         self.start_s, self.end_s = start_s, end_s
-        self._window_start_ns = None if not start_s or start_s <= 0 else self.start_ns + int(round(start_s * 1e9))
-        self._window_end_ns = None if end_s is None else self.start_ns + int(round(end_s * 1e9))
+        origin = self._origin_ns
+        self._window_start_ns = None if not start_s or start_s <= 0 else origin + int(round(start_s * 1e9))
+        self._window_end_ns = None if end_s is None else origin + int(round(end_s * 1e9))
 
     # ------------------------------------------------------------------ iteration
 
@@ -578,14 +631,15 @@ class LogReader:
         gt = sorted({ch.topic for (cam, _), ch in self._gt_channels.items() if cam in frame_ids})
         return images, state, gt
 
-    def _summary_messages(self, f: io.BufferedReader) -> Iterator[tuple[Schema | None, Channel, Message] | None]:
+    def _summary_messages(self, f: io.BufferedReader,
+                          carried: _FrameState) -> Iterator[tuple[Schema | None, Channel, Message] | None]:
         """Messages through the index: state priming (latest calibration/transform before the window), then the window."""
         images, state, gt = self._topics()
         start, end = self._window_start_ns, self._window_end_ns
         if start is not None and state:
             needed = {c.frame_id for c in self.cameras}
-            have_cal: set[str] = set()
-            have_tf: set[str] = set()
+            have_cal: set[str] = {frame_id for frame_id in needed if frame_id in carried.cal}
+            have_tf = TransformTree()  # the latest value of each link before the window (newest come first)
             primed: list[tuple[Schema | None, Channel, Message]] = []
             decoders = Decoders()
             reader = self._seeking(f)
@@ -594,7 +648,9 @@ class LogReader:
                 for schema, channel, message in reader.iter_messages(topics=state, ending_before=start, reverse=True):
                     primed.append((schema, channel, message))
                     self._prime_bookkeeping(decoders, schema, channel, message, have_cal, have_tf)
-                    if needed <= have_cal and needed <= have_tf:
+                    if needed <= have_cal and all(
+                            isinstance(self._chain(have_tf, frame_id, None), Chain)
+                            or isinstance(self._chain(carried.tree, frame_id, None), Chain) for frame_id in needed):
                         break
             except DAMAGE_ERRORS as exc:
                 self._damage_in_summary_mode(f, exc, None)
@@ -615,7 +671,7 @@ class LogReader:
             yield item
 
     def _prime_bookkeeping(self, decoders: Decoders, schema: Schema | None, channel: Channel, message: Message,
-                           have_cal: set[str], have_tf: set[str]) -> None:
+                           have_cal: set[str], have_tf: TransformTree) -> None:
         msg = self._decode_or_warn(decoders, schema, channel, message.data)
         if msg is None:
             return
@@ -625,8 +681,9 @@ class LogReader:
             if cal is not None:
                 have_cal.add(cal[0])
         elif name in S.TRANSFORM_SCHEMAS:
-            for child, _ in self._transforms_from(msg, channel, message.log_time):
-                have_tf.add(child)
+            for child, tf in self._transforms_from(msg, channel, message.log_time):
+                if not have_tf.has_parent(child):
+                    have_tf.add(tf.parent, child, tf.T, tf.t_ns, static=True)
 
     def _damage_in_summary_mode(self, f: io.BufferedReader, exc: BaseException, last_ns: int | None) -> None:
         self.damaged = True
@@ -658,17 +715,21 @@ class LogReader:
         if scan.damage is not None and not scan.finished and not scan.damage.clean_end:
             yield None
 
-    def _frames(self, messages: Iterator[tuple[Schema | None, Channel, Message] | None]) -> Iterator[LogFrame]:
+    def _chain(self, tree: TransformTree, frame_id: str, t_ns: int | None) -> Chain | str:
+        """The chain to a camera's frame in ``tree`` at ``t_ns``, from the ego frame chosen at open time."""
+        root = self._roots.get(frame_id) or tree.root_for(frame_id, self.ego_frame)
+        return tree.lookup(root, frame_id, t_ns)
+
+    def _frames(self, messages: Iterator[tuple[Schema | None, Channel, Message] | None],
+                state: _FrameState) -> Iterator[LogFrame]:
         decoders = Decoders()
         images = {c.image_topic: c for c in self.cameras}
         by_frame = {c.frame_id: c for c in self.cameras}
         start = self._window_start_ns
-        cal: dict[str, _Cal] = {}
-        tf: dict[str, _Tf] = {}
+        cal, tree, counters = state.cal, state.tree, state.counters
         gt_offset: dict[str, tuple[int, Any]] = {}
         gt_boxes: dict[str, tuple[int, Any]] = {}
         pending: list[tuple[CameraInfo, Message, Schema | None, Channel]] = []
-        counters: dict[str, int] = defaultdict(int)
         self._pending_summary_damage = None
         expected = None
         if self.used_summary and self._counts is not None and start is None and self._window_end_ns is None:
@@ -681,8 +742,11 @@ class LogReader:
                 if msg is None:
                     continue
                 _, fmt, data = image_fields(msg)
+                chain = self._chain(tree, cam.frame_id, message.log_time) if tree.has_parent(cam.frame_id) else None
+                if isinstance(chain, str):
+                    self._warn_chain(cam, chain)
                 frame = self._make_frame(cam, message.log_time, channel.topic, data, fmt, counters[cam.name],
-                                         cal.get(cam.frame_id), tf.get(cam.frame_id), gt_offset.get(cam.frame_id),
+                                         cal.get(cam.frame_id), chain, gt_offset.get(cam.frame_id),
                                          gt_boxes.get(cam.frame_id))
                 counters[cam.name] += 1
                 self.frames_yielded += 1
@@ -719,8 +783,7 @@ class LogReader:
                 msg = self._decode_or_warn(decoders, schema, channel, message.data)
                 if msg is not None:
                     for child, value in self._transforms_from(msg, channel, message.log_time):
-                        if child in by_frame:
-                            tf[child] = value
+                        tree.add(value.parent, child, value.T, value.t_ns, value.static)
         yield from flush()
         if self._pending_summary_damage is not None:
             where, reason = self._pending_summary_damage
@@ -733,10 +796,12 @@ class LogReader:
             self._warn(f"{self.name}: damaged chunk {where} ({reason}); reading stopped there: {frames}{bytes_part}")
 
     def _make_frame(self, cam: CameraInfo, t_ns: int, topic: str, data: bytes, fmt: str, index: int,
-                    cal: _Cal | None, tf: _Tf | None, offset: tuple[int, Any] | None,
+                    cal: _Cal | None, chain: Chain | str | None, offset: tuple[int, Any] | None,
                     boxes: tuple[int, Any] | None) -> LogFrame:
+        tf = chain if isinstance(chain, Chain) else None
         status = STATUS_OK if cal is not None and tf is not None else (
-            STATUS_NO_CALIBRATION if cal is None else STATUS_NO_TRANSFORM)
+            STATUS_NO_CALIBRATION if cal is None else
+            STATUS_NO_TRANSFORM_CHAIN if isinstance(chain, str) else STATUS_NO_TRANSFORM)
         if status == STATUS_OK and cal is not None and cal.problem is not None:
             status = cal.problem
         elif status == STATUS_OK and self.limits.image_too_large(image_header_size(data)):
@@ -752,26 +817,29 @@ class LogReader:
         elif boxes is not None and boxes[0] == t_ns:
             truth = GroundTruth(None, (), None, boxes_from_scene(boxes[1]))
         return LogFrame(
-            camera=cam.name, index=index, t_s=(t_ns - self.start_ns) / 1e9, log_time_ns=t_ns, topic=topic, data=data,
+            camera=cam.name, index=index, t_s=(t_ns - self._origin_ns) / 1e9, log_time_ns=t_ns, topic=topic, data=data,
             format=fmt, K=None if cal is None else cal.K.copy(), image_size=None if cal is None else cal.size,
             T_nominal=None if tf is None else tf.T.copy(),
-            calibration_t_s=None if cal is None else (cal.t_ns - self.start_ns) / 1e9,
-            transform_t_s=None if tf is None else (tf.t_ns - self.start_ns) / 1e9,
+            calibration_t_s=None if cal is None else (cal.t_ns - self._origin_ns) / 1e9,
+            transform_t_s=None if tf is None else (tf.t_ns - self._origin_ns) / 1e9,
             status=status, truth=truth, source=str(self.path),
         )
 
 
 def open_log(path: str | os.PathLike, camera: str | None = None, topic: str | None = None,
              start_s: float | None = None, end_s: float | None = None,
-             limits: ReaderLimits = DEFAULT_LIMITS) -> LogReader:
+             limits: ReaderLimits = DEFAULT_LIMITS, ego_frame: str | None = None) -> LogReader:
     """Open an MCAP log of roadside cameras.
 
     Args:
-        path: the ``.mcap`` file.
+        path: the ``.mcap`` file, or a ROS 2 bag folder (``metadata.yaml`` and its MCAP files, read as one
+            log: :class:`reco_monitor.logs.bags.BagLog`).
         camera: only this camera (its name / frame id).  topic: only the camera of this image topic.
         start_s, end_s: time window in seconds from the log start (``[start_s, end_s)``); only the chunks it
             needs are read (plus the latest calibration and transform before it).
         limits: bounds on image sizes, chunk sizes and transforms per message (:class:`ReaderLimits`).
+        ego_frame: the frame extrinsics are composed from (see :mod:`reco_monitor.logs.transforms`); None:
+            ``ego``, else the first of ``base_link``, ``map``, ``world`` above the camera.
 
     Returns:
         a :class:`LogReader`; nothing is held open between calls.
@@ -780,4 +848,11 @@ def open_log(path: str | os.PathLike, camera: str | None = None, topic: str | No
         LogError: not an MCAP log, empty, no image channel, a camera without calibration or extrinsic,
             an unknown camera/topic, or an empty window.
     """
-    return LogReader(Path(path), camera, topic, start_s, end_s, limits)
+    path = Path(path)
+    if path.is_dir():
+        from reco_monitor.logs.bags import BagLog, is_bag_folder
+
+        if is_bag_folder(path):
+            return BagLog(path, camera, topic, start_s, end_s, limits, ego_frame)  # type: ignore[return-value]
+        raise LogError(f"{path}: is a folder without a metadata.yaml, not a ROS 2 bag; give the .mcap files in it")
+    return LogReader(path, camera, topic, start_s, end_s, limits, ego_frame)

@@ -37,6 +37,7 @@ __all__ = [
     "STATUS_OK",
     "STATUS_NO_CALIBRATION",
     "STATUS_NO_TRANSFORM",
+    "STATUS_NO_TRANSFORM_CHAIN",
     "STATUS_IMAGE_TOO_LARGE",
     "short_error",
 ]
@@ -44,6 +45,7 @@ __all__ = [
 STATUS_OK = "ok"
 STATUS_NO_CALIBRATION = "no_calibration"
 STATUS_NO_TRANSFORM = "no_transform"
+STATUS_NO_TRANSFORM_CHAIN = "no_transform_chain"  # the camera's frame is not linked to the ego frame (or a cycle)
 STATUS_IMAGE_TOO_LARGE = "image_too_large"
 _REDUCE_FLAGS = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
                  8: cv2.IMREAD_REDUCED_COLOR_8}
@@ -118,7 +120,10 @@ class CameraInfo:
         calibration_topics, transform_topics: channels its calibration and extrinsic come from.
         calibration_count, transform_count: messages on those channels (None when unknown).
         transform_source: e.g. "/tf (foxglove.FrameTransforms)".
-        parent_frame: parent frame of its transform (normally "ego").
+        parent_frame: the ego frame its extrinsic is composed from (normally "ego"; the camera's own parent
+            when there is no chain).
+        transform_chain: the frames from the ego frame to the camera, e.g. ``("ego", "pole_mount", "cam0")``.
+        transform_problem: why there is no chain (a missing link or a cycle, naming the frames), or None.
         calibration_size: ``(width, height)`` of the first calibration.
         K: (3, 3) first calibration intrinsics, pixels.  T_nominal: (4, 4) first nominal extrinsic (ego -> camera).
         first_calibration_s, first_transform_s: when they first appear, seconds from the log start.
@@ -139,6 +144,8 @@ class CameraInfo:
     transform_count: int | None = None
     transform_source: str = ""
     parent_frame: str = ""
+    transform_chain: tuple[str, ...] = ()
+    transform_problem: str | None = None
     calibration_size: tuple[int, int] | None = None
     K: np.ndarray | None = None
     T_nominal: np.ndarray | None = None
@@ -186,7 +193,8 @@ class LogFrame:
         image_size: ``(width, height)`` of that calibration, or None.
         T_nominal: (4, 4) ego -> camera extrinsic in force, or None.
         calibration_t_s, transform_t_s: when they were published, seconds from the log start.
-        status: "ok"; "no_calibration" or "no_transform" (nothing yet published for this camera); a reason of
+        status: "ok"; "no_calibration" or "no_transform" (nothing yet published for this camera);
+            "no_transform_chain" (its frame is not linked to the ego frame: a missing link or a cycle); a reason of
             ``reco_monitor.validation.INTRINSICS_REASONS`` (the calibration in force is nonsense); or
             "image_too_large" (the image header declares more pixels than the reader's limits).
         truth: ground truth of this frame, or None.

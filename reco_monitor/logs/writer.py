@@ -189,6 +189,22 @@ class LogWriter:
         else:
             self._write_foxglove(S.transform_topic(), S.FOXGLOVE_TRANSFORMS, t_ns, {"transforms": items})
 
+    def write_links(self, t_ns: int, links: Sequence[tuple[str, str, np.ndarray]]) -> None:
+        """Transforms of a tree at ``t_ns`` in one message on the transform topic: ``(parent, child, T)`` with
+        ``T`` (4, 4) parent -> child (``X_child = T @ X_parent``); e.g. ``ego -> mount`` and ``mount -> cam``.
+        """
+        sec, nsec = ns_to_stamp(t_ns)
+        poses = [(parent, child, *camera_pose(T)) for parent, child, T in links]
+        if self.encoding == "ros2":
+            msg = {"transforms": [
+                {"header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": p}, "child_frame_id": n,
+                 "transform": {"translation": _xyz(c), "rotation": _xyzw(q)}} for p, n, c, q in poses]}
+            self._write_ros2(S.transform_topic(ros2=True), S.ROS2_TF, t_ns, msg)
+            return
+        items = [{"parent_frame_id": p, "child_frame_id": n, "translation": _xyz(c), "rotation": _xyzw(q)}
+                 for p, n, c, q in poses]
+        self._write_foxglove(S.transform_topic(), S.FOXGLOVE_TRANSFORMS, t_ns, {"transforms": items})
+
     def write_image(self, camera: str, t_ns: int, data: bytes, format: str = "jpeg") -> None:
         """A compressed image (``format`` "jpeg" or "png") of ``camera`` at ``t_ns``."""
         cam = self._camera(camera)
