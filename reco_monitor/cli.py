@@ -235,10 +235,14 @@ def _preset_names() -> list[str]:
 @click.option("--seed", type=int, default=None, help="Override the scenario's seed.")
 @click.option("--republish", "republish_s", type=float, default=10.0, show_default=True,
               help="Republish calibration and transforms every this many seconds (0: only at start and changes).")
+@click.option("--bag-folder", is_flag=True,
+              help="Write a ROS 2 bag folder (metadata.yaml and <name>_0.mcap) at --out; needs --encoding ros2.")
+@click.option("--transform-chain", type=click.Choice(["direct", "mount"]), default="direct", show_default=True,
+              help="Publish each camera's extrinsic directly (ego -> camera) or as ego -> <camera>_mount -> camera.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def simulate(scenario_path: str | None, preset: str | None, out_path: str, encoding: str, compression: str,
              jpeg_quality: int, image_format: str, image_size: str | None, duration_s: float | None,
-             seed: int | None, republish_s: float, quiet: bool) -> None:
+             seed: int | None, republish_s: float, bag_folder: bool, transform_chain: str, quiet: bool) -> None:
     """Render a scenario of scripted calibration faults into an MCAP log with ground truth.
 
     Images are rendered at the true (perturbed) pose; the calibration and transform topics carry the
@@ -255,6 +259,10 @@ def simulate(scenario_path: str | None, preset: str | None, out_path: str, encod
 
     if (scenario_path is None) == (preset is None):
         raise UserError("give exactly one of --scenario FILE or --preset NAME")
+    if bag_folder and encoding != "ros2":
+        raise UserError("--bag-folder writes a ROS 2 bag: give --encoding ros2")
+    if bag_folder and Path(out_path).exists():
+        raise UserError(f"{out_path}: already exists; a bag folder is not overwritten")
     try:
         scenario = load_scenario(scenario_path) if scenario_path else load_preset(preset)
         if image_size or duration_s is not None or seed is not None:
@@ -270,7 +278,8 @@ def simulate(scenario_path: str | None, preset: str | None, out_path: str, encod
     try:
         result = run_simulation(scenario, out_path, encoding=encoding, compression=compression,
                                 jpeg_quality=jpeg_quality, image_format=image_format,
-                                republish_s=republish_s if republish_s > 0 else None, progress=progress)
+                                republish_s=republish_s if republish_s > 0 else None, progress=progress,
+                                bag_folder=bag_folder, transform_chain=transform_chain)
     except OSError as exc:
         raise UserError(f"{out_path}: cannot write: {exc.strerror or exc}") from None
     finally:
@@ -280,9 +289,14 @@ def simulate(scenario_path: str | None, preset: str | None, out_path: str, encod
                f"each over {scenario.duration_s:g} s, {result.size_bytes / 1e6:.2f} MB ({encoding}, {compression})")
 
 
+_EGO_FRAME_HELP = ("Frame the cameras' extrinsics are composed from along the transform tree (default: ego, "
+                   "else the first of base_link, map, world above the camera).")
+
+
 @main.command()
-@click.argument("log", type=click.Path(dir_okay=False))
-def info(log: str) -> None:
+@click.argument("log", type=click.Path())
+@click.option("--ego-frame", default=None, help=_EGO_FRAME_HELP)
+def info(log: str, ego_frame: str | None) -> None:
     """Describe an MCAP log: cameras, topics (schema, message count), duration, image size and format,
     calibration (camera height above ground, depression angle), ground truth. Uses the MCAP summary when
     there is one and says when it had to scan the file."""
@@ -290,7 +304,7 @@ def info(log: str) -> None:
     from reco_monitor.logs.describe import describe_log
 
     try:
-        reader = open_log(log)
+        reader = open_log(log, ego_frame=ego_frame)
     except LogError as exc:
         raise UserError(str(exc)) from None
     click.echo(describe_log(reader))
@@ -375,10 +389,11 @@ def _print_summary(summary: dict) -> None:
                    "axis by their uncertainties. Default: fused; reco with --reference.")
 @click.option("--fail-on-alert", is_flag=True,
               help=f"Exit with status {EXIT_RECALIBRATE} when any camera needs recalibration.")
+@click.option("--ego-frame", default=None, help=_EGO_FRAME_HELP)
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resume, rrd_path, spawn, connect_url, serve,
            bind, no_rerun, maps_every, reference_s, reference_path, tolerance_m, range_m, hold_s, batch_size, threads,
-           precision, score, estimator, fail_on_alert, quiet) -> None:
+           precision, score, estimator, fail_on_alert, ego_frame, quiet) -> None:
     """Replay MCAP logs through RECO and report each camera's calibration health.
 
     Per camera: healthy, jitter (transient shaking that returns to nominal) or drift (a persistent shift
@@ -403,14 +418,16 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
     from reco_monitor.rerun_log import RerunSink
     from reco_monitor.tracking import TrackerConfig
 
+    from reco_monitor.logs.bags import is_bag_folder
+
     paths = [Path(p) for p in logs] or _bundled_recordings()
     if not paths:
         raise UserError("no logs given and no bundled recordings found")
     for p in paths:
         if not p.exists():
             raise UserError(f"{p}: no such file")
-        if p.is_dir():
-            raise UserError(f"{p}: is a folder; give the .mcap files in it")
+        if p.is_dir() and not is_bag_folder(p):
+            raise UserError(f"{p}: is a folder without a metadata.yaml, not a ROS 2 bag; give the .mcap files in it")
     if sum([spawn, connect_url is not None, serve, no_rerun, rrd_path is not None]) > 1:
         raise UserError("give at most one of --rrd, --spawn, --connect, --serve, --no-rerun")
     if bind is not None and not serve:
@@ -431,7 +448,7 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
 
     for p in paths:  # bad logs fail fast, before the model loads
         try:
-            open_log(p, camera, topic, start_s, end_s)
+            open_log(p, camera, topic, start_s, end_s, ego_frame=ego_frame)
         except LogError as exc:
             raise UserError(str(exc)) from None
     try:
@@ -442,7 +459,7 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
         ReplayOptions(camera=camera, topic=topic, start_s=start_s, end_s=end_s, batch_size=batch_size,
                       estimator=estimator),
         TrackerConfig(hold_s=hold_s, displacement_m=tolerance_m, range_m=range_m),
-        reference_s=reference_s, reference=reference, maps_every=maps_every)
+        reference_s=reference_s, reference=reference, maps_every=maps_every, ego_frame=ego_frame)
     interactive = sys.stderr.isatty() and not quiet
     any_drift = False
     import signal
@@ -625,9 +642,10 @@ def _print_fleet(table) -> None:
 @click.option("--threads", type=click.IntRange(1), default=1, show_default=True, help="Torch threads per worker.")
 @click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="fused", show_default=True,
               help="As in reco-monitor replay.")
+@click.option("--ego-frame", default=None, help=_EGO_FRAME_HELP)
 @click.option("-q", "--quiet", is_flag=True, help="No line per finished job.")
 def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_rerun, overwrite, threads,
-          estimator, quiet) -> None:
+          estimator, ego_frame, quiet) -> None:
     """Replay many logs in parallel and summarise every camera in one table.
 
     INPUTS are .mcap logs and folders of them. Each job (a camera of a log, or a log with --per-log) is a
@@ -653,7 +671,7 @@ def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_reru
         table = run_fleet([Path(p) for p in inputs], Path(out), Path(checkpoint) if checkpoint else None,
                           engine=engine, workers=workers, address=address, per_camera=per_camera,
                           rerun=not no_rerun, on_job_done=on_job_done, threads=threads, overwrite=overwrite,
-                          options=MonitorOptions(ReplayOptions(estimator=estimator)))
+                          options=MonitorOptions(ReplayOptions(estimator=estimator), ego_frame=ego_frame))
     except FleetError as exc:
         raise UserError(str(exc)) from None
     _print_fleet(table)

@@ -110,19 +110,25 @@ class JobResult:
 
 
 def expand_inputs(inputs: Iterable[str | Path]) -> list[Path]:
-    """Logs and folders -> the logs: a folder gives its ``*.mcap`` files (not recursive), sorted by name.
+    """Logs and folders -> the logs: a ROS 2 bag folder (``metadata.yaml``) is one log; another folder gives its
+    ``*.mcap`` files and the bag folders in it (not recursive), sorted by name.
 
     Order is kept otherwise, and a log given twice (itself and through its folder) counts once.
     Raises :class:`FleetError` for a path that does not exist, a folder without logs, or no inputs at all.
     """
+    from reco_monitor.logs.bags import is_bag_folder
+
     logs: list[Path] = []
     seen: set[Path] = set()
     for item in inputs:
         path = Path(item)
-        if path.is_dir():
-            found = sorted((p for p in path.glob("*.mcap") if p.is_file()), key=lambda p: p.name)
+        if is_bag_folder(path):
+            found = [path]
+        elif path.is_dir():
+            found = sorted((p for p in path.iterdir() if (p.is_file() and p.suffix == ".mcap") or is_bag_folder(p)),
+                           key=lambda p: p.name)
             if not found:
-                raise FleetError(f"{path}: no .mcap files in this folder")
+                raise FleetError(f"{path}: no .mcap files or ROS 2 bag folders in this folder")
         elif path.exists():
             found = [path]
         else:

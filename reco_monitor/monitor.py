@@ -47,6 +47,7 @@ class MonitorOptions:
     reference_s: float | None = None  # None: min(60 s, a quarter of the log), see reference_seconds
     reference: dict[str, dict] | None = None  # camera -> DriftTracker.reference_level() of an earlier run
     maps_every: int = 10  # displacement maps to Rerun every N frames per camera (0: never)
+    ego_frame: str | None = None  # frame the extrinsics are composed from (logs.transforms); None: ego or common names
 
 
 def reference_seconds(duration_s: float, requested_s: float | None = None) -> float:

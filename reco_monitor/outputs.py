@@ -268,7 +268,7 @@ def replay_to_dir(log: Path, out_dir: Path, model, options, rerun_sink=None, rec
     from reco_monitor.rerun_log import RerunLogger
 
     r = options.replay
-    reader = open_log(log, r.camera, r.topic, r.start_s, r.end_s)
+    reader = open_log(log, r.camera, r.topic, r.start_s, r.end_s, ego_frame=options.ego_frame)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     precomputed = load_partial(out_dir) if resume else {}

@@ -29,6 +29,12 @@ def describe_log(reader: "LogReader") -> str:
 
     lines = [f"{reader.path}: {reader.file_size / 1e6:.2f} MB, {reader.duration_s:.1f} s "
              f"({stamp(reader.start_ns)} .. {stamp(reader.end_ns)})"]
+    bag = getattr(reader, "bag", None)
+    if bag is not None:  # a ROS 2 bag folder (logs.bags.BagLog)
+        names = ", ".join(p.name for p in reader.parts)
+        missing = f"; missing or unreadable: {', '.join(p.name for p in reader.missing_files)}" \
+            if reader.missing_files else ""
+        lines.append(f"ROS 2 bag: metadata.yaml, {len(reader.parts)} of {len(bag.files)} files read ({names}){missing}")
     if reader.used_summary:
         lines.append("index: MCAP summary used (counts from its statistics)")
     else:
@@ -54,9 +60,11 @@ def describe_log(reader: "LogReader") -> str:
             axis = cam.T_nominal[2, :3]  # optical axis in ego
             heading = math.degrees(math.atan2(axis[1], axis[0]))
             lines.append(f"    extrinsic: {cam.transform_source} ({count(cam.transform_count)} messages, first at "
-                         f"{cam.first_transform_s:.2f} s), {cam.parent_frame} -> {cam.frame_id}: height "
+                         f"{cam.first_transform_s:.2f} s), {' -> '.join(cam.transform_chain) or cam.parent_frame + ' -> ' + cam.frame_id}: height "
                          f"{float(height):.2f} m above ground, depression {math.degrees(float(depression)):.2f} deg, "
                          f"heading {heading:.2f} deg")
+        elif cam.transform_problem is not None:
+            lines.append(f"    extrinsic: none: {cam.transform_problem}")
         else:
             lines.append("    extrinsic: none")
         if cam.has_ground_truth:
