@@ -229,8 +229,9 @@ def test_a_bag_written_by_rosbags_gives_the_offsets_of_the_simulators_log(tmp_pa
     for log, out in ((theirs, "out_folder"), (inner, "out_file")):
         est, episodes = _replay(log, tmp_path / out, tiny_checkpoint_480)
         assert len(est) == len(est_ours) == 15
-        numeric = [c for c in est_ours.columns if est_ours[c].dtype.kind == "f"]
+        # the rosbags log carries no ground truth: compare what was estimated
+        numeric = [c for c in est_ours.columns if est_ours[c].dtype.kind == "f" and c in est.columns]
         assert any("yaw" in c for c in numeric)
         np.testing.assert_allclose(est[numeric].to_numpy(), est_ours[numeric].to_numpy(), atol=1e-6)
-        cols = [c for c in episodes_ours.columns if c not in ("log", "source")]
+        cols = [c for c in episodes_ours.columns if c in episodes.columns and c not in ("log", "source")]
         pd.testing.assert_frame_equal(episodes[cols], episodes_ours[cols])
