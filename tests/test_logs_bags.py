@@ -235,3 +235,13 @@ def test_a_bag_written_by_rosbags_gives_the_offsets_of_the_simulators_log(tmp_pa
         np.testing.assert_allclose(est[numeric].to_numpy(), est_ours[numeric].to_numpy(), atol=1e-6)
         cols = [c for c in episodes_ours.columns if c in episodes.columns and c not in ("log", "source")]
         pd.testing.assert_frame_equal(episodes[cols], episodes_ours[cols])
+
+
+def test_fleet_takes_a_bag_folder_as_one_log_and_a_folder_of_bags_as_several(tmp_path, logs):
+    from reco_monitor.fleet import expand_inputs
+
+    _split_bag(tmp_path / "a")
+    _split_bag(tmp_path / "b")
+    assert expand_inputs([tmp_path / "a"]) == [tmp_path / "a"]
+    assert expand_inputs([tmp_path]) == [tmp_path / "a", tmp_path / "b"]
+    assert expand_inputs([logs["bag"]]) == [logs["bag"]]
