@@ -43,6 +43,7 @@ class MonitorOptions:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)  # its reference window applies to the replay too
     reference: dict[str, dict] | None = None  # camera -> DriftTracker.reference_level() of an earlier run
     maps_every: int = 10  # displacement maps to Rerun every N frames per camera (0: never)
+    ego_frame: str | None = None  # frame the extrinsics are composed from (logs.transforms); None: ego or common names
 
 
 @dataclass
