@@ -1,6 +1,10 @@
 """The replay benchmark runs end to end and its figures hang together (speed itself is not tested here)."""
 
+import pytest
+
 from reco_monitor.bench import bench_log, bench_replay
+
+pytestmark = pytest.mark.slow  # whole replays and forwards, timed
 
 
 def test_replay_benchmark_reports_ratios_and_cpu_accounting(tiny_checkpoint, tmp_path):

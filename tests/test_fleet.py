@@ -137,6 +137,7 @@ def _check_table(table: pd.DataFrame, out) -> None:
     assert list(table["log"]) == ["alpha", "alpha", "beta", "broken"]  # plan order, not finishing order
 
 
+@pytest.mark.slow
 def test_local_engine_matches_the_single_log_replay(tiny_checkpoint, logs_dir, reference, tmp_path):
     from rerun.chunk import RrdReader
 
@@ -157,6 +158,7 @@ def test_local_engine_matches_the_single_log_replay(tiny_checkpoint, logs_dir, r
         run_fleet([logs_dir], out, tiny_checkpoint)
 
 
+@pytest.mark.slow
 def test_ray_engine_matches_the_single_log_replay(ray_module, tiny_checkpoint, logs_dir, reference, tmp_path):
     out = tmp_path / "fleet"
     table = run_fleet([logs_dir], out, tiny_checkpoint, engine="ray", workers=2, per_camera=False, rerun=False)
@@ -174,6 +176,7 @@ def test_ray_missing_is_a_one_line_error(monkeypatch, logs_dir, tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_cli_fleet_prints_the_table(tiny_checkpoint, logs_dir, tmp_path):
     out = tmp_path / "cli"
     args = ["fleet", str(logs_dir / "beta.mcap"), str(logs_dir / "broken.mcap"), "--out", str(out),

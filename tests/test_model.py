@@ -137,6 +137,7 @@ def test_variants_agree_where_they_must(cfg, frames):
         assert not torch.allclose(hard, glob, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_tiny_config_overfits_a_handful_of_frames(cfg, frames, tmp_path):
     cfg = load_config("tiny")
     cfg.train.steps = 70
@@ -154,6 +155,7 @@ def test_tiny_config_overfits_a_handful_of_frames(cfg, frames, tmp_path):
     assert last["regression"].item() < 0.5 * first["regression"].item()
 
 
+@pytest.mark.slow
 def test_training_resumes_from_its_last_checkpoint(cfg, frames, tmp_path):
     cfg = load_config("tiny")
     cfg.train.steps = 20

@@ -170,6 +170,7 @@ def test_cli_errors_name_the_file(tmp_path):
         assert result.exit_code == 1 and needle in result.output and "Traceback" not in result.output
 
 
+@pytest.mark.slow
 def test_fuzzed_logs_never_crash_and_always_account_for_their_frames(model, scene, tmp_path):
     """300 mutations of a small log (truncations, flipped bytes, zeroed ranges, duplicated slices)."""
     sample, jpeg = scene
@@ -206,6 +207,7 @@ def test_fuzzed_logs_never_crash_and_always_account_for_their_frames(model, scen
     assert outcomes["replayed"] > 30 and outcomes["error"] > 30, outcomes
 
 
+@pytest.mark.slow
 def test_fuzzed_sizes_never_crash_or_allocate_what_they_declare(model, scene, tmp_path):
     """60 logs with one 2-, 4- or 8-byte field set to a huge size (record lengths, chunk sizes, image
     headers in uncompressed chunks): each is refused with a one-line error or replayed with its frames

@@ -19,6 +19,8 @@ from reco_monitor.replay import ReplayOptions, load_replay_model
 from reco_monitor.scenario import parse_scenario
 from reco_monitor.simulate import simulate
 
+pytestmark = pytest.mark.slow  # the bundled model on simulated logs: a minute or more
+
 YAW_LEVEL_TOL_DEG = 0.15  # the goal; measured 0.008 and 0.017 here (fused)
 
 HEADER = """
