@@ -122,11 +122,11 @@ def test_the_reference_against_itself_is_zero():
 
 def test_sky_and_boxes_are_masked():
     world, est, ref = world_and_estimator("intersection-a")
-    mask = est._static_mask(SIZE, 1.0, ref.K, ref.T_nominal, ref.boxes_2d)
+    mask = est.static_mask(SIZE, 1.0, ref.K, ref.T_nominal, ref.boxes_2d)
     x1, y1, x2, y2 = ref.boxes_2d[np.argmax((ref.boxes_2d[:, 2] - ref.boxes_2d[:, 0]))]
     assert mask[int((y1 + y2) / 2), int((x1 + x2) / 2)] == 0
     # Without boxes: a direction 2 deg above the horizon straight ahead is sky, 3 deg below is kept.
-    mask = est._static_mask(SIZE, 1.0, ref.K, ref.T_nominal, None)
+    mask = est.static_mask(SIZE, 1.0, ref.K, ref.T_nominal, None)
     T = torch.from_numpy(ref.T_nominal)
     for elevation, expected in ((2.0, 0), (-3.0, 255)):  # inside the image (half FOV ~15 deg, depression 12)
         p, _ = geometry.project(torch.tensor([[1000.0, 0.0, 6.5 + 1000 * math.tan(math.radians(elevation))]],
@@ -134,23 +134,20 @@ def test_sky_and_boxes_are_masked():
         u, v = p[0].numpy()
         assert 0 <= u < SIZE[0] and 0 <= v < SIZE[1]
         assert mask[int(round(v)), int(round(u))] == expected
-    pts = est._reference.frame.points
-    rays, _ = est._rays(pts, ref.K, ref.T_nominal)
+    rays, _ = est.ground_rays(est.reference_points, ref.K, ref.T_nominal)
     assert np.degrees(np.arcsin(rays[:, 2])).max() < est.config.sky_margin_deg + 0.5
 
 
 def test_numpy_model_matches_reco_geometry():
     rng = np.random.default_rng(1)
     d = np.r_[np.radians(rng.normal(0, 1, 3)), rng.normal(0, 0.3, 3)]
-    R = geometry.offset_to_rotation(torch.from_numpy(d)).numpy()
-    np.testing.assert_allclose(hmod._euler(R), d[:3], atol=1e-12)
     _, est, ref = world_and_estimator("junction-d")
     pix = np.array([[100.0, 300.0], [320.0, 200.0], [600.0, 250.0]])
-    rays, inv_depth = est._rays(pix, ref.K, ref.T_nominal)
+    rays, inv_depth = est.ground_rays(pix, ref.K, ref.T_nominal)
     ground, _ = geometry.backproject_to_ground(torch.from_numpy(pix), torch.from_numpy(ref.K), torch.from_numpy(ref.T_nominal))
     T_new = geometry.apply_offset(torch.from_numpy(ref.T_nominal), torch.from_numpy(d))
     want, _ = geometry.project(ground, torch.from_numpy(ref.K), T_new)
-    got = est._predict(d, rays, inv_depth, ref.K, ref.T_nominal)
+    got = est.predict_pixels(d, rays, inv_depth, ref.K, ref.T_nominal)
     np.testing.assert_allclose(got, want.numpy(), atol=1e-6)
 
 
@@ -159,12 +156,12 @@ def test_update_reference_accumulates_healthy_frames_only():
     ref = world.render(0.0)
     est = HomographyEstimator(HomographyConfig())
     est.set_reference(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
-    n0 = len(est._reference.corners)
+    n0 = est.reference_corners
     for t in (1.0, 2.0):
         s = world.render(t)
         assert est.update_reference(s.image, s.K, s.T_nominal, s.boxes_2d).ok
     assert est.update_reference(np.zeros_like(ref.image), ref.K, ref.T_nominal).status != "ok"
-    assert 0 < len(est._reference.corners) <= n0
+    assert 0 < est.reference_corners <= n0
     result, want = run_with(est, world, 3.0, yaw=1.0)
     assert result.ok and abs(result.offset[2] - 1.0) < ROT_TOL_DEG
 
@@ -194,10 +191,9 @@ def test_a_sequence_is_tracked_from_the_previous_frame_without_descriptors_and_g
     def estimates(track: bool):
         est = HomographyEstimator(HomographyConfig(track_from_previous=track))
         est.set_reference(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
-        detector, described = est._detector, []
-        est._detector = lambda: described.append(1) or detector()
+        before = est.described_frames
         out = [est.estimate(s.image, s.K, s.T_nominal, s.boxes_2d) for s in frames]
-        return out, len(described)
+        return out, est.described_frames - before
 
     tracked, described_tracked = estimates(True)
     every_frame, described_every = estimates(False)

@@ -197,13 +197,13 @@ def test_the_pose_fits_analytic_jacobian_equals_finite_differences():
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
     inv_depth = rng.uniform(0.0, 0.1, 50)
     d = np.array([0.01, -0.02, 0.03, 0.2, -0.1, 0.3])
-    pixels, jacobian = HomographyEstimator._predict_with_jacobian(d, rays, inv_depth, K, T)
-    np.testing.assert_allclose(pixels, HomographyEstimator._predict(d, rays, inv_depth, K, T), rtol=1e-12)
+    pixels, jacobian = HomographyEstimator.predict_pixels_with_jacobian(d, rays, inv_depth, K, T)
+    np.testing.assert_allclose(pixels, HomographyEstimator.predict_pixels(d, rays, inv_depth, K, T), rtol=1e-12)
     for k in range(6):
         step = np.zeros(6)
         step[k] = 1e-7
-        central = (HomographyEstimator._predict(d + step, rays, inv_depth, K, T)
-                   - HomographyEstimator._predict(d - step, rays, inv_depth, K, T)) / 2e-7
+        central = (HomographyEstimator.predict_pixels(d + step, rays, inv_depth, K, T)
+                   - HomographyEstimator.predict_pixels(d - step, rays, inv_depth, K, T)) / 2e-7
         np.testing.assert_allclose(jacobian[:, :, k], central, atol=1e-5 * max(1.0, np.abs(central).max()))
 
 

@@ -270,6 +270,8 @@ class HomographyEstimator:
     def __init__(self, config: HomographyConfig | None = None):
         self.config = config or HomographyConfig()
         self._reference: _Reference | None = None
+        #: frames whose features were detected and described (the rest were tracked from the previous frame)
+        self.described_frames = 0
         # (homography, share of tracks within the RANSAC threshold of it when the descriptors gave it) of the
         # last ok frame: seeds and gates the next frame's tracks
         self._previous_H: tuple[np.ndarray, float] | None = None
@@ -291,6 +293,16 @@ class HomographyEstimator:
         """Keypoints in the reference (0 without one)."""
         return 0 if self._reference is None else len(self._reference.frame.points)
 
+    @property
+    def reference_points(self) -> np.ndarray:
+        """(N, 2) pixels of the reference's keypoints at processing scale (empty without a reference)."""
+        return np.zeros((0, 2)) if self._reference is None else self._reference.frame.points.copy()
+
+    @property
+    def reference_corners(self) -> int:
+        """Corners the reference keeps for frame-to-frame tracking (0 without one)."""
+        return 0 if self._reference is None else len(self._reference.corners)
+
     def set_reference(self, image: np.ndarray, K: np.ndarray, T_nominal: np.ndarray,
                       boxes_2d: np.ndarray | None = None) -> None:
         """Take the reference frame: features on static structure of an image taken at the pose ``T_nominal``.
@@ -310,9 +322,9 @@ class HomographyEstimator:
             raise ValueError(
                 f"reference frame has too little static texture ({len(frame.points)} features, texture {frame.texture:.2f})"
             )
-        rays, inv_depth = self._rays(frame.points, K, T)
+        rays, inv_depth = self.ground_rays(frame.points, K, T)
         corners = self._corners(frame)
-        c_rays, c_inv = self._rays(corners, K, T)
+        c_rays, c_inv = self.ground_rays(corners, K, T)
         self._reference = _Reference(frame, K, T, rays, inv_depth, np.zeros(len(rays), np.int64),
                                      corners, c_rays, c_inv, np.zeros(len(corners), np.int64))
         self._previous_H = None
@@ -436,7 +448,7 @@ class HomographyEstimator:
             if cfg.free_depth:
                 inv_depth = self._free_depth(d, rays, ground_inv_depth, p_cur, K, ref.T,
                                              cfg.free_depth_gain_px / frame.scale)
-            residual = np.linalg.norm(self._predict(d, rays, inv_depth, K, ref.T) - p_cur, axis=1)
+            residual = np.linalg.norm(self.predict_pixels(d, rays, inv_depth, K, ref.T) - p_cur, axis=1)
             new_use = np.isfinite(residual) & (residual < inl_thr)
             if new_use.sum() < cfg.min_inliers:
                 return HomographyEstimate.failed("too_few_inliers", n_matches, int(new_use.sum())), None
@@ -510,7 +522,7 @@ class HomographyEstimator:
             return cv2.AKAZE_create()
         return cv2.ORB_create(nfeatures=n, scaleFactor=1.2, nlevels=8, fastThreshold=10)
 
-    def _static_mask(self, size_proc: tuple[int, int], scale: float, K: np.ndarray, T: np.ndarray,
+    def static_mask(self, size_proc: tuple[int, int], scale: float, K: np.ndarray, T: np.ndarray,
                      boxes_2d: np.ndarray | None) -> np.ndarray:
         """uint8 mask at processing scale: 255 on static structure (below the sky line, outside padded boxes)."""
         cfg = self.config
@@ -553,7 +565,7 @@ class HomographyEstimator:
             scale = size_proc[0] / width
         else:
             size_proc = (width, height)
-        mask = self._static_mask(size_proc, scale, K, T, boxes_2d)
+        mask = self.static_mask(size_proc, scale, K, T, boxes_2d)
         if self.config.blur_sigma_px > 0:
             gray = cv2.GaussianBlur(gray, (0, 0), self.config.blur_sigma_px)
         inside = mask > 0
@@ -569,6 +581,7 @@ class HomographyEstimator:
         """``frame`` with the keypoints and descriptors of its static mask (unchanged without a grey image)."""
         if frame.gray is None:
             return frame
+        self.described_frames += 1
         keypoints, descriptors = self._detector().detectAndCompute(frame.gray, frame.mask)
         if not keypoints or descriptors is None:
             return frame
@@ -630,7 +643,7 @@ class HomographyEstimator:
 
     # ------------------------------------------------------------------ geometry
 
-    def _rays(self, points: np.ndarray, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def ground_rays(self, points: np.ndarray, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Unit ego rays of pixels under the reference pose, and the inverse depth of their ground intersection."""
         homog = np.column_stack([points, np.ones(len(points))])
         rays = homog @ np.linalg.inv(K).T @ T[:3, :3]  # R^T applied to row vectors: camera -> ego
@@ -643,7 +656,7 @@ class HomographyEstimator:
         return rays, inv_depth
 
     @staticmethod
-    def _predict(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, K: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
+    def predict_pixels(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, K: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) in the current image of reference features under the offset ``d`` (rad, m) from ``T_ref``.
 
         A feature is ``X = c + ray / w`` (``w`` its inverse depth, 0 at infinity); the moved camera sees
@@ -659,9 +672,9 @@ class HomographyEstimator:
         return pix
 
     @staticmethod
-    def _predict_with_jacobian(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, K: np.ndarray,
+    def predict_pixels_with_jacobian(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, K: np.ndarray,
                                T_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`_predict` (N, 2) and its Jacobian (N, 2, 6) by the offset ``d`` (per radian, per metre)."""
+        """:meth:`predict_pixels` (N, 2) and its Jacobian (N, 2, 6) by the offset ``d`` (per radian, per metre)."""
         rot_cam_to_ego = offset_to_rotation(d) @ T_ref[:3, :3].T
         v = rays - inv_depth[:, None] * d[3:][None, :]
         uvw = v @ (rot_cam_to_ego @ K.T)
@@ -688,24 +701,24 @@ class HomographyEstimator:
         so ground features keep the ground depth and carry the translation.
         """
         w0 = ground_inv_depth
-        r0 = self._predict(d, rays, w0, K, T_ref) - p_cur
+        r0 = self.predict_pixels(d, rays, w0, K, T_ref) - p_cur
         step = 1e-4
-        g = (self._predict(d, rays, w0 + step, K, T_ref) - p_cur - r0) / step
+        g = (self.predict_pixels(d, rays, w0 + step, K, T_ref) - p_cur - r0) / step
         gg = (g * g).sum(axis=1)
         w_max = 1.0 / self.config.min_depth_m
         with np.errstate(divide="ignore", invalid="ignore"):
             w = w0 - (g * r0).sum(axis=1) / gg
         w = np.where(np.isfinite(w) & (gg > 1e-6), w, w0)
         for _ in range(2):  # the projection is not linear in w: two more steps from the first guess
-            r = self._predict(d, rays, np.clip(w, w0, w_max), K, T_ref) - p_cur
-            gw = (self._predict(d, rays, np.clip(w, w0, w_max) + step, K, T_ref) - p_cur - r) / step
+            r = self.predict_pixels(d, rays, np.clip(w, w0, w_max), K, T_ref) - p_cur
+            gw = (self.predict_pixels(d, rays, np.clip(w, w0, w_max) + step, K, T_ref) - p_cur - r) / step
             ggw = (gw * gw).sum(axis=1)
             with np.errstate(divide="ignore", invalid="ignore"):
                 w_next = np.clip(w, w0, w_max) - (gw * r).sum(axis=1) / ggw
             w = np.where(np.isfinite(w_next) & (ggw > 1e-6), w_next, w)
         w = np.clip(w, w0, w_max)
         e0 = np.linalg.norm(r0, axis=1)
-        e1 = np.linalg.norm(self._predict(d, rays, w, K, T_ref) - p_cur, axis=1)
+        e1 = np.linalg.norm(self.predict_pixels(d, rays, w, K, T_ref) - p_cur, axis=1)
         better = np.isfinite(e1) & np.isfinite(e0) & (e1 < e0 - gain)
         return np.where(better, w, w0)
 
@@ -741,7 +754,7 @@ class HomographyEstimator:
         d = d0.astype(np.float64).copy()
         info = None
         for _ in range(self.config.gn_iterations):
-            pred, jac = self._predict_with_jacobian(d, rays, inv_depth, K, T_ref)
+            pred, jac = self.predict_pixels_with_jacobian(d, rays, inv_depth, K, T_ref)
             r = (pred - p_cur).ravel()
             if not np.all(np.isfinite(r)):
                 return d, np.full((6, 6), np.inf), False
@@ -765,7 +778,7 @@ class HomographyEstimator:
             if np.abs(delta[:3]).max() < 1e-8 and np.abs(delta[3:]).max() < 1e-5:
                 break
         # Covariance at the solution (residual-scaled).
-        pred = self._predict(d, rays, inv_depth, K, T_ref)
+        pred = self.predict_pixels(d, rays, inv_depth, K, T_ref)
         r = (pred - p_cur).ravel()
         if not np.all(np.isfinite(r)) or info is None:
             return d, np.full((6, 6), np.inf), False
