@@ -158,7 +158,7 @@ def _nms_comparing_all_pairs(boxes, scores, iou_threshold, classes):
 
 
 def test_nms_compares_only_neighbours_and_keeps_what_comparing_every_pair_keeps():
-    from reco.model.head import _nms
+    from reco.model.head import rotated_nms
 
     rng = np.random.default_rng(0)
     for trial in range(200):
@@ -170,7 +170,7 @@ def test_nms_compares_only_neighbours_and_keeps_what_comparing_every_pair_keeps(
         scores = np.round(rng.random(n), 2)  # ties, as bfloat16 heads give
         classes = rng.integers(0, 3, n)
         for threshold in (0.1, 0.5):
-            assert np.array_equal(_nms(boxes, scores, threshold, classes),
+            assert np.array_equal(rotated_nms(boxes, scores, threshold, classes),
                                   _nms_comparing_all_pairs(boxes, scores, threshold, classes))
 
 

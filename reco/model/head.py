@@ -18,7 +18,7 @@ from torch.nn import functional as F
 from reco.evaluation.iou import rotated_bev_iou_pairs
 
 __all__ = ["CenterHead", "build_targets", "focal_loss", "decode_detections", "detection_candidates",
-           "select_detections", "REG_CHANNELS"]
+           "select_detections", "rotated_nms", "REG_CHANNELS"]
 
 REG_CHANNELS = 8
 
@@ -114,7 +114,8 @@ def regression_loss(regression: torch.Tensor, targets: dict) -> torch.Tensor:
     return (F.l1_loss(pred, targets["regression"], reduction="none") * mask).sum() / (mask.sum() * ch).clamp(min=1.0)
 
 
-def _nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, classes: np.ndarray | None = None) -> np.ndarray:
+def rotated_nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
+                classes: np.ndarray | None = None) -> np.ndarray:
     """Greedy rotated-BEV NMS within each class: indices of ``boxes`` (N, 7) kept, highest score first (ties:
     lower class, then lower index; bfloat16 heads tie often)."""
     order = np.lexsort((np.arange(len(scores)), np.zeros(len(scores)) if classes is None else classes, -scores))
@@ -174,7 +175,7 @@ def select_detections(candidates: list[tuple[np.ndarray, np.ndarray, np.ndarray]
     (N,) names, after rotated-BEV NMS within each class (NumPy only)."""
     out = []
     for boxes, scores, classes in candidates:
-        kept = _nms(boxes, scores, nms_iou, classes)
+        kept = rotated_nms(boxes, scores, nms_iou, classes)
         out.append({"boxes_3d": boxes[kept].reshape(-1, 7), "scores": scores[kept],
                     "classes": np.array([class_names[q] for q in classes[kept]], dtype=object)})
     return out
