@@ -229,7 +229,9 @@ def _preset_names() -> list[str]:
 @click.option("--compression", type=click.Choice(["zstd", "lz4", "none"]), default="zstd", show_default=True,
               help="MCAP chunk compression.")
 @click.option("--jpeg-quality", type=click.IntRange(1, 100), default=80, show_default=True, help="JPEG quality.")
-@click.option("--image-format", type=click.Choice(["jpeg", "png"]), default="jpeg", show_default=True)
+@click.option("--image-format", type=click.Choice(["jpeg", "png", "raw", "h264", "h265"]), default="jpeg",
+              show_default=True, help="Images: JPEG/PNG, uncompressed rgb8 (RawImage / sensor_msgs Image), or "
+              "H.264/H.265 video (CompressedVideo, a keyframe every second).")
 @click.option("--image-size", default=None, help="Override the scenario's image size, WIDTHxHEIGHT.")
 @click.option("--duration", "duration_s", type=float, default=None, help="Override the scenario's duration, seconds.")
 @click.option("--seed", type=int, default=None, help="Override the scenario's seed.")
@@ -273,6 +275,8 @@ def simulate(scenario_path: str | None, preset: str | None, out_path: str, encod
                                 republish_s=republish_s if republish_s > 0 else None, progress=progress)
     except OSError as exc:
         raise UserError(f"{out_path}: cannot write: {exc.strerror or exc}") from None
+    except ValueError as exc:  # e.g. a video format this PyAV build cannot encode
+        raise UserError(str(exc)) from None
     finally:
         bar.close()
     cams = ", ".join(result.cameras)

@@ -7,7 +7,9 @@ the unit believes in, as a real roadside unit would. What is written, at each fr
 1. at ``t = 0`` the intrinsics of each camera and the nominal extrinsics (latched); again whenever the
    scenario recalibrates a camera, and every ``republish_s`` seconds (default 10 s, as recorders that
    republish latched topics do; ``None`` disables it);
-2. the JPEG (or PNG) image of each camera;
+2. the image of each camera: JPEG or PNG (``foxglove.CompressedImage``), uncompressed ``rgb8``
+   (``foxglove.RawImage`` / ``sensor_msgs/msg/Image``), or one H.264 / H.265 access unit
+   (``foxglove.CompressedVideo``: a keyframe every :data:`VIDEO_GOP_S`, no B-frames);
 3. the ground truth of each camera: the true offset from the calibration in force (degrees / metres) with
    the episodes in progress, and the 3D boxes of the traffic.
 
@@ -30,10 +32,16 @@ import torch
 
 from reco.geometry import apply_offset, relative_offset
 from reco_monitor import __version__
+from reco_monitor.logs.raw import encode_raw
 from reco_monitor.logs.writer import COMPRESSIONS, ENCODINGS, LogWriter
 from reco_monitor.scenario import Scenario
 
-__all__ = ["BASE_TIME_NS", "SimulationResult", "simulate", "encode_image"]
+__all__ = ["BASE_TIME_NS", "IMAGE_FORMATS", "VIDEO_GOP_S", "SimulationResult", "simulate", "encode_image"]
+
+#: What ``image_format`` may be: compressed images, uncompressed rgb8, compressed video.
+IMAGE_FORMATS = ("jpeg", "png", "raw", "h264", "h265")
+#: Seconds of video from one keyframe to the next (what recorders use: 1-2 s).
+VIDEO_GOP_S = 1.0
 
 #: Log time of the first frame: 2026-01-01T00:00:00Z.
 BASE_TIME_NS = 1_767_225_600 * 1_000_000_000
@@ -93,7 +101,8 @@ def simulate(
         out_path: the ``.mcap`` to write; written to ``<out>.part`` first and renamed when complete.
         encoding: "protobuf" (Foxglove schemas), "json" or "ros2" (CDR).
         compression: chunk compression "zstd", "lz4" or "none".
-        jpeg_quality: 1-100.  image_format: "jpeg" or "png".
+        jpeg_quality: 1-100.  image_format: "jpeg", "png", "raw" (rgb8) or "h264" / "h265" (video; the PyAV
+            build must have libx264 / libx265, else a ValueError says so).
         republish_s: republish calibration and transforms this often (seconds of log time); None: only at
             the start and at recalibrations.
         chunk_duration_s: log time per chunk (what a truncated file loses at most).
@@ -112,6 +121,14 @@ def simulate(
         raise ValueError(f"jpeg_quality must be in 1..100, got {jpeg_quality}")
     if republish_s is not None and republish_s <= 0:
         raise ValueError(f"republish_s must be positive or None, got {republish_s}")
+    if image_format not in IMAGE_FORMATS:
+        raise ValueError(f"image_format must be one of {', '.join(IMAGE_FORMATS)}, got {image_format!r}")
+    if image_format in ("h264", "h265"):
+        from reco_monitor.logs.video import encoder_available
+
+        if not encoder_available(image_format):
+            raise ValueError(f"this PyAV build cannot encode {image_format} (no "
+                             f"{'libx264' if image_format == 'h264' else 'libx265'}); use another --image-format")
     factory = world_factory or _default_world_factory
     out = Path(out_path)
     part = out.with_name(out.name + ".part")
@@ -151,9 +168,15 @@ def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], enco
             "image_size": f"{scenario.image_size[0]}x{scenario.image_size[1]}",
             "republish_every_frames": "none" if republish_every is None else str(republish_every),
         })
+        encoders = {}
         for cam, world, _, T0, _ in cams:
             width, height = scenario.image_size
             writer.add_camera(cam.name, width, height, np.asarray(world.K), T0.numpy())
+            if image_format in ("h264", "h265"):
+                from reco_monitor.logs.video import VideoEncoder
+
+                encoders[cam.name] = VideoEncoder(image_format, width, height, scenario.fps,
+                                                  max(1, int(round(VIDEO_GOP_S * scenario.fps))))
         for i in range(n):
             t_ns = times_ns[i]
             t_s = i / scenario.fps
@@ -168,7 +191,14 @@ def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], enco
             for cam, world, timeline, T0, _ in cams:
                 offset_render = timeline.offset_rad_m(i)
                 sample = world.render(t_s, offset_render)
-                writer.write_image(cam.name, t_ns, encode_image(sample.image, image_format, jpeg_quality), image_format)
+                if image_format == "raw":
+                    data, layout = encode_raw(sample.image, "rgb8")
+                    writer.write_raw_image(cam.name, t_ns, data, layout.width, layout.height, layout.step, "rgb8")
+                elif encoders:
+                    writer.write_video(cam.name, t_ns, encoders[cam.name].encode(sample.image), image_format)
+                else:
+                    writer.write_image(cam.name, t_ns, encode_image(sample.image, image_format, jpeg_quality),
+                                       image_format)
                 nominal = timeline.nominal_rad_m(i)
                 if np.any(nominal != 0):
                     # After a recalibration the truth is measured from the new calibration.

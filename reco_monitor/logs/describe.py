@@ -40,7 +40,8 @@ def describe_log(reader: "LogReader") -> str:
         if cam.image_count and reader.duration_s > 0 and cam.image_count > 1:
             rate = f" ({(cam.image_count - 1) / reader.duration_s:.1f} fps)"
         lines.append(f"  {cam.name}: {size} {cam.image_format}, {count(cam.image_count)} images{rate}, "
-                     f"{cam.encoding} on {cam.image_topic} ({cam.image_schema})")
+                     f"{cam.encoding} on {cam.image_topic} ({cam.image_schema})"
+                     + (f": {cam.image_note}" if cam.image_note else ""))
         if cam.K is not None:
             K = cam.K
             csize = f"{cam.calibration_size[0]}x{cam.calibration_size[1]}" if cam.calibration_size else "?"

@@ -60,10 +60,20 @@ from reco_monitor.logs.messages import (
     boxes_from_scene,
     calibration_fields,
     extrinsic_from_pose,
+    field_of,
     image_fields,
     image_header_size,
     offset_truth,
     transform_items,
+)
+from reco_monitor.logs.raw import STATUS_UNSUPPORTED_ENCODING, RAW_ENCODINGS, RawLayout, raw_fields, raw_problem
+from reco_monitor.logs.video import (
+    STATUS_VIDEO_BEFORE_KEYFRAME,
+    VIDEO_FORMATS,
+    VideoStream,
+    first_picture_size,
+    is_keyframe,
+    video_format,
 )
 from reco_monitor.logs.salvage import DAMAGE_ERRORS, MAGIC, LinearScan, read_chunk_problem
 from reco_monitor.logs.types import (
@@ -98,6 +108,9 @@ __all__ = [
 ]
 
 _UNIT_QUATERNION_TOL = 1e-2  # |norm - 1| beyond this is not a rotation (float32 senders stay far below)
+#: With a summary, a video camera's first messages are read up to this many to find its first keyframe (for
+#: its image size and ``info``); recorders write one every second or two.
+KEYFRAME_SEARCH_MESSAGES = 600
 
 
 @dataclass
@@ -151,6 +164,8 @@ class LogReader:
         self._metadata: dict[str, dict[str, str]] = {}
         self._warned: set[str] = set()
         self._summary = None
+        self._awaiting_keyframe: set[int] = set()  # video channels whose first keyframe is not found yet
+        self._image_notes: dict[int, str] = {}  # channel id -> what is wrong with its images (for info)
         self._open(camera, topic, start_s, end_s)
 
     # ------------------------------------------------------------------ public
@@ -299,9 +314,15 @@ class LogReader:
                 self._warn(f"{self.name}: damaged data while looking for cameras ({short_error(exc)})")
 
         for channel in self._image_channels:
-            for schema, ch, message in first_messages([channel.topic]):
-                self._note_first_image(decoders, schema, ch, message)
-                break
+            for seen, (schema, ch, message) in enumerate(first_messages([channel.topic]), 1):
+                if self._note_first_image(decoders, schema, ch, message):
+                    break
+                if seen >= KEYFRAME_SEARCH_MESSAGES:
+                    self._no_keyframe(ch, f"no keyframe in its first {seen} frames")
+                    break
+            else:
+                if channel.id in self._awaiting_keyframe:
+                    self._no_keyframe(channel, "no keyframe")
         # Calibration and transforms: read their channels until every camera has one (normally the first chunk).
         needed_cal = {frame_id for frame_id, _, _ in self._first_images.values()}
         needed_tf = set(needed_cal)
@@ -330,12 +351,14 @@ class LogReader:
             end_ns = message.log_time if end_ns is None else max(end_ns, message.log_time)
             name = schema.name if schema is not None else ""
             if name in S.IMAGE_SCHEMAS:
-                if channel.id not in self._first_images:
+                if channel.id not in self._first_images or channel.id in self._awaiting_keyframe:
                     self._note_first_image(decoders, schema, channel, message)
             elif name in S.CALIBRATION_SCHEMAS:
                 self._note_calibration(decoders, schema, channel, message)
             elif name in S.TRANSFORM_SCHEMAS:
                 self._note_transform(decoders, schema, channel, message)
+        for cid in list(self._awaiting_keyframe):
+            self._no_keyframe(scan.channels[cid], "no keyframe")
         # Message counts are exact for what could be read (the scan read it all).
         self._schemas, self._channels, self._counts = scan.schemas, scan.channels, dict(counts)
         for record in scan.metadata:
@@ -412,10 +435,15 @@ class LogReader:
             self._warn(f"{self.name}: messages on {channel.topic} could not be decoded ({short_error(exc)}); skipped")
             return None
 
-    def _note_first_image(self, decoders: Decoders, schema: Schema | None, channel: Channel, message: Message) -> None:
+    def _note_first_image(self, decoders: Decoders, schema: Schema | None, channel: Channel, message: Message) -> bool:
+        """Note a channel's first image (frame id, format, size); False while a video channel still needs its
+        first keyframe (the next message is then tried)."""
         msg = self._decode_or_warn(decoders, schema, channel, message.data)
         if msg is None:
-            return
+            return True
+        name = schema.name if schema is not None else ""
+        if name in S.RAW_IMAGE_SCHEMAS or name in S.VIDEO_SCHEMAS:
+            return self._note_first_pixels(channel, name, msg)
         frame_id, fmt, data = image_fields(msg)
         declared = image_header_size(data)
         if self.limits.image_too_large(declared):  # reported as it is, never decoded
@@ -427,6 +455,41 @@ class LogReader:
             full = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if fmt == "jpeg" else img
             size = (int(full.shape[1]), int(full.shape[0])) if full is not None else None
         self._first_images[channel.id] = (frame_id, fmt, size)
+        return True
+
+    def _note_first_pixels(self, channel: Channel, schema_name: str, msg: Any) -> bool:
+        """:meth:`_note_first_image` of a raw image or video channel."""
+        frame_id, fmt, data, layout = _pixels_of(schema_name, msg)
+        if layout is not None:
+            self._first_images[channel.id] = (frame_id, f"raw {layout.encoding}", layout.size)
+            if layout.encoding not in RAW_ENCODINGS:
+                self._note_unsupported(channel, frame_id, f"raw image encoding {layout.encoding!r}",
+                                       ", ".join(RAW_ENCODINGS))
+            return True
+        if fmt not in VIDEO_FORMATS:
+            self._first_images[channel.id] = (frame_id, fmt, None)
+            self._note_unsupported(channel, frame_id, f"video format {fmt!r}", ", ".join(VIDEO_FORMATS))
+            return True
+        if not is_keyframe(data, fmt):
+            self._first_images.setdefault(channel.id, (frame_id, fmt, None))
+            self._awaiting_keyframe.add(channel.id)
+            return False
+        self._awaiting_keyframe.discard(channel.id)
+        self._first_images[channel.id] = (frame_id, fmt, first_picture_size(data, fmt))
+        return True
+
+    def _note_unsupported(self, channel: Channel, frame_id: str, what: str, supported: str) -> None:
+        self._image_notes[channel.id] = f"{what} is not supported"
+        self._warn(f"{self.name}: camera {frame_id or channel.topic!r} ({channel.topic}): {what} is not supported "
+                   f"(supported: {supported}); its frames are skipped ({STATUS_UNSUPPORTED_ENCODING})")
+
+    def _no_keyframe(self, channel: Channel, what: str) -> None:
+        self._awaiting_keyframe.discard(channel.id)
+        frame_id = self._first_images.get(channel.id, ("",))[0]
+        self._image_notes[channel.id] = what
+        if what == "no keyframe":
+            self._warn(f"{self.name}: camera {frame_id or channel.topic!r} ({channel.topic}): its video has no "
+                       f"keyframe: every frame is skipped ({STATUS_VIDEO_BEFORE_KEYFRAME})")
 
     def _note_calibration(self, decoders: Decoders, schema: Schema | None, channel: Channel, message: Message) -> None:
         msg = self._decode_or_warn(decoders, schema, channel, message.data)
@@ -498,7 +561,7 @@ class LogReader:
                                                                                   ch.message_encoding)
             cam = CameraInfo(name=name, frame_id=frame_id, image_topic=ch.topic, image_schema=schema.name,
                              encoding=encoding, image_count=None if self._counts is None else self._counts.get(ch.id, 0),
-                             image_format=fmt, image_size=size)
+                             image_format=fmt, image_size=size, image_note=self._image_notes.get(ch.id, ""))
             cam.calibration_topics = tuple(c.topic for c in self._calibration_channels)
             cam.transform_topics = tuple(c.topic for c in self._transform_channels)
             if frame_id in self._first_cal:
@@ -599,6 +662,8 @@ class LogReader:
             except DAMAGE_ERRORS as exc:
                 self._damage_in_summary_mode(f, exc, None)
             yield from reversed(primed)
+        if start is not None:
+            yield from self._video_preroll(f, start)
         reader = self._seeking(f)
         iterator = reader.iter_messages(topics=images + state + gt, starting_at=start, ending_before=end)
         last_ns = None
@@ -613,6 +678,30 @@ class LogReader:
                 return
             last_ns = item[2].log_time
             yield item
+
+    def _video_preroll(self, f: io.BufferedReader, start: int) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        """The video messages from the last keyframe before ``start`` up to it, per video camera (so that the
+        window's first frames decode); found newest first, holding only the keyframe's time."""
+        decoders = Decoders()
+        for cam in self.cameras:
+            if cam.image_schema not in S.VIDEO_SCHEMAS:
+                continue
+            key_ns = None
+            try:
+                for schema, channel, message in self._seeking(f).iter_messages(
+                        topics=[cam.image_topic], ending_before=start, reverse=True):
+                    msg = self._decode_or_warn(decoders, schema, channel, message.data)
+                    if msg is None:
+                        continue
+                    _, fmt, data, _ = _pixels_of(cam.image_schema, msg)
+                    if fmt in VIDEO_FORMATS and is_keyframe(data, fmt):
+                        key_ns = message.log_time
+                        break
+                if key_ns is not None:
+                    yield from self._seeking(f).iter_messages(topics=[cam.image_topic], starting_at=key_ns,
+                                                              ending_before=start)
+            except DAMAGE_ERRORS as exc:
+                self._damage_in_summary_mode(f, exc, None)
 
     def _prime_bookkeeping(self, decoders: Decoders, schema: Schema | None, channel: Channel, message: Message,
                            have_cal: set[str], have_tf: set[str]) -> None:
@@ -655,6 +744,8 @@ class LogReader:
                 yield schema, channel, message  # state is needed from the start, whatever the window
             elif (topic in image_set or topic in gt_set) and (start is None or t >= start):
                 yield schema, channel, message
+            elif topic in image_set and schema is not None and schema.name in S.VIDEO_SCHEMAS:
+                yield schema, channel, message  # video before the window: decoded from its keyframe on
         if scan.damage is not None and not scan.finished and not scan.damage.clean_end:
             yield None
 
@@ -674,16 +765,37 @@ class LogReader:
         if self.used_summary and self._counts is not None and start is None and self._window_end_ns is None:
             expected = sum(int(c.image_count or 0) for c in self.cameras)
         yielded_images = 0
+        streams: dict[str, VideoStream] = {}  # camera -> its video decoder (video cameras only)
+
+        def pixels(cam: CameraInfo, schema: Schema | None, msg: Any) -> tuple[str, bytes, dict[str, Any]]:
+            """(format, data, LogFrame extras) of an image message; a video one is pushed to its stream."""
+            name = schema.name if schema is not None else ""
+            if name not in S.RAW_IMAGE_SCHEMAS and name not in S.VIDEO_SCHEMAS:
+                _, fmt, data = image_fields(msg)
+                return fmt, data, {}
+            _, fmt, data, layout = _pixels_of(name, msg)
+            if layout is not None:
+                problem = raw_problem(layout, len(data), self.limits.max_image_side_px, self.limits.max_image_pixels)
+                return fmt, data, {"raw": layout, "pixel_status": problem}
+            if fmt not in VIDEO_FORMATS:
+                return fmt, data, {"pixel_status": STATUS_UNSUPPORTED_ENCODING}
+            stream = streams.get(cam.name)
+            if stream is None or stream.format != fmt:
+                stream = streams[cam.name] = VideoStream(fmt, cam.name, self.limits.max_image_side_px,
+                                                         self.limits.max_image_pixels)
+            seq, keyframe_seen = stream.push(data)
+            return fmt, data, {"video": (stream, seq),
+                               "pixel_status": None if keyframe_seen else STATUS_VIDEO_BEFORE_KEYFRAME}
 
         def flush() -> Iterator[LogFrame]:
             for cam, message, schema, channel in pending:
                 msg = self._decode_or_warn(decoders, schema, channel, message.data)
                 if msg is None:
                     continue
-                _, fmt, data = image_fields(msg)
+                fmt, data, extras = pixels(cam, schema, msg)
                 frame = self._make_frame(cam, message.log_time, channel.topic, data, fmt, counters[cam.name],
                                          cal.get(cam.frame_id), tf.get(cam.frame_id), gt_offset.get(cam.frame_id),
-                                         gt_boxes.get(cam.frame_id))
+                                         gt_boxes.get(cam.frame_id), **extras)
                 counters[cam.name] += 1
                 self.frames_yielded += 1
                 if not frame.usable:
@@ -702,6 +814,11 @@ class LogReader:
                 if start is None or message.log_time >= start:
                     pending.append((images[topic], message, schema, channel))
                     yielded_images += 1
+                elif schema is not None and schema.name in S.VIDEO_SCHEMAS:
+                    # before the window: decoded (from the keyframe before it) but not replayed
+                    msg = self._decode_or_warn(decoders, schema, channel, message.data)
+                    if msg is not None:
+                        pixels(images[topic], schema, msg)
                 continue
             gt = S.parse_ground_truth_topic(topic)
             if gt is not None:
@@ -734,11 +851,14 @@ class LogReader:
 
     def _make_frame(self, cam: CameraInfo, t_ns: int, topic: str, data: bytes, fmt: str, index: int,
                     cal: _Cal | None, tf: _Tf | None, offset: tuple[int, Any] | None,
-                    boxes: tuple[int, Any] | None) -> LogFrame:
+                    boxes: tuple[int, Any] | None, raw: RawLayout | None = None,
+                    video: tuple[VideoStream, int] | None = None, pixel_status: str | None = None) -> LogFrame:
         status = STATUS_OK if cal is not None and tf is not None else (
             STATUS_NO_CALIBRATION if cal is None else STATUS_NO_TRANSFORM)
         if status == STATUS_OK and cal is not None and cal.problem is not None:
             status = cal.problem
+        elif status == STATUS_OK and pixel_status is not None:  # raw or video: why its pixels cannot be had
+            status = pixel_status
         elif status == STATUS_OK and self.limits.image_too_large(image_header_size(data)):
             status = STATUS_IMAGE_TOO_LARGE
         truth = None
@@ -757,8 +877,17 @@ class LogReader:
             T_nominal=None if tf is None else tf.T.copy(),
             calibration_t_s=None if cal is None else (cal.t_ns - self.start_ns) / 1e9,
             transform_t_s=None if tf is None else (tf.t_ns - self.start_ns) / 1e9,
-            status=status, truth=truth, source=str(self.path),
+            status=status, truth=truth, source=str(self.path), raw=raw, video=video,
         )
+
+
+def _pixels_of(schema_name: str, msg: Any) -> tuple[str, str, bytes, RawLayout | None]:
+    """``(frame_id, format, data, raw layout or None)`` of a RawImage / Image ("raw") or CompressedVideo message."""
+    if schema_name in S.RAW_IMAGE_SCHEMAS:
+        frame_id, layout, data = raw_fields(msg)
+        return frame_id, "raw", data, layout
+    frame_id, _, data = image_fields(msg)
+    return frame_id, video_format(str(field_of(msg, "format", "") or "")), data, None
 
 
 def open_log(path: str | os.PathLike, camera: str | None = None, topic: str | None = None,

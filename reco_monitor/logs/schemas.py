@@ -8,6 +8,10 @@ what                          foxglove (protobuf or JSON)            ROS 2 (CDR)
 ===========================  =====================================  ==========================================
 images                        ``/<cam>/image/compressed``            ``/<cam>/image/compressed``
                               ``foxglove.CompressedImage``           ``sensor_msgs/msg/CompressedImage``
+raw images                    ``/<cam>/image/raw``                   ``/<cam>/image/raw``
+                              ``foxglove.RawImage``                  ``sensor_msgs/msg/Image``
+video (H.264 / H.265)         ``/<cam>/video``                       ``/<cam>/video``
+                              ``foxglove.CompressedVideo``           ``foxglove_msgs/msg/CompressedVideo``
 intrinsics                    ``/<cam>/calibration``                 ``/<cam>/camera_info``
                               ``foxglove.CameraCalibration``         ``sensor_msgs/msg/CameraInfo``
 nominal extrinsic             ``/tf`` ``foxglove.FrameTransforms``   ``/tf_static`` ``tf2_msgs/msg/TFMessage``
@@ -31,6 +35,8 @@ import json
 __all__ = [
     "EGO_FRAME",
     "IMAGE_SCHEMAS",
+    "RAW_IMAGE_SCHEMAS",
+    "VIDEO_SCHEMAS",
     "CALIBRATION_SCHEMAS",
     "TRANSFORM_SCHEMAS",
     "GROUND_TRUTH_OFFSET_SCHEMA",
@@ -57,14 +63,23 @@ ROS2_TF = "tf2_msgs/msg/TFMessage"
 GROUND_TRUTH_OFFSET_SCHEMA = "reco.GroundTruthOffset"
 SCENE_UPDATE_SCHEMA = "foxglove.SceneUpdate"
 
+# Uncompressed images and compressed video (see reco_monitor.logs.raw and reco_monitor.logs.video).
+FOXGLOVE_RAW_IMAGE = "foxglove.RawImage"
+FOXGLOVE_VIDEO = "foxglove.CompressedVideo"
+ROS2_RAW_IMAGE = "sensor_msgs/msg/Image"
+ROS2_VIDEO = "foxglove_msgs/msg/CompressedVideo"
+RAW_IMAGE_SCHEMAS = frozenset({FOXGLOVE_RAW_IMAGE, ROS2_RAW_IMAGE, "sensor_msgs/Image"})
+VIDEO_SCHEMAS = frozenset({FOXGLOVE_VIDEO, ROS2_VIDEO, "foxglove_msgs/CompressedVideo"})
+
 # ROS 1 style names (without "/msg/") appear in some converted bags; accept them too.
-IMAGE_SCHEMAS = frozenset({FOXGLOVE_IMAGE, ROS2_IMAGE, "sensor_msgs/CompressedImage"})
+IMAGE_SCHEMAS = frozenset({FOXGLOVE_IMAGE, ROS2_IMAGE, "sensor_msgs/CompressedImage"}) | RAW_IMAGE_SCHEMAS | VIDEO_SCHEMAS
 CALIBRATION_SCHEMAS = frozenset({FOXGLOVE_CALIBRATION, ROS2_CAMERA_INFO, "sensor_msgs/CameraInfo"})
 TRANSFORM_SCHEMAS = frozenset({FOXGLOVE_TRANSFORM, FOXGLOVE_TRANSFORMS, ROS2_TF, "tf2_msgs/TFMessage"})
 
 
-def image_topic(camera: str) -> str:
-    return f"/{camera}/image/compressed"
+def image_topic(camera: str, kind: str = "compressed") -> str:
+    """``/<cam>/image/compressed``, ``/<cam>/image/raw`` (kind "raw") or ``/<cam>/video`` (kind "video")."""
+    return {"raw": f"/{camera}/image/raw", "video": f"/{camera}/video"}.get(kind, f"/{camera}/image/compressed")
 
 
 def calibration_topic(camera: str, ros2: bool = False) -> str:
@@ -123,6 +138,31 @@ JSON_SCHEMAS: dict[str, dict] = {
     FOXGLOVE_IMAGE: {
         "title": FOXGLOVE_IMAGE,
         "description": "A compressed image",
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME,
+            "frame_id": {"type": "string"},
+            "data": {"type": "string", "contentEncoding": "base64"},
+            "format": {"type": "string"},
+        },
+    },
+    FOXGLOVE_RAW_IMAGE: {
+        "title": FOXGLOVE_RAW_IMAGE,
+        "description": "A raw image",
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME,
+            "frame_id": {"type": "string"},
+            "width": {"type": "integer", "minimum": 0},
+            "height": {"type": "integer", "minimum": 0},
+            "encoding": {"type": "string"},
+            "step": {"type": "integer", "minimum": 0},
+            "data": {"type": "string", "contentEncoding": "base64"},
+        },
+    },
+    FOXGLOVE_VIDEO: {
+        "title": FOXGLOVE_VIDEO,
+        "description": "A single frame of a compressed video bitstream",
         "type": "object",
         "properties": {
             "timestamp": _TIME,
@@ -218,6 +258,16 @@ ROS2_MSGDEFS: dict[str, str] = {
     ROS2_IMAGE: _SEP.join([
         "std_msgs/Header header\nstring format\nuint8[] data",
         _HEADER,
+        _TIME_MSG,
+    ]),
+    ROS2_RAW_IMAGE: _SEP.join([
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\n"
+        "uint8[] data",
+        _HEADER,
+        _TIME_MSG,
+    ]),
+    ROS2_VIDEO: _SEP.join([
+        "builtin_interfaces/Time timestamp\nstring frame_id\nuint8[] data\nstring format",
         _TIME_MSG,
     ]),
     ROS2_CAMERA_INFO: _SEP.join([

@@ -25,6 +25,8 @@ import numpy as np
 from reco.sample import Sample
 from reco_monitor.episodes import Episode
 from reco_monitor.logs.messages import image_header_size
+from reco_monitor.logs.raw import RawLayout, decode_raw
+from reco_monitor.logs.video import VideoStream
 
 __all__ = [
     "LogError",
@@ -113,7 +115,7 @@ class CameraInfo:
         image_topic, image_schema: where its images are.
         encoding: "protobuf", "json" or "ros2" (of the image channel).
         image_count: images in the log (None when unknown: damaged log without summary).
-        image_format: format of the first image ("jpeg", "png").
+        image_format: format of the first image ("jpeg", "png", "raw rgb8", "h264", "h265").
         image_size: ``(width, height)`` of the first image, decoded, pixels.
         calibration_topics, transform_topics: channels its calibration and extrinsic come from.
         calibration_count, transform_count: messages on those channels (None when unknown).
@@ -123,6 +125,8 @@ class CameraInfo:
         K: (3, 3) first calibration intrinsics, pixels.  T_nominal: (4, 4) first nominal extrinsic (ego -> camera).
         first_calibration_s, first_transform_s: when they first appear, seconds from the log start.
         offset_topic, boxes_topic: ground-truth topics, or None.
+        image_note: what is wrong with its images, e.g. "no keyframe" (video) or "raw image encoding 'yuv444'
+            is not supported"; "" when nothing is.
     """
 
     name: str
@@ -146,6 +150,7 @@ class CameraInfo:
     first_transform_s: float | None = None
     offset_topic: str | None = None
     boxes_topic: str | None = None
+    image_note: str = ""
 
     @property
     def calibration_topic(self) -> str:
@@ -191,6 +196,9 @@ class LogFrame:
             "image_too_large" (the image header declares more pixels than the reader's limits).
         truth: ground truth of this frame, or None.
         source: the log file.
+        raw: the layout of an uncompressed image (``format`` "raw"; :mod:`reco_monitor.logs.raw`), or None.
+        video: ``(stream, sequence number)`` of a video frame (``format`` "h264" / "h265"; ``data`` its access
+            unit): the camera's :class:`~reco_monitor.logs.video.VideoStream` decodes it, in log order.
     """
 
     camera: str
@@ -208,6 +216,8 @@ class LogFrame:
     status: str
     truth: GroundTruth | None
     source: str = ""
+    raw: RawLayout | None = field(default=None, repr=False)
+    video: tuple[VideoStream, int] | None = field(default=None, repr=False)
 
     @property
     def usable(self) -> bool:
@@ -241,17 +251,20 @@ class LogFrame:
             raise LogError(f"{where} has no {what} published before it")
         if not self.usable:
             raise LogError(f"{where} is not usable ({self.status})")
-        declared = image_header_size(self.data)
-        if DEFAULT_LIMITS.image_too_large(declared):
-            raise LogError(f"{where}: its header declares {declared[0]}x{declared[1]} pixels, above the limits")
-        try:
-            bgr = cv2.imdecode(np.frombuffer(self.data, np.uint8), _REDUCE_FLAGS[reduce])
-        except cv2.error:  # OpenCV refuses some sizes or headers with an exception instead of None
-            bgr = None
-        if bgr is None:
-            raise LogError(f"{name}: image {self.index} of camera {self.camera!r} at {self.t_s:.3f} s "
-                           f"({self.format}, {len(self.data)} bytes) does not decode")
-        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        if self.raw is not None or self.video is not None:
+            rgb = self._pixels(reduce, where)
+        else:
+            declared = image_header_size(self.data)
+            if DEFAULT_LIMITS.image_too_large(declared):
+                raise LogError(f"{where}: its header declares {declared[0]}x{declared[1]} pixels, above the limits")
+            try:
+                bgr = cv2.imdecode(np.frombuffer(self.data, np.uint8), _REDUCE_FLAGS[reduce])
+            except cv2.error:  # OpenCV refuses some sizes or headers with an exception instead of None
+                bgr = None
+            if bgr is None:
+                raise LogError(f"{name}: image {self.index} of camera {self.camera!r} at {self.t_s:.3f} s "
+                               f"({self.format}, {len(self.data)} bytes) does not decode")
+            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         height, width = rgb.shape[:2]
         assert self.K is not None and self.T_nominal is not None
         cal_w, cal_h = self.image_size if self.image_size else (0, 0)
@@ -281,3 +294,16 @@ class LogFrame:
             sample_id=f"{name}:{self.camera}:{self.index}",
             **kwargs,
         )
+
+    def _pixels(self, reduce: int, where: str) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of a raw image or a video frame, at 1/reduce of its size (rounded up)."""
+        try:
+            if self.raw is not None:
+                size = None if reduce == 1 else (-(-self.raw.width // reduce), -(-self.raw.height // reduce))
+                return decode_raw(self.data, self.raw, size)
+            assert self.video is not None
+            stream, seq = self.video
+            return stream.picture(seq, reduce)
+        except ValueError as exc:  # VideoError, or a raw image that fails its checks
+            raise LogError(f"{where} ({self.format}) does not decode: {exc}") from None
+

@@ -141,8 +141,9 @@ class VideoStream:
                 self._queue.append((seq, bytes(data)))
             return seq, self.keyframe_seen
 
-    def picture(self, seq: int, size: tuple[int, int] | None = None) -> np.ndarray:
-        """The (H, W, 3) uint8 RGB picture of access unit ``seq``, scaled to ``size`` (width, height) if given.
+    def picture(self, seq: int, reduce: int = 1) -> np.ndarray:
+        """The (H, W, 3) uint8 RGB picture of access unit ``seq``, at 1/``reduce`` of its size (rounded up, as
+        JPEG's reduced decode; scaled by FFmpeg's area filter while converting to RGB).
 
         Raises:
             VideoError: the access unit is gone (a later keyframe dropped it, or it was already decoded and not
@@ -187,8 +188,8 @@ class VideoStream:
         if width > side or height > side or width * height > pixels:
             raise VideoError(f"video frame {seq} of camera {self.camera!r} is {width}x{height} pixels, above the "
                              f"limits")
-        if size is not None and tuple(size) != (width, height):
-            return frame.reformat(width=int(size[0]), height=int(size[1]), format="rgb24",
+        if reduce > 1:
+            return frame.reformat(width=-(-width // reduce), height=-(-height // reduce), format="rgb24",
                                   interpolation="AREA").to_ndarray()
         return frame.to_ndarray(format="rgb24")
 

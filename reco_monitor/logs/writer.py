@@ -201,6 +201,34 @@ class LogWriter:
         self._write_foxglove(S.image_topic(cam.name), S.FOXGLOVE_IMAGE, t_ns,
                              {"frame_id": cam.name, "data": bytes(data), "format": format})
 
+    def write_raw_image(self, camera: str, t_ns: int, data: bytes, width: int, height: int, step: int,
+                        encoding: str = "rgb8") -> None:
+        """An uncompressed image of ``camera`` at ``t_ns``: ``foxglove.RawImage`` (``sensor_msgs/msg/Image`` in
+        ROS 2), ``height`` rows of ``step`` bytes in ``encoding`` (see :func:`reco_monitor.logs.raw.encode_raw`)."""
+        cam = self._camera(camera)
+        if self.encoding == "ros2":
+            sec, nsec = ns_to_stamp(t_ns)
+            msg = {"header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": cam.name}, "height": int(height),
+                   "width": int(width), "encoding": encoding, "is_bigendian": 0, "step": int(step), "data": bytes(data)}
+            self._write_ros2(S.image_topic(cam.name, "raw"), S.ROS2_RAW_IMAGE, t_ns, msg)
+            return
+        self._write_foxglove(S.image_topic(cam.name, "raw"), S.FOXGLOVE_RAW_IMAGE, t_ns,
+                             {"frame_id": cam.name, "width": int(width), "height": int(height), "encoding": encoding,
+                              "step": int(step), "data": bytes(data)})
+
+    def write_video(self, camera: str, t_ns: int, data: bytes, format: str = "h264") -> None:
+        """One access unit (Annex B) of ``camera``'s video at ``t_ns``: ``foxglove.CompressedVideo`` (in ROS 2
+        ``foxglove_msgs/msg/CompressedVideo``), ``format`` "h264" or "h265"."""
+        cam = self._camera(camera)
+        if self.encoding == "ros2":
+            sec, nsec = ns_to_stamp(t_ns)
+            msg = {"timestamp": {"sec": sec, "nanosec": nsec}, "frame_id": cam.name, "data": bytes(data),
+                   "format": format}
+            self._write_ros2(S.image_topic(cam.name, "video"), S.ROS2_VIDEO, t_ns, msg)
+            return
+        self._write_foxglove(S.image_topic(cam.name, "video"), S.FOXGLOVE_VIDEO, t_ns,
+                             {"frame_id": cam.name, "data": bytes(data), "format": format})
+
     def write_ground_truth(self, camera: str, t_ns: int, offset_true: np.ndarray, episodes: Iterable[Any] = (),
                            boxes: Any = None, frame_index: int | None = None, t_s: float | None = None) -> None:
         """Ground truth of one frame of ``camera``, at the frame's ``t_ns``.
@@ -379,6 +407,8 @@ def _json_ready(fields: Mapping[str, Any], sec: int, nsec: int) -> dict[str, Any
 
 _PB_MODULES = {
     S.FOXGLOVE_IMAGE: ("CompressedImage_pb2", "CompressedImage"),
+    S.FOXGLOVE_RAW_IMAGE: ("RawImage_pb2", "RawImage"),
+    S.FOXGLOVE_VIDEO: ("CompressedVideo_pb2", "CompressedVideo"),
     S.FOXGLOVE_CALIBRATION: ("CameraCalibration_pb2", "CameraCalibration"),
     S.FOXGLOVE_TRANSFORM: ("FrameTransform_pb2", "FrameTransform"),
     S.FOXGLOVE_TRANSFORMS: ("FrameTransforms_pb2", "FrameTransforms"),
