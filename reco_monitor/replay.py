@@ -244,7 +244,7 @@ class _Prepared:
 
 def _reduction_for(frame: LogFrame, target: tuple[int, int]) -> int:
     """The largest JPEG reduction that still decodes the network size, less :data:`REDUCED_DECODE_SLACK`."""
-    if frame.format != "jpeg" or frame.image_size is None:
+    if frame.format not in ("jpeg", "h264", "h265") or frame.image_size is None:  # video: scaled as converted
         return 1
     width, height = frame.image_size
     need_w, need_h = (math.floor(t * (1.0 - REDUCED_DECODE_SLACK)) for t in target)

@@ -5,14 +5,15 @@ carry the parameter sets (SPS / PPS, and VPS for H.265). A video frame depends o
 keyframe, so the decoder state lives per camera in a :class:`VideoStream`: the reader :meth:`~VideoStream.push`\\ es
 every access unit of the camera in log order (nothing is decoded then) and attaches ``(stream, sequence
 number)`` to the frame; :meth:`~VideoStream.picture` then decodes, lazily and on whatever thread calls it (the
-replay's decode thread), every access unit queued up to the requested one. Frames that nobody asks for are
-still decoded (their successors need them) but never converted to RGB.
+replay's decode thread), every access unit up to the requested one. Frames that nobody asks for are still
+decoded (their successors need them) but never converted to RGB.
 
-Bounds: the queue holds the access units since the last keyframe only (a keyframe drops what came before
+Bounds: the stream holds the access units since the last keyframe only (a keyframe drops what came before
 it, which no later frame can reference), so memory does not grow with the log; a frame whose access unit
-was dropped that way, or that the decoder does not output at once (a stream with B-frames reorders), is
-refused with :class:`VideoError`, never answered with another frame's picture (frames are matched to the
-decoder's output by their sequence number, carried as the packet's pts).
+was dropped that way (asked for after the next keyframe was read), or that the decoder does not output at
+once (a stream with B-frames reorders), is refused with :class:`VideoError`, never answered with another
+frame's picture (frames are matched to the decoder's output by their sequence number, carried as the
+packet's pts).
 
 Also here: :func:`is_keyframe` (NAL unit types, no decoding) and :class:`VideoEncoder`, the simulator's
 encoder (libx264 / libx265 through PyAV, no B-frames, so one message is one frame).
@@ -119,11 +120,11 @@ class VideoStream:
         self.camera = camera
         self._limits = (max_side_px, max_pixels)
         self._lock = threading.Lock()
-        self._queue: deque[tuple[int, bytes]] = deque()  # (sequence number, access unit) not yet decoded
+        self._gop: list[tuple[int, bytes]] = []  # (sequence number, access unit) since the last keyframe
+        self._next = 0  # index in _gop of the next access unit to feed to the decoder
         self._next_seq = 0
-        self._decoded_up_to = -1  # last sequence number fed to the decoder
         self._codec: Any = None
-        self._held: dict[int, Any] = {}  # pictures out of the decoder not yet asked for (at most a few)
+        self._pictures: dict[int, Any] = {}  # decoded pictures not yet converted (the last one, early outputs)
         self.keyframe_seen = False
         self.decoded = 0
 
@@ -134,36 +135,44 @@ class VideoStream:
             seq = self._next_seq
             self._next_seq += 1
             if key:
-                self._queue.clear()  # nothing after a keyframe refers to what came before it
-                self._codec = None if self._decoded_up_to < seq - 1 else self._codec
+                if self._next < len(self._gop):  # the decoder has not caught up: it restarts at this keyframe
+                    self._codec = None
+                self._gop, self._next = [], 0  # nothing after a keyframe refers to what came before it
                 self.keyframe_seen = True
             if self.keyframe_seen:
-                self._queue.append((seq, bytes(data)))
+                self._gop.append((seq, bytes(data)))
             return seq, self.keyframe_seen
 
     def picture(self, seq: int, reduce: int = 1) -> np.ndarray:
         """The (H, W, 3) uint8 RGB picture of access unit ``seq``, at 1/``reduce`` of its size (rounded up, as
         JPEG's reduced decode; scaled by FFmpeg's area filter while converting to RGB).
 
+        Frames are meant to be asked for in log order; a frame of the current GOP asked for again is decoded
+        again from its keyframe.
+
         Raises:
-            VideoError: the access unit is gone (a later keyframe dropped it, or it was already decoded and not
-                kept), the decoder refuses it, or it outputs no picture for it.
+            VideoError: the access unit is gone (a later keyframe dropped it, or it came before the first
+                keyframe), the decoder refuses it, or it outputs no picture for it.
         """
         import av
 
         with self._lock:
-            frame = self._held.pop(seq, None)
+            frame = self._pictures.get(seq)
             if frame is None:
-                if seq <= self._decoded_up_to or not any(s == seq for s, _ in self._queue):
-                    raise VideoError(f"video frame {seq} of camera {self.camera!r} is no longer decodable "
-                                     f"(frames are decoded in log order)")
-                while self._queue:
-                    s, data = self._queue.popleft()
+                index = next((i for i, (s, _) in enumerate(self._gop) if s == seq), None)
+                if index is None:
+                    raise VideoError(f"video frame {seq} of camera {self.camera!r} is no longer decodable (a later "
+                                     f"keyframe came before it was asked for; frames decode in log order)")
+                if index < self._next:  # asked for again: decode its GOP again from the keyframe
+                    self._codec, self._next = None, 0
+                while self._next <= index:
+                    s, data = self._gop[self._next]
+                    self._next += 1
                     if self._codec is None:
                         self._codec = _decoder(self.format)
+                        self._pictures.clear()
                     packet = av.Packet(data)
                     packet.pts = s
-                    self._decoded_up_to = s
                     try:
                         out = self._codec.decode(packet)
                     except (av.error.FFmpegError, ValueError) as exc:
@@ -173,13 +182,10 @@ class VideoStream:
                         continue
                     self.decoded += 1
                     for picture in out:
-                        if picture.pts == seq:
-                            frame = picture
-                        elif picture.pts is not None and picture.pts > seq:
-                            self._held[int(picture.pts)] = picture
-                    if s == seq:
-                        break
-                self._held = {k: v for k, v in self._held.items() if k > seq}
+                        if picture.pts is not None and picture.pts >= seq:
+                            self._pictures[int(picture.pts)] = picture
+                frame = self._pictures.get(seq)
+            self._pictures = {k: v for k, v in self._pictures.items() if k >= seq}  # this one kept for a re-ask
             if frame is None:
                 raise VideoError(f"the {self.format} decoder output no picture for frame {seq} of camera "
                                  f"{self.camera!r} (a stream with B-frames?)")
