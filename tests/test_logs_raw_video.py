@@ -281,7 +281,7 @@ def test_the_simulator_refuses_an_unknown_image_format_in_one_line(tmp_path):
 # ----------------------------------------------------------------------------- verdicts (slow)
 
 YAW_STEP = """
-duration_s = 8
+duration_s = 12
 fps = 5
 seed = 3
 site = "intersection-b"
@@ -289,7 +289,7 @@ image_size = [480, 272]
 [[perturbation]]
 kind = "step"
 axis = "yaw"
-start_s = 4.0
+start_s = 3.0
 amplitude = 1.0
 """
 
@@ -308,7 +308,7 @@ def test_raw_and_h264_logs_of_a_yaw_step_give_the_verdict_of_the_jpeg_log(tiny_c
     assert summaries["jpeg"]["verdict"] == "drift" and summaries["jpeg"]["drift_axes"] == ["yaw"]
     for fmt in ("raw", "h264"):
         cam = summaries[fmt]
-        assert cam["frames_processed"] == cam["frames_total"] == 40
+        assert cam["frames_processed"] == cam["frames_total"] == 60
         assert (cam["verdict"], cam["drift_axes"]) == (summaries["jpeg"]["verdict"], summaries["jpeg"]["drift_axes"])
         assert cam["persistent_offset"]["yaw_deg"] == pytest.approx(summaries["jpeg"]["persistent_offset"]["yaw_deg"],
                                                                    abs=0.1)
