@@ -9,7 +9,7 @@ import torch
 
 from reco.data.synthetic import SITES, SyntheticWorld
 
-__all__ = ["machine_description", "bench_render"]
+__all__ = ["machine_description", "bench_render", "bench_image_formats"]
 
 
 def machine_description() -> str:
@@ -53,8 +53,8 @@ sigma = [0.02, 0.02, 0.003]
 """
 
 
-def bench_log(folder, duration_s: float, image_size: tuple[int, int], progress=None):
-    """A cached simulated log for the benchmarks (made once, reused)."""
+def bench_log(folder, duration_s: float, image_size: tuple[int, int], progress=None, image_format: str = "jpeg"):
+    """A cached simulated log for the benchmarks (made once, reused); ``image_format`` as in ``simulate``."""
     from pathlib import Path
 
     from reco_monitor.scenario import parse_scenario
@@ -62,14 +62,47 @@ def bench_log(folder, duration_s: float, image_size: tuple[int, int], progress=N
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"bench-{int(duration_s)}s-{image_size[0]}x{image_size[1]}.mcap"
+    suffix = "" if image_format == "jpeg" else f"-{image_format}"
+    path = folder / f"bench-{int(duration_s)}s-{image_size[0]}x{image_size[1]}{suffix}.mcap"
     if not path.exists():
         text = BENCH_SCENARIO.format(duration_s=duration_s, width=image_size[0], height=image_size[1],
                                      ramp_start=duration_s * 0.4, ramp_end=duration_s * 0.6)
         tmp = path.with_suffix(".tmp.mcap")
-        simulate(parse_scenario(text, "bench.toml"), tmp, progress=progress)
+        simulate(parse_scenario(text, "bench.toml"), tmp, progress=progress, image_format=image_format)
         tmp.replace(path)
     return path
+
+
+def bench_image_formats(logs: dict, checkpoint=None, batch_size: int = 8, repeats: int = 1,
+                        precision: str = "auto") -> dict:
+    """Replay speed per image format: ``logs`` maps a format ("jpeg", "raw", "h264", ...) to a bench log of the
+    same scenario in it. Per format: the log's size (MB), the decode stage alone (the replay's reader and
+    decode thread, at the reduced size the network needs; frames/s on one thread) and the full replay with
+    the default estimator, without Rerun (frames/s, fastest of ``repeats``)."""
+    from pathlib import Path
+
+    from reco_monitor.logs import open_log
+    from reco_monitor.monitor import MonitorOptions, monitor_log
+    from reco_monitor.replay import ReplayOptions, frame_batches, load_replay_model
+
+    model = load_replay_model(checkpoint, precision=precision)
+    target = tuple(model.cfg.image_size)
+    rows = {}
+    for fmt, log in logs.items():
+        start = time.perf_counter()
+        frames = sum(len(b) for b in frame_batches(open_log(log).iter_frames(), target, batch_size, 2))
+        decode_s = time.perf_counter() - start
+        replay_s, accounted = [], True
+        for _ in range(repeats):
+            start = time.perf_counter()
+            result = monitor_log(open_log(log), model, MonitorOptions(ReplayOptions(batch_size=batch_size),
+                                                                      maps_every=0))
+            replay_s.append(time.perf_counter() - start)
+            accounted &= all(c.frames_total == c.frames_processed for c in result.run.cameras.values())
+        rows[fmt] = {"log": str(log), "size_mb": Path(log).stat().st_size / 1e6, "frames": frames,
+                     "decode_fps": frames / decode_s, "replay_fps": frames / min(replay_s),
+                     "every_frame_processed": accounted}
+    return {"machine": machine_description(), "precision": model.precision, "by_format": rows}
 
 
 def _decoded_batches(log, model, batch_size: int):

@@ -122,7 +122,10 @@ def bench_render_cmd(size: str, frames: int) -> None:
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Also write the figures here.")
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
               help="As in reco-monitor replay.")
-def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path, precision) -> None:
+@click.option("--image-format", "image_formats", default="jpeg", show_default=True,
+              help="Comma-separated image formats (jpeg, png, raw, h264, h265): with more than JPEG, a bench log is "
+                   "simulated per format and the decode stage and replay are measured per format instead.")
+def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path, precision, image_formats) -> None:
     """Replay speed and memory, as ratios measured in one run.
 
     Model forward alone vs the full replay on the same frames (goal <= 1.2), soft vs none forward time
@@ -141,8 +144,8 @@ def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path,
 
     folder = Path(cache_dir or Path.home() / ".cache" / "reco-monitor" / "bench")
 
-    def make(duration: float, image_size: tuple[int, int]) -> Path:
-        bar = tqdm(desc=f"simulate {duration:g} s {image_size[0]}x{image_size[1]}", unit="frame",
+    def make(duration: float, image_size: tuple[int, int], image_format: str = "jpeg") -> Path:
+        bar = tqdm(desc=f"simulate {duration:g} s {image_size[0]}x{image_size[1]} {image_format}", unit="frame",
                    disable=not sys.stderr.isatty())
 
         def progress(done: int, total: int) -> None:
@@ -151,10 +154,32 @@ def bench_replay_cmd(checkpoint, size, duration_s, memory, cache_dir, json_path,
             bar.refresh()
 
         try:
-            return bench_log(folder, duration, image_size, progress)
+            return bench_log(folder, duration, image_size, progress, image_format)
         finally:
             bar.close()
 
+    formats = [f.strip() for f in image_formats.split(",") if f.strip()]
+    unknown = [f for f in formats if f not in ("jpeg", "png", "raw", "h264", "h265")]
+    if unknown or not formats:
+        raise UserError(f"--image-format: unknown format {', '.join(unknown) or '(none)'}; use jpeg, png, raw, h264 "
+                        f"or h265, separated by commas")
+    if formats != ["jpeg"]:
+        from reco_monitor.bench import bench_image_formats
+
+        try:
+            logs = {fmt: make(duration_s, parse_size(size), fmt) for fmt in formats}
+        except ValueError as exc:  # a video format this PyAV build cannot encode
+            raise UserError(str(exc)) from None
+        figures = bench_image_formats(logs, Path(checkpoint) if checkpoint else None, precision=precision)
+        click.echo(f"replay speed by image format, {size}, {duration_s:g} s logs ({figures['precision']} "
+                   f"convolutions), {figures['machine']}")
+        click.echo(f"  {'format':<8} {'log MB':>8} {'decode (frames/s)':>18} {'replay (frames/s)':>18}")
+        for fmt, row in figures["by_format"].items():
+            click.echo(f"  {fmt:<8} {row['size_mb']:>8.1f} {row['decode_fps']:>18.1f} {row['replay_fps']:>18.1f}"
+                       + ("" if row["every_frame_processed"] else "   (frames skipped!)"))
+        if json_path:
+            Path(json_path).write_text(json.dumps(figures, indent=2))
+        return
     log = make(duration_s, parse_size(size))
     figures = bench_replay(log, Path(checkpoint) if checkpoint else None, precision=precision)
     click.echo(f"replay benchmark on {log.name} ({figures['frames']} frames, {figures['precision']} convolutions), "
