@@ -448,7 +448,7 @@ class LogReader:
         declared = image_header_size(data)
         if self.limits.image_too_large(declared):  # reported as it is, never decoded
             self._first_images[channel.id] = (frame_id, fmt, declared)
-            return
+            return True
         size = None
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_COLOR_8 if fmt == "jpeg" else cv2.IMREAD_COLOR)
         if img is not None:
