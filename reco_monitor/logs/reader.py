@@ -3,7 +3,11 @@
 What is read (see :mod:`reco_monitor.logs.schemas`; the fields of each message: :mod:`reco_monitor.logs.messages`):
 
 * cameras are the image channels (``foxglove.CompressedImage`` protobuf or JSON,
-  ``sensor_msgs/msg/CompressedImage`` CDR); a camera's name is the frame id of its images;
+  ``sensor_msgs/msg/CompressedImage`` CDR; uncompressed ``foxglove.RawImage`` / ``sensor_msgs/msg/Image``, see
+  :mod:`~reco_monitor.logs.raw`; H.264 / H.265 ``foxglove.CompressedVideo``, see :mod:`~reco_monitor.logs.video`:
+  one decoder per camera, attached to its frames, frames before the first keyframe have status
+  "video_before_keyframe", a window's start decodes from the keyframe before it); a camera's name is the frame
+  id of its images;
 * intrinsics: ``foxglove.CameraCalibration`` / ``sensor_msgs/msg/CameraInfo`` with that frame id;
 * nominal extrinsic: ``foxglove.FrameTransform(s)`` / ``tf2_msgs/msg/TFMessage`` whose child frame is the
   camera (parent normally ``ego``). As in tf and Foxglove the transform is the pose of the camera in the

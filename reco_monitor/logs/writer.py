@@ -8,6 +8,10 @@
   in CDR. The ground truth has no ROS 2 type and stays JSON, so the header profile is left empty
   (a strict ``ros2`` profile allows only CDR channels).
 
+Images may also be uncompressed (:meth:`LogWriter.write_raw_image`: ``foxglove.RawImage`` /
+``sensor_msgs/msg/Image``) or video access units (:meth:`LogWriter.write_video`: ``foxglove.CompressedVideo`` /
+``foxglove_msgs/msg/CompressedVideo``, H.264 / H.265).
+
 The true offset per frame is always a JSON channel (``reco.GroundTruthOffset``, degrees and metres).
 Topics are listed in :mod:`reco_monitor.logs.schemas`. Every message is written with an explicit
 ``log_time`` (and ``publish_time``) equal to its header stamp: nothing depends on the wall clock, so the
