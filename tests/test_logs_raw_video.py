@@ -202,9 +202,16 @@ def test_a_video_frame_is_refused_once_the_next_keyframe_was_read_never_given_an
     np.testing.assert_array_equal(frames[6].decode().image, later[1])  # within the GOP: decoded again
 
 
-def test_a_start_inside_a_gop_decodes_from_the_keyframe_before_it(h264_log):
+@pytest.mark.parametrize("summary", [True, False])
+def test_a_start_inside_a_gop_decodes_from_the_keyframe_before_it(h264_log, tmp_path, summary):
     whole = {round(f.t_s, 3): f.decode().image for f in open_log(h264_log).iter_frames()}
-    reader = open_log(h264_log, start_s=0.55)  # keyframes at 0 and 1 s: frames 0.2 .. 0.4 decoded, not replayed
+    path = h264_log
+    if not summary:  # a recorder that died: the file is scanned, the video before the start still decoded
+        path = tmp_path / "cut.mcap"
+        data = h264_log.read_bytes()
+        path.write_bytes(data[: len(data) - 300])
+        assert not open_log(path).used_summary
+    reader = open_log(path, start_s=0.55)  # keyframes at 0 and 1 s: frames 0.2 .. 0.4 decoded, not replayed
     times = []
     for f in reader.iter_frames():
         assert f.status == STATUS_OK and f.index == len(times)
@@ -227,10 +234,13 @@ def encoded(images, fmt="h264", gop=5):
     return [enc.encode(im) for im in images]
 
 
-def test_frames_before_the_first_keyframe_are_skipped_and_the_rest_decode(model, scene, tmp_path):
+@pytest.mark.parametrize("encoding", ["protobuf", "ros2"])
+def test_frames_before_the_first_keyframe_are_skipped_and_the_rest_decode(model, scene, tmp_path, encoding):
     world, images = scene
     units = encoded(images)  # keyframes at 0 and 5: a recording that starts at 2 sees its first at 5
-    path = write_log(tmp_path / "mid-gop.mcap", world, lambda w, i, t: w.write_video("cam0", t, units[i + 2]), 8)
+    path = write_log(tmp_path / "mid-gop.mcap", world, lambda w, i, t: w.write_video("cam0", t, units[i + 2]), 8,
+                     encoding)
+    assert open_log(path).cameras[0].image_size == SIZE  # from the first keyframe
     statuses = []
     for f in open_log(path).iter_frames():
         statuses.append(f.status)
@@ -276,6 +286,15 @@ def test_an_unknown_video_format_is_a_per_camera_skip_naming_it(scene, tmp_path)
 def test_the_simulator_refuses_an_unknown_image_format_in_one_line(tmp_path):
     result = cli("simulate", "--preset", "calm", "--duration", "1", "-o", tmp_path / "x.mcap", "--image-format", "gif")
     assert result.exit_code != 0 and "gif" in result.output
+
+
+def test_the_simulator_says_so_when_this_pyav_build_cannot_encode_h265(tmp_path, monkeypatch):
+    from reco_monitor.logs import video
+
+    monkeypatch.setattr(video, "encoder_available", lambda fmt: fmt != "h265")
+    result = cli("simulate", "--preset", "calm", "--duration", "1", "-o", tmp_path / "x.mcap", "--image-format", "h265")
+    assert result.exit_code == 1 and "cannot encode h265 (no libx265)" in result.output
+    assert not (tmp_path / "x.mcap").exists()
 
 
 # ----------------------------------------------------------------------------- verdicts (slow)

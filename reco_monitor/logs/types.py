@@ -3,9 +3,9 @@
 Limits on what a hostile log may make the reader allocate (:class:`ReaderLimits`, defaults in
 :data:`DEFAULT_LIMITS`):
 
-* images: the width and height an image's header (JPEG SOF, PNG IHDR) declares, at most
-  ``max_image_side_px`` each and ``max_image_pixels`` together; a larger image is not decoded, its frame has
-  status ``image_too_large``;
+* images: the width and height an image's header (JPEG SOF, PNG IHDR) or a raw image's fields declare, at
+  most ``max_image_side_px`` each and ``max_image_pixels`` together; a larger image is not decoded, its frame
+  has status ``image_too_large`` (a video picture above them is refused once decoded, before conversion);
 * chunks: a chunk that declares more than ``max_chunk_uncompressed_bytes`` uncompressed is not decompressed;
   it is damage (reading stops there, as for a chunk that fails its CRC);
 * transforms: at most ``max_transforms_per_message`` transforms of one tf / FrameTransforms message are
@@ -236,11 +236,13 @@ class LogFrame:
 
         Args:
             reduce: 1, 2, 4 or 8: decode at 1/reduce of the size (JPEG decodes directly at the reduced size,
-                ``cv2.IMREAD_REDUCED_COLOR_N``); K and the 2D boxes are scaled to the decoded image with the
+                ``cv2.IMREAD_REDUCED_COLOR_N``; video is scaled while converted to RGB, raw images resized);
+                K and the 2D boxes are scaled to the decoded image with the
                 pixel-corner convention of the renderer (pixel i spans [i, i + 1)), i.e. ``K' = diag(s, s, 1) K``.
 
         Raises:
-            LogError: the frame is not usable (no calibration yet) or the image does not decode.
+            LogError: the frame is not usable (no calibration yet) or the image does not decode (a video frame
+                asked for after its stream's next keyframe was read: video decodes in log order).
         """
         if reduce not in _REDUCE_FLAGS:
             raise ValueError(f"reduce must be 1, 2, 4 or 8, got {reduce}")
