@@ -16,7 +16,6 @@ Before anything is allocated, :func:`raw_problem` checks the declared size again
 from __future__ import annotations
 
 import base64
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -153,7 +152,3 @@ def encode_raw(rgb: np.ndarray, encoding: str = "rgb8", row_padding: int = 0) ->
     out[:, : pixels.shape[1]] = pixels
     return out.tobytes(), RawLayout(w, h, step, encoding)
 
-
-def reduced_size(layout_size: tuple[int, int], reduce: int) -> tuple[int, int]:
-    """The size of a 1/``reduce`` decode, as JPEG's scaled decode rounds it (up)."""
-    return math.ceil(layout_size[0] / reduce), math.ceil(layout_size[1] / reduce)

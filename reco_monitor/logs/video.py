@@ -22,7 +22,6 @@ encoder (libx264 / libx265 through PyAV, no B-frames, so one message is one fram
 from __future__ import annotations
 
 import threading
-from collections import deque
 from fractions import Fraction
 from typing import Any
 
