@@ -75,9 +75,9 @@ class Prepared:
 
 
 def reduction_for(frame: LogFrame, target: tuple[int, int], slack: float = PipelineConfig.reduced_decode_slack) -> int:
-    """The largest JPEG reduction (8, 4, 2 or 1) that still decodes the network size ``target`` (width,
-    height), less ``slack`` of it; 1 for other formats."""
-    if frame.format != "jpeg" or frame.image_size is None:
+    """The largest reduction (8, 4, 2 or 1) that still decodes the network size ``target`` (width, height),
+    less ``slack`` of it: JPEG decodes at 1/2, 1/4, 1/8, video is scaled as it is converted; 1 otherwise."""
+    if frame.format not in ("jpeg", "h264", "h265") or frame.image_size is None:
         return 1
     width, height = frame.image_size
     need_w, need_h = (math.floor(t * (1.0 - slack)) for t in target)

@@ -3,9 +3,9 @@
 Limits on what a hostile log may make the reader allocate (:class:`ReaderLimits`, defaults in
 :data:`DEFAULT_LIMITS`):
 
-* images: the width and height an image's header (JPEG SOF, PNG IHDR) declares, at most
-  ``max_image_side_px`` each and ``max_image_pixels`` together; a larger image is not decoded, its frame has
-  status ``image_too_large``;
+* images: the width and height an image's header (JPEG SOF, PNG IHDR) or a raw image's fields declare, at
+  most ``max_image_side_px`` each and ``max_image_pixels`` together; a larger image is not decoded, its frame
+  has status ``image_too_large`` (a video picture above them is refused once decoded, before conversion);
 * chunks: a chunk that declares more than ``max_chunk_uncompressed_bytes`` uncompressed is not decompressed;
   it is damage (reading stops there, as for a chunk that fails its CRC);
 * transforms: at most ``max_transforms_per_message`` transforms of one tf / FrameTransforms message are
@@ -25,6 +25,8 @@ import numpy as np
 from reco.sample import Sample
 from reco_monitor.episodes import Episode
 from reco_monitor.logs.messages import image_header_size
+from reco_monitor.logs.raw import RawLayout, decode_raw
+from reco_monitor.logs.video import VideoStream
 
 __all__ = [
     "LogError",
@@ -115,7 +117,7 @@ class CameraInfo:
         image_topic, image_schema: where its images are.
         encoding: "protobuf", "json" or "ros2" (of the image channel).
         image_count: images in the log (None when unknown: damaged log without summary).
-        image_format: format of the first image ("jpeg", "png").
+        image_format: format of the first image ("jpeg", "png", "raw rgb8", "h264", "h265").
         image_size: ``(width, height)`` of the first image, decoded, pixels.
         calibration_topics, transform_topics: channels its calibration and extrinsic come from.
         calibration_count, transform_count: messages on those channels (None when unknown).
@@ -128,6 +130,8 @@ class CameraInfo:
         K: (3, 3) first calibration intrinsics, pixels.  T_nominal: (4, 4) first nominal extrinsic (ego -> camera).
         first_calibration_s, first_transform_s: when they first appear, seconds from the log start.
         offset_topic, boxes_topic: ground-truth topics, or None.
+        image_note: what is wrong with its images, e.g. "no keyframe" (video) or "raw image encoding 'yuv444'
+            is not supported"; "" when nothing is.
     """
 
     name: str
@@ -153,6 +157,7 @@ class CameraInfo:
     first_transform_s: float | None = None
     offset_topic: str | None = None
     boxes_topic: str | None = None
+    image_note: str = ""
 
     @property
     def calibration_topic(self) -> str:
@@ -199,6 +204,9 @@ class LogFrame:
             "image_too_large" (the image header declares more pixels than the reader's limits).
         truth: ground truth of this frame, or None.
         source: the log file.
+        raw: the layout of an uncompressed image (``format`` "raw"; :mod:`reco_monitor.logs.raw`), or None.
+        video: ``(stream, sequence number)`` of a video frame (``format`` "h264" / "h265"; ``data`` its access
+            unit): the camera's :class:`~reco_monitor.logs.video.VideoStream` decodes it, in log order.
     """
 
     camera: str
@@ -216,6 +224,8 @@ class LogFrame:
     status: str
     truth: GroundTruth | None
     source: str = ""
+    raw: RawLayout | None = field(default=None, repr=False)
+    video: tuple[VideoStream, int] | None = field(default=None, repr=False)
 
     @property
     def usable(self) -> bool:
@@ -234,11 +244,13 @@ class LogFrame:
 
         Args:
             reduce: 1, 2, 4 or 8: decode at 1/reduce of the size (JPEG decodes directly at the reduced size,
-                ``cv2.IMREAD_REDUCED_COLOR_N``); K and the 2D boxes are scaled to the decoded image with the
+                ``cv2.IMREAD_REDUCED_COLOR_N``; video is scaled while converted to RGB, raw images resized);
+                K and the 2D boxes are scaled to the decoded image with the
                 pixel-corner convention of the renderer (pixel i spans [i, i + 1)), i.e. ``K' = diag(s, s, 1) K``.
 
         Raises:
-            LogError: the frame is not usable (no calibration yet) or the image does not decode.
+            LogError: the frame is not usable (no calibration yet) or the image does not decode (a video frame
+                asked for after its stream's next keyframe was read: video decodes in log order).
         """
         if reduce not in _REDUCE_FLAGS:
             raise ValueError(f"reduce must be 1, 2, 4 or 8, got {reduce}")
@@ -249,17 +261,20 @@ class LogFrame:
             raise LogError(f"{where} has no {what} published before it")
         if not self.usable:
             raise LogError(f"{where} is not usable ({self.status})")
-        declared = image_header_size(self.data)
-        if DEFAULT_LIMITS.image_too_large(declared):
-            raise LogError(f"{where}: its header declares {declared[0]}x{declared[1]} pixels, above the limits")
-        try:
-            bgr = cv2.imdecode(np.frombuffer(self.data, np.uint8), _REDUCE_FLAGS[reduce])
-        except cv2.error:  # OpenCV refuses some sizes or headers with an exception instead of None
-            bgr = None
-        if bgr is None:
-            raise LogError(f"{name}: image {self.index} of camera {self.camera!r} at {self.t_s:.3f} s "
-                           f"({self.format}, {len(self.data)} bytes) does not decode")
-        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        if self.raw is not None or self.video is not None:
+            rgb = self._pixels(reduce, where)
+        else:
+            declared = image_header_size(self.data)
+            if DEFAULT_LIMITS.image_too_large(declared):
+                raise LogError(f"{where}: its header declares {declared[0]}x{declared[1]} pixels, above the limits")
+            try:
+                bgr = cv2.imdecode(np.frombuffer(self.data, np.uint8), _REDUCE_FLAGS[reduce])
+            except cv2.error:  # OpenCV refuses some sizes or headers with an exception instead of None
+                bgr = None
+            if bgr is None:
+                raise LogError(f"{name}: image {self.index} of camera {self.camera!r} at {self.t_s:.3f} s "
+                               f"({self.format}, {len(self.data)} bytes) does not decode")
+            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         height, width = rgb.shape[:2]
         assert self.K is not None and self.T_nominal is not None
         cal_w, cal_h = self.image_size if self.image_size else (0, 0)
@@ -289,3 +304,16 @@ class LogFrame:
             sample_id=f"{name}:{self.camera}:{self.index}",
             **kwargs,
         )
+
+    def _pixels(self, reduce: int, where: str) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of a raw image or a video frame, at 1/reduce of its size (rounded up)."""
+        try:
+            if self.raw is not None:
+                size = None if reduce == 1 else (-(-self.raw.width // reduce), -(-self.raw.height // reduce))
+                return decode_raw(self.data, self.raw, size)
+            assert self.video is not None
+            stream, seq = self.video
+            return stream.picture(seq, reduce)
+        except ValueError as exc:  # VideoError, or a raw image that fails its checks
+            raise LogError(f"{where} ({self.format}) does not decode: {exc}") from None
+
