@@ -19,6 +19,7 @@ from reco_monitor.logs.reader import (
     ReaderLimits,
     open_log,
 )
+from reco_monitor.logs.types import STATUS_BAD_DISTORTION, STATUS_UNKNOWN_DISTORTION_MODEL
 from reco_monitor.logs.writer import COMPRESSIONS, ENCODINGS, LogWriter
 
 __all__ = [
@@ -36,5 +37,7 @@ __all__ = [
     "STATUS_NO_CALIBRATION",
     "STATUS_NO_TRANSFORM",
     "STATUS_IMAGE_TOO_LARGE",
+    "STATUS_UNKNOWN_DISTORTION_MODEL",
+    "STATUS_BAD_DISTORTION",
     "ReaderLimits",
 ]

@@ -32,6 +32,7 @@ __all__ = [
     "image_header_size",
     "normalise_format",
     "calibration_fields",
+    "distortion_fields",
     "transform_items",
     "extrinsic_from_pose",
     "offset_truth",
@@ -118,6 +119,23 @@ def calibration_fields(msg: Any) -> tuple[str, int, int, np.ndarray]:
     if K.size != 9:
         raise ValueError(f"calibration K has {K.size} values, not 9")
     return str(frame_id), int(field_of(msg, "width", 0) or 0), int(field_of(msg, "height", 0) or 0), K.reshape(3, 3)
+
+
+def distortion_fields(msg: Any) -> tuple[str, list[float], np.ndarray | None]:
+    """``(distortion_model, D, P (3, 3) or None)`` of a CameraCalibration / CameraInfo.
+
+    ``P`` is the left 3x3 of the projection matrix, None when absent, not 12 values or all zero (unset).
+    """
+    model = field_of(msg, "distortion_model", "") or ""
+    d = field_of(msg, "D")
+    if d is None:
+        d = field_of(msg, "d")
+    p = field_of(msg, "P")
+    if p is None:
+        p = field_of(msg, "p")
+    P = np.asarray(list(p) if p is not None else [], dtype=np.float64)
+    P3 = P.reshape(3, 4)[:, :3].copy() if P.size == 12 and np.any(P != 0) else None
+    return str(model), [float(v) for v in (d if d is not None else [])], P3
 
 
 def transform_items(msg: Any, limit: int | None = None) -> tuple[list[tuple[str, str, np.ndarray, np.ndarray]], int]:

@@ -59,6 +59,7 @@ from reco_monitor.logs.messages import (
     Decoders,
     boxes_from_scene,
     calibration_fields,
+    distortion_fields,
     extrinsic_from_pose,
     image_fields,
     image_header_size,
@@ -68,10 +69,12 @@ from reco_monitor.logs.messages import (
 from reco_monitor.logs.salvage import DAMAGE_ERRORS, MAGIC, LinearScan, read_chunk_problem
 from reco_monitor.logs.types import (
     DEFAULT_LIMITS,
+    STATUS_BAD_DISTORTION,
     STATUS_IMAGE_TOO_LARGE,
     STATUS_NO_CALIBRATION,
     STATUS_NO_TRANSFORM,
     STATUS_OK,
+    STATUS_UNKNOWN_DISTORTION_MODEL,
     CameraInfo,
     ChannelInfo,
     GroundTruth,
@@ -80,6 +83,7 @@ from reco_monitor.logs.types import (
     ReaderLimits,
     short_error,
 )
+from reco.lenses import Lens, LensError, UnknownDistortionModel, lens_from_calibration
 from reco_monitor.validation import intrinsics_problem
 
 __all__ = [
@@ -106,6 +110,9 @@ class _Cal:
     K: np.ndarray
     size: tuple[int, int]
     problem: str | None = None  # why its intrinsics cannot be used (a validation.INTRINSICS_REASONS), or None
+    lens: Lens | None = None  # its distortion (None: a pinhole); K is then the undistorted camera matrix
+    lens_K: np.ndarray | None = None  # the message's K (of the distorted image), with a lens
+    distortion: str = "none"  # what info shows: the lens, "none", or why it cannot be used
 
 
 @dataclass
@@ -455,7 +462,36 @@ class LogReader:
         if problem is not None:
             self._warn(f"{self.name}: a calibration on {channel.topic} for {frame_id!r} is nonsense ({problem}); "
                        f"the frames it applies to are skipped")
-        return frame_id, _Cal(t_ns, K, size, problem)
+            return frame_id, _Cal(t_ns, K, size, problem)
+        return frame_id, self._with_lens(msg, channel, frame_id, _Cal(t_ns, K, size))
+
+    def _with_lens(self, msg: Any, channel: Channel, frame_id: str, cal: _Cal) -> _Cal:
+        """The calibration with its distortion: a lens to undo, a rectified camera matrix ``P``, or a problem."""
+        model, D, P = distortion_fields(msg)
+        try:
+            lens = lens_from_calibration(model, D)
+        except UnknownDistortionModel as exc:
+            cal.problem, cal.distortion = STATUS_UNKNOWN_DISTORTION_MODEL, str(exc)
+        except LensError as exc:
+            cal.problem, cal.distortion = STATUS_BAD_DISTORTION, str(exc)
+        else:
+            camera_K = cal.K
+            if P is not None and not np.array_equal(P, cal.K):
+                if intrinsics_problem(P, None if cal.size == (0, 0) else cal.size,
+                                      self.limits.max_image_side_px) is None:
+                    camera_K = P  # a rectified image (no lens), or the lens undone to P as image_proc does
+                else:
+                    self._warn(f"{self.name}: a calibration on {channel.topic} for {frame_id!r} has a nonsense "
+                               f"projection matrix P; its K is used")
+            if lens is not None:
+                cal.lens, cal.lens_K, cal.distortion = lens, cal.K, lens.describe()
+            elif camera_K is not cal.K:
+                cal.distortion = "none (rectified image: P is the camera matrix)"
+            cal.K = camera_K
+        if cal.problem is not None:
+            self._warn(f"{self.name}: a calibration on {channel.topic} for {frame_id!r}: {cal.distortion}; "
+                       f"the frames it applies to are skipped ({cal.problem})")
+        return cal
 
     def _transforms_from(self, msg: Any, channel: Channel, t_ns: int) -> list[tuple[str, _Tf]]:
         out = []
@@ -505,6 +541,7 @@ class LogReader:
                 topic, cal = self._first_cal[frame_id]
                 cam.calibration_topics = (topic,) + tuple(t for t in cam.calibration_topics if t != topic)
                 cam.K, cam.calibration_size = cal.K, cal.size
+                cam.lens, cam.lens_K, cam.distortion = cal.lens, cal.lens_K, cal.distortion
                 cam.first_calibration_s = (cal.t_ns - self.start_ns) / 1e9
                 cam.calibration_count = self._count_topic(topic)
             if frame_id in self._first_tf:
@@ -758,6 +795,7 @@ class LogReader:
             calibration_t_s=None if cal is None else (cal.t_ns - self.start_ns) / 1e9,
             transform_t_s=None if tf is None else (tf.t_ns - self.start_ns) / 1e9,
             status=status, truth=truth, source=str(self.path),
+            lens=None if cal is None else cal.lens, lens_K=None if cal is None or cal.lens_K is None else cal.lens_K.copy(),
         )
 
 

@@ -22,6 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from reco.lenses import Lens, undistort_image
 from reco.sample import Sample
 from reco_monitor.episodes import Episode
 from reco_monitor.logs.messages import image_header_size
@@ -38,6 +39,8 @@ __all__ = [
     "STATUS_NO_CALIBRATION",
     "STATUS_NO_TRANSFORM",
     "STATUS_IMAGE_TOO_LARGE",
+    "STATUS_UNKNOWN_DISTORTION_MODEL",
+    "STATUS_BAD_DISTORTION",
     "short_error",
 ]
 
@@ -45,6 +48,10 @@ STATUS_OK = "ok"
 STATUS_NO_CALIBRATION = "no_calibration"
 STATUS_NO_TRANSFORM = "no_transform"
 STATUS_IMAGE_TOO_LARGE = "image_too_large"
+#: The calibration names a distortion model this project does not know (``reco.lenses.LENS_MODELS``).
+STATUS_UNKNOWN_DISTORTION_MODEL = "unknown_distortion_model"
+#: The calibration's distortion cannot be used (wrong coefficient count for its model, not finite).
+STATUS_BAD_DISTORTION = "bad_distortion"
 _REDUCE_FLAGS = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
                  8: cv2.IMREAD_REDUCED_COLOR_8}
 
@@ -120,7 +127,12 @@ class CameraInfo:
         transform_source: e.g. "/tf (foxglove.FrameTransforms)".
         parent_frame: parent frame of its transform (normally "ego").
         calibration_size: ``(width, height)`` of the first calibration.
-        K: (3, 3) first calibration intrinsics, pixels.  T_nominal: (4, 4) first nominal extrinsic (ego -> camera).
+        K: (3, 3) first calibration's camera matrix of the undistorted image, pixels (``P``'s left 3x3 when
+            the message has one that differs from ``K``, else ``K``).  T_nominal: (4, 4) first nominal
+            extrinsic (ego -> camera).
+        lens: the first calibration's lens distortion (None: a pinhole).  lens_K: (3, 3) its ``K`` (of the
+            distorted image), None without a lens.  distortion: how ``info`` shows it: the model and its
+            coefficients, "none", or the reason it cannot be used.
         first_calibration_s, first_transform_s: when they first appear, seconds from the log start.
         offset_topic, boxes_topic: ground-truth topics, or None.
     """
@@ -146,6 +158,9 @@ class CameraInfo:
     first_transform_s: float | None = None
     offset_topic: str | None = None
     boxes_topic: str | None = None
+    lens: Lens | None = None
+    lens_K: np.ndarray | None = None
+    distortion: str = "none"
 
     @property
     def calibration_topic(self) -> str:
@@ -191,6 +206,9 @@ class LogFrame:
             "image_too_large" (the image header declares more pixels than the reader's limits).
         truth: ground truth of this frame, or None.
         source: the log file.
+        lens: the lens distortion of the calibration in force (None: a pinhole; :meth:`decode` then does
+            nothing more).  lens_K: (3, 3) the calibration's ``K`` at ``image_size`` (of the distorted image);
+            ``K`` is then the camera matrix of the undistorted image :meth:`decode` returns.
     """
 
     camera: str
@@ -208,6 +226,8 @@ class LogFrame:
     status: str
     truth: GroundTruth | None
     source: str = ""
+    lens: Lens | None = None
+    lens_K: np.ndarray | None = None
 
     @property
     def usable(self) -> bool:
@@ -228,6 +248,9 @@ class LogFrame:
             reduce: 1, 2, 4 or 8: decode at 1/reduce of the size (JPEG decodes directly at the reduced size,
                 ``cv2.IMREAD_REDUCED_COLOR_N``); K and the 2D boxes are scaled to the decoded image with the
                 pixel-corner convention of the renderer (pixel i spans [i, i + 1)), i.e. ``K' = diag(s, s, 1) K``.
+
+        With a lens (``self.lens``) the image is undistorted at the decoded size to the pinhole camera ``K'``
+        (one ``cv2.remap``; the tables are cached per calibration and size, ``reco.lenses.undistort_image``).
 
         Raises:
             LogError: the frame is not usable (no calibration yet) or the image does not decode.
@@ -266,6 +289,8 @@ class LogFrame:
         else:
             sx = sy = 1.0 / reduce
         K = np.diag([sx, sy, 1.0]) @ self.K
+        if self.lens is not None and self.lens_K is not None:
+            rgb = undistort_image(rgb, np.diag([sx, sy, 1.0]) @ self.lens_K, self.lens, new_K=K)
         kwargs: dict[str, Any] = {}
         if self.truth is not None and self.truth.boxes is not None:
             boxes = self.truth.boxes

@@ -33,6 +33,7 @@ from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 
 from reco.geometry import rotation_to_quaternion
+from reco.lenses import Lens
 from reco_monitor.logs import schemas as S
 
 __all__ = ["ENCODINGS", "COMPRESSIONS", "LogWriter", "camera_pose", "ns_to_stamp"]
@@ -69,6 +70,7 @@ class _Camera:
     height: int
     K: np.ndarray
     T_nominal: np.ndarray
+    lens: Lens | None = None
 
 
 class LogWriter:
@@ -120,15 +122,20 @@ class LogWriter:
     def cameras(self) -> list[str]:
         return list(self._cameras)
 
-    def add_camera(self, name: str, width: int, height: int, K: np.ndarray, T_nominal: np.ndarray) -> None:
-        """Declare a camera: its frame id ``name``, image size (pixels), intrinsics (3, 3) and nominal extrinsic (4, 4)."""
+    def add_camera(self, name: str, width: int, height: int, K: np.ndarray, T_nominal: np.ndarray,
+                   lens: Lens | None = None) -> None:
+        """Declare a camera: its frame id ``name``, image size (pixels), intrinsics (3, 3) and nominal extrinsic (4, 4).
+
+        ``lens``: its distortion, written as the calibration's ``distortion_model`` and ``D`` (None: plumb_bob
+        with five zeros, a pinhole).
+        """
         if name in self._cameras:
             raise ValueError(f"camera {name!r} added twice")
         K = np.asarray(K, dtype=np.float64)
         T = np.asarray(T_nominal, dtype=np.float64)
         if K.shape != (3, 3) or T.shape != (4, 4):
             raise ValueError(f"K must be 3x3 and T_nominal 4x4, got {K.shape} and {T.shape}")
-        self._cameras[name] = _Camera(name, int(width), int(height), K.copy(), T.copy())
+        self._cameras[name] = _Camera(name, int(width), int(height), K.copy(), T.copy(), lens)
 
     def write_calibration(self, t_ns: int, camera: str, K: np.ndarray | None = None, width: int | None = None,
                           height: int | None = None) -> None:
@@ -143,16 +150,17 @@ class LogWriter:
         k = [float(v) for v in cam.K.reshape(-1)]
         r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
         p = [k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0]
-        d = [0.0] * 5
+        d = [0.0] * 5 if cam.lens is None else list(cam.lens.coefficients)
+        model = "plumb_bob" if cam.lens is None else cam.lens.model
         if self.encoding == "ros2":
             sec, nsec = ns_to_stamp(t_ns)
             msg = {"header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": cam.name}, "height": cam.height,
-                   "width": cam.width, "distortion_model": "plumb_bob", "d": d, "k": k, "r": r, "p": p,
+                   "width": cam.width, "distortion_model": model, "d": d, "k": k, "r": r, "p": p,
                    "binning_x": 0, "binning_y": 0,
                    "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}}
             self._write_ros2(S.calibration_topic(cam.name, ros2=True), S.ROS2_CAMERA_INFO, t_ns, msg)
             return
-        fields = {"frame_id": cam.name, "width": cam.width, "height": cam.height, "distortion_model": "plumb_bob",
+        fields = {"frame_id": cam.name, "width": cam.width, "height": cam.height, "distortion_model": model,
                   "D": d, "K": k, "R": r, "P": p}
         self._write_foxglove(S.calibration_topic(cam.name), S.FOXGLOVE_CALIBRATION, t_ns, fields)
 
