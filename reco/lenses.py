@@ -48,7 +48,8 @@ __all__ = [
 LENS_MODELS: dict[str, tuple[int, ...]] = {"plumb_bob": (4, 5), "rational_polynomial": (8,), "kannala_brandt": (4,)}
 #: Other names of the models, as ROS and Foxglove spell them.
 MODEL_ALIASES = {"equidistant": "kannala_brandt", "fisheye": "kannala_brandt", "brown_conrady": "plumb_bob"}
-#: Remap tables kept (one per calibration and image size; a table at 1920x1080 is 16 MB).
+#: Remap tables kept, undistortion and distortion together (one per calibration and image size; a table at
+#: 1920x1080 is 12 MB).
 UNDISTORT_CACHE_SIZE = 16
 #: Newton iterations and tolerance (normalised units) of :func:`undistort_normalised`.
 UNDISTORT_ITERATIONS = 50
@@ -227,20 +228,35 @@ def undistort_image(image: np.ndarray, K: np.ndarray, lens: Lens, new_K: np.ndar
     return cv2.remap(image, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 
-def distort_image(image: np.ndarray, K: np.ndarray, lens: Lens) -> np.ndarray:
-    """The image a camera with ``lens`` takes of the scene whose pinhole image (camera matrix ``K``) is ``image``.
-
-    For each distorted output pixel its undistorted position is found (:func:`undistort_normalised`) and the
-    pinhole image is sampled there (bilinear; black outside it). Same size and K as the input. For the simulator:
-    computed per call (about 0.1 s at 480x272).
-    """
-    height, width = image.shape[:2]
-    K = np.asarray(K, dtype=np.float64)
+def _distort_maps(K: np.ndarray, lens: Lens, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    key = ("distort", np.asarray(K, np.float64).tobytes(), lens, tuple(size))
+    maps = _MAPS.get(key)
+    if maps is not None:
+        _MAPS.move_to_end(key)
+        return maps
+    width, height = size
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)  # pixel centres, corner convention
     xd = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]], axis=-1)
     xy = undistort_normalised(lens, xd)
     map_x = (xy[..., 0] * K[0, 0] + K[0, 2] - 0.5).astype(np.float32)
     map_y = (xy[..., 1] * K[1, 1] + K[1, 2] - 0.5).astype(np.float32)
-    map_x[~np.isfinite(map_x)] = -1e6
+    map_x[~np.isfinite(map_x)] = -1e6  # beyond the lens's valid field: black
     map_y[~np.isfinite(map_y)] = -1e6
-    return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    maps = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
+    _MAPS[key] = maps
+    while len(_MAPS) > UNDISTORT_CACHE_SIZE:
+        _MAPS.popitem(last=False)
+    return maps
+
+
+def distort_image(image: np.ndarray, K: np.ndarray, lens: Lens) -> np.ndarray:
+    """The image a camera with ``lens`` takes of the scene whose pinhole image (camera matrix ``K``) is ``image``.
+
+    For each distorted output pixel its undistorted position is found (:func:`undistort_normalised`) and the
+    pinhole image is sampled there (bilinear; black outside it). Same size and K as the input; (H, W, C)
+    uint8 and (3, 3) pixels. The tables are cached like :func:`undistort_image`'s (about 0.2 s to build at
+    480x272), so a frame costs one ``cv2.remap``.
+    """
+    height, width = image.shape[:2]
+    map1, map2 = _distort_maps(np.asarray(K, dtype=np.float64), lens, (width, height))
+    return cv2.remap(image, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)

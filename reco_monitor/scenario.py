@@ -38,9 +38,16 @@ A scenario is a TOML file (or a bundled preset, ``reco_monitor/presets/*.toml``)
     [[recalibration]]                # optional: the unit is recalibrated (its nominal becomes the
     at_s = 100.0                     # persistent true pose at that moment); rare
 
+    [lens]                           # optional: lens distortion (reco.lenses); default a pinhole
+    model = "plumb_bob"              # plumb_bob | rational_polynomial | kannala_brandt (equidistant)
+    coefficients = [-0.25, 0.08, 0.0, 0.0, 0.0]   # D as calibrations carry it
+    in_calibration = true            # false: the image is distorted but the calibration says D = 0
+                                     # (a recorder that drops D: what ignoring the lens costs)
+
 Several cameras: a ``[[camera]]`` list; each has ``name`` and its own ``site`` (string or table: the pose
 is set by the site overrides ``height_m``, ``depression_deg``, ``yaw_deg``, ``roll_deg``, ...),
-``[[camera.perturbation]]``, ``[camera.noise]``, ``[[camera.recalibration]]`` and optional ``seed``
+``[[camera.perturbation]]``, ``[camera.noise]``, ``[[camera.recalibration]]``, ``[camera.lens]`` (default the
+top-level ``[lens]``) and optional ``seed``
 (the traffic seed; cameras of one site with the same seed see the same traffic). A top-level ``site``
 is the default for cameras without one; top-level perturbations, noise and recalibrations are not
 allowed next to ``[[camera]]``.
@@ -79,6 +86,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from reco.geometry import AXES, AXIS_UNITS, ROTATION_AXES
+from reco.lenses import Lens, LensError
 from reco_monitor.episodes import Episode
 
 __all__ = [
@@ -101,8 +109,9 @@ JITTER_END_FRACTION = 0.05
 
 _KINDS = ("jitter", "ramp", "step")
 _TOP_KEYS = {"name", "description", "duration_s", "fps", "seed", "site", "image_size", "perturbation", "noise",
-             "recalibration", "camera"}
-_CAMERA_KEYS = {"name", "site", "seed", "perturbation", "noise", "recalibration"}
+             "recalibration", "camera", "lens"}
+_CAMERA_KEYS = {"name", "site", "seed", "perturbation", "noise", "recalibration", "lens"}
+_LENS_KEYS = {"model", "coefficients", "in_calibration"}
 _PERTURBATION_KEYS = {"kind", "axis", "start_s", "duration_s", "end_s", "amplitude", "frequency_hz"}
 _NOISE_KEYS = {"axes", "sigma"}
 _RECALIBRATION_KEYS = {"at_s"}
@@ -202,6 +211,8 @@ class CameraScenario:
         perturbations: the scripted motions.
         noise_sigma: (6,) per-axis sigma in display units (0 where the axis has no noise).
         recalibrations_s: sorted times of recalibrations.
+        lens: the lens its images are rendered through (None: a pinhole).
+        lens_in_calibration: whether its calibration messages carry the lens (False: D = 0 is written).
     """
 
     name: str
@@ -213,6 +224,8 @@ class CameraScenario:
     perturbations: tuple[Perturbation, ...]
     noise_sigma: tuple[float, ...]
     recalibrations_s: tuple[float, ...] = ()
+    lens: Lens | None = None
+    lens_in_calibration: bool = True
 
     def make_site(self):
         """The ``reco.data.synthetic.Site`` of this camera."""
@@ -620,6 +633,28 @@ def _parse_camera_body(check: _Checker, prefix: str, body: Mapping[str, Any], du
     return perturbations, sigma, recal
 
 
+def _parse_lens(check: _Checker, key: str, value: Any) -> tuple[Lens | None, bool]:
+    """``(lens, in_calibration)`` of a ``[lens]`` table; all-zero coefficients of a pinhole model: no lens."""
+    t = check.table(key, value, _LENS_KEYS)
+    if "model" not in t:
+        check.fail(f"{key}.model", "missing")
+    model = check.string(f"{key}.model", t["model"])
+    coefficients = t.get("coefficients", [])
+    if not isinstance(coefficients, list):
+        check.fail(f"{key}.coefficients", f"must be an array of numbers, got {_type_name(coefficients)}")
+    coeffs = tuple(check.number(f"{key}.coefficients[{i}]", c) for i, c in enumerate(coefficients))
+    in_calibration = t.get("in_calibration", True)
+    if not isinstance(in_calibration, bool):
+        check.fail(f"{key}.in_calibration", f"must be true or false, got {_type_name(in_calibration)}")
+    try:
+        lens = Lens(model, coeffs)
+    except LensError as exc:
+        check.fail(key, str(exc))
+    if not lens.is_fisheye and not any(coeffs):
+        return None, in_calibration
+    return lens, in_calibration
+
+
 def _build(data: Mapping[str, Any], source: str, text: str, default_name: str) -> Scenario:
     check = _Checker(source)
     check.table("", data, _TOP_KEYS)
@@ -644,6 +679,7 @@ def _build(data: Mapping[str, Any], source: str, text: str, default_name: str) -
     description = check.string("description", data.get("description", ""))
 
     cameras: list[CameraScenario] = []
+    default_lens = _parse_lens(check, "lens", data["lens"]) if "lens" in data else (None, True)
     if "camera" in data:
         for bad in ("perturbation", "noise", "recalibration"):
             if bad in data:
@@ -663,12 +699,14 @@ def _build(data: Mapping[str, Any], source: str, text: str, default_name: str) -
             site_name, overrides = _parse_site(check, f"camera[{i}].site", body.get("site", default_site))
             cam_seed = check.integer(f"camera[{i}].seed", body.get("seed", seed))
             perturbations, sigma, recal = _parse_camera_body(check, prefix, body, duration)
+            lens = _parse_lens(check, f"camera[{i}].lens", body["lens"]) if "lens" in body else default_lens
             cameras.append(CameraScenario(cam_name, i, site_name, overrides, cam_seed, (seed, i), perturbations,
-                                          sigma, recal))
+                                          sigma, recal, *lens))
     else:
         site_name, overrides = _parse_site(check, "site", data.get("site", _DEFAULT_SITE))
         perturbations, sigma, recal = _parse_camera_body(check, "", data, duration)
-        cameras.append(CameraScenario("cam0", 0, site_name, overrides, seed, (seed, 0), perturbations, sigma, recal))
+        cameras.append(CameraScenario("cam0", 0, site_name, overrides, seed, (seed, 0), perturbations, sigma, recal,
+                                      *default_lens))
     return Scenario(name, description, duration, fps, seed, (width, height), tuple(cameras), source, text)
 
 

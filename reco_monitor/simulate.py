@@ -7,7 +7,9 @@ the unit believes in, as a real roadside unit would. What is written, at each fr
 1. at ``t = 0`` the intrinsics of each camera and the nominal extrinsics (latched); again whenever the
    scenario recalibrates a camera, and every ``republish_s`` seconds (default 10 s, as recorders that
    republish latched topics do; ``None`` disables it);
-2. the JPEG (or PNG) image of each camera;
+2. the JPEG (or PNG) image of each camera, seen through the camera's lens when the scenario gives one (the
+   pinhole render warped by the distortion, :func:`reco.lenses.distort_image`; the ground truth, 2D boxes
+   included, stays that of the pinhole camera K, i.e. of the undistorted image);
 3. the ground truth of each camera: the true offset from the calibration in force (degrees / metres) with
    the episodes in progress, and the 3D boxes of the traffic.
 
@@ -29,6 +31,7 @@ import numpy as np
 import torch
 
 from reco.geometry import apply_offset, relative_offset
+from reco.lenses import distort_image
 from reco_monitor import __version__
 from reco_monitor.logs.writer import COMPRESSIONS, ENCODINGS, LogWriter
 from reco_monitor.scenario import Scenario
@@ -153,7 +156,8 @@ def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], enco
         })
         for cam, world, _, T0, _ in cams:
             width, height = scenario.image_size
-            writer.add_camera(cam.name, width, height, np.asarray(world.K), T0.numpy())
+            writer.add_camera(cam.name, width, height, np.asarray(world.K), T0.numpy(),
+                              lens=cam.lens if cam.lens_in_calibration else None)
         for i in range(n):
             t_ns = times_ns[i]
             t_s = i / scenario.fps
@@ -168,7 +172,8 @@ def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], enco
             for cam, world, timeline, T0, _ in cams:
                 offset_render = timeline.offset_rad_m(i)
                 sample = world.render(t_s, offset_render)
-                writer.write_image(cam.name, t_ns, encode_image(sample.image, image_format, jpeg_quality), image_format)
+                image = sample.image if cam.lens is None else distort_image(sample.image, world.K, cam.lens)
+                writer.write_image(cam.name, t_ns, encode_image(image, image_format, jpeg_quality), image_format)
                 nominal = timeline.nominal_rad_m(i)
                 if np.any(nominal != 0):
                     # After a recalibration the truth is measured from the new calibration.

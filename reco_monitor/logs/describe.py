@@ -47,6 +47,7 @@ def describe_log(reader: "LogReader") -> str:
             lines.append(f"    calibration: {cam.calibration_topic} ({count(cam.calibration_count)} messages, first at "
                          f"{cam.first_calibration_s:.2f} s), {csize}, fx {K[0, 0]:.1f} fy {K[1, 1]:.1f} "
                          f"cx {K[0, 2]:.1f} cy {K[1, 2]:.1f} px")
+            lines.append(f"    lens: {cam.distortion}")
         else:
             lines.append("    calibration: none")
         if cam.T_nominal is not None:
