@@ -70,7 +70,8 @@ class _Camera:
     height: int
     K: np.ndarray
     T_nominal: np.ndarray
-    lens: Lens | None = None
+    lens: Lens | tuple[str, Sequence[float]] | None = None
+    P: np.ndarray | None = None
 
 
 class LogWriter:
@@ -123,11 +124,13 @@ class LogWriter:
         return list(self._cameras)
 
     def add_camera(self, name: str, width: int, height: int, K: np.ndarray, T_nominal: np.ndarray,
-                   lens: Lens | None = None) -> None:
+                   lens: Lens | tuple[str, Sequence[float]] | None = None, P: np.ndarray | None = None) -> None:
         """Declare a camera: its frame id ``name``, image size (pixels), intrinsics (3, 3) and nominal extrinsic (4, 4).
 
         ``lens``: its distortion, written as the calibration's ``distortion_model`` and ``D`` (None: plumb_bob
-        with five zeros, a pinhole).
+        with five zeros, a pinhole); a ``(model, coefficients)`` pair is written as is, unchecked (what a
+        recorder may write, an unknown model included). ``P``: (3, 4) or (3, 3) projection matrix written
+        (default ``[K | 0]``), e.g. the camera matrix of a rectified image.
         """
         if name in self._cameras:
             raise ValueError(f"camera {name!r} added twice")
@@ -135,7 +138,10 @@ class LogWriter:
         T = np.asarray(T_nominal, dtype=np.float64)
         if K.shape != (3, 3) or T.shape != (4, 4):
             raise ValueError(f"K must be 3x3 and T_nominal 4x4, got {K.shape} and {T.shape}")
-        self._cameras[name] = _Camera(name, int(width), int(height), K.copy(), T.copy(), lens)
+        if P is not None:
+            P = np.asarray(P, dtype=np.float64)
+            P = np.hstack([P, np.zeros((3, 1))]) if P.shape == (3, 3) else P.reshape(3, 4)
+        self._cameras[name] = _Camera(name, int(width), int(height), K.copy(), T.copy(), lens, P)
 
     def write_calibration(self, t_ns: int, camera: str, K: np.ndarray | None = None, width: int | None = None,
                           height: int | None = None) -> None:
@@ -150,8 +156,13 @@ class LogWriter:
         k = [float(v) for v in cam.K.reshape(-1)]
         r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
         p = [k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0]
-        d = [0.0] * 5 if cam.lens is None else list(cam.lens.coefficients)
-        model = "plumb_bob" if cam.lens is None else cam.lens.model
+        if cam.P is not None:
+            p = [float(v) for v in cam.P.reshape(-1)]
+        model, d = "plumb_bob", [0.0] * 5
+        if isinstance(cam.lens, Lens):
+            model, d = cam.lens.model, list(cam.lens.coefficients)
+        elif cam.lens is not None:
+            model, d = str(cam.lens[0]), [float(v) for v in cam.lens[1]]
         if self.encoding == "ros2":
             sec, nsec = ns_to_stamp(t_ns)
             msg = {"header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": cam.name}, "height": cam.height,
