@@ -223,8 +223,8 @@ class _Monitor:
         truth_boxes = None
         if frame.truth is not None and frame.truth.boxes is not None:
             truth_boxes = frame.truth.boxes.get("boxes_3d")
-        self.rerun.log_frame(result.camera, result.frame, result.t_s, frame.data,
-                             "image/png" if frame.format == "png" else "image/jpeg", frame.K, frame.T_nominal,
+        image, media_type = frame.display_image()  # with a lens: undistorted, as the model and the overlay see it
+        self.rerun.log_frame(result.camera, result.frame, result.t_s, image, media_type, frame.K, frame.T_nominal,
                              frame.image_size, result.near, result.far, result.boundaries_m, result.detections,
                              result.truth, truth_boxes, level, result.model_near, result.model_far)
         n = self._frames_logged.get(result.camera, 0)

@@ -7,7 +7,8 @@ the names)::
     /world/{c}                               Transform3D camera pose inv(T) + Pinhole (RDF), static per calibration
     /world/detections/{c}                    Boxes3D, the model's detections (ego frame)
     /world/ground_truth/{c}                  Boxes3D, ground truth
-    /cameras/{c}/image                       EncodedImage (the JPEG/PNG bytes, never decoded here)
+    /cameras/{c}/image                       EncodedImage (the JPEG/PNG bytes, never decoded here; with a lens
+                                             the undistorted image: the overlays are pinhole projections)
     /cameras/{c}/image/detections            LineStrips2D, the 3D detections projected into the image
     /cameras/{c}/offsets/{near|far|truth|level}/{roll_deg,pitch_deg,yaw_deg,tx_m,ty_m,tz_m}   Scalars
                                              (level_{key} when several levels are given, e.g. level_near, level_far;

@@ -221,3 +221,43 @@ def test_info_and_replay_name_an_unknown_distortion_model_per_camera(tmp_path, t
     assert replay.exception is None or isinstance(replay.exception, SystemExit), replay.output
     estimates = pd.read_parquet(out / "estimates.parquet")
     assert set(estimates["status"]) == {STATUS_UNKNOWN_DISTORTION_MODEL}
+
+
+def test_rerun_shows_the_undistorted_image_of_a_lens_and_the_bytes_of_a_pinhole(tmp_path):
+    pinhole_path, lens_path = tmp_path / "pinhole.mcap", tmp_path / "lens.mcap"
+    simulate(parse_scenario(SCENARIO, "pinhole.toml"), pinhole_path, image_format="png")
+    simulate(parse_scenario(SCENARIO + lens_table(PLUMB_BOB), "lens.toml"), lens_path, image_format="png")
+    pinhole, lensed = first_frame(pinhole_path), first_frame(lens_path)
+    assert pinhole.display_image() == (pinhole.data, "image/png")
+    data, media = lensed.display_image()
+    shown = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    assert media == "image/png"
+    np.testing.assert_array_equal(shown, lensed.decode().image)
+
+
+# ----------------------------------------------------------------------------- DAIR-V2X-I's cam_D
+
+
+def test_dair_cam_d_is_undone_on_the_image_and_the_2d_boxes(tmp_path):
+    import json
+
+    from fixtures_datasets import IMAGE_H, IMAGE_W, K, write_dair
+    from reco.data.dair import DairV2XI, undistort_boxes_2d
+    from reco.data.errors import DatasetError
+
+    write_dair(tmp_path)
+    plain = DairV2XI(tmp_path)[0]
+    intrinsic = tmp_path / "calib/camera_intrinsic" / f"{plain.sample_id}.json"
+    pattern = SyntheticWorld(site="intersection-b", image_size=(IMAGE_W, IMAGE_H), seed=3).render(0.0, np.zeros(6)).image
+    cv2.imwrite(str(tmp_path / "image" / f"{plain.sample_id}.jpg"),
+                cv2.cvtColor(distort_image(pattern, K, PLUMB_BOB), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    intrinsic.write_text(json.dumps({"cam_K": K.ravel().tolist(), "cam_D": list(PLUMB_BOB.coefficients)}))
+    sample = DairV2XI(tmp_path)[0]
+    corners = [(8, 8), (8, 240), (100, 8), (100, 240)]
+    assert max(shift_px(pattern, sample.image, y, x) for y, x in corners) < 0.3
+    assert max(shift_px(pattern, DairV2XI(tmp_path, undistort=False)[0].image, y, x) for y, x in corners) > 3.0
+    np.testing.assert_allclose(sample.boxes_2d, undistort_boxes_2d(plain.boxes_2d, K, PLUMB_BOB))
+    assert not np.allclose(sample.boxes_2d, plain.boxes_2d, atol=0.5)
+    intrinsic.write_text(json.dumps({"cam_K": K.ravel().tolist(), "cam_D": [0.1, 0.2, 0.3]}))
+    with pytest.raises(DatasetError, match="cam_D"):
+        DairV2XI(tmp_path)[0]

@@ -4,7 +4,7 @@ On-disk layout (paths in ``data_info.json`` are relative to the root)::
 
     data_info.json                         list of frames (image_path, calib_*_path, label_*_path, ...)
     image/{id}.jpg
-    calib/camera_intrinsic/{id}.json       cam_K: 9 numbers, row-major 3x3
+    calib/camera_intrinsic/{id}.json       cam_K: 9 numbers, row-major 3x3; cam_D: plumb_bob distortion (optional)
     calib/virtuallidar_to_camera/{id}.json rotation: 3x3, translation: 3x1 (virtual LiDAR -> camera)
     label/virtuallidar/{id}.json           list of objects, 3d_location = box centre in the virtual-LiDAR frame
 
@@ -24,6 +24,10 @@ Classes (``merge_classes``):
       Motorcyclist and Barrowlist have no project class of their own and are dropped, as is TrafficCone.
     Type names are matched case-insensitively.
 
+Lens: a non-zero ``cam_D`` (k1, k2, p1, p2[, k3], OpenCV's plumb_bob) is undone with ``undistort=True``
+(default): the image is undistorted to the pinhole ``cam_K`` (``reco.lenses.undistort_image``) and each 2D box
+becomes the bounding box of its undistorted corners. All zero or absent: nothing is done.
+
 Truncation: DAIR stores an integer ``truncated_state`` (0 none, 1 horizontal, 2 vertical); 1 and 2 map to
 ``truncation = 1.0`` so that every truncated object is ignored at every difficulty, 0 maps to 0.0.
 Occlusion is ``occluded_state`` (0, 1, 2).
@@ -38,6 +42,7 @@ from typing import Iterator
 import numpy as np
 
 from reco.data.errors import DatasetError, as_array, get_key, load_json, read_image_rgb, read_lines
+from reco.lenses import Lens, LensError, lens_from_calibration, undistort_image, undistort_normalised
 from reco.sample import Sample
 
 __all__ = [
@@ -45,6 +50,8 @@ __all__ = [
     "DAIR_CLASS_MAP_MERGED",
     "DAIR_CLASS_MAP_SPLIT",
     "read_intrinsics",
+    "read_distortion",
+    "undistort_boxes_2d",
     "read_lidar_to_camera",
     "read_labels",
     "ego_from_lidar",
@@ -85,6 +92,29 @@ def read_intrinsics(path: Path) -> np.ndarray:
     """(3, 3) intrinsics in pixels from a DAIR ``camera_intrinsic`` JSON (``cam_K``, 9 numbers row-major)."""
     data = load_json(path, "camera intrinsics JSON")
     return as_array(get_key(data, "cam_K", path, "camera intrinsics"), (3, 3), path, "cam_K")
+
+
+def read_distortion(path: Path) -> Lens | None:
+    """The plumb_bob lens of a DAIR ``camera_intrinsic`` JSON (``cam_D``), None when absent or all zero."""
+    data = load_json(path, "camera intrinsics JSON")
+    if data.get("cam_D") is None:
+        return None
+    D = np.asarray(data["cam_D"], dtype=object).reshape(-1)
+    values = as_array(list(D), (len(D),), path, "cam_D")
+    try:
+        return lens_from_calibration("plumb_bob", values.tolist())
+    except LensError as exc:
+        raise DatasetError(path, f"cam_D: {exc}") from None
+
+
+def undistort_boxes_2d(boxes_2d: np.ndarray, K: np.ndarray, lens: Lens) -> np.ndarray:
+    """(N, 4) ``x1 y1 x2 y2`` pixel boxes of the distorted image -> the bounding boxes of their undistorted corners."""
+    boxes = np.asarray(boxes_2d, dtype=np.float64).reshape(-1, 4)
+    corners = boxes[:, [[0, 1], [2, 1], [0, 3], [2, 3]]]  # (N, 4, 2)
+    xy = np.stack([(corners[..., 0] - K[0, 2]) / K[0, 0], (corners[..., 1] - K[1, 2]) / K[1, 1]], axis=-1)
+    und = undistort_normalised(lens, xy)
+    u, v = und[..., 0] * K[0, 0] + K[0, 2], und[..., 1] * K[1, 1] + K[1, 2]
+    return np.stack([u.min(axis=1), v.min(axis=1), u.max(axis=1), v.max(axis=1)], axis=1)
 
 
 def read_lidar_to_camera(path: Path) -> np.ndarray:
@@ -209,6 +239,8 @@ class DairV2XI:
             or a plain list of ids (JSON list or text, one per line) used with ``split=None``.
         merge_classes: class mapping, see :data:`DAIR_CLASS_MAP_MERGED` and :data:`DAIR_CLASS_MAP_SPLIT`.
         frame: "ego" (project ego frame) or "lidar" (raw virtual-LiDAR frame).
+        undistort: undo a non-zero ``cam_D`` (image and 2D boxes, see the module docstring); False hands the
+            images on as stored.
 
     Each sample has ``sample_id`` = frame id (image file stem), ``camera = "dair"``, ``timestamp_s`` from
     ``image_timestamp`` (microseconds) when present else 0, and ``offset_true = None``. ``data_info.json``
@@ -224,6 +256,7 @@ class DairV2XI:
         split_file: str | Path | None = None,
         merge_classes: bool = True,
         frame: str = "ego",
+        undistort: bool = True,
     ) -> None:
         if frame not in ("ego", "lidar"):
             raise ValueError(f"frame must be 'ego' or 'lidar', got {frame!r}")
@@ -234,6 +267,7 @@ class DairV2XI:
         self.root = Path(root)
         self.merge_classes = bool(merge_classes)
         self.frame = frame
+        self.undistort = bool(undistort)
         info_path = self.root / "data_info.json"
         infos = load_json(info_path, "data_info.json")
         if not isinstance(infos, list):
@@ -290,7 +324,12 @@ class DairV2XI:
                 raise DatasetError(frame["extrinsic"], str(exc)) from None
             T = T @ np.linalg.inv(E)
             labels["boxes_3d"] = transform_boxes_planar(labels["boxes_3d"], E)
+        image = read_image_rgb(frame["image"])
+        lens = read_distortion(frame["intrinsic"]) if self.undistort else None
+        if lens is not None:
+            image = undistort_image(image, K, lens)
+            labels["boxes_2d"] = undistort_boxes_2d(labels["boxes_2d"], K, lens)
         return Sample(
-            image=read_image_rgb(frame["image"]), K=K, T_nominal=T, **labels, offset_true=None,
+            image=image, K=K, T_nominal=T, **labels, offset_true=None,
             timestamp_s=frame["timestamp_s"], camera=self.camera, sample_id=frame["id"],
         )

@@ -52,6 +52,8 @@ STATUS_IMAGE_TOO_LARGE = "image_too_large"
 STATUS_UNKNOWN_DISTORTION_MODEL = "unknown_distortion_model"
 #: The calibration's distortion cannot be used (wrong coefficient count for its model, not finite).
 STATUS_BAD_DISTORTION = "bad_distortion"
+#: JPEG quality of the undistorted image :meth:`LogFrame.display_image` re-encodes for a viewer.
+DISPLAY_JPEG_QUALITY = 90
 _REDUCE_FLAGS = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
                  8: cv2.IMREAD_REDUCED_COLOR_8}
 
@@ -240,6 +242,23 @@ class LogFrame:
     @property
     def episodes(self) -> tuple[Episode, ...]:
         return () if self.truth is None else self.truth.episodes
+
+    def display_image(self, jpeg_quality: int = DISPLAY_JPEG_QUALITY) -> tuple[bytes, str]:
+        """``(bytes, media type)`` of the image as a viewer should show it beside pinhole projections: the
+        compressed bytes as they are, or with a lens the undistorted image (:meth:`decode`) re-encoded (JPEG
+        at ``jpeg_quality``, PNG for PNG)."""
+        media = "image/png" if self.format == "png" else "image/jpeg"
+        if self.lens is None:
+            return self.data, media
+        bgr = cv2.cvtColor(self.decode().image, cv2.COLOR_RGB2BGR)
+        if self.format == "png":
+            ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+        else:
+            ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+        if not ok:
+            raise LogError(f"{Path(self.source).name}: frame {self.index} of camera {self.camera!r}: the "
+                           f"undistorted image does not encode")
+        return buf.tobytes(), media
 
     def decode(self, reduce: int = 1) -> Sample:
         """Decode the image into a :class:`reco.sample.Sample`.
