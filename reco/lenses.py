@@ -23,6 +23,7 @@ lens with zero coefficients is a real equidistant fisheye and is undistorted. An
 from __future__ import annotations
 
 import math
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Sequence
@@ -65,7 +66,8 @@ class UnknownDistortionModel(LensError):
 
     def __init__(self, model: str):
         known = ", ".join(sorted(LENS_MODELS) + sorted(MODEL_ALIASES))
-        super().__init__(f"unknown distortion model {model!r} (known: {known})")
+        what = f"unknown distortion model {model!r}" if model else "non-zero distortion D without a model name"
+        super().__init__(f"{what} (known: {known})")
         self.model = model
 
 
@@ -196,24 +198,34 @@ def _centre_convention(K: np.ndarray) -> np.ndarray:
 
 
 _MAPS: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+_MAPS_LOCK = threading.Lock()  # the replay decodes in a thread of its own while the monitor shows images
+
+
+def _cached(key: tuple, make) -> tuple[np.ndarray, np.ndarray]:
+    """The remap tables of ``key``, made by ``make()`` on first use; least recently used dropped first."""
+    with _MAPS_LOCK:
+        maps = _MAPS.get(key)
+        if maps is not None:
+            _MAPS.move_to_end(key)
+            return maps
+        maps = make()
+        _MAPS[key] = maps
+        while len(_MAPS) > UNDISTORT_CACHE_SIZE:
+            _MAPS.popitem(last=False)
+        return maps
 
 
 def _undistort_maps(K: np.ndarray, lens: Lens, new_K: np.ndarray, size: tuple[int, int]
                     ) -> tuple[np.ndarray, np.ndarray]:
     key = (np.asarray(K, np.float64).tobytes(), lens, np.asarray(new_K, np.float64).tobytes(), tuple(size))
-    maps = _MAPS.get(key)
-    if maps is not None:
-        _MAPS.move_to_end(key)
-        return maps
-    Kc, Nc = _centre_convention(K), _centre_convention(new_K)
-    if lens.is_fisheye:
-        maps = cv2.fisheye.initUndistortRectifyMap(Kc, lens.D.reshape(4, 1), np.eye(3), Nc, size, cv2.CV_16SC2)
-    else:
-        maps = cv2.initUndistortRectifyMap(Kc, lens.D, np.eye(3), Nc, size, cv2.CV_16SC2)
-    _MAPS[key] = maps
-    while len(_MAPS) > UNDISTORT_CACHE_SIZE:
-        _MAPS.popitem(last=False)
-    return maps
+
+    def make():
+        Kc, Nc = _centre_convention(K), _centre_convention(new_K)
+        if lens.is_fisheye:
+            return cv2.fisheye.initUndistortRectifyMap(Kc, lens.D.reshape(4, 1), np.eye(3), Nc, size, cv2.CV_16SC2)
+        return cv2.initUndistortRectifyMap(Kc, lens.D, np.eye(3), Nc, size, cv2.CV_16SC2)
+
+    return _cached(key, make)
 
 
 def undistort_image(image: np.ndarray, K: np.ndarray, lens: Lens, new_K: np.ndarray | None = None) -> np.ndarray:
@@ -230,10 +242,10 @@ def undistort_image(image: np.ndarray, K: np.ndarray, lens: Lens, new_K: np.ndar
 
 def _distort_maps(K: np.ndarray, lens: Lens, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     key = ("distort", np.asarray(K, np.float64).tobytes(), lens, tuple(size))
-    maps = _MAPS.get(key)
-    if maps is not None:
-        _MAPS.move_to_end(key)
-        return maps
+    return _cached(key, lambda: _make_distort_maps(K, lens, size))
+
+
+def _make_distort_maps(K: np.ndarray, lens: Lens, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     width, height = size
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)  # pixel centres, corner convention
     xd = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]], axis=-1)
@@ -242,11 +254,7 @@ def _distort_maps(K: np.ndarray, lens: Lens, size: tuple[int, int]) -> tuple[np.
     map_y = (xy[..., 1] * K[1, 1] + K[1, 2] - 0.5).astype(np.float32)
     map_x[~np.isfinite(map_x)] = -1e6  # beyond the lens's valid field: black
     map_y[~np.isfinite(map_y)] = -1e6
-    maps = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
-    _MAPS[key] = maps
-    while len(_MAPS) > UNDISTORT_CACHE_SIZE:
-        _MAPS.popitem(last=False)
-    return maps
+    return cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
 
 
 def distort_image(image: np.ndarray, K: np.ndarray, lens: Lens) -> np.ndarray:

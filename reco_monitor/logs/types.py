@@ -204,7 +204,8 @@ class LogFrame:
         T_nominal: (4, 4) ego -> camera extrinsic in force, or None.
         calibration_t_s, transform_t_s: when they were published, seconds from the log start.
         status: "ok"; "no_calibration" or "no_transform" (nothing yet published for this camera); a reason of
-            ``reco_monitor.validation.INTRINSICS_REASONS`` (the calibration in force is nonsense); or
+            ``reco_monitor.validation.INTRINSICS_REASONS`` (the calibration in force is nonsense);
+            "unknown_distortion_model" or "bad_distortion" (a lens that cannot be undone); or
             "image_too_large" (the image header declares more pixels than the reader's limits).
         truth: ground truth of this frame, or None.
         source: the log file.
