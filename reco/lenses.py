@@ -52,6 +52,11 @@ MODEL_ALIASES = {"equidistant": "kannala_brandt", "fisheye": "kannala_brandt", "
 #: Remap tables kept, undistortion and distortion together (one per calibration and image size; a table at
 #: 1920x1080 is 12 MB).
 UNDISTORT_CACHE_SIZE = 16
+#: Interpolation of the tool's undistortion and of the simulator's distortion (cv2 flags).
+UNDISTORT_INTERPOLATION = cv2.INTER_LINEAR
+DISTORT_INTERPOLATION = cv2.INTER_LINEAR
+#: How the simulator fills distorted pixels whose pinhole position lies outside the render.
+DISTORT_BORDER = cv2.BORDER_CONSTANT
 #: Newton iterations and tolerance (normalised units) of :func:`undistort_normalised`.
 UNDISTORT_ITERATIONS = 50
 UNDISTORT_TOL = 1e-12
@@ -237,34 +242,40 @@ def undistort_image(image: np.ndarray, K: np.ndarray, lens: Lens, new_K: np.ndar
     """
     height, width = image.shape[:2]
     map1, map2 = _undistort_maps(K, lens, K if new_K is None else new_K, (width, height))
-    return cv2.remap(image, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return cv2.remap(image, map1, map2, UNDISTORT_INTERPOLATION, borderMode=cv2.BORDER_CONSTANT)
 
 
-def _distort_maps(K: np.ndarray, lens: Lens, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    key = ("distort", np.asarray(K, np.float64).tobytes(), lens, tuple(size))
-    return _cached(key, lambda: _make_distort_maps(K, lens, size))
+def _distort_maps(K: np.ndarray, lens: Lens, size: tuple[int, int], supersampling: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    key = ("distort", np.asarray(K, np.float64).tobytes(), lens, tuple(size), supersampling)
+    return _cached(key, lambda: _make_distort_maps(K, lens, size, supersampling))
 
 
-def _make_distort_maps(K: np.ndarray, lens: Lens, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def _make_distort_maps(K: np.ndarray, lens: Lens, size: tuple[int, int], supersampling: int
+                       ) -> tuple[np.ndarray, np.ndarray]:
     width, height = size
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)  # pixel centres, corner convention
     xd = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]], axis=-1)
     xy = undistort_normalised(lens, xd)
-    map_x = (xy[..., 0] * K[0, 0] + K[0, 2] - 0.5).astype(np.float32)
-    map_y = (xy[..., 1] * K[1, 1] + K[1, 2] - 0.5).astype(np.float32)
+    s = float(supersampling)  # the pinhole image is s times larger, camera matrix diag(s, s, 1) K
+    map_x = ((xy[..., 0] * K[0, 0] + K[0, 2]) * s - 0.5).astype(np.float32)
+    map_y = ((xy[..., 1] * K[1, 1] + K[1, 2]) * s - 0.5).astype(np.float32)
     map_x[~np.isfinite(map_x)] = -1e6  # beyond the lens's valid field: black
     map_y[~np.isfinite(map_y)] = -1e6
     return cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
 
 
-def distort_image(image: np.ndarray, K: np.ndarray, lens: Lens) -> np.ndarray:
-    """The image a camera with ``lens`` takes of the scene whose pinhole image (camera matrix ``K``) is ``image``.
+def distort_image(image: np.ndarray, K: np.ndarray, lens: Lens, supersampling: int = 1) -> np.ndarray:
+    """The image a camera of intrinsics ``K`` with ``lens`` takes of the scene whose pinhole image is ``image``.
 
-    For each distorted output pixel its undistorted position is found (:func:`undistort_normalised`) and the
-    pinhole image is sampled there (bilinear; black outside it). Same size and K as the input; (H, W, C)
-    uint8 and (3, 3) pixels. The tables are cached like :func:`undistort_image`'s (about 0.2 s to build at
-    480x272), so a frame costs one ``cv2.remap``.
+    ``image`` (s H, s W, C) uint8 is the pinhole render at ``supersampling`` s times the output size (camera
+    matrix ``diag(s, s, 1) K``); the output is (H, W, C) with camera matrix ``K`` (3, 3) pixels. For each
+    distorted output pixel its undistorted position is found (:func:`undistort_normalised`) and the pinhole
+    image is sampled there (bilinear, black outside it): with s = 2 the output is as sharp as a direct render
+    (one bilinear sample of a finer image, where s = 1 would blur by resampling). The tables are cached like
+    :func:`undistort_image`'s (about 0.2 s to build at 480x272), so a frame costs one ``cv2.remap``.
     """
-    height, width = image.shape[:2]
-    map1, map2 = _distort_maps(np.asarray(K, dtype=np.float64), lens, (width, height))
-    return cv2.remap(image, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    s = int(supersampling)
+    height, width = image.shape[0] // s, image.shape[1] // s
+    map1, map2 = _distort_maps(np.asarray(K, dtype=np.float64), lens, (width, height), s)
+    return cv2.remap(image, map1, map2, DISTORT_INTERPOLATION, borderMode=DISTORT_BORDER)

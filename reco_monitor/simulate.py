@@ -8,8 +8,9 @@ the unit believes in, as a real roadside unit would. What is written, at each fr
    scenario recalibrates a camera, and every ``republish_s`` seconds (default 10 s, as recorders that
    republish latched topics do; ``None`` disables it);
 2. the JPEG (or PNG) image of each camera, seen through the camera's lens when the scenario gives one (the
-   pinhole render warped by the distortion, :func:`reco.lenses.distort_image`; the ground truth, 2D boxes
-   included, stays that of the pinhole camera K, i.e. of the undistorted image);
+   pinhole render, at :data:`LENS_SUPERSAMPLING` times the size, warped by the distortion,
+   :func:`reco.lenses.distort_image`; the ground truth, 2D boxes included, stays that of the pinhole camera K,
+   i.e. of the undistorted image);
 3. the ground truth of each camera: the true offset from the calibration in force (degrees / metres) with
    the episodes in progress, and the 3D boxes of the traffic.
 
@@ -36,7 +37,12 @@ from reco_monitor import __version__
 from reco_monitor.logs.writer import COMPRESSIONS, ENCODINGS, LogWriter
 from reco_monitor.scenario import Scenario
 
-__all__ = ["BASE_TIME_NS", "SimulationResult", "simulate", "encode_image"]
+__all__ = ["BASE_TIME_NS", "LENS_SUPERSAMPLING", "SimulationResult", "simulate", "encode_image"]
+
+#: A camera with a lens is rendered this many times finer (as a pinhole, same pose and traffic) and the lens
+#: samples that render once, so its images are as sharp as a pinhole's (at 1 the distortion's resampling
+#: blurs them: a height step was then measured as pitch). The ground truth comes from the pinhole render.
+LENS_SUPERSAMPLING = 2
 
 #: Log time of the first frame: 2026-01-01T00:00:00Z.
 BASE_TIME_NS = 1_767_225_600 * 1_000_000_000
@@ -126,11 +132,19 @@ def simulate(
         timeline = scenario.timeline(cam)
         T0 = torch.from_numpy(np.asarray(world.T_nominal, dtype=np.float64))
         cams.append((cam, world, timeline, T0, set(timeline.nominal_changes())))
+    lens_worlds = {cam.name: factory(cam, tuple(LENS_SUPERSAMPLING * n for n in scenario.image_size))
+                   for cam in scenario.cameras if cam.lens is not None}
+    for cam, world, *_ in cams:
+        if cam.name in lens_worlds:
+            expected = np.diag([LENS_SUPERSAMPLING, LENS_SUPERSAMPLING, 1.0]) @ np.asarray(world.K, dtype=np.float64)
+            if not np.allclose(np.asarray(lens_worlds[cam.name].K, dtype=np.float64), expected):
+                raise ValueError(f"camera {cam.name!r}: the world factory's K does not scale with the image size; "
+                                 f"a lens needs a finer render of the same camera")
     republish_every = None if republish_s is None else max(1, int(round(republish_s * scenario.fps)))
 
     try:
         messages = _write(scenario, part, cams, times_ns, encoding, compression, jpeg_quality, image_format,
-                          republish_every, chunk_duration_s, progress)
+                          republish_every, chunk_duration_s, progress, lens_worlds)
     except BaseException:
         part.unlink(missing_ok=True)  # no half-written log left behind (Ctrl-C included)
         raise
@@ -141,7 +155,7 @@ def simulate(
 
 def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], encoding: str, compression: str,
            jpeg_quality: int, image_format: str, republish_every: int | None, chunk_duration_s: float,
-           progress: Callable[[int, int], None] | None) -> int:
+           progress: Callable[[int, int], None] | None, lens_worlds: dict | None = None) -> int:
     n = len(times_ns)
     with LogWriter(part, encoding=encoding, compression=compression, chunk_duration_s=chunk_duration_s) as writer:
         writer.add_metadata("scenario", {"toml": scenario.text, "name": scenario.name, "source": scenario.source,
@@ -172,7 +186,10 @@ def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], enco
             for cam, world, timeline, T0, _ in cams:
                 offset_render = timeline.offset_rad_m(i)
                 sample = world.render(t_s, offset_render)
-                image = sample.image if cam.lens is None else distort_image(sample.image, world.K, cam.lens)
+                image = sample.image
+                if cam.lens is not None:  # the lens's view of a finer pinhole render of the same pose
+                    fine = lens_worlds[cam.name].render(t_s, offset_render).image
+                    image = distort_image(fine, world.K, cam.lens, LENS_SUPERSAMPLING)
                 writer.write_image(cam.name, t_ns, encode_image(image, image_format, jpeg_quality), image_format)
                 nominal = timeline.nominal_rad_m(i)
                 if np.any(nominal != 0):

@@ -119,10 +119,12 @@ def test_a_simulated_lens_is_written_read_and_undone_by_decode(tmp_path, encodin
     expected, got = pinhole.decode(), lensed.decode()
     np.testing.assert_array_equal(got.K, expected.K)  # K is the undistorted camera matrix
     assert max(shift_px(expected.image, raw, y, x) for y, x in CORNERS) > 4.0
-    assert max(shift_px(expected.image, got.image, y, x) for y, x in CORNERS) < 0.2
+    # the lens samples a render twice as fine (simulate.LENS_SUPERSAMPLING), which differs from the pinhole
+    # log's render by up to 0.3 px in places (rasterisation); the lens itself moves the corners 5-19 px
+    assert max(shift_px(expected.image, got.image, y, x) for y, x in CORNERS) < 0.5
     half = lensed.decode(2)  # at a reduced decode the tables are made at the decoded size
     assert half.image.shape == (136, 240, 3)
-    assert max(shift_px(pinhole.decode(2).image, half.image, y // 2, x // 2, 36) for y, x in CORNERS) < 0.2
+    assert max(shift_px(pinhole.decode(2).image, half.image, y // 2, x // 2, 36) for y, x in CORNERS) < 0.5
 
 
 def test_a_pinhole_log_decodes_exactly_as_its_bytes(tmp_path):
