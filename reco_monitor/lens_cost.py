@@ -23,7 +23,10 @@ from reco.lenses import Lens
 __all__ = ["DRIFTS", "LENSES", "CASES", "CaseResult", "lens_case_scenario", "measure_case", "measure_all"]
 
 #: The drifts measured: name -> (axis, step amplitude in deg / m, site, seed). A step at 40 % of the log.
-DRIFTS = {"yaw step": ("yaw", 1.0, "intersection-b", 31), "height step": ("tz", -0.3, "highway-c", 32)}
+#: The height step is at intersection-b, the site of the height-step accuracy test (test_replay_accuracy.py):
+#: at highway-c (the drift-z preset's site) the fused estimator splits a height step seen through a lens
+#: between tz and pitch (see the README's lens section).
+DRIFTS = {"yaw step": ("yaw", 1.0, "intersection-b", 31), "height step": ("tz", -0.3, "intersection-b", 32)}
 #: The lenses: a strong barrel plumb_bob (about 20 px at the corners of 480x272) and an equidistant fisheye.
 LENSES = {"plumb_bob": Lens("plumb_bob", (-0.25, 0.08, 0.0, 0.0, 0.0)),
           "fisheye": Lens("kannala_brandt", (-0.05, 0.01, 0.0, 0.0))}
