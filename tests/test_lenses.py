@@ -151,6 +151,10 @@ name = "plain"
     reader = open_log(path)
     assert reader.camera("wide").lens == FISHEYE
     assert reader.camera("plain").lens is None
+    info = CliRunner().invoke(main, ["info", str(path)])
+    assert info.exit_code == 0, info.output
+    assert "    lens: kannala_brandt k1 -0.05 k2 0.01 k3 0 k4 0\n" in info.output
+    assert "    lens: none\n" in info.output
 
 
 def test_a_lens_left_out_of_the_calibration_is_rendered_but_not_written(tmp_path):
@@ -263,3 +267,16 @@ def test_dair_cam_d_is_undone_on_the_image_and_the_2d_boxes(tmp_path):
     intrinsic.write_text(json.dumps({"cam_K": K.ravel().tolist(), "cam_D": [0.1, 0.2, 0.3]}))
     with pytest.raises(DatasetError, match="cam_D"):
         DairV2XI(tmp_path)[0]
+
+
+@pytest.mark.parametrize("lens, problem", [
+    (("plumb_bob", [-0.2, 0.05]), "plumb_bob takes 4 or 5 coefficients"),
+    (("rational_polynomial", [float("inf")] * 8), "not finite"),
+])
+def test_a_distortion_its_model_refuses_skips_the_camera_with_the_reason(tmp_path, lens, problem):
+    path = tmp_path / "bad.mcap"
+    write_log(path, lens=lens, encoding="json", frames=2)
+    reader = open_log(path)
+    assert problem in reader.camera("cam0").distortion
+    assert any(problem in w and "bad_distortion" in w for w in reader.warnings)
+    assert {f.status for f in reader.iter_frames()} == {"bad_distortion"}

@@ -467,13 +467,14 @@ class LogReader:
 
     def _with_lens(self, msg: Any, channel: Channel, frame_id: str, cal: _Cal) -> _Cal:
         """The calibration with its distortion: a lens to undo, a rectified camera matrix ``P``, or a problem."""
-        model, D, P = distortion_fields(msg)
         try:
+            model, D, P = distortion_fields(msg)
             lens = lens_from_calibration(model, D)
         except UnknownDistortionModel as exc:
             cal.problem, cal.distortion = STATUS_UNKNOWN_DISTORTION_MODEL, str(exc)
-        except LensError as exc:
-            cal.problem, cal.distortion = STATUS_BAD_DISTORTION, str(exc)
+        except (LensError, TypeError, ValueError) as exc:  # LensError: a count or value its model refuses
+            cal.problem, cal.distortion = STATUS_BAD_DISTORTION, short_error(exc) if not isinstance(
+                exc, LensError) else str(exc)
         else:
             camera_K = cal.K
             if P is not None and not np.array_equal(P, cal.K):
