@@ -9,7 +9,10 @@ the unit believes in, as a real roadside unit would. What is written, at each fr
    republish latched topics do; ``None`` disables it);
 2. the image of each camera: JPEG or PNG (``foxglove.CompressedImage``), uncompressed ``rgb8``
    (``foxglove.RawImage`` / ``sensor_msgs/msg/Image``), or one H.264 / H.265 access unit
-   (``foxglove.CompressedVideo``: a keyframe every :data:`VIDEO_GOP_S`, no B-frames);
+   (``foxglove.CompressedVideo``: a keyframe every :data:`VIDEO_GOP_S`, no B-frames), seen through the
+   camera's lens when the scenario gives one (the pinhole render, at :data:`LENS_SUPERSAMPLING` times the
+   size, warped by the distortion, :func:`reco.lenses.distort_image`; the ground truth, 2D boxes included,
+   stays that of the pinhole camera K, i.e. of the undistorted image);
 3. the ground truth of each camera: the true offset from the calibration in force (degrees / metres) with
    the episodes in progress, and the 3D boxes of the traffic.
 
@@ -38,19 +41,24 @@ import numpy as np
 import torch
 
 from reco.geometry import apply_offset, relative_offset
+from reco.lenses import distort_image
 from reco_monitor import __version__
 from reco_monitor.logs.bags import write_bag_metadata
 from reco_monitor.logs.raw import encode_raw
 from reco_monitor.logs.writer import COMPRESSIONS, ENCODINGS, LogWriter
 from reco_monitor.scenario import Scenario
 
-__all__ = ["BASE_TIME_NS", "IMAGE_FORMATS", "TRANSFORM_CHAINS", "VIDEO_GOP_S", "SimulationResult", "simulate",
-           "encode_image"]
+__all__ = ["BASE_TIME_NS", "IMAGE_FORMATS", "LENS_SUPERSAMPLING", "TRANSFORM_CHAINS", "VIDEO_GOP_S",
+           "SimulationResult", "simulate", "encode_image"]
 
 #: What ``image_format`` may be: compressed images, uncompressed rgb8, compressed video.
 IMAGE_FORMATS = ("jpeg", "png", "raw", "h264", "h265")
 #: Seconds of video from one keyframe to the next (what recorders use: 1-2 s).
 VIDEO_GOP_S = 1.0
+#: A camera with a lens is rendered this many times finer (as a pinhole, same pose and traffic) and the lens
+#: samples that render once, so its images are as sharp as a pinhole's (at 1 the distortion's resampling
+#: blurs them: a height step was then measured as pitch). The ground truth comes from the pinhole render.
+LENS_SUPERSAMPLING = 2
 
 #: Log time of the first frame: 2026-01-01T00:00:00Z.
 BASE_TIME_NS = 1_767_225_600 * 1_000_000_000
@@ -167,11 +175,19 @@ def simulate(
         timeline = scenario.timeline(cam)
         T0 = torch.from_numpy(np.asarray(world.T_nominal, dtype=np.float64))
         cams.append((cam, world, timeline, T0, set(timeline.nominal_changes())))
+    lens_worlds = {cam.name: factory(cam, tuple(LENS_SUPERSAMPLING * n for n in scenario.image_size))
+                   for cam in scenario.cameras if cam.lens is not None}
+    for cam, world, *_ in cams:
+        if cam.name in lens_worlds:
+            expected = np.diag([LENS_SUPERSAMPLING, LENS_SUPERSAMPLING, 1.0]) @ np.asarray(world.K, dtype=np.float64)
+            if not np.allclose(np.asarray(lens_worlds[cam.name].K, dtype=np.float64), expected):
+                raise ValueError(f"camera {cam.name!r}: the world factory's K does not scale with the image size; "
+                                 f"a lens needs a finer render of the same camera")
     republish_every = None if republish_s is None else max(1, int(round(republish_s * scenario.fps)))
 
     try:
         messages = _write(scenario, part_file, cams, times_ns, encoding, compression, jpeg_quality, image_format,
-                          republish_every, chunk_duration_s, progress, transform_chain)
+                          republish_every, chunk_duration_s, progress, transform_chain, lens_worlds)
         if bag_folder:
             write_bag_metadata(part, [(part_file.name, times_ns[0], times_ns[-1], messages)])
     except BaseException:
@@ -200,7 +216,8 @@ def _mount_links(camera: str, T: np.ndarray) -> list[tuple[str, str, np.ndarray]
 
 def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], encoding: str, compression: str,
            jpeg_quality: int, image_format: str, republish_every: int | None, chunk_duration_s: float,
-           progress: Callable[[int, int], None] | None, transform_chain: str = "direct") -> int:
+           progress: Callable[[int, int], None] | None, transform_chain: str = "direct",
+           lens_worlds: dict | None = None) -> int:
     n = len(times_ns)
     with LogWriter(part, encoding=encoding, compression=compression, chunk_duration_s=chunk_duration_s) as writer:
         writer.add_metadata("scenario", {"toml": scenario.text, "name": scenario.name, "source": scenario.source,
@@ -216,7 +233,8 @@ def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], enco
         encoders = {}
         for cam, world, _, T0, _ in cams:
             width, height = scenario.image_size
-            writer.add_camera(cam.name, width, height, np.asarray(world.K), T0.numpy())
+            writer.add_camera(cam.name, width, height, np.asarray(world.K), T0.numpy(),
+                              lens=cam.lens if cam.lens_in_calibration else None)
             if image_format in ("h264", "h265"):
                 from reco_monitor.logs.video import VideoEncoder
 
@@ -238,14 +256,17 @@ def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], enco
             for cam, world, timeline, T0, _ in cams:
                 offset_render = timeline.offset_rad_m(i)
                 sample = world.render(t_s, offset_render)
+                image = sample.image
+                if cam.lens is not None:  # the lens's view of a finer pinhole render of the same pose
+                    fine = lens_worlds[cam.name].render(t_s, offset_render).image
+                    image = distort_image(fine, world.K, cam.lens, LENS_SUPERSAMPLING)
                 if image_format == "raw":
-                    data, layout = encode_raw(sample.image, "rgb8")
+                    data, layout = encode_raw(image, "rgb8")
                     writer.write_raw_image(cam.name, t_ns, data, layout.width, layout.height, layout.step, "rgb8")
                 elif encoders:
-                    writer.write_video(cam.name, t_ns, encoders[cam.name].encode(sample.image), image_format)
+                    writer.write_video(cam.name, t_ns, encoders[cam.name].encode(image), image_format)
                 else:
-                    writer.write_image(cam.name, t_ns, encode_image(sample.image, image_format, jpeg_quality),
-                                       image_format)
+                    writer.write_image(cam.name, t_ns, encode_image(image, image_format, jpeg_quality), image_format)
                 nominal = timeline.nominal_rad_m(i)
                 if np.any(nominal != 0):
                     # After a recalibration the truth is measured from the new calibration.

@@ -22,6 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from reco.lenses import Lens, undistort_image
 from reco.sample import Sample
 from reco_monitor.episodes import Episode
 from reco_monitor.logs.messages import image_header_size
@@ -41,6 +42,8 @@ __all__ = [
     "STATUS_NO_TRANSFORM",
     "STATUS_NO_TRANSFORM_CHAIN",
     "STATUS_IMAGE_TOO_LARGE",
+    "STATUS_UNKNOWN_DISTORTION_MODEL",
+    "STATUS_BAD_DISTORTION",
     "short_error",
 ]
 
@@ -49,6 +52,12 @@ STATUS_NO_CALIBRATION = "no_calibration"
 STATUS_NO_TRANSFORM = "no_transform"
 STATUS_NO_TRANSFORM_CHAIN = "no_transform_chain"  # the camera's frame is not linked to the ego frame (or a cycle)
 STATUS_IMAGE_TOO_LARGE = "image_too_large"
+#: The calibration names a distortion model this project does not know (``reco.lenses.LENS_MODELS``).
+STATUS_UNKNOWN_DISTORTION_MODEL = "unknown_distortion_model"
+#: The calibration's distortion cannot be used (wrong coefficient count for its model, not finite).
+STATUS_BAD_DISTORTION = "bad_distortion"
+#: JPEG quality of the undistorted image :meth:`LogFrame.display_image` re-encodes for a viewer.
+DISPLAY_JPEG_QUALITY = 90
 _REDUCE_FLAGS = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
                  8: cv2.IMREAD_REDUCED_COLOR_8}
 
@@ -127,7 +136,12 @@ class CameraInfo:
         transform_chain: the frames from the ego frame to the camera, e.g. ``("ego", "pole_mount", "cam0")``.
         transform_problem: why there is no chain (a missing link or a cycle, naming the frames), or None.
         calibration_size: ``(width, height)`` of the first calibration.
-        K: (3, 3) first calibration intrinsics, pixels.  T_nominal: (4, 4) first nominal extrinsic (ego -> camera).
+        K: (3, 3) first calibration's camera matrix of the undistorted image, pixels (``P``'s left 3x3 when
+            the message has one that differs from ``K``, else ``K``).  T_nominal: (4, 4) first nominal
+            extrinsic (ego -> camera).
+        lens: the first calibration's lens distortion (None: a pinhole).  lens_K: (3, 3) its ``K`` (of the
+            distorted image), None without a lens.  distortion: how ``info`` shows it: the model and its
+            coefficients, "none", or the reason it cannot be used.
         first_calibration_s, first_transform_s: when they first appear, seconds from the log start.
         offset_topic, boxes_topic: ground-truth topics, or None.
         image_note: what is wrong with its images, e.g. "no keyframe" (video) or "raw image encoding 'yuv444'
@@ -158,6 +172,9 @@ class CameraInfo:
     offset_topic: str | None = None
     boxes_topic: str | None = None
     image_note: str = ""
+    lens: Lens | None = None
+    lens_K: np.ndarray | None = None
+    distortion: str = "none"
 
     @property
     def calibration_topic(self) -> str:
@@ -200,13 +217,17 @@ class LogFrame:
         calibration_t_s, transform_t_s: when they were published, seconds from the log start.
         status: "ok"; "no_calibration" or "no_transform" (nothing yet published for this camera);
             "no_transform_chain" (its frame is not linked to the ego frame: a missing link or a cycle); a reason of
-            ``reco_monitor.validation.INTRINSICS_REASONS`` (the calibration in force is nonsense); or
+            ``reco_monitor.validation.INTRINSICS_REASONS`` (the calibration in force is nonsense);
+            "unknown_distortion_model" or "bad_distortion" (a lens that cannot be undone); or
             "image_too_large" (the image header declares more pixels than the reader's limits).
         truth: ground truth of this frame, or None.
         source: the log file.
         raw: the layout of an uncompressed image (``format`` "raw"; :mod:`reco_monitor.logs.raw`), or None.
         video: ``(stream, sequence number)`` of a video frame (``format`` "h264" / "h265"; ``data`` its access
             unit): the camera's :class:`~reco_monitor.logs.video.VideoStream` decodes it, in log order.
+        lens: the lens distortion of the calibration in force (None: a pinhole; :meth:`decode` then does
+            nothing more).  lens_K: (3, 3) the calibration's ``K`` at ``image_size`` (of the distorted image);
+            ``K`` is then the camera matrix of the undistorted image :meth:`decode` returns.
     """
 
     camera: str
@@ -226,6 +247,8 @@ class LogFrame:
     source: str = ""
     raw: RawLayout | None = field(default=None, repr=False)
     video: tuple[VideoStream, int] | None = field(default=None, repr=False)
+    lens: Lens | None = None
+    lens_K: np.ndarray | None = None
 
     @property
     def usable(self) -> bool:
@@ -239,6 +262,23 @@ class LogFrame:
     def episodes(self) -> tuple[Episode, ...]:
         return () if self.truth is None else self.truth.episodes
 
+    def display_image(self, jpeg_quality: int = DISPLAY_JPEG_QUALITY) -> tuple[bytes, str]:
+        """``(bytes, media type)`` of the image as a viewer should show it beside pinhole projections: the
+        compressed bytes as they are, or with a lens the undistorted image (:meth:`decode`) re-encoded (JPEG
+        at ``jpeg_quality``, PNG for PNG)."""
+        media = "image/png" if self.format == "png" else "image/jpeg"
+        if self.lens is None:
+            return self.data, media
+        bgr = cv2.cvtColor(self.decode().image, cv2.COLOR_RGB2BGR)
+        if self.format == "png":
+            ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+        else:
+            ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+        if not ok:
+            raise LogError(f"{Path(self.source).name}: frame {self.index} of camera {self.camera!r}: the "
+                           f"undistorted image does not encode")
+        return buf.tobytes(), media
+
     def decode(self, reduce: int = 1) -> Sample:
         """Decode the image into a :class:`reco.sample.Sample`.
 
@@ -247,6 +287,9 @@ class LogFrame:
                 ``cv2.IMREAD_REDUCED_COLOR_N``; video is scaled while converted to RGB, raw images resized);
                 K and the 2D boxes are scaled to the decoded image with the
                 pixel-corner convention of the renderer (pixel i spans [i, i + 1)), i.e. ``K' = diag(s, s, 1) K``.
+
+        With a lens (``self.lens``) the image is undistorted at the decoded size to the pinhole camera ``K'``
+        (one ``cv2.remap``; the tables are cached per calibration and size, ``reco.lenses.undistort_image``).
 
         Raises:
             LogError: the frame is not usable (no calibration yet) or the image does not decode (a video frame
@@ -289,6 +332,8 @@ class LogFrame:
         else:
             sx = sy = 1.0 / reduce
         K = np.diag([sx, sy, 1.0]) @ self.K
+        if self.lens is not None and self.lens_K is not None:
+            rgb = undistort_image(rgb, np.diag([sx, sy, 1.0]) @ self.lens_K, self.lens, new_K=K)
         kwargs: dict[str, Any] = {}
         if self.truth is not None and self.truth.boxes is not None:
             boxes = self.truth.boxes

@@ -1,0 +1,91 @@
+"""A checkpoint's measured absolute error: what its offsets can say about a camera's calibration on their own.
+
+The model estimates how far the camera that took an image has moved from the extrinsic it is handed. Over a
+log the frames' estimates average out traffic, but not the model's error for that camera and scene, which
+stays the same from frame to frame. The card holds that error, per axis, measured on held-out cameras whose
+true offset is known: the bias (median over cameras of the log-level error) and the spread (RMS about the
+bias), separately for the sites the model was trained on (matched by the camera's height, depression and
+focal length) and for other sites. It is JSON beside the checkpoint (``<name>.card.json``): data, never code.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["CARD_FORMAT", "CameraFingerprint", "card_path", "load_card", "save_card", "domain_for"]
+
+CARD_FORMAT = "reco-error-card"
+#: How close a camera's geometry must be to a training site's to be judged with that site's error.
+MATCH_HEIGHT_M = 0.3
+MATCH_DEPRESSION_DEG = 1.5
+MATCH_FOCAL_FRACTION = 0.03
+#: Focal lengths are compared at this image width (the synthetic world's full size).
+REFERENCE_WIDTH_PX = 1920
+
+
+@dataclass(frozen=True)
+class CameraFingerprint:
+    """What identifies a camera installation's geometry: height above ground (m), depression of the optical
+    axis below the horizon (deg), focal length at :data:`REFERENCE_WIDTH_PX` pixels wide."""
+
+    height_m: float
+    depression_deg: float
+    focal_px: float
+
+    @classmethod
+    def of(cls, K: np.ndarray, T: np.ndarray, image_size: tuple[int, int]) -> "CameraFingerprint":
+        """From intrinsics ``K`` (3, 3) at ``image_size`` (width, height) and the ego -> camera ``T`` (4, 4)."""
+        K, T = np.asarray(K, np.float64), np.asarray(T, np.float64)
+        centre = -T[:3, :3].T @ T[:3, 3]
+        axis = T[:3, :3].T @ np.array([0.0, 0.0, 1.0])  # optical axis in the ego frame
+        depression = math.degrees(math.asin(float(np.clip(-axis[2], -1.0, 1.0))))
+        return cls(float(centre[2]), depression, float(K[0, 0]) * REFERENCE_WIDTH_PX / float(image_size[0]))
+
+    def matches(self, other: "CameraFingerprint") -> bool:
+        return (abs(self.height_m - other.height_m) <= MATCH_HEIGHT_M
+                and abs(self.depression_deg - other.depression_deg) <= MATCH_DEPRESSION_DEG
+                and abs(self.focal_px - other.focal_px) <= MATCH_FOCAL_FRACTION * other.focal_px)
+
+
+def card_path(checkpoint: Path) -> Path:
+    """``reco/checkpoints/default.pt`` -> ``reco/checkpoints/default.card.json``."""
+    checkpoint = Path(checkpoint)
+    return checkpoint.with_name(checkpoint.stem + ".card.json")
+
+
+def save_card(path: Path, card: dict[str, Any]) -> None:
+    path = Path(path)
+    path.write_text(json.dumps({"format": CARD_FORMAT, **card}, indent=2) + "\n", encoding="utf-8")
+
+
+def load_card(path: Path) -> dict[str, Any] | None:
+    """The card at ``path``, or None when there is none or it is not one (a check then has no error model)."""
+    path = Path(path)
+    try:
+        card = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(card, dict) or card.get("format") != CARD_FORMAT or not isinstance(card.get("domains"), dict):
+        return None
+    return card
+
+
+def domain_for(card: dict[str, Any] | None, K: np.ndarray, T: np.ndarray,
+               image_size: tuple[int, int]) -> tuple[str, dict[str, Any]] | None:
+    """(name, domain) of the card that applies to this camera: a training site it matches, else ``other_sites``;
+    None without a card."""
+    if card is None:
+        return None
+    fingerprint = CameraFingerprint.of(K, T, image_size)
+    domains = card["domains"]
+    for name, domain in domains.items():
+        for site in domain.get("sites", []):
+            if fingerprint.matches(CameraFingerprint(site["height_m"], site["depression_deg"], site["focal_px"])):
+                return name, domain
+    return ("other_sites", domains["other_sites"]) if "other_sites" in domains else None
