@@ -185,5 +185,64 @@ def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch
         click.echo(f"wrote {out_path}")
 
 
+@main.command()
+@click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
+              help="Checkpoint file (default: the bundled default model).")
+@click.option("--cameras", type=click.IntRange(2), default=None,
+              help="Held-out cameras per domain (training sites, other sites). Default: AbsoluteErrorConfig's.")
+@click.option("--frames", type=click.IntRange(1), default=None, help="Frames per camera (traffic at other times).")
+@click.option("--seed", type=int, default=None, help="Seed of the held-out cameras.")
+@click.option("-o", "--out", "out_path", type=click.Path(dir_okay=False), default=None,
+              help="Card file (default: <checkpoint>.card.json beside the checkpoint).")
+@click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
+              help="As in reco-monitor replay (the card must describe the model as the monitor runs it).")
+def card(checkpoint, cameras, frames, seed, out_path, precision) -> None:
+    """Measure the model's absolute offset error on held-out cameras and write its error card.
+
+    Each held-out camera stands at a training site (new traffic and times) or at a random site, moved from
+    its nominal pose by a drawn offset; the model is handed the nominal calibration, as the monitor hands it a
+    camera's. The card stores, per domain and axis, the bias and spread of the log-level error, which
+    `reco-monitor replay` uses to say whether a camera is calibrated right (ok / off / uncertain).
+    """
+    import dataclasses
+    import datetime
+    import sys
+
+    import torch
+    from tqdm import tqdm
+
+    from reco.evaluate import AbsoluteErrorConfig, measure_absolute_error
+    from reco.model.card import card_path, save_card
+    from reco.model.checkpoint import CheckpointError, default_checkpoint_path, load_model
+
+    path = Path(checkpoint) if checkpoint else default_checkpoint_path()
+    try:
+        model, cfg, _ = load_model(path)
+        model.set_precision(precision).optimize_for_inference()
+    except (CheckpointError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    torch.set_num_threads(cfg.train.threads)
+    config = AbsoluteErrorConfig()
+    config = dataclasses.replace(config, **{k: v for k, v in (("cameras", cameras), ("frames_per_camera", frames),
+                                                              ("seed", seed)) if v is not None})
+    bar = tqdm(desc="held-out cameras", unit="camera", disable=not sys.stderr.isatty())
+
+    def on_progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    domains = measure_absolute_error(model, config, on_progress)
+    bar.close()
+    out = Path(out_path) if out_path else card_path(path)
+    save_card(out, {"checkpoint": path.name, "measured_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(
+        timespec="seconds"), "config": dataclasses.asdict(config), "precision": model.precision, "domains": domains})
+    for name, domain in domains.items():
+        click.echo(f"{name} ({domain['cameras']} cameras, {domain['frames_per_camera']} frames each):")
+        for axis, e in domain["axes"].items():
+            click.echo(f"  {axis:<10} bias {e['bias']:+.3f}  sigma {e['sigma']:.3f}")
+    click.echo(f"wrote {out}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -23,7 +23,8 @@ from reco.model.reco import RECO
 from reco.perturb import PAPER_PITCH_ROLL, paper_setting
 from reco.sample import resize_sample
 
-__all__ = ["Setting", "evaluate", "validation_frames", "frames_from_source", "predict"]
+__all__ = ["Setting", "evaluate", "validation_frames", "frames_from_source", "predict", "AbsoluteErrorConfig",
+           "measure_absolute_error"]
 
 _DEG = 180.0 / math.pi
 
@@ -139,3 +140,72 @@ def evaluate(model: RECO, cfg: Config, frames: FrameCache, settings: list[Settin
             "precision": model.precision,
         })
     return results
+
+
+@dataclass(frozen=True)
+class AbsoluteErrorConfig:
+    """How :func:`measure_absolute_error` draws its held-out cameras.
+
+    cameras: per domain (the training sites, other random sites). frames_per_camera: images of one camera at
+    different times (traffic), whose median estimate is the camera's log-level reading. offset_sigma: the
+    spread of the true offsets drawn per camera, display units (roll, pitch, yaw deg; tx, ty, tz m).
+    """
+
+    cameras: int = 40
+    frames_per_camera: int = 10
+    seed: int = 20261216
+    offset_sigma: tuple[float, ...] = (1.0, 1.0, 1.5, 0.2, 0.2, 0.3)
+    frame_spacing_s: float = 3.0
+
+
+def measure_absolute_error(model: RECO, config: AbsoluteErrorConfig = AbsoluteErrorConfig(),
+                           progress: Callable[[int, int], None] | None = None) -> dict:
+    """The model's log-level absolute offset error per axis on held-out cameras (a card's ``domains``).
+
+    Each camera stands at a site (a training site with new traffic and times, or a random site), moved from its
+    nominal pose by a drawn offset; the model is handed the nominal extrinsic for every frame, as a monitor
+    hands it a camera's calibration. The camera's reading is the median over its frames of the mean of the
+    near and far offsets; its error is reading - truth. Per domain and axis: ``bias`` (median error over
+    cameras) and ``sigma`` (RMS of error - bias), degrees / metres.
+    """
+    from reco.data.synthetic import SITES, SyntheticWorld, random_site
+
+    rng = np.random.default_rng(config.seed)
+    size = tuple(model.cfg.image_size)
+    sigma = np.asarray(config.offset_sigma, np.float64)
+    names = [f"{a}_{AXIS_UNITS[a]}" for a in AXES]
+    bundled = list(SITES.values())
+    total, done = 2 * config.cameras, 0
+    domains = {}
+    for domain in ("training_sites", "other_sites"):
+        errors = []
+        for i in range(config.cameras):
+            site = bundled[i % len(bundled)] if domain == "training_sites" else random_site(rng, f"held-out-{i}")
+            world = SyntheticWorld(site, image_size=size, seed=int(rng.integers(10_000, 1_000_000)))
+            truth = rng.normal(0.0, 1.0, 6) * sigma
+            offset = np.r_[np.radians(truth[:3]), truth[3:]]
+            frames = [world.render(config.frame_spacing_s * j + float(rng.uniform(0.0, 1.0)), offset)
+                      for j in range(config.frames_per_camera)]
+            with torch.inference_mode():
+                out = model(model.preprocess(torch.from_numpy(np.stack([f.image for f in frames]))),
+                            torch.from_numpy(np.stack([f.K for f in frames])).float(),
+                            torch.from_numpy(np.stack([f.T_nominal for f in frames])).float())
+            est = out.offsets.double().numpy()
+            both = 0.5 * (est[:, 0] + est[:, -1])
+            both[:, :3] *= _DEG
+            errors.append(np.median(both, axis=0) - truth)
+            done += 1
+            if progress is not None:
+                progress(done, total)
+        errors = np.stack(errors)
+        bias = np.median(errors, axis=0)
+        spread = np.sqrt(np.mean((errors - bias) ** 2, axis=0))
+        domains[domain] = {
+            "cameras": config.cameras, "frames_per_camera": config.frames_per_camera,
+            "axes": {n: {"bias": float(b), "sigma": float(s)} for n, b, s in zip(names, bias, spread)},
+        }
+        if domain == "training_sites":
+            domains[domain]["sites"] = [
+                {"name": site.name, "height_m": site.height_m, "depression_deg": site.depression_deg,
+                 "focal_px": site.focal_px} for site in bundled]
+    return domains

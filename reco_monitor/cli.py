@@ -350,7 +350,8 @@ def _print_summary(summary: dict) -> None:
     from reco.geometry import AXES, AXIS_UNITS
 
     names = [f"{a}_{AXIS_UNITS[a]}" for a in AXES]
-    click.echo(f"{'camera':<10} {'frames':>7} {'ok':>6} {'skip':>5}  {'verdict':<8} {'onset_s':>7}  "
+    width = max([len("camera"), *(len(n) for n in summary["cameras"])])
+    click.echo(f"{'camera':<{width}} {'frames':>7} {'ok':>6} {'skip':>5}  {'verdict':<13} {'onset_s':>7}  "
                + " ".join(f"{n:>14}" for n in names))
     for name, cam in summary["cameras"].items():
         onset = "" if cam.get("onset_s") is None else f"{cam['onset_s']:.1f}"
@@ -362,13 +363,27 @@ def _print_summary(summary: dict) -> None:
                 cells.append(f"{level[n]:+.2f}±{sigma.get(n, float('nan')):.2f}")
             else:
                 cells.append("-")
-        click.echo(f"{name:<10} {cam['frames_total']:>7} {cam['frames_processed']:>6} {cam['frames_skipped']:>5}  "
-                   f"{cam['verdict']:<8} {onset:>7}  " + " ".join(f"{c:>14}" for c in cells))
+        click.echo(f"{name:<{width}} {cam['frames_total']:>7} {cam['frames_processed']:>6} {cam['frames_skipped']:>5}  "
+                   f"{cam['verdict']:<13} {onset:>7}  " + " ".join(f"{c:>14}" for c in cells))
+        pad = " " * width
+        if cam.get("verdict_reason"):
+            click.echo(f"{pad} unknown: {cam['verdict_reason']}")
+        check = cam.get("calibration")
+        if check:
+            cells = []
+            for n in names:
+                axis = check["axes"][n]
+                shown = "" if axis["value"] is None or axis["sigma"] is None else \
+                    f" {axis['value']:+.2f}±{axis['sigma']:.2f}"
+                cells.append(f"{n} {axis['status']}{shown}")
+            where = f", {check['domain']}" if check.get("domain") else ""
+            click.echo(f"{pad} calibration check ({check['source']}{where}): {check['status']}: " + ", ".join(cells)
+                       + (f" ({check['reason']})" if check.get("reason") else ""))
         rms = cam.get("jitter_rms")
         if rms:
-            click.echo(f"{'':<10} jitter RMS: " + ", ".join(f"{n} {v:.2f}" for n, v in rms.items()))
+            click.echo(f"{pad} jitter RMS: " + ", ".join(f"{n} {v:.2f}" for n, v in rms.items()))
         if cam.get("skipped_by_reason"):
-            click.echo(f"{'':<10} skipped: " + ", ".join(f"{k} {v}" for k, v in cam["skipped_by_reason"].items()))
+            click.echo(f"{pad} skipped: " + ", ".join(f"{k} {v}" for k, v in cam["skipped_by_reason"].items()))
 
 
 @main.command()
@@ -429,8 +444,10 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
            precision, score, estimator, fail_on_alert, ego_frame, quiet) -> None:
     """Replay MCAP logs through RECO and report each camera's calibration health.
 
-    Per camera: healthy, jitter (transient shaking that returns to nominal) or drift (a persistent shift
-    that needs recalibration, with the corrected extrinsic). With no LOGS, replays the bundled recordings.
+    Per camera: healthy, jitter (transient shaking that returns to nominal), drift (a persistent shift
+    during the log that needs recalibration, with the corrected extrinsic), miscalibrated (already off its
+    calibration when the log began, by the model's absolute check against its measured error card; also with
+    the corrected extrinsic) or unknown (too few processed frames to say). With no LOGS, replays the bundled recordings.
     Writes estimates.parquet, tracks.parquet, episodes.csv, alerts.jsonl, summary.json, corrected
     calibrations and a Rerun recording into the output folder. The offsets the tracker follows are, by
     default, RECO's fused with a reference-frame homography (RECO's own offsets are kept beside them);
@@ -630,7 +647,7 @@ def _print_fleet(table) -> None:
 
     width = max([len("camera"), *(len(str(c)) for c in table["camera"].fillna("-"))])
     log_width = max([len("log"), *(len(str(c)) for c in table["log"])])
-    click.echo(f"{'camera':<{width}} {'log':<{log_width}} {'status':<6} {'verdict':<8} {'frames':>7} {'ok':>6} "
+    click.echo(f"{'camera':<{width}} {'log':<{log_width}} {'status':<6} {'verdict':<13} {'frames':>7} {'ok':>6} "
                f"{'alerts':>6} {'onset_s':>7}  " + " ".join(f"{n:>9}" for n in DISPLAY_NAMES))
     for row in table.itertuples(index=False):
         row = row._asdict()
@@ -640,7 +657,7 @@ def _print_fleet(table) -> None:
             offsets.append("-" if pd.isna(v) or v == 0.0 else f"{v:+.2f}")
         camera = "-" if pd.isna(row["camera"]) else row["camera"]
         verdict = "-" if pd.isna(row["verdict"]) else row["verdict"]
-        click.echo(f"{camera:<{width}} {row['log']:<{log_width}} {row['status']:<6} {verdict:<8} "
+        click.echo(f"{camera:<{width}} {row['log']:<{log_width}} {row['status']:<6} {verdict:<13} "
                    f"{cell(row['frames_total'], 'd'):>7} {cell(row['frames_processed'], 'd'):>6} "
                    f"{cell(row['alerts'], 'd'):>6} {cell(row['onset_s'], '.1f'):>7}  "
                    + " ".join(f"{c:>9}" for c in offsets))

@@ -29,6 +29,8 @@ import torch
 
 from reco.geometry import AXES, AXIS_UNITS, apply_offset, offset_from_display
 from reco.model.reco import RECO
+from reco.model.card import domain_for
+from reco_monitor.calibration_check import AbsoluteCheckConfig, CalibrationCheck, check_calibration
 from reco_monitor.displacement import DisplacementGrid, displacement_maps, gate_profile
 from reco_monitor.logs.reader import LogFrame, LogReader
 from reco_monitor.replay import DISPLAY_NAMES, FrameResult, LogRun, ReplayOptions, replay_frames
@@ -44,6 +46,7 @@ class MonitorOptions:
     reference: dict[str, dict] | None = None  # camera -> DriftTracker.reference_level() of an earlier run
     maps_every: int = 10  # displacement maps to Rerun every N frames per camera (0: never)
     ego_frame: str | None = None  # frame the extrinsics are composed from (logs.transforms); None: ego or common names
+    calibration: AbsoluteCheckConfig = field(default_factory=AbsoluteCheckConfig)  # the model's absolute check
 
 
 @dataclass
@@ -59,10 +62,15 @@ class CameraSegment:
     tracker: DriftTracker
     end_s: float | None = None
 
-    def corrected_extrinsic(self) -> np.ndarray:
-        """The ego -> camera extrinsic that the persistent offsets support: the nominal one moved by them."""
+    def corrected_extrinsic(self, absolute_display: np.ndarray | None = None) -> np.ndarray:
+        """The ego -> camera extrinsic that the evidence supports: the nominal one moved by the persistent
+        offsets, plus ``absolute_display`` (6,) deg / m, how far off the calibration already was (the absolute
+        check's axes that are off)."""
         level, _ = self.tracker.persistent_offset()
-        offset = offset_from_display(torch.from_numpy(np.asarray(level, dtype=np.float64)))
+        level = np.asarray(level, dtype=np.float64)
+        if absolute_display is not None:
+            level = level + np.asarray(absolute_display, np.float64)
+        offset = offset_from_display(torch.from_numpy(level))
         return apply_offset(torch.from_numpy(self.T_nominal), offset).numpy()
 
 
@@ -76,6 +84,8 @@ class MonitorResult:
     reference_s: float
     rerun_warnings: list[str] = field(default_factory=list)
     damage: dict = field(default_factory=dict)  # what the reader lost to a damaged log (bytes, frames)
+    calibration: dict[str, CalibrationCheck] = field(default_factory=dict)  # camera -> the absolute check
+    min_frames: int = AbsoluteCheckConfig.min_frames  # processed frames a verdict needs
 
     @property
     def cameras(self) -> list[str]:
@@ -86,12 +96,38 @@ class MonitorResult:
         return segs[-1] if segs else None
 
     def verdict(self, camera: str) -> str:
-        """healthy | jitter | drift (drift when the camera's current calibration needs a recalibration)."""
-        seg = self.current(camera)
-        return "healthy" if seg is None else seg.tracker.verdict()
+        """unknown | healthy | jitter | drift | miscalibrated.
+
+        drift: the camera moved during the log and needs a recalibration; miscalibrated: it was already off its
+        calibration when the log began (the absolute check); unknown: too few processed frames to say anything
+        (:meth:`verdict_reason` says why). No verdict without evidence.
+        """
+        if self.verdict_reason(camera) is not None:
+            return "unknown"
+        verdict = self.current(camera).tracker.verdict()
+        check = self.calibration.get(camera)
+        if verdict != "drift" and check is not None and check.status == "off":
+            return "miscalibrated"
+        return verdict
+
+    def verdict_reason(self, camera: str) -> str | None:
+        """Why the camera's verdict is unknown, or None when there is a verdict."""
+        processed = self.run.cameras[camera].frames_processed if camera in self.run.cameras else 0
+        if processed == 0:
+            return "no frame was processed"
+        if self.current(camera) is None or processed < self.min_frames:
+            return f"only {processed} processed frame(s); a verdict needs at least {self.min_frames}"
+        return None
 
     def needs_recalibration(self) -> list[str]:
-        return [c for c in self.cameras if self.verdict(c) == "drift"]
+        return [c for c in self.cameras if self.verdict(c) in ("drift", "miscalibrated")]
+
+    def corrected_extrinsic(self, camera: str) -> np.ndarray:
+        """The corrected ego -> camera extrinsic of a camera's current calibration: the in-log persistent offsets
+        and, where the absolute check found the calibration off, those axes too."""
+        check = self.calibration.get(camera)
+        absolute = check.offset_display() if check is not None and check.status == "off" else None
+        return self.current(camera).corrected_extrinsic(absolute)
 
     def episodes_frame(self) -> pd.DataFrame:
         rows = []
@@ -124,8 +160,12 @@ class MonitorResult:
         """Every alert in time order; a recalibrate alert carries the corrected extrinsic (4x4, ego -> camera)."""
         out = []
         for camera, segs in self.segments.items():
+            check = self.calibration.get(camera)
+            if check is not None and check.status == "off" and self.verdict_reason(camera) is None:
+                out.append(_calibration_alert(camera, check, segs[-1].start_s + self.reference_s,
+                                              self.corrected_extrinsic(camera)))
             for seg in segs:
-                corrected = seg.corrected_extrinsic()
+                corrected = self.corrected_extrinsic(camera) if seg is segs[-1] else seg.corrected_extrinsic()
                 for a in seg.tracker.alerts:
                     item = {"t_s": a.t_s, "camera": camera, "severity": a.severity, "axis": a.axis,
                             "magnitude": a.magnitude, "unit": a.unit, "message": a.message}
@@ -133,6 +173,18 @@ class MonitorResult:
                         item["corrected_extrinsic"] = corrected.tolist()
                     out.append(item)
         return sorted(out, key=lambda a: (a["t_s"], a["camera"]))
+
+
+def _calibration_alert(camera: str, check: CalibrationCheck, t_s: float, corrected: np.ndarray) -> dict:
+    """The recalibrate alert of a camera whose calibration the absolute check found off."""
+    parts = [f"{name} {a.value:+.2f} ± {a.sigma:.2f}" for name, a in check.axes.items() if a.status == "off"]
+    worst = max(check.off_axes, key=lambda n: abs(check.axes[n].value) / check.axes[n].tolerance)
+    axis, unit = worst.rsplit("_", 1)
+    return {"t_s": t_s, "camera": camera, "severity": "recalibrate", "axis": axis,
+            "magnitude": check.axes[worst].value, "unit": unit,
+            "message": f"{camera} is off its calibration since the log began (the model's absolute check): "
+                       + ", ".join(parts),
+            "corrected_extrinsic": corrected.tolist()}
 
 
 def _truth_episode_rows(camera: str, frame: LogFrame, seen: set) -> list[dict]:
@@ -275,8 +327,33 @@ def monitor_log(
                                                                    "source", "amplitude"])
     damage = {"damaged": bool(reader.damaged), "lost_bytes": reader.lost_bytes, "lost_frames": reader.lost_frames,
               "undecodable_messages": int(getattr(reader, "undecodable_messages", 0))}
+    checks = {camera: _absolute_check(run.rows, segs[-1], reference_s, getattr(model, "card", None),
+                                      options.calibration)
+              for camera, segs in monitor.segments.items() if segs}
+    if rerun is not None:
+        for camera, check in checks.items():
+            text = ", ".join(f"{n} {a.status}" + ("" if a.value is None or a.sigma is None else
+                                                  f" ({a.value:+.2f} ± {a.sigma:.2f})") for n, a in check.axes.items())
+            rerun.log_event(camera, monitor.segments[camera][-1].start_s + reference_s,
+                            "ERROR" if check.status == "off" else "INFO", f"calibration check: {check.status}: {text}")
     return MonitorResult(Path(reader.path), run, monitor.segments, truth, int(model.cfg.regions), reference_s,
-                         list(getattr(rerun, "warnings", []) or []), damage)
+                         list(getattr(rerun, "warnings", []) or []), damage, checks, options.calibration.min_frames)
+
+
+def _absolute_check(rows, seg: CameraSegment, reference_s: float, card: dict | None,
+                    config: AbsoluteCheckConfig) -> CalibrationCheck:
+    """The absolute check of one camera's current calibration over its reference window: RECO's own offsets
+    (the mean of near and far), as the model read them from the calibration."""
+    readings = []
+    for r in rows:
+        if r.camera != seg.camera or r.status != "ok" or not seg.start_s <= r.t_s < seg.start_s + reference_s:
+            continue
+        near, far = (r.near, r.far) if r.model_near is None else (r.model_near, r.model_far)
+        if near is not None and far is not None:
+            readings.append(0.5 * (np.asarray(near, np.float64) + np.asarray(far, np.float64)))
+    readings = np.stack(readings) if readings else np.zeros((0, 6))
+    return check_calibration(readings, seg.tolerances, domain_for(card, seg.K, seg.T_nominal, seg.image_size),
+                             config)
 
 
 def _model_reference(rows, camera: str, start_s: float, reference_s: float) -> dict | None:
@@ -305,6 +382,7 @@ def summary_dict(result: MonitorResult) -> dict:
             "skipped_by_reason": dict(sorted(cam.skipped.items())),
             "duration_s": run.duration_s,
             "verdict": result.verdict(name),
+            "verdict_reason": result.verdict_reason(name),
             "calibration_changes_s": cam.calibration_changes,
             "reference_s": result.reference_s,
         }
@@ -326,8 +404,11 @@ def summary_dict(result: MonitorResult) -> dict:
             })
             if run.estimator != "reco":  # what a later --reference run (on the model alone) must start from
                 entry["model_reference"] = _model_reference(run.rows, name, seg.start_s, result.reference_s)
-            if entry["verdict"] == "drift":
-                entry["corrected_extrinsic"] = seg.corrected_extrinsic().tolist()
+            check = result.calibration.get(name)
+            if check is not None:
+                entry["calibration"] = check.to_dict()
+            if entry["verdict"] in ("drift", "miscalibrated"):
+                entry["corrected_extrinsic"] = result.corrected_extrinsic(name).tolist()
         cameras[name] = entry
     return {
         "log": str(result.log),

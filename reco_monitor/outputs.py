@@ -237,7 +237,7 @@ def write_outputs(result: MonitorResult, out_dir: Path) -> dict:
     file_names = safe_file_names(recalibrate)  # camera names come from the log: never a path as they are
     for camera in recalibrate:
         seg = result.current(camera)
-        T = seg.corrected_extrinsic()
+        T = result.corrected_extrinsic(camera)
         json_path = out_dir / "corrected" / f"{file_names[camera]}.json"
         atomic_write(json_path, _text(json.dumps(_dair_extrinsic(T), indent=2)))
         mcap_path = out_dir / "corrected" / f"{file_names[camera]}.mcap"

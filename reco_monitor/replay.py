@@ -40,7 +40,8 @@ import pandas as pd
 import torch
 
 from reco.geometry import offset_to_display
-from reco.model.checkpoint import load_model
+from reco.model.card import card_path, load_card
+from reco.model.checkpoint import default_checkpoint_path, load_model
 from reco.model.reco import RECO
 from reco_monitor.estimators import FusedEstimator, FusionConfig, HomographyConfig
 from reco_monitor.frame_results import FrameResult, FrameResultStore
@@ -238,7 +239,11 @@ def load_replay_model(checkpoint: Path | None = None, variant: str | None = None
                       threads: int | None = None, precision: str = "auto") -> RECO:
     """The model for a replay (the bundled default when ``checkpoint`` is None), threads and precision set for
     inference ("auto": bfloat16 convolutions where the CPU runs them natively, see reco.model.precision),
-    BatchNorm folded (:meth:`RECO.optimize_for_inference`)."""
-    model, cfg, _ = load_model(checkpoint, variant)
+    BatchNorm folded (:meth:`RECO.optimize_for_inference`), with its error card as ``model.card`` (the JSON
+    beside the checkpoint, :mod:`reco.model.card`; None without one)."""
+    path = Path(checkpoint) if checkpoint is not None else default_checkpoint_path()
+    model, cfg, _ = load_model(path, variant)
     torch.set_num_threads(threads or cfg.train.threads)
-    return model.set_precision(precision).optimize_for_inference()
+    model = model.set_precision(precision).optimize_for_inference()
+    model.card = load_card(card_path(path))  # its measured absolute error (None: the absolute check is uncertain)
+    return model

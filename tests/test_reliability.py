@@ -114,6 +114,8 @@ def test_a_nonsense_calibration_skips_every_frame_with_its_reason(model, scene, 
     cam = summary["cameras"]["cam0"]
     accounted(summary)
     assert cam["frames_processed"] == 0 and cam["skipped_by_reason"] == {reason: 4}
+    # no verdict without evidence: a camera none of whose frames was processed is not healthy
+    assert cam["verdict"] == "unknown" and cam["verdict_reason"] == "no frame was processed"
 
 
 def test_odd_images_are_skipped_or_handled(model, scene, tmp_path):
