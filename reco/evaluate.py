@@ -6,6 +6,7 @@ paper's pitch/roll setting (both N(1, 1.67) degrees). The image stays; the model
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -18,6 +19,7 @@ import torch
 from reco.data.training import FrameCache, load_or_render, make_batch
 from reco.evaluation.kitti import evaluate_detections
 from reco.geometry import AXES, AXIS_UNITS
+from reco.model.card import CameraFingerprint
 from reco.model.config import Config, PerturbConfig
 from reco.model.reco import RECO
 from reco.perturb import PAPER_PITCH_ROLL, paper_setting
@@ -178,10 +180,11 @@ def measure_absolute_error(model: RECO, config: AbsoluteErrorConfig = AbsoluteEr
     total, done = 2 * config.cameras, 0
     domains = {}
     for domain in ("training_sites", "other_sites"):
-        errors = []
+        errors, fingerprints = [], []
         for i in range(config.cameras):
             site = bundled[i % len(bundled)] if domain == "training_sites" else random_site(rng, f"held-out-{i}")
             world = SyntheticWorld(site, image_size=size, seed=int(rng.integers(10_000, 1_000_000)))
+            fingerprints.append(CameraFingerprint.of(world.K, world.T_nominal, size))
             truth = rng.normal(0.0, 1.0, 6) * sigma
             offset = np.r_[np.radians(truth[:3]), truth[3:]]
             frames = [world.render(config.frame_spacing_s * j + float(rng.uniform(0.0, 1.0)), offset)
@@ -206,6 +209,11 @@ def measure_absolute_error(model: RECO, config: AbsoluteErrorConfig = AbsoluteEr
         }
         if domain == "training_sites":
             domains[domain]["sites"] = [
-                {"name": site.name, "height_m": site.height_m, "depression_deg": site.depression_deg,
-                 "focal_px": site.focal_px} for site in bundled]
+                {"name": site.name, **dataclasses.asdict(CameraFingerprint.of(
+                    SyntheticWorld(site, image_size=size).K, SyntheticWorld(site, image_size=size).T_nominal, size))}
+                for site in bundled]
+        else:  # the ranges these cameras spanned: a camera outside them is not judged with this error
+            domains[domain]["covers"] = {
+                name: [min(getattr(f, name) for f in fingerprints), max(getattr(f, name) for f in fingerprints)]
+                for name in ("height_m", "depression_deg", "focal_px", "heading_deg")}
     return domains

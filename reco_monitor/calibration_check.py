@@ -22,6 +22,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from reco.geometry import AXES, AXIS_UNITS
+from reco.model.card import DomainMatch
 
 __all__ = ["AbsoluteCheckConfig", "AxisCheck", "CalibrationCheck", "check_calibration", "STATUSES"]
 
@@ -74,7 +75,7 @@ class CalibrationCheck:
                 "reason": self.reason, "axes": {name: a.to_dict() for name, a in self.axes.items()}}
 
 
-def check_calibration(readings: np.ndarray, tolerances: Mapping[str, float], domain: tuple[str, dict] | None,
+def check_calibration(readings: np.ndarray, tolerances: Mapping[str, float], domain: DomainMatch,
                       config: AbsoluteCheckConfig = AbsoluteCheckConfig()) -> CalibrationCheck:
     """The absolute check of one camera.
 
@@ -82,23 +83,20 @@ def check_calibration(readings: np.ndarray, tolerances: Mapping[str, float], dom
         readings: (N, 6) the model's offsets of N frames (the mean of its near and far regions), deg / m;
             NaN where a frame has none.
         tolerances: axis name (``roll`` ... ``tz``) -> tolerance in deg / m (the trackers' own).
-        domain: ``(name, domain)`` of the model's error card that applies to the camera
-            (:func:`reco.model.card.domain_for`), or None without a card.
+        domain: the model's error card domain that applies to the camera (:func:`reco.model.card.domain_for`;
+            without one every axis is uncertain, with its reason).
     """
     readings = np.asarray(readings, np.float64).reshape(-1, 6)
-    if domain is None:
-        reason = "no error card for this checkpoint (reco card makes one)"
-    else:
-        reason = None
+    reason = domain.reason
     axes: dict[str, AxisCheck] = {}
     for i, (axis, name) in enumerate(zip(AXES, _NAMES)):
         tolerance = float(tolerances[axis])
         column = readings[:, i][np.isfinite(readings[:, i])]
-        if domain is None or len(column) < config.min_frames:
+        if domain.domain is None or len(column) < config.min_frames:
             axes[name] = AxisCheck(None if len(column) == 0 else float(np.median(column)), None, "uncertain",
                                    tolerance)
             continue
-        error = domain[1]["axes"][name]
+        error = domain.domain["axes"][name]
         value = float(np.median(column)) - float(error["bias"])
         # the frames' scatter about their median, as the standard error of that median (Gaussian efficiency)
         scatter = 1.4826 * float(np.median(np.abs(column - np.median(column))))
@@ -111,4 +109,4 @@ def check_calibration(readings: np.ndarray, tolerances: Mapping[str, float], dom
     status = "off" if "off" in statuses else "ok" if statuses == {"ok"} else "uncertain"
     if reason is None and len(readings) < config.min_frames:
         reason = f"only {len(readings)} measured frames (at least {config.min_frames} are needed)"
-    return CalibrationCheck(status, "model", None if domain is None else domain[0], axes, len(readings), reason)
+    return CalibrationCheck(status, "model", domain.name, axes, len(readings), reason)

@@ -3,13 +3,14 @@ within it with confidence is ok; anything the model cannot resolve is uncertain,
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
 from reco.data.synthetic import SITES, SyntheticWorld, random_site
-from reco.model.card import CameraFingerprint, card_path, domain_for, load_card, save_card
+from reco.model.card import CameraFingerprint, DomainMatch, card_path, domain_for, load_card, save_card
 from reco_monitor.calibration_check import AbsoluteCheckConfig, check_calibration
 
 TOLERANCES = {"roll": 0.3, "pitch": 0.1, "yaw": 0.35, "tx": 0.3, "ty": 0.3, "tz": 0.15}
@@ -17,7 +18,7 @@ NAMES = ("roll_deg", "pitch_deg", "yaw_deg", "tx_m", "ty_m", "tz_m")
 
 
 def _domain(bias=0.0, sigma=0.02):
-    return ("training_sites", {"axes": {n: {"bias": bias, "sigma": sigma} for n in NAMES}})
+    return DomainMatch("training_sites", {"axes": {n: {"bias": bias, "sigma": sigma} for n in NAMES}})
 
 
 def _readings(offset, n=60, scatter=0.02, seed=0):
@@ -43,8 +44,8 @@ def test_the_bias_the_card_measured_is_removed_before_judging():
 
 
 def test_an_axis_whose_error_is_as_large_as_its_tolerance_is_uncertain_never_ok():
-    wide = ("training_sites", {"axes": {n: {"bias": 0.0, "sigma": 0.7 if n == "pitch_deg" else 0.02}
-                                        for n in NAMES}})
+    wide = DomainMatch("training_sites", {"axes": {n: {"bias": 0.0, "sigma": 0.7 if n == "pitch_deg" else 0.02}
+                                                   for n in NAMES}})
     for pitch in (0.0, 0.6):  # calibrated, and 0.6 deg off: the model cannot tell them apart
         check = check_calibration(_readings([0, pitch, 0, 0, 0, 0]), TOLERANCES, wide)
         assert check.axes["pitch_deg"].status == "uncertain"
@@ -52,7 +53,8 @@ def test_an_axis_whose_error_is_as_large_as_its_tolerance_is_uncertain_never_ok(
 
 
 def test_without_a_card_or_with_too_few_frames_every_axis_is_uncertain():
-    no_card = check_calibration(_readings([0, 0, 3.0, 0, 0, 0]), TOLERANCES, None)
+    no_card = check_calibration(_readings([0, 0, 3.0, 0, 0, 0]), TOLERANCES,
+                                domain_for(None, np.eye(3), np.eye(4), (480, 272)))
     assert no_card.status == "uncertain" and "card" in no_card.reason
     assert {a.status for a in no_card.axes.values()} == {"uncertain"}
     few = check_calibration(_readings([0, 0, 3.0, 0, 0, 0], n=5), TOLERANCES, _domain(),
@@ -71,18 +73,32 @@ def test_frames_without_a_reading_do_not_count_and_the_scatter_widens_sigma():
 def test_a_camera_at_a_training_site_is_judged_with_that_domain_and_another_site_with_the_other():
     card = {"domains": {"training_sites": {"axes": {}, "sites": [
         {"name": s.name, "height_m": s.height_m, "depression_deg": s.depression_deg, "focal_px": s.focal_px}
-        for s in SITES.values()]}, "other_sites": {"axes": {}}}}
+        for s in SITES.values()]}, "other_sites": {"axes": {}, "covers": {
+            "height_m": [4.0, 8.0], "depression_deg": [6.0, 20.0], "focal_px": [1700.0, 2300.0],
+            "heading_deg": [0.0, 0.0]}}}}
     for name in SITES:
         world = SyntheticWorld(name, image_size=(480, 272))
         fingerprint = CameraFingerprint.of(world.K, world.T_nominal, world.image_size)
         assert fingerprint.height_m == pytest.approx(SITES[name].height_m)
         assert fingerprint.depression_deg == pytest.approx(SITES[name].depression_deg)
-        assert domain_for(card, world.K, world.T_nominal, world.image_size)[0] == "training_sites"
+        assert domain_for(card, world.K, world.T_nominal, world.image_size).name == "training_sites"
     odd = random_site(np.random.default_rng(3))
-    odd = type(odd)(**{**odd.__dict__, "height_m": 11.5})  # no training site stands 11.5 m high
+    odd = dataclasses.replace(odd, height_m=7.9)  # no training site stands 7.9 m high
     world = SyntheticWorld(odd, image_size=(480, 272))
-    assert domain_for(card, world.K, world.T_nominal, world.image_size)[0] == "other_sites"
-    assert domain_for(None, world.K, world.T_nominal, world.image_size) is None
+    assert domain_for(card, world.K, world.T_nominal, world.image_size).name == "other_sites"
+    assert domain_for(None, world.K, world.T_nominal, world.image_size).name is None
+
+
+def test_a_camera_outside_what_the_card_measured_is_not_judged():
+    card = {"domains": {"other_sites": {"axes": {}, "covers": {
+        "height_m": [4.0, 8.0], "depression_deg": [6.0, 20.0], "focal_px": [1700.0, 2300.0], "heading_deg": [0, 0]}}}}
+    for overrides in ({"height_m": 11.5}, {"yaw_deg": -20.0}):  # too high; heading 20 deg off its ego x
+        site = dataclasses.replace(SITES["intersection-b"], **overrides)
+        world = SyntheticWorld(site, image_size=(480, 272))
+        match = domain_for(card, world.K, world.T_nominal, world.image_size)
+        assert match.name is None and "outside" in match.reason
+        check = check_calibration(_readings([0, 0, 20.0, 0, 0, 0]), TOLERANCES, match)
+        assert check.status == "uncertain" and check.reason == match.reason
 
 
 def test_a_card_is_data_and_anything_else_is_no_card(tmp_path):

@@ -18,13 +18,16 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CARD_FORMAT", "CameraFingerprint", "card_path", "load_card", "save_card", "domain_for"]
+__all__ = ["CARD_FORMAT", "CameraFingerprint", "DomainMatch", "card_path", "load_card", "save_card", "domain_for"]
 
 CARD_FORMAT = "reco-error-card"
 #: How close a camera's geometry must be to a training site's to be judged with that site's error.
 MATCH_HEIGHT_M = 0.3
 MATCH_DEPRESSION_DEG = 1.5
 MATCH_FOCAL_FRACTION = 0.03
+#: The project's ego frame has x along the camera's heading, and every measured camera had that heading: a
+#: calibration whose optical axis points elsewhere in its ego frame is outside what any card measured.
+MATCH_HEADING_DEG = 1.5
 #: Focal lengths are compared at this image width (the synthetic world's full size).
 REFERENCE_WIDTH_PX = 1920
 
@@ -32,11 +35,13 @@ REFERENCE_WIDTH_PX = 1920
 @dataclass(frozen=True)
 class CameraFingerprint:
     """What identifies a camera installation's geometry: height above ground (m), depression of the optical
-    axis below the horizon (deg), focal length at :data:`REFERENCE_WIDTH_PX` pixels wide."""
+    axis below the horizon (deg), focal length at :data:`REFERENCE_WIDTH_PX` pixels wide, and the heading of
+    the optical axis in the ego frame (deg from ego x, left positive)."""
 
     height_m: float
     depression_deg: float
     focal_px: float
+    heading_deg: float = 0.0
 
     @classmethod
     def of(cls, K: np.ndarray, T: np.ndarray, image_size: tuple[int, int]) -> "CameraFingerprint":
@@ -45,12 +50,38 @@ class CameraFingerprint:
         centre = -T[:3, :3].T @ T[:3, 3]
         axis = T[:3, :3].T @ np.array([0.0, 0.0, 1.0])  # optical axis in the ego frame
         depression = math.degrees(math.asin(float(np.clip(-axis[2], -1.0, 1.0))))
-        return cls(float(centre[2]), depression, float(K[0, 0]) * REFERENCE_WIDTH_PX / float(image_size[0]))
+        heading = math.degrees(math.atan2(float(axis[1]), float(axis[0])))
+        return cls(float(centre[2]), depression, float(K[0, 0]) * REFERENCE_WIDTH_PX / float(image_size[0]),
+                   heading)
+
+    def describe(self) -> str:
+        return (f"height {self.height_m:.2f} m, depression {self.depression_deg:.1f} deg, focal "
+                f"{self.focal_px:.0f} px at {REFERENCE_WIDTH_PX} wide, heading {self.heading_deg:+.1f} deg")
 
     def matches(self, other: "CameraFingerprint") -> bool:
         return (abs(self.height_m - other.height_m) <= MATCH_HEIGHT_M
                 and abs(self.depression_deg - other.depression_deg) <= MATCH_DEPRESSION_DEG
-                and abs(self.focal_px - other.focal_px) <= MATCH_FOCAL_FRACTION * other.focal_px)
+                and abs(self.focal_px - other.focal_px) <= MATCH_FOCAL_FRACTION * other.focal_px
+                and abs(self.heading_deg - other.heading_deg) <= MATCH_HEADING_DEG)
+
+    def within(self, covers: dict[str, list[float]]) -> bool:
+        """Inside the ranges a card's domain measured (``{"height_m": [lo, hi], ...}``; heading within
+        :data:`MATCH_HEADING_DEG` of the range)."""
+        for name, (lo, hi) in covers.items():
+            value = getattr(self, name)
+            margin = MATCH_HEADING_DEG if name == "heading_deg" else 0.0
+            if not lo - margin <= value <= hi + margin:
+                return False
+        return True
+
+
+@dataclass(frozen=True)
+class DomainMatch:
+    """The card's domain that judges a camera (``name`` and ``domain``), or None with the ``reason``."""
+
+    name: str | None
+    domain: dict[str, Any] | None
+    reason: str | None = None
 
 
 def card_path(checkpoint: Path) -> Path:
@@ -77,15 +108,20 @@ def load_card(path: Path) -> dict[str, Any] | None:
 
 
 def domain_for(card: dict[str, Any] | None, K: np.ndarray, T: np.ndarray,
-               image_size: tuple[int, int]) -> tuple[str, dict[str, Any]] | None:
-    """(name, domain) of the card that applies to this camera: a training site it matches, else ``other_sites``;
-    None without a card."""
+               image_size: tuple[int, int]) -> DomainMatch:
+    """The card's domain that applies to this camera: a training site it matches, else ``other_sites`` when
+    the camera is inside the ranges that domain measured; none (with the reason) otherwise or without a card."""
     if card is None:
-        return None
+        return DomainMatch(None, None, "no error card for this checkpoint (reco card makes one)")
     fingerprint = CameraFingerprint.of(K, T, image_size)
     domains = card["domains"]
     for name, domain in domains.items():
         for site in domain.get("sites", []):
-            if fingerprint.matches(CameraFingerprint(site["height_m"], site["depression_deg"], site["focal_px"])):
-                return name, domain
-    return ("other_sites", domains["other_sites"]) if "other_sites" in domains else None
+            if fingerprint.matches(CameraFingerprint(site["height_m"], site["depression_deg"], site["focal_px"],
+                                                     site.get("heading_deg", 0.0))):
+                return DomainMatch(name, domain)
+    other = domains.get("other_sites")
+    if other is not None and fingerprint.within(other.get("covers", {})):
+        return DomainMatch("other_sites", other)
+    return DomainMatch(None, None, f"the camera's geometry ({fingerprint.describe()}) is outside what the "
+                                   "model's error card measured")
