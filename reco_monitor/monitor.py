@@ -236,6 +236,27 @@ class _Monitor:
             self.rerun.log_event(camera, alert.t_s, level_name, f"{alert.severity}: {alert.message}")
         self._alerts_sent[id(tracker)] = len(tracker.alerts)
 
+    def _send_spans(self, camera: str, segs: list[CameraSegment], duration_s: float) -> None:
+        """Log to Rerun, per calibration segment, the tolerance band (the "both" reference +- its persistent
+        threshold) and the episodes as spans at reference + level; then the camera's verdict."""
+        for seg in segs:
+            end_s = seg.end_s if seg.end_s is not None else duration_s
+            ref = seg.tracker.reference_level()["both"]
+            reference = np.array([ref[a] for a in AXES])
+            self.rerun.log_tolerance_band(camera, seg.start_s, end_s, reference,
+                                          seg.tracker.thresholds()["persistent"][2])
+            for ep in seg.tracker.episodes:
+                value = ref[ep.axis] + (ep.level if ep.kind == "persistent" else 0.0)
+                self.rerun.log_episode(camera, ep.kind, ep.axis, ep.start_s,
+                                       end_s if ep.end_s is None else ep.end_s, value)
+        tracker = segs[-1].tracker
+        persistent = [e for e in tracker.episodes if e.kind == "persistent"]
+        lines = [f"{e.axis} ({e.region}) from {e.start_s:.1f} s: level {e.level:+.2f} {AXIS_UNITS[e.axis]}"
+                 for e in persistent]
+        transients = sum(e.kind == "transient" for e in tracker.episodes)
+        lines.append(f"{transients} transient episode(s); {len(segs) - 1} recalibration(s)")
+        self.rerun.log_verdict(camera, tracker.verdict(), lines)
+
     def finish(self, duration_s: float) -> None:
         for camera, segs in self.segments.items():
             if segs:
@@ -243,6 +264,7 @@ class _Monitor:
                 seg.tracker.finish(duration_s)
                 if self.rerun is not None:
                     self._send_new_alerts(camera, seg.tracker)
+                    self._send_spans(camera, segs, duration_s)
                     for ep in seg.tracker.episodes:
                         end = "ongoing" if ep.end_s is None else f"{ep.end_s:.1f} s"
                         self.rerun.log_event(camera, ep.start_s, "WARN" if ep.kind == "persistent" else "INFO",

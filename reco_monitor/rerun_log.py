@@ -55,7 +55,8 @@ from reco.geometry_np import apply_offset, offset_from_display, project
 from reco.visualize import CLASS_COLORS
 from reco_monitor.names import entity_path_part
 
-__all__ = ["RerunSink", "RerunLogger", "SINK_KINDS", "SERIES_NAMES", "series_path", "find_viewer_binary"]
+__all__ = ["RerunSink", "RerunLogger", "SINK_KINDS", "SERIES_NAMES", "series_path", "find_viewer_binary",
+           "build_blueprint", "tab_names", "CameraGeometry", "clip_segments"]
 
 APPLICATION_ID = "reco-monitor"
 #: A replay's recording inside its output folder.
@@ -72,6 +73,20 @@ GROUP_COLORS: dict[str, tuple[int, int, int]] = {
     "reco_near": (174, 199, 232),  # the model's own offsets, paler than the estimator's near / far
     "reco_far": (255, 187, 120),
 }
+#: Line widths (points): the tracked level stands out, RECO's own offsets (when another estimator feeds the
+#: tracker) stay behind the estimator's near / far, episodes are drawn as thick spans.
+GROUP_WIDTHS: dict[str, float] = {"near": 1.5, "far": 1.5, "truth": 2.0, "level": 3.0, "reco_near": 0.75,
+                                  "reco_far": 0.75}
+BAND_COLOR = (214, 39, 40)
+BAND_WIDTH = 1.0
+EPISODE_COLORS: dict[str, tuple[int, int, int]] = {"persistent": (214, 39, 40), "transient": (148, 103, 189)}
+EPISODE_WIDTH = 7.0
+#: BEV cells without data (outside the image, behind the camera): a neutral grey that viridis never takes.
+NO_DATA_RGBA = (128, 128, 128, 255)
+#: The colour-scale legend of the BEV maps: pixels along the scale, its height in pixels, and tick spacing (m).
+SCALE_PIXELS, SCALE_HEIGHT_PX, SCALE_TICK_M = 200, 14, 0.5
+#: The 3D view's eye: this far behind and above the first camera (m), looking at the ground this far ahead.
+EYE_BEHIND_M, EYE_ABOVE_M, EYE_LOOK_AHEAD_M = 15.0, 10.0, 40.0
 TRUTH_BOX_COLOR = (230, 230, 230)
 MAP_NAMES: tuple[str, ...] = ("noisy", "compensation", "residual")
 DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
@@ -117,6 +132,29 @@ def _segments_batch(seg: np.ndarray) -> _ArrowBatch:
     points = pa.FixedSizeListArray.from_arrays(flat, type=_STRIPS_TYPE.value_type)
     offsets = pa.array(np.arange(0, 2 * len(seg) + 1, 2, dtype=np.int32))
     return _ArrowBatch(_STRIPS_DESCR, pa.ListArray.from_arrays(offsets, points, type=_STRIPS_TYPE))
+
+
+def clip_segments(seg: np.ndarray, width: float, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """Clip (M, 2, 2) pixel segments to the image ``[0, width] x [0, height]`` (Liang-Barsky, vectorised).
+
+    Returns the clipped segments (K, 2, 2) and the (M,) mask of the segments kept (those with a part inside):
+    an overlay never reaches outside the image, so the image view is not zoomed out to show it.
+    """
+    seg = np.asarray(seg, dtype=np.float64).reshape(-1, 2, 2)
+    p0, d = seg[:, 0], seg[:, 1] - seg[:, 0]
+    t0, t1 = np.zeros(len(seg)), np.ones(len(seg))
+    keep = np.ones(len(seg), dtype=bool)
+    # each border: p * t <= q keeps the point inside (left, right, top, bottom)
+    for p, q in ((-d[:, 0], p0[:, 0]), (d[:, 0], width - p0[:, 0]), (-d[:, 1], p0[:, 1]), (d[:, 1], height - p0[:, 1])):
+        parallel = p == 0
+        keep &= ~(parallel & (q < 0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(parallel, 0.0, q / np.where(parallel, 1.0, p))
+        t0 = np.where(~parallel & (p < 0), np.maximum(t0, r), t0)
+        t1 = np.where(~parallel & (p > 0), np.minimum(t1, r), t1)
+    keep &= t0 <= t1
+    out = np.stack([p0 + t0[:, None] * d, p0 + t1[:, None] * d], axis=1)
+    return out[keep], keep
 
 
 def series_path(camera: str, group: str, axis: str) -> str:
@@ -222,6 +260,141 @@ def _port_open(port: int, timeout_s: float, host: str = "127.0.0.1") -> bool:
             time.sleep(0.1)
 
 
+# ----------------------------------------------------------------------------- the layout
+
+#: What the lines of the offset plots are (their legends are hidden: ten series would cover the data).
+PLOT_KEY = """**Offset plots** (hover a line for its name and value)
+
+- blue **near**, orange **far**: the estimator's offsets; pale thin: RECO's own (when fused / homography)
+- thick green **level**: the tracked persistent level; grey: ground truth
+- thin red: the **tolerance band** around the reference (reference +- threshold)
+- thick red span: a **persistent episode** (drift) at its level; thick purple: a **transient** one (jitter)
+
+**BEV maps**: ground displacement in metres (viridis, scale below them); grey: no data (outside the view)"""
+
+OVERVIEW_TAB, WORLD_TAB = "overview", "world (3D)"
+
+
+@dataclass(frozen=True)
+class CameraGeometry:
+    """What the layout needs of a camera: its image size (width, height) px, its centre (3,) m and its optical
+    axis (3,) unit vector, both in the ego frame (z up)."""
+
+    image_size: tuple[int, int]
+    centre_m: tuple[float, float, float]
+    forward: tuple[float, float, float]
+
+    @classmethod
+    def from_extrinsic(cls, T_nominal, image_size) -> "CameraGeometry":
+        """From the ego -> camera extrinsic (4, 4) (camera axes RDF, z forward)."""
+        T = np.asarray(T_nominal, dtype=np.float64).reshape(4, 4)
+        rot_cam_to_ego = T[:3, :3].T
+        return cls((int(image_size[0]), int(image_size[1])), tuple(-rot_cam_to_ego @ T[:3, 3]),
+                   tuple(rot_cam_to_ego[:, 2]))
+
+    def eye(self) -> rrb.EyeControls3D:
+        """An eye :data:`EYE_BEHIND_M` behind and :data:`EYE_ABOVE_M` above the camera, looking along its
+        heading at the ground :data:`EYE_LOOK_AHEAD_M` ahead of it: over the area the BEV maps cover."""
+        c, f = np.asarray(self.centre_m), np.asarray(self.forward)
+        heading = np.array([f[0], f[1], 0.0])
+        heading = heading / np.linalg.norm(heading) if np.linalg.norm(heading) > 1e-6 else np.array([1.0, 0, 0])
+        position = c - EYE_BEHIND_M * heading + np.array([0.0, 0.0, EYE_ABOVE_M])
+        target = np.array([c[0], c[1], 0.0]) + EYE_LOOK_AHEAD_M * heading
+        return rrb.EyeControls3D(position=position.tolist(), look_target=target.tolist(), eye_up=[0.0, 0.0, 1.0])
+
+
+def tab_names(cameras: list[str]) -> list[str]:
+    """The blueprint's tabs in order: an overview for several cameras, one tab per camera, the 3D world."""
+    return ([OVERVIEW_TAB] if len(cameras) > 1 else []) + list(cameras) + [WORLD_TAB]
+
+
+def _offset_plot(base: str, axis: str, name: str | None = None) -> rrb.TimeSeriesView:
+    """One axis of a camera's offsets: the series, the band and the episode spans, legend hidden."""
+    leaf = f"{axis}_{AXIS_UNITS[axis]}"
+    groups = SERIES_GROUPS + ("level_near", "level_far", "band_low", "band_high")
+    return rrb.TimeSeriesView(
+        origin=f"{base}/offsets", name=name or f"{axis} ({AXIS_UNITS[axis]})",
+        contents=[f"$origin/{g}/{leaf}" for g in groups] + [f"$origin/episodes/{leaf}/**"],
+        plot_legend=rrb.PlotLegend(visible=False),
+    )
+
+
+def _camera_tab(cam: str, geometry: CameraGeometry | None, max_m: float, map_names: tuple[str, ...],
+                max_boundaries: int) -> rrb.Vertical:
+    """Image and detections with the BEV maps and their scale; the offsets; the events, the key, gate and
+    boundary. Row heights: the events list gets a quarter of the tab (about ten rows in a 1000 px window)."""
+    base = f"/cameras/{entity_path_part(cam)}"
+    bounds = None
+    if geometry is not None:
+        w, h = geometry.image_size
+        bounds = rrb.VisualBounds2D(x_range=[0.0, float(w)], y_range=[0.0, float(h)])
+    maps = rrb.Vertical(
+        rrb.Horizontal(*[rrb.Spatial2DView(origin=f"{base}/bev/{m}", name=f"{m} (m)") for m in map_names]),
+        rrb.Spatial2DView(origin=f"{base}/bev_scale", name=f"scale: 0-{max_m:g} m (grey: no data)",
+                          visual_bounds=rrb.VisualBounds2D(x_range=[-12.0, SCALE_PIXELS + 12.0],
+                                                           y_range=[-2.0, SCALE_HEIGHT_PX + 10.0])),
+        row_shares=[4, 1],
+    )
+    return rrb.Vertical(
+        rrb.Horizontal(rrb.Spatial2DView(origin=f"{base}/image", name=f"{cam} image", visual_bounds=bounds), maps,
+                       column_shares=[3, 2]),
+        rrb.Horizontal(*[_offset_plot(base, a) for a in ("yaw", "pitch", "roll", "tz")]),
+        rrb.Horizontal(
+            rrb.TextLogView(origin=f"{base}/events", name=f"{cam} events"),
+            rrb.TextDocumentView(origin=f"{base}/key", name="key"),
+            rrb.Vertical(
+                rrb.BarChartView(origin=f"{base}/gate", name="gate weights over range (m)"),
+                rrb.TimeSeriesView(origin=base, name="boundary (m)", plot_legend=rrb.PlotLegend(visible=False),
+                                   contents=["$origin/boundary_m"] + [f"$origin/boundary_{i}_m"
+                                                                      for i in range(1, max_boundaries + 1)]),
+            ),
+            column_shares=[5, 3, 2],
+        ),
+        row_shares=[4, 3, 2.4],
+        name=cam,
+    )
+
+
+def _overview_tab(cameras: list[str]) -> rrb.Horizontal:
+    """Each camera's verdict and tracked levels side by side (angles and translations apart: deg and m)."""
+    columns = []
+    for cam in cameras:
+        base = f"/cameras/{entity_path_part(cam)}"
+        levels = ("level", "level_near", "level_far", "band_low", "band_high")
+
+        def plot(axes: tuple[str, ...], unit: str, base=base, cam=cam) -> rrb.TimeSeriesView:
+            leaves = [f"{a}_{AXIS_UNITS[a]}" for a in axes]
+            return rrb.TimeSeriesView(origin=f"{base}/offsets", name=f"{cam} levels ({unit})",
+                                      contents=[f"$origin/{g}/{leaf}" for g in levels for leaf in leaves],
+                                      plot_legend=rrb.PlotLegend(corner="LeftTop"))
+
+        columns.append(rrb.Vertical(
+            rrb.TextDocumentView(origin=f"{base}/verdict", name=f"{cam} verdict"),
+            plot(("roll", "pitch", "yaw"), "deg"), plot(("tx", "ty", "tz"), "m"),
+            rrb.TextLogView(origin=f"{base}/events", name=f"{cam} events"),
+            row_shares=[1, 2, 2, 2],
+        ))
+    return rrb.Horizontal(*columns, name=OVERVIEW_TAB)
+
+
+def build_blueprint(cameras: list[str], geometry: dict[str, CameraGeometry] | None = None, *, max_m: float = 2.0,
+                    map_names: tuple[str, ...] = MAP_NAMES, max_boundaries: int = 4,
+                    active_tab: int | str | None = None) -> rrb.Blueprint:
+    """The layout, the same in the native and the web viewer: the tabs of :func:`tab_names` (``active_tab`` the
+    one shown first, by index or name; default the first). ``geometry``: per camera (the name given here), for
+    the image view's bounds (the image fills its panel) and the 3D view's eye (behind the first known camera)."""
+    geometry = geometry or {}
+    tabs: list = []
+    if len(cameras) > 1:
+        tabs.append(_overview_tab(cameras))
+    tabs += [_camera_tab(cam, geometry.get(cam), max_m, map_names, max_boundaries) for cam in cameras]
+    first = next((geometry[c] for c in cameras if c in geometry), None)
+    tabs.append(rrb.Spatial3DView(origin="/world", name=WORLD_TAB, eye_controls=first.eye() if first else None))
+    if isinstance(active_tab, str):
+        active_tab = tab_names(cameras).index(active_tab)
+    return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=active_tab), collapse_panels=True)
+
+
 # ----------------------------------------------------------------------------- the logger
 
 
@@ -285,6 +458,11 @@ class RerunLogger:
         self._pending: dict[str, tuple[list, list, list]] = {}
         self._pending_frames = 0
         self._now: tuple[int | None, float | None] = (None, None)
+        self._frame_times: dict[str, tuple[list[float], list[int]]] = {}  # per camera: logged (t_s, frame)
+        self._masks: dict[str, np.ndarray] = {}  # per BEV map entity: the no-data mask last sent
+        self._scales: set[str] = set()  # cameras whose BEV colour scale is logged
+        self._episodes_logged: dict[str, int] = {}  # per camera: episode spans logged so far
+        self._blueprint_pending: dict | None = None  # send_blueprint's arguments until a calibration is known
 
         # A file has no one waiting: its chunks are cut by the periodic flush and the size threshold alone, not
         # every 0.2 s (each chunk costs the SDK an index entry held until the file is closed).
@@ -397,7 +575,7 @@ class RerunLogger:
         if values is None:
             return
         vals = np.asarray(values, dtype=np.float64).reshape(-1)
-        width = 2.5 if group == "truth" else 1.5
+        width = GROUP_WIDTHS.get(group, GROUP_WIDTHS["level"])
         for axis, v in zip(AXES, vals):
             if not math.isfinite(v):
                 continue
@@ -422,6 +600,7 @@ class RerunLogger:
             static=True,
         )
         self._calibration[camera] = (K.copy(), T.copy(), (width, height))
+        self._send_pending_blueprint()
 
     def _ensure_camera(self, camera: str, K, T_nominal, image_size) -> tuple[np.ndarray, np.ndarray]:
         K = np.asarray(K, dtype=np.float64).reshape(3, 3)
@@ -434,7 +613,8 @@ class RerunLogger:
 
     def _project_boxes(self, boxes: np.ndarray, K: np.ndarray, T_near: np.ndarray, T_far: np.ndarray,
                        boundary_m: float | None, image_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-        """Image line segments (M, 2, 2) of the boxes' edges and the index of the box of each segment (M,)."""
+        """Image line segments (M, 2, 2) of the boxes' edges, clipped to the image, and the index of the box of
+        each segment (M,)."""
         corners = box_corners(boxes)  # (N, 8, 3)
         far = np.ones(len(boxes), dtype=bool) if boundary_m is None else np.hypot(boxes[:, 0], boxes[:, 1]) >= boundary_m
         T = np.where(far[:, None, None], T_far[None], T_near[None])  # (N, 4, 4)
@@ -444,8 +624,9 @@ class RerunLogger:
         # Drop segments entirely far outside the image (numerically huge after near-plane projection).
         lim = 4.0 * max(image_size)
         ok &= (np.abs(seg) < lim).all(axis=(-1, -2))
-        owner = np.broadcast_to(np.arange(len(boxes))[:, None], ok.shape)
-        return seg[ok].astype(np.float32), owner[ok]
+        owner = np.broadcast_to(np.arange(len(boxes))[:, None], ok.shape)[ok]
+        clipped, inside = clip_segments(seg[ok], image_size[0], image_size[1])
+        return clipped.astype(np.float32), owner[inside]
 
     def log_frame(
         self,
@@ -479,6 +660,9 @@ class RerunLogger:
         K, T = self._ensure_camera(camera, K, T_nominal, image_size)
         size = (int(image_size[0]), int(image_size[1]))
         self._at(camera, frame, t_s)
+        times, frames = self._frame_times.setdefault(camera, ([], []))
+        times.append(float(t_s))
+        frames.append(int(frame))
         base = f"/cameras/{entity_path_part(camera)}"
         if image_bytes is not None:
             self.rec.log(f"{base}/image", rr.EncodedImage(contents=image_bytes, media_type=media_type))
@@ -560,15 +744,95 @@ class RerunLogger:
         :func:`reco_monitor.displacement.displacement_maps`) as DepthImages at ``/cameras/{entity_path_part(camera)}/bev/{name}``.
 
         Shown as seen from above: forward (+x) up, left (+y) left, one pixel per grid cell; viridis over the fixed
-        range 0..``max_m`` metres (hovering reads metres). NaN (undefined) cells are left empty.
+        range 0..``max_m`` metres (hovering reads metres). NaN (undefined) cells would be drawn by the viewer in
+        the colormap's maximum colour, so they are covered by ``bev/{name}/no_data``: an RGBA image, grey
+        (:data:`NO_DATA_RGBA`) where the map is NaN and transparent elsewhere, sent again only when the mask
+        changes. The colour scale (``/cameras/{c}/bev_scale``, static) is logged with the first maps.
         """
         self._at(camera, frame, t_s)
+        base = f"/cameras/{entity_path_part(camera)}"
+        self._log_scale(camera, max_m)
         for name, arr in maps.items():
             img = np.ascontiguousarray(np.asarray(arr, dtype=np.float32)[::-1, ::-1])
-            self.rec.log(
-                f"/cameras/{entity_path_part(camera)}/bev/{name}",
-                rr.DepthImage(img, meter=1.0, colormap="viridis", depth_range=[0.0, float(max_m)]),
-            )
+            path = f"{base}/bev/{name}"
+            self.rec.log(path, rr.DepthImage(img, meter=1.0, colormap="viridis", depth_range=[0.0, float(max_m)]))
+            mask = ~np.isfinite(img)
+            last = self._masks.get(path)
+            if last is None or last.shape != mask.shape or not np.array_equal(last, mask):
+                rgba = np.zeros(mask.shape + (4,), np.uint8)
+                rgba[mask] = NO_DATA_RGBA
+                self.rec.log(f"{path}/no_data", rr.Image(rgba, color_model="RGBA", draw_order=10.0))
+                self._masks[path] = mask
+
+    def _log_scale(self, camera: str, max_m: float) -> None:
+        """The BEV maps' colour scale, once per camera (static): 0..``max_m`` metres left to right as a DepthImage
+        strip (the maps' colormap and range) with a labelled tick every :data:`SCALE_TICK_M` metres below it."""
+        if camera in self._scales:
+            return
+        self._scales.add(camera)
+        path = f"/cameras/{entity_path_part(camera)}/bev_scale"
+        ramp = np.tile(np.linspace(0.0, float(max_m), SCALE_PIXELS, dtype=np.float32), (SCALE_HEIGHT_PX, 1))
+        self.rec.log(path, rr.DepthImage(ramp, meter=1.0, colormap="viridis", depth_range=[0.0, float(max_m)]),
+                     static=True)
+        ticks = np.arange(0.0, float(max_m) + 1e-9, SCALE_TICK_M)
+        x = ticks / float(max_m) * (SCALE_PIXELS - 1) + 0.5
+        labels = [f"{v:g} m" + ("+" if i == len(ticks) - 1 else "") for i, v in enumerate(ticks)]
+        self.rec.log(f"{path}/ticks", rr.Points2D(np.stack([x, np.full_like(x, SCALE_HEIGHT_PX + 2.0)], 1),
+                                                  radii=1.5, colors=(40, 40, 40), labels=labels,
+                                                  show_labels=True), static=True)
+
+    def _frame_at(self, camera: str, t_s: float) -> int | None:
+        """The camera's frame logged last at or before ``t_s`` (its first frame before that), None without any."""
+        times, frames = self._frame_times.get(camera, ([], []))
+        if not times:
+            return None
+        i = int(np.searchsorted(np.asarray(times), float(t_s), side="right")) - 1
+        return frames[min(max(i, 0), len(frames) - 1)]
+
+    def _send_points(self, path: str, camera: str, times_s, values) -> None:
+        """A few scalar points of one series at the given log times (and the frames logged then)."""
+        times_s = [float(t) for t in times_s]
+        frames = [self._frame_at(camera, t) for t in times_s]
+        if any(f is None for f in frames):
+            frames = [0] * len(times_s)
+        ns = np.round(np.asarray(times_s) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+        self.rec.send_columns(path, indexes=[rr.TimeColumn("frame", sequence=np.asarray(frames, np.int64)),
+                                             rr.TimeColumn("log_time", duration=ns)],
+                              columns=[rr.components.ScalarBatch(np.asarray(values, np.float64))
+                                       .described(_SCALAR_DESCR).partition()])
+
+    def log_tolerance_band(self, camera: str, start_s: float, end_s: float, reference, half_width) -> None:
+        """The tolerance band of one calibration segment, ``reference +- half_width`` per axis ((6,) display units,
+        deg / m) from ``start_s`` to ``end_s`` seconds: series ``offsets/band_low/{leaf}`` and
+        ``offsets/band_high/{leaf}``, thin red lines in each offset plot (a level outside them is an excursion)."""
+        ref = np.asarray(reference, dtype=np.float64).reshape(-1)
+        hw = np.asarray(half_width, dtype=np.float64).reshape(-1)
+        for axis, r, h in zip(AXES, ref, hw):
+            if not (math.isfinite(r) and math.isfinite(h)):
+                continue
+            for group, value in (("band_low", r - h), ("band_high", r + h)):
+                path = series_path(camera, group, axis)
+                self._style(path, f"tolerance band {axis} ({AXIS_UNITS[axis]})", BAND_COLOR, BAND_WIDTH)
+                self._send_points(path, camera, (start_s, end_s), (value, value))
+
+    def log_episode(self, camera: str, kind: str, axis: str, start_s: float, end_s: float, value: float) -> None:
+        """One episode as a span in the ``axis`` offset plot: a thick line at ``value`` (display units: the
+        reference plus the episode's level) from ``start_s`` to ``end_s`` seconds (the end of the log while it is
+        open), at ``offsets/episodes/{leaf}/{kind}_{n}`` (red persistent, purple transient)."""
+        n = self._episodes_logged.get(camera, 0)
+        self._episodes_logged[camera] = n + 1
+        leaf = f"{axis}_{AXIS_UNITS[axis]}"
+        path = f"/cameras/{entity_path_part(camera)}/offsets/episodes/{leaf}/{kind}_{n}"
+        self._style(path, f"{kind} episode {axis} ({AXIS_UNITS[axis]})",
+                    EPISODE_COLORS.get(kind, EPISODE_COLORS["transient"]), EPISODE_WIDTH)
+        self._send_points(path, camera, (start_s, end_s), (value, value))
+
+    def log_verdict(self, camera: str, verdict: str, lines: list[str] | tuple[str, ...] = ()) -> None:
+        """The camera's verdict (``healthy`` | ``jitter`` | ``drift``) and a few lines of detail as a static
+        markdown document at ``/cameras/{c}/verdict`` (the overview tab shows it beside the levels)."""
+        text = "\n".join([f"## {camera}: **{verdict}**", ""] + [f"- {line}" for line in lines])
+        self.rec.log(f"/cameras/{entity_path_part(camera)}/verdict", rr.TextDocument(text, media_type="text/markdown"),
+                     static=True)
 
     def log_gate_profile(self, camera: str, frame: int, t_s: float, ranges_m, weights) -> None:
         """Region weights (R, k) over ground range (R,) metres as bar charts at ``/cameras/{entity_path_part(camera)}/gate/{region}``
@@ -591,55 +855,36 @@ class RerunLogger:
         self.rec.log(f"/cameras/{entity_path_part(camera)}/events", rr.TextLog(str(text), level=str(level)))
 
     def blueprint(self, cameras: list[str], max_m: float = 2.0, map_names: tuple[str, ...] = MAP_NAMES,
-                  max_boundaries: int = 4) -> rrb.Blueprint:
-        """The default layout: one tab per camera (image + detections, BEV maps, yaw/pitch/roll/tz series with truth
-        and level, boundary, events) beside a 3D world view."""
-        tabs = []
-        for cam in cameras:
-            base = f"/cameras/{entity_path_part(cam)}"
-
-            def series(axis: str, cam=cam) -> rrb.TimeSeriesView:
-                leaf = f"{axis}_{AXIS_UNITS[axis]}"
-                return rrb.TimeSeriesView(
-                    origin=f"/cameras/{entity_path_part(cam)}/offsets", name=f"{axis} ({AXIS_UNITS[axis]})",
-                    contents=[f"$origin/{g}/{leaf}" for g in SERIES_GROUPS + ("level_near", "level_far")],
-                )
-
-            bev = rrb.Horizontal(*[
-                rrb.Spatial2DView(origin=f"{base}/bev/{m}", name=f"{m} (m, 0-{max_m:g})") for m in map_names
-            ])
-            tabs.append(rrb.Vertical(
-                rrb.Horizontal(
-                    rrb.Spatial2DView(origin=f"{base}/image", name=f"{cam} image"),
-                    rrb.Vertical(
-                        bev,
-                        rrb.Horizontal(
-                            rrb.BarChartView(origin=f"{base}/gate", name="gate weights over range (m)"),
-                            rrb.TimeSeriesView(origin=base, name="boundary (m)", contents=["$origin/boundary_m"] + [
-                                f"$origin/boundary_{i}_m" for i in range(1, max_boundaries + 1)]),
-                        ),
-                    ),
-                    column_shares=[3, 2],
-                ),
-                rrb.Horizontal(series("yaw"), series("pitch"), series("roll"), series("tz")),
-                rrb.TextLogView(origin=f"{base}/events", name=f"{cam} events"),
-                row_shares=[5, 3, 1],
-                name=cam,
-            ))
-        camera_tabs = rrb.Tabs(*tabs) if tabs else rrb.Spatial3DView(origin="/world")
-        return rrb.Blueprint(
-            rrb.Horizontal(camera_tabs, rrb.Spatial3DView(origin="/world", name="world (ego frame)"), column_shares=[3, 1]),
-            collapse_panels=False,
-        )
+                  max_boundaries: int = 4, active_tab: int | str | None = None) -> rrb.Blueprint:
+        """:func:`build_blueprint` with the calibrations logged so far (the image bounds and the 3D eye)."""
+        geometry = {cam: CameraGeometry.from_extrinsic(T, size) for cam, (_, T, size) in self._calibration.items()}
+        return build_blueprint(list(cameras), geometry, max_m=max_m, map_names=map_names,
+                               max_boundaries=max_boundaries, active_tab=active_tab)
 
     def send_blueprint(self, cameras: list[str], max_m: float = 2.0, map_names: tuple[str, ...] = MAP_NAMES,
                        max_boundaries: int = 4) -> None:
-        """Send :meth:`blueprint` (the layout the viewer opens with)."""
-        self.rec.send_blueprint(self.blueprint(list(cameras), max_m=max_m, map_names=map_names,
-                                               max_boundaries=max_boundaries))
+        """Send :meth:`blueprint` (the layout the viewer opens with) and each camera's plot key.
+
+        The layout needs a calibration (image bounds, the 3D eye behind the camera): sent at once when one is
+        known, else with the first :meth:`log_camera` (or at :meth:`flush` / :meth:`close` if none comes). One
+        blueprint per recording: a second one would be a second layout to choose from.
+        """
+        self._blueprint_pending = {"cameras": list(cameras), "max_m": max_m, "map_names": map_names,
+                                   "max_boundaries": max_boundaries}
+        for cam in cameras:
+            self.rec.log(f"/cameras/{entity_path_part(cam)}/key", rr.TextDocument(PLOT_KEY, media_type="text/markdown"),
+                         static=True)
+        if self._calibration:
+            self._send_pending_blueprint()
+
+    def _send_pending_blueprint(self) -> None:
+        if self._blueprint_pending is not None:
+            args, self._blueprint_pending = self._blueprint_pending, None
+            self.rec.send_blueprint(self.blueprint(**args))
 
     def flush(self) -> None:
-        """Send the queued series and flush the stream."""
+        """Send the queued series (and a blueprint still waiting for a calibration) and flush the stream."""
+        self._send_pending_blueprint()
         self.flush_series()
         self.rec.flush()
 
@@ -650,6 +895,7 @@ class RerunLogger:
             return
         self._closed = True
         try:
+            self._send_pending_blueprint()
             self.flush_series()
             self._wait_written(_CLOSE_TIMEOUT_S)
         except RuntimeError as exc:

@@ -46,7 +46,7 @@ def is_loopback(address: str) -> bool:
 class RerunServerConfig:
     """bind: the address both ports listen on (``0.0.0.0`` / ``::`` expose them to the network). Ports 0: free
     ones picked here. memory_limit: what the server buffers for late viewers (Rerun's syntax, ``2GB`` or
-    ``25%``)."""
+    ``25%``). inputs: files the server loads and serves before any stream arrives (e.g. an .rrd)."""
 
     bind: str = LOOPBACK
     grpc_port: int = 9876
@@ -54,6 +54,7 @@ class RerunServerConfig:
     memory_limit: str = "25%"
     start_timeout_s: float = 30.0
     executable_path: str | None = None
+    inputs: tuple[str, ...] = ()
 
 
 def _bundled_binary() -> str | None:
@@ -121,7 +122,7 @@ class RerunServer:
             if _listening(self._connect_host, port):
                 raise RerunServerError(f"port {port} on {self._connect_host} is already in use")
         args = [exe, "--serve-web", "--bind", cfg.bind, "--port", str(cfg.grpc_port),
-                "--web-viewer-port", str(cfg.web_port), "--server-memory-limit", cfg.memory_limit]
+                "--web-viewer-port", str(cfg.web_port), "--server-memory-limit", cfg.memory_limit, *map(str, cfg.inputs)]
         self._stderr = tempfile.TemporaryFile()  # a file, not a pipe: nobody reads it while the server runs
         # its own process group: the ``rerun`` script on PATH runs the real binary as a child, and stop() must
         # end both
