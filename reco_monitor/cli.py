@@ -767,5 +767,26 @@ def compare(checkpoint, estimators, out, scenario_paths, threads, quiet) -> None
     click.echo(f"wrote {csv_path} and {json_path}")
 
 
+@main.command()
+@click.argument("recording", type=click.Path(exists=True, dir_okay=False))
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Folder for the PNGs (one per tab).")
+@click.option("--size", default="1600x1000", show_default=True, help="Browser window WIDTHxHEIGHT.")
+@click.option("--load-s", default=15.0, show_default=True, help="Seconds given to the viewer to load the recording.")
+@click.option("--chromium", default=None, help="Chromium binary (default: chromium on PATH).")
+def snapshot(recording: str, out_dir: str, size: str, load_s: float, chromium: str | None) -> None:
+    """Screenshot each tab of a replay's RECORDING.rrd as Rerun's web viewer shows it (headless Chromium)."""
+    from reco_monitor.snapshot import SnapshotConfig, SnapshotError
+    from reco_monitor.snapshot import snapshot as take
+
+    width, height = parse_size(size)
+    try:
+        paths = take(recording, out_dir, SnapshotConfig(width=width, height=height, load_s=load_s, chromium=chromium))
+    except SnapshotError as exc:
+        raise UserError(str(exc)) from None
+    for path in paths:
+        click.echo(f"wrote {path}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -343,7 +343,8 @@ def _camera_tab(cam: str, geometry: CameraGeometry | None, max_m: float, map_nam
             rrb.TextLogView(origin=f"{base}/events", name=f"{cam} events"),
             rrb.TextDocumentView(origin=f"{base}/key", name="key"),
             rrb.Vertical(
-                rrb.BarChartView(origin=f"{base}/gate", name="gate weights over range (m)"),
+                rrb.BarChartView(origin=f"{base}/gate", name="gate weights over range (m)",
+                                 plot_legend=rrb.PlotLegend(visible=False)),
                 rrb.TimeSeriesView(origin=base, name="boundary (m)", plot_legend=rrb.PlotLegend(visible=False),
                                    contents=["$origin/boundary_m"] + [f"$origin/boundary_{i}_m"
                                                                       for i in range(1, max_boundaries + 1)]),
@@ -746,7 +747,8 @@ class RerunLogger:
         Shown as seen from above: forward (+x) up, left (+y) left, one pixel per grid cell; viridis over the fixed
         range 0..``max_m`` metres (hovering reads metres). NaN (undefined) cells would be drawn by the viewer in
         the colormap's maximum colour, so they are covered by ``bev/{name}/no_data``: an RGBA image, grey
-        (:data:`NO_DATA_RGBA`) where the map is NaN and transparent elsewhere, sent again only when the mask
+        (:data:`NO_DATA_RGBA`) where the map is NaN and transparent elsewhere, fully opaque (stacked images are
+        half transparent by default), sent again only when the mask
         changes. The colour scale (``/cameras/{c}/bev_scale``, static) is logged with the first maps.
         """
         self._at(camera, frame, t_s)
@@ -761,7 +763,7 @@ class RerunLogger:
             if last is None or last.shape != mask.shape or not np.array_equal(last, mask):
                 rgba = np.zeros(mask.shape + (4,), np.uint8)
                 rgba[mask] = NO_DATA_RGBA
-                self.rec.log(f"{path}/no_data", rr.Image(rgba, color_model="RGBA", draw_order=10.0))
+                self.rec.log(f"{path}/no_data", rr.Image(rgba, color_model="RGBA", draw_order=10.0, opacity=1.0))
                 self._masks[path] = mask
 
     def _log_scale(self, camera: str, max_m: float) -> None:
