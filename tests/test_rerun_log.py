@@ -14,7 +14,8 @@ from rerun.chunk import RrdReader
 
 from reco import geometry as g
 from reco_monitor.displacement import DisplacementGrid, displacement_maps, gate_profile
-from reco_monitor.rerun_log import SERIES_NAMES, RerunLogger, RerunSink
+from reco_monitor.rerun_log import (NO_DATA_RGBA, SERIES_NAMES, CameraGeometry, RerunLogger, RerunSink, clip_segments,
+                                    tab_names)
 
 CAMERAS = ("cam_a", "cam_b")
 FRAMES = 5
@@ -228,3 +229,76 @@ def test_a_file_gets_few_large_chunks_a_viewer_short_ones(tmp_path):
                        outputs_dir=tmp_path)
     live.close()
     assert live.series_batch_frames == 16  # asked for a viewer, even where it fell back to a file
+
+
+def test_overlays_never_reach_outside_the_image(tmp_path):
+    # A car 6 m ahead and 4 m to the side is partly out of frame: its edges stop at the image border.
+    det = {"boxes_3d": np.array([[6.0, 4.0, 0.8, 1.8, 1.6, 4.2, 0.0], [25.0, 2.0, 0.8, 1.8, 1.6, 4.2, 0.3]]),
+           "scores": np.array([0.9, 0.8]), "classes": np.array(["Car", "Car"])}
+    path = tmp_path / "clip.rrd"
+    with RerunLogger(path, "clip") as logger:
+        logger.log_frame("cam", 0, 0.0, None, "image/jpeg", K, T, SIZE, np.zeros(6), np.zeros(6), [20.0], det)
+    _, _, schemas = read_rows(path)
+    (strips,) = schemas[("batches", "/cameras/cam/image/detections")]
+    segs = np.array(strips.column("LineStrips2D:strips").to_pylist()[0])
+    assert len(segs) > 14  # the far car whole, the near one in part
+    assert (segs[..., 0] >= -1e-3).all() and (segs[..., 0] <= SIZE[0] + 1e-3).all()
+    assert (segs[..., 1] >= -1e-3).all() and (segs[..., 1] <= SIZE[1] + 1e-3).all()
+
+
+def test_clip_segments_keeps_inside_cuts_crossing_drops_outside():
+    seg = np.array([[[10, 10], [20, 20]], [[-10, 5], [10, 5]], [[-10, -10], [-5, -20]]], dtype=float)
+    out, keep = clip_segments(seg, 100, 50)
+    assert keep.tolist() == [True, True, False]
+    np.testing.assert_allclose(out[0], seg[0])
+    np.testing.assert_allclose(out[1], [[0, 5], [10, 5]])
+
+
+def test_bev_cells_without_data_are_covered_by_a_grey_mask_sent_when_it_changes(tmp_path):
+    path = tmp_path / "maps.rrd"
+    grid = np.full((6, 8), np.nan, np.float32)
+    grid[2:, 2:6] = 0.5
+    with RerunLogger(path, "maps") as logger:
+        for i in range(3):
+            logger.log_maps("cam", i, 0.1 * i, {"noisy": grid}, GRID)
+    temporal, static, schemas = read_rows(path)
+    assert temporal["/cameras/cam/bev/noisy"] == 3
+    assert temporal["/cameras/cam/bev/noisy/no_data"] == 1  # the same mask: sent once
+    (batch,) = schemas[("batches", "/cameras/cam/bev/noisy/no_data")]
+    assert "Image:buffer" in batch.schema.names
+    rgba = np.asarray(batch.column("Image:buffer").to_pylist()[0], dtype=np.uint8).reshape(6, 8, 4)
+    shown = grid[::-1, ::-1]  # as the map is drawn: forward up, left left
+    assert (rgba[np.isnan(shown)] == NO_DATA_RGBA).all() and (rgba[~np.isnan(shown), 3] == 0).all()
+    assert static["/cameras/cam/bev_scale"] == 1 and static["/cameras/cam/bev_scale/ticks"] == 1
+
+
+def test_tolerance_band_and_episode_spans_are_series_in_the_offset_plots(tmp_path):
+    path = tmp_path / "band.rrd"
+    with RerunLogger(path, "band") as logger:
+        for i in range(10):
+            logger.log_frame("cam", i, 1.0 * i, None, "image/jpeg", K, T, SIZE, np.zeros(6), np.zeros(6), [20.0], None)
+        logger.log_tolerance_band("cam", 0.0, 9.0, np.zeros(6), np.full(6, 0.2))
+        logger.log_episode("cam", "persistent", "yaw", 4.0, 9.0, 0.6)
+        logger.log_verdict("cam", "drift", ["yaw from 4.0 s"])
+    temporal, static, schemas = read_rows(path)
+    for group in ("band_low", "band_high"):
+        assert temporal[f"/cameras/cam/offsets/{group}/yaw_deg"] == 2
+    span = "/cameras/cam/offsets/episodes/yaw_deg/persistent_0"
+    assert temporal[span] == 2 and static[span] == 1
+    (batch,) = schemas[("batches", span)]
+    assert batch.column("frame").to_pylist() == [4, 9]  # the frames logged at the span's start and end
+    assert static["/cameras/cam/verdict"] == 1
+
+
+def test_one_layout_sent_once_a_calibration_is_known(tmp_path):
+    assert tab_names(["a"]) == ["a", "world (3D)"]
+    assert tab_names(["a", "b"]) == ["overview", "a", "b", "world (3D)"]
+    path = tmp_path / "bp.rrd"
+    with RerunLogger(path, "bp") as logger:
+        logger.send_blueprint(["cam"])
+        assert logger._blueprint_pending is not None  # waits for the image size and the camera pose
+        logger.log_camera("cam", K, T, SIZE)
+        assert logger._blueprint_pending is None
+    assert len(RrdReader(path).blueprints()) == 1
+    eye = CameraGeometry.from_extrinsic(T, SIZE).eye()
+    assert eye is not None
