@@ -83,6 +83,9 @@ EPISODE_COLORS: dict[str, tuple[int, int, int]] = {"persistent": (214, 39, 40), 
 EPISODE_WIDTH = 7.0
 #: BEV cells without data (outside the image, behind the camera): a neutral grey that viridis never takes.
 NO_DATA_RGBA = (128, 128, 128, 255)
+#: The mask layer's opacity: stacked images default to 0.5 (grey over yellow reads khaki); at exactly 1 the viewer
+#: draws the layer opaque and its transparent pixels black, so just under 1 (alpha still blends).
+NO_DATA_OPACITY = 0.99
 #: The colour-scale legend of the BEV maps: pixels along the scale, its height in pixels, and tick spacing (m).
 SCALE_PIXELS, SCALE_HEIGHT_PX, SCALE_TICK_M = 200, 14, 0.5
 #: The 3D view's eye: this far behind and above the first camera (m), looking at the ground this far ahead.
@@ -747,8 +750,7 @@ class RerunLogger:
         Shown as seen from above: forward (+x) up, left (+y) left, one pixel per grid cell; viridis over the fixed
         range 0..``max_m`` metres (hovering reads metres). NaN (undefined) cells would be drawn by the viewer in
         the colormap's maximum colour, so they are covered by ``bev/{name}/no_data``: an RGBA image, grey
-        (:data:`NO_DATA_RGBA`) where the map is NaN and transparent elsewhere, fully opaque (stacked images are
-        half transparent by default), sent again only when the mask
+        (:data:`NO_DATA_RGBA`) where the map is NaN and transparent elsewhere, nearly opaque (:data:`NO_DATA_OPACITY`), sent again only when the mask
         changes. The colour scale (``/cameras/{c}/bev_scale``, static) is logged with the first maps.
         """
         self._at(camera, frame, t_s)
@@ -763,7 +765,7 @@ class RerunLogger:
             if last is None or last.shape != mask.shape or not np.array_equal(last, mask):
                 rgba = np.zeros(mask.shape + (4,), np.uint8)
                 rgba[mask] = NO_DATA_RGBA
-                self.rec.log(f"{path}/no_data", rr.Image(rgba, color_model="RGBA", draw_order=10.0, opacity=1.0))
+                self.rec.log(f"{path}/no_data", rr.Image(rgba, color_model="RGBA", draw_order=10.0, opacity=NO_DATA_OPACITY))
                 self._masks[path] = mask
 
     def _log_scale(self, camera: str, max_m: float) -> None:
