@@ -23,7 +23,7 @@ from typing import Any, Iterator
 from reco_monitor.logs.reader import LogReader, _FrameState
 from reco_monitor.logs.transforms import Chain, TransformTree
 from reco_monitor.logs.types import (DEFAULT_LIMITS, CameraInfo, ChannelInfo, LogError, LogFrame, ReaderLimits,
-                                     short_error)
+                                     camera_named, short_error)
 
 __all__ = ["METADATA_FILE", "BagLog", "BagMetadata", "is_bag_folder", "read_bag_metadata", "write_bag_metadata"]
 
@@ -229,10 +229,8 @@ class BagLog:
         return None if record is None else record.get("toml")
 
     def camera(self, name: str) -> CameraInfo:
-        for cam in self.all_cameras:
-            if cam.name == name:
-                return cam
-        raise KeyError(name)
+        """The camera of this name (KeyError without one)."""
+        return camera_named(self.all_cameras, name)
 
     def iter_frames(self) -> Iterator[LogFrame]:
         """The selected cameras' frames of every file, in log-time order, with state carried across files."""

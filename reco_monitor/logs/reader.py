@@ -97,6 +97,7 @@ from reco_monitor.logs.types import (
     LogError,
     LogFrame,
     ReaderLimits,
+    camera_named,
     short_error,
 )
 from reco.lenses import Lens, LensError, UnknownDistortionModel, lens_from_calibration
@@ -228,10 +229,8 @@ class LogReader:
         return None if record is None else record.get("toml")
 
     def camera(self, name: str) -> CameraInfo:
-        for cam in self.all_cameras:
-            if cam.name == name:
-                return cam
-        raise KeyError(name)
+        """The camera of this name (KeyError without one)."""
+        return camera_named(self.all_cameras, name)
 
     def iter_frames(self) -> Iterator[LogFrame]:
         """Yield the selected cameras' frames in the time window, lazily, in log-time order."""

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import cv2
 import numpy as np
@@ -45,6 +45,7 @@ __all__ = [
     "STATUS_UNKNOWN_DISTORTION_MODEL",
     "STATUS_BAD_DISTORTION",
     "short_error",
+    "camera_named",
 ]
 
 STATUS_OK = "ok"
@@ -89,6 +90,14 @@ class ReaderLimits:
 
 #: The limits :func:`reco_monitor.logs.open_log` uses unless it is given others.
 DEFAULT_LIMITS = ReaderLimits()
+
+
+def camera_named(cameras: Sequence["CameraInfo"], name: str) -> "CameraInfo":
+    """The camera called ``name`` among ``cameras``; KeyError without one."""
+    for cam in cameras:
+        if cam.name == name:
+            return cam
+    raise KeyError(name)
 
 
 def short_error(exc: BaseException) -> str:
