@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from reco.evaluation import (
+    AP_RULES,
+    DEFAULT_AP_RULE,
     DetectionFrame,
     GroundTruthFrame,
     average_precision_r40,
@@ -55,6 +57,12 @@ def det_frame(*detections, with_2d=False) -> dict:
 
 
 def ap(frames, cls="Car", **kwargs) -> dict[str, float]:
+    """AP per difficulty of one class, on the exact curve unless ``ap_rule`` says otherwise.
+
+    The matching and difficulty tests use a handful of GTs, where the exact curve gives readable values
+    (100, 50, ...); the devkit's sampled rule needs about 40 GTs to come near them and has its own tests.
+    """
+    kwargs.setdefault("ap_rule", "exact-curve")
     return evaluate_detections(frames, classes=(cls,), **kwargs)[cls]
 
 
@@ -62,41 +70,118 @@ def all_equal(result: dict[str, float], value: float) -> bool:
     return all(v == pytest.approx(value) for v in result.values())
 
 
-# -- average_precision_r40 ---------------------------------------------------------------------------
+# -- average_precision_r40, devkit rule (the default) -----------------------------------------------------
+# Expected values worked by hand from the devkit's definition (kitti_object_eval_python): get_thresholds
+# keeps the TP nearest each sample point c = 0, 1/40, .. (skipped when (r - c) < (c - l) with
+# l = (i+1)/num_gt, r = (i+2)/num_gt) and always the last TP; precision at a kept threshold counts every
+# detection scoring >= it; p[i] = max(p[i:]); AP = sum(p[1..40]) / 40.
+
+
+def test_devkit_rule_is_the_default():
+    assert DEFAULT_AP_RULE == "devkit" and set(AP_RULES) == {"devkit", "exact-curve"}
+    flags = [True, False, True, True]
+    assert average_precision_r40(flags, 4) == average_precision_r40(flags, 4, rule="devkit")
+
+
+def test_devkit_perfect_ranking_reaches_100_only_with_enough_ground_truth():
+    # 80 GT: the TP at l = k/40 is kept for every k = 0..40 -> 41 thresholds at precision 1.
+    assert average_precision_r40([True] * 80, 80) == pytest.approx(100.0, abs=0.01)
+    # 41 GT: every TP is kept (l >= c throughout) -> again 41 thresholds.
+    assert average_precision_r40([True] * 41, 41) == pytest.approx(100.0, abs=0.01)
+    # 40 GT: 40 thresholds, indices 0..39; R40 sums 1..39 -> 39/40.
+    assert average_precision_r40([True] * 40, 40) == pytest.approx(97.5, abs=0.01)
+    # 10 GT: 10 thresholds -> 9/40. The devkit's known small-set behaviour, reproduced.
+    assert average_precision_r40([True] * 10, 10) == pytest.approx(22.5, abs=0.01)
+    assert average_precision_r40([], 3) == 0.0 and average_precision_r40([False, False], 3) == 0.0
+
+
+def test_devkit_counts_the_last_tp_when_recall_stops_short():
+    # 61 of 80 GT found, no FP: kept i = 2k - 1 for k = 0..30 (l = k/40), then the last TP (i = 60,
+    # l = 0.7625) is kept as threshold 31 -> 31 of the 40 points at precision 1.
+    assert average_precision_r40([True] * 61, 80) == pytest.approx(77.5, abs=0.01)
+    # The exact curve reaches 0.7625 < 31/40: only 30 points.
+    assert average_precision_r40([True] * 61, 80, rule="exact-curve") == pytest.approx(75.0, abs=0.01)
+
+
+def test_devkit_takes_the_tp_nearest_each_recall_point_even_below_it():
+    # 56 GT; ranked TP TP TP TP FP TP. Kept: i = 0, 1, 2 (l >= c), i = 3 for c = 0.075 (l = 4/56 = 0.0714,
+    # nearer than 5/56 = 0.0893), i = 4 as the last. Precisions 1, 1, 1, 1, 5/6 (the FP counts at the
+    # last threshold) -> (1 + 1 + 1 + 5/6) / 40.
+    flags = [True, True, True, True, False, True]
+    assert average_precision_r40(flags, 56) == pytest.approx(100.0 * (3 + 5 / 6) / 40, abs=0.01)  # 9.58
+    # Exact curve: points 1/40 and 2/40 at precision 1; 3/40 = 0.075 only reached at 5/56 (p = 5/6).
+    assert average_precision_r40(flags, 56, rule="exact-curve") == pytest.approx(
+        100.0 * (2 + 5 / 6) / 40, abs=0.01
+    )  # 7.08
+
+
+def test_devkit_measures_precision_only_at_the_sampled_thresholds():
+    # 4 GT, TP FP TP TP: all three TPs are kept; precisions 1/1, 2/3, 3/4 -> max-suffix 1, 3/4, 3/4;
+    # R40 sums indices 1 and 2: 1.5 / 40.
+    assert average_precision_r40([True, False, True, True], 4) == pytest.approx(3.75, abs=0.01)
+    # An FP after the last TP is below every threshold: it costs nothing.
+    assert average_precision_r40([True, False, True, True, False], 4) == pytest.approx(3.75, abs=0.01)
+
+
+def test_devkit_ties_in_score_enter_together_whatever_their_order():
+    # 4 GT; scores 0.9 (TP), 0.8 and 0.8 (one TP, one FP): thresholds 0.9 and 0.8; at 0.8 three
+    # detections count, two TPs -> p = [1, 2/3]; R40 = (2/3) / 40.
+    expected = 100.0 * (2 / 3) / 40  # 1.67
+    tp_first = average_precision_r40([True, True, False], 4, scores_sorted=[0.9, 0.8, 0.8])
+    fp_first = average_precision_r40([True, False, True], 4, scores_sorted=[0.9, 0.8, 0.8])
+    assert tp_first == pytest.approx(expected, abs=0.01) and fp_first == pytest.approx(expected, abs=0.01)
+    # Two tied TPs and a tied FP: thresholds 0.9, 0.7, 0.7; at 0.7 all four count -> p = [1, 3/4, 3/4].
+    tied = average_precision_r40([True, True, False, True], 4, scores_sorted=[0.9, 0.7, 0.7, 0.7])
+    assert tied == pytest.approx(100.0 * 1.5 / 40, abs=0.01)  # 3.75
+    # Without scores the order decides: the FP ranked below the second TP is not counted.
+    assert average_precision_r40([True, True, False], 4) == pytest.approx(2.5, abs=0.01)
+
+
+def test_r40_rejects_an_unknown_rule():
+    with pytest.raises(ValueError, match="rule must be one of"):
+        average_precision_r40([True], 1, rule="voc")
+
+
+# -- average_precision_r40, exact-curve rule ----------------------------------------------------------------
+
+
+def exact(flags, num_gt, scores=None) -> float:
+    return average_precision_r40(flags, num_gt, scores, rule="exact-curve")
 
 
 def test_r40_perfect_ranking_is_100_and_nothing_detected_is_0():
-    assert average_precision_r40([True] * 5, 5) == pytest.approx(100.0)
-    assert average_precision_r40([], 3) == 0.0
-    assert average_precision_r40([False, False], 3) == 0.0
+    assert exact([True] * 5, 5) == pytest.approx(100.0)
+    assert exact([], 3) == 0.0
+    assert exact([False, False], 3) == 0.0
 
 
 def test_r40_half_recall_at_full_precision_is_50():
     # Recall reaches 1/2 with precision 1: 20 of the 40 recall points have precision 1, the rest 0.
-    assert average_precision_r40([True, True], 4) == pytest.approx(50.0)
+    assert exact([True, True], 4) == pytest.approx(50.0)
 
 
 def test_r40_interpolates_with_the_best_precision_at_higher_recall():
     # TP, FP, TP over 2 GT: (r=1/2, p=1), (r=1/2, p=1/2), (r=1, p=2/3) -> 20 points at 1, 20 at 2/3.
-    assert average_precision_r40([True, False, True], 2) == pytest.approx(100.0 * (20 + 40 / 3) / 40)
+    assert exact([True, False, True], 2) == pytest.approx(100.0 * (20 + 40 / 3) / 40)
     # FP first: (r=0, p=0), (1/2, 1/2), (1, 2/3) -> every point interpolates to 2/3.
-    assert average_precision_r40([False, True, True], 2) == pytest.approx(100.0 * 2 / 3)
+    assert exact([False, True, True], 2) == pytest.approx(100.0 * 2 / 3)
 
 
 def test_r40_recall_points_are_exact_fractions():
     # 1 of 3 GT found: recall 1/3 covers the points 1/40 .. 13/40 (13/40 = 0.325 < 1/3 < 14/40).
-    assert average_precision_r40([True], 3) == pytest.approx(100.0 * 13 / 40)
+    assert exact([True], 3) == pytest.approx(100.0 * 13 / 40)
 
 
 def test_r40_ties_in_score_enter_together_whatever_their_order():
-    tp_first = average_precision_r40([True, False], 1, scores_sorted=[0.5, 0.5])
-    fp_first = average_precision_r40([False, True], 1, scores_sorted=[0.5, 0.5])
+    tp_first = exact([True, False], 1, [0.5, 0.5])
+    fp_first = exact([False, True], 1, [0.5, 0.5])
     assert tp_first == fp_first == pytest.approx(50.0)
-    assert average_precision_r40([True, False], 1) == pytest.approx(100.0)  # order decides without scores
+    assert exact([True, False], 1) == pytest.approx(100.0)  # order decides without scores
 
 
 def test_r40_without_ground_truth_is_nan():
     assert math.isnan(average_precision_r40([], 0))
+    assert math.isnan(exact([], 0))
 
 
 @pytest.mark.parametrize(
@@ -122,7 +207,7 @@ def test_r40_rejects_malformed_input(flags, num_gt, scores, message):
 def test_perfect_detections_give_100_at_every_difficulty():
     objects = [obj(10.0), obj(20.0, 5.0), obj(30.0, -4.0)]
     frames = [(gt_frame(*objects), det_frame(*[(o, 0.9 - 0.1 * i) for i, o in enumerate(objects)]))] * 3
-    result = evaluate_detections(frames, classes=("Car",))
+    result = evaluate_detections(frames, classes=("Car",), ap_rule="exact-curve")
     assert set(result) == {"Car"} and set(result["Car"]) == {"easy", "moderate", "hard"}
     assert all_equal(result["Car"], 100.0)
 
@@ -169,7 +254,7 @@ def test_each_ground_truth_is_matched_once():
 
 def test_a_class_without_valid_ground_truth_is_nan_not_0_or_100():
     frames = [(gt_frame(obj(10.0)), det_frame((obj(10.0), 0.9)))]
-    result = evaluate_detections(frames, classes=("Car", "Pedestrian", "Cyclist"))
+    result = evaluate_detections(frames, classes=("Car", "Pedestrian", "Cyclist"), ap_rule="exact-curve")
     assert all_equal(result["Car"], 100.0)
     assert all(math.isnan(v) for v in result["Pedestrian"].values())
     assert all(math.isnan(v) for v in result["Cyclist"].values())
@@ -207,7 +292,9 @@ def test_detection_of_an_ignored_ground_truth_is_no_fp_at_easy_but_a_tp_at_hard(
         ({"truncation": 0.4}, ("hard",)),
         ({"truncation": 1.0}, ()),  # DAIR's truncated objects: ignored everywhere
         ({"height_px": 20.0}, ()),
-        ({"height_px": 40.0}, ("easy", "moderate", "hard")),  # minimum height is inclusive
+        ({"height_px": 40.1}, ("easy", "moderate", "hard")),
+        ({"height_px": 40.0}, ("moderate", "hard")),  # exactly at the minimum: ignored (devkit)
+        ({"height_px": 25.0}, ()),
         ({"height_px": 39.5}, ("moderate", "hard")),
     ],
 )
@@ -287,7 +374,7 @@ def test_classes_are_evaluated_separately():
     car, ped = obj(10.0), obj(30.0, 5.0, cls="Pedestrian")
     car_on_ped = (ped[0], "Car", ped[2], 0.0, 0)  # a pedestrian mislabelled as Car
     frames = [(gt_frame(car, ped), det_frame((car_on_ped, 0.95), (car, 0.9), (ped, 0.8)))]
-    result = evaluate_detections(frames, classes=("Car", "Pedestrian", "Cyclist"))
+    result = evaluate_detections(frames, classes=("Car", "Pedestrian", "Cyclist"), ap_rule="exact-curve")
     assert all_equal(result["Car"], 50.0)  # the mislabelled one is a Car FP above the Car TP
     assert all_equal(result["Pedestrian"], 100.0)  # and does not touch the Pedestrian evaluation
     assert all(math.isnan(v) for v in result["Cyclist"].values())
@@ -295,7 +382,8 @@ def test_classes_are_evaluated_separately():
 
 def test_big_vehicle_has_a_default_threshold():
     truck = obj(10.0, cls="Big Vehicle", size=(2.5, 3.5, 10.0))
-    result = evaluate_detections([(gt_frame(truck), det_frame((truck, 0.9)))], classes=("Big Vehicle",))
+    result = evaluate_detections([(gt_frame(truck), det_frame((truck, 0.9)))], classes=("Big Vehicle",),
+                                  ap_rule="exact-curve")
     assert all_equal(result["Big Vehicle"], 100.0)
 
 
@@ -350,3 +438,45 @@ def test_malformed_detections_and_arguments_raise():
         evaluate_detections([(gt, good)], iou_thresholds={"Car": 1.5})
     with pytest.raises(ValueError, match="single string"):
         evaluate_detections([(gt, good)], classes="Car")
+    with pytest.raises(ValueError, match="ap_rule"):
+        evaluate_detections([(gt, good)], ap_rule="voc")
+
+
+# -- evaluate_detections with the devkit rule (the default) ------------------------------------------------
+
+
+def test_devkit_default_ignores_ground_truth_exactly_at_the_height_limits():
+    # 80 frames, each with a reference car (found) and a probe exactly 40 px tall (missed).
+    ref, probe = obj(10.0), obj(30.0, height_px=40.0)
+    frames = [(gt_frame(ref, probe), det_frame((ref, 0.5 + i / 1000))) for i in range(80)]
+    result = evaluate_detections(frames, classes=("Car",))["Car"]
+    # easy: the probe is ignored (devkit: height <= 40) -> 80 of 80 found, 41 thresholds at precision 1.
+    assert result["easy"] == pytest.approx(100.0, abs=0.01)
+    # moderate / hard: the probe is valid -> 80 of 160; kept i = 4k - 1 (l = k/40) for k = 0..20 -> 20/40.
+    assert result["moderate"] == pytest.approx(50.0, abs=0.01)
+    assert result["hard"] == pytest.approx(50.0, abs=0.01)
+    # A probe exactly 25 px tall is ignored at every difficulty.
+    frames = [(gt_frame(ref, obj(30.0, height_px=25.0)), det_frame((ref, 0.5)))] * 80
+    assert all_equal(evaluate_detections(frames, classes=("Car",))["Car"], 100.0)
+
+
+def test_devkit_default_keeps_a_detection_exactly_at_the_height_limit():
+    # A false detection 40 px tall is not ignored at easy (devkit: a detection is ignored below 40 px).
+    a, ghost = obj(10.0), obj(50.0, height_px=40.0)
+    frames = [(gt_frame(a), det_frame((ghost, 0.9), (a, 0.5), with_2d=True))]
+    assert ap(frames)["easy"] == pytest.approx(50.0)
+
+
+def test_devkit_default_pools_frames_with_ties_and_recall_short_of_1():
+    # 80 frames, one car each; 61 found at score 0.7 (ties) plus one FP at 0.7 in the last frame.
+    # Thresholds: all 0.7 (the TP scores); kept i = 2k - 1 for k = 0..30 and the last TP -> 32 thresholds,
+    # each counting all 62 detections at >= 0.7: precision 61/62 -> 31 of the 40 points at 61/62.
+    car, ghost = obj(10.0), obj(60.0)
+    found = [(gt_frame(car), det_frame((car, 0.7))) for _ in range(60)]
+    last = [(gt_frame(car), det_frame((car, 0.7), (ghost, 0.7)))]
+    missed = [(gt_frame(car), det_frame()) for _ in range(19)]
+    result = evaluate_detections(found + last + missed, classes=("Car",))["Car"]
+    assert all_equal(result, 100.0 * 31 * (61 / 62) / 40)  # 76.25
+    # The exact curve reads the tie as one point (recall 61/80, precision 61/62) and reaches 30 points.
+    exact_result = ap(found + last + missed)
+    assert all_equal(exact_result, 100.0 * 30 * (61 / 62) / 40)  # 73.79

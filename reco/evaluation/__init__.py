@@ -2,7 +2,10 @@
 
 from reco.evaluation.iou import as_boxes, bev_polygon, iou_3d, rotated_bev_iou
 from reco.evaluation.kitti import (
+    AP_RULES,
+    DEFAULT_AP_RULE,
     DEFAULT_IOU_THRESHOLDS,
+    DEVKIT_SAMPLE_POINTS,
     DIFFICULTIES,
     METRICS,
     NUM_RECALL_POINTS,
@@ -14,7 +17,10 @@ from reco.evaluation.kitti import (
 )
 
 __all__ = [
+    "AP_RULES",
+    "DEFAULT_AP_RULE",
     "DEFAULT_IOU_THRESHOLDS",
+    "DEVKIT_SAMPLE_POINTS",
     "DIFFICULTIES",
     "METRICS",
     "NUM_RECALL_POINTS",

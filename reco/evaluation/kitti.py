@@ -1,26 +1,38 @@
 """KITTI-style 3D / BEV detection AP|R40 for roadside data (pure numpy).
 
-Protocol (``/work/shared/notes/datasets.md``, "Evaluation protocol"):
+Protocol (``/work/shared/notes/datasets.md``, "Evaluation protocol"), following the KITTI devkit's
+Python port (``kitti_object_eval_python`` in OpenPCDet / mmdetection3d, which BEVHeight and the RECO
+paper's peers use):
 
 * **Difficulties** by 2D box height (pixels), occlusion level and truncation fraction:
-  easy ``>= 40 px / occ 0 / trunc <= 0.15``, moderate ``>= 25 px / occ <= 1 / trunc <= 0.3``,
-  hard ``>= 25 px / occ <= 2 / trunc <= 0.5``. A ground truth (GT) of the evaluated class that misses
-  the difficulty is *ignored*: a detection matched to it is neither TP nor FP. A detection whose 2D box
-  is lower than the difficulty's minimum height is ignored as well (detections without 2D boxes are
-  never filtered). Other classes take no part in the evaluation of a class.
-* **Matching**, per frame and class, as in the KITTI devkit: each GT is used at most once, a detection
-  matches a GT when their IoU is strictly greater than the class threshold (devkit: ``overlap >
-  min_overlap``), a valid GT is preferred over an ignored one, and among those the highest IoU wins.
-  Detections are matched greedily in descending score order; ignored (too small) detections are
-  matched only after all the others, and a *valid* GT they take is removed from the recall
-  denominator (devkit: such a GT counts neither as TP nor as FN).
-* **AP|R40**: the mean, over the 40 recall points ``1/40 .. 1``, of the interpolated precision
-  (the highest precision reached at a recall >= the point), in percent.
+  easy ``> 40 px / occ 0 / trunc <= 0.15``, moderate ``> 25 px / occ <= 1 / trunc <= 0.3``,
+  hard ``> 25 px / occ <= 2 / trunc <= 0.5``. A ground truth (GT) of the evaluated class that misses
+  the difficulty is *ignored*: a detection matched to it is neither TP nor FP. As in the devkit, a GT
+  exactly at the minimum height is ignored (``height <= min``) while a detection is ignored only when
+  strictly lower (``height < min``; detections without 2D boxes are never filtered). Other classes
+  take no part in the evaluation of a class.
+* **Matching**, per frame and class: each GT is used at most once, a detection matches a GT when
+  their IoU is strictly greater than the class threshold (devkit: ``overlap > min_overlap``), a valid
+  GT is preferred over an ignored one, and among those the highest IoU wins. Detections are matched
+  greedily in descending score order; ignored (too small) detections are matched only after all the
+  others, and a *valid* GT they take counts neither as TP nor as FN (devkit rule).
+* **AP|R40** in percent, by one of two rules (``AP_RULES``):
 
-Deliberate differences from the devkit: the minimum height is inclusive for GTs (a 40 px box is easy;
-the devkit ignores GTs with ``height <= 40``), there are no DontCare regions and no "neighbouring"
-classes (Van for Car, Person_sitting for Pedestrian): the project's data sources merge the subtypes
-into ``reco.sample.CLASSES`` before evaluation.
+  - ``"devkit"`` (default; the rule behind the paper's and every peer's numbers): the devkit's
+    sampled sweep, see ``average_precision_r40``. 41 score thresholds are picked among the true
+    positives (the one nearest each recall point ``k/40``, and always the last one), precision is
+    measured at those thresholds only, and AP is the mean over thresholds 1..40 of the best precision
+    at that threshold or a later one (a missing threshold counts 0).
+  - ``"exact-curve"``: the mean, over the 40 recall points ``1/40 .. 1``, of the interpolated
+    precision of the exact precision/recall curve (the highest precision at any recall >= the point).
+    Not the devkit's numbers: it scores 0 at a recall point beyond the reached recall, where the
+    devkit may still count the precision at maximum recall.
+
+Deliberate differences from the devkit: there are no DontCare regions and no "neighbouring" classes
+(Van for Car, Person_sitting for Pedestrian): the project's data sources merge the subtypes into
+``reco.sample.CLASSES`` before evaluation; a class without valid GT gets NaN, not 0; the matching is
+done once per class rather than again at every sampled threshold (the devkit re-matches among the
+detections above each threshold, which can differ in crowded scenes).
 """
 
 from __future__ import annotations
@@ -35,7 +47,10 @@ import numpy as np
 from reco.evaluation.iou import as_boxes, iou_3d, rotated_bev_iou
 
 __all__ = [
+    "AP_RULES",
+    "DEFAULT_AP_RULE",
     "DEFAULT_IOU_THRESHOLDS",
+    "DEVKIT_SAMPLE_POINTS",
     "DIFFICULTIES",
     "METRICS",
     "NUM_RECALL_POINTS",
@@ -52,6 +67,12 @@ DEFAULT_IOU_THRESHOLDS: Mapping[str, float] = MappingProxyType(
 )
 #: Number of recall points of AP|R40 (recall 0 excluded).
 NUM_RECALL_POINTS = 40
+#: Score thresholds the devkit samples (``N_SAMPLE_PTS``): recall 0, 1/40, .., 1; R40 drops the first.
+DEVKIT_SAMPLE_POINTS = NUM_RECALL_POINTS + 1
+#: AP|R40 rules: the devkit's sampled threshold sweep, or the exact precision/recall curve.
+AP_RULES: tuple[str, ...] = ("devkit", "exact-curve")
+#: The rule of the published numbers (the paper's and its peers').
+DEFAULT_AP_RULE = "devkit"
 
 _IOU_FUNCTIONS: Mapping[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = MappingProxyType(
     {"3d": iou_3d, "bev": rotated_bev_iou}
@@ -71,7 +92,8 @@ class Difficulty:
 
     Attributes:
         name: ``"easy"``, ``"moderate"`` or ``"hard"`` (the key in the result dict).
-        min_height_px: minimum 2D box height ``ymax - ymin`` in pixels (inclusive).
+        min_height_px: 2D box height ``ymax - ymin`` limit in pixels: a GT must be strictly taller,
+            a detection strictly lower is ignored (both as in the devkit).
         max_occlusion: highest occlusion level allowed (0 none, 1 up to 50 %, 2 over 50 %).
         max_truncation: highest truncation fraction allowed, in [0, 1] (inclusive).
     """
@@ -82,9 +104,12 @@ class Difficulty:
     max_truncation: float
 
     def valid_ground_truth(self, gt: GroundTruthFrame) -> np.ndarray:
-        """(N,) bool: which GTs of the frame meet this difficulty (class not considered)."""
+        """(N,) bool: which GTs of the frame meet this difficulty (class not considered).
+
+        A GT exactly at ``min_height_px`` is ignored, as in the devkit (``height <= MIN_HEIGHT``).
+        """
         return (
-            (gt.heights_2d >= self.min_height_px)
+            (gt.heights_2d > self.min_height_px)
             & (gt.occlusion <= self.max_occlusion)
             & (gt.truncation <= self.max_truncation)
         )
@@ -277,52 +302,53 @@ def _as_detections(det: Any) -> DetectionFrame:
 # --------------------------------------------------------------------------------------------------
 
 
-def average_precision_r40(
-    tp_flags_sorted: Sequence[bool] | np.ndarray,
-    num_gt: int,
-    scores_sorted: Sequence[float] | np.ndarray | None = None,
-) -> float:
-    """AP|R40 in percent from detections ranked by descending score.
+def _devkit_thresholds(tp_scores_desc: np.ndarray, num_gt: int) -> np.ndarray:
+    """The devkit's sampled score thresholds (its ``get_thresholds``), at most ``DEVKIT_SAMPLE_POINTS``.
 
-    The precision/recall curve is traced over the ranked list: after the first ``k`` detections,
-    ``precision = TP_k / k`` and ``recall = TP_k / num_gt``. This is the devkit's score-threshold sweep
-    with every distinct score as a threshold (the devkit samples 41 of them), so when ``scores_sorted``
-    is given, detections of equal score enter together and the curve is only read after the last of a
-    tie; without scores the given order decides ties. The interpolated precision at recall point
-    ``r = k / 40`` (k = 1..40) is the highest precision at any recall >= r (0 if r is never reached);
-    AP is their mean.
+    Walking the true positives in descending score, the ``i``-th (0-based) reaches recall
+    ``l = (i + 1) / num_gt`` and the next one would reach ``r = (i + 2) / num_gt``. With ``c`` the
+    current sample point (0, then ``+= 1/40`` after each kept threshold), the score is kept when the
+    TP is the one nearest ``c`` -- not ``r - c < c - l`` -- or is the last TP. The arithmetic is the
+    devkit's (float64, ``c`` accumulated), so that ties at a sample point fall the same way.
 
     Args:
-        tp_flags_sorted: (K,) bool, True for a true positive, in descending score order. Ignored
-            detections must already be removed.
-        num_gt: number of valid ground truths (the recall denominator), >= the number of TPs.
-        scores_sorted: optional (K,) scores, non-increasing, used to group ties.
+        tp_scores_desc: (T,) scores of the true positives, non-increasing.
+        num_gt: the devkit's ``total_num_valid_gt`` (> 0).
 
     Returns:
-        AP in percent [0, 100]; NaN when ``num_gt`` is 0 (AP is undefined without ground truth).
-
-    Raises:
-        ValueError: malformed flags or scores, negative ``num_gt``, or more TPs than ``num_gt``.
+        (S,) kept thresholds, S <= min(T, DEVKIT_SAMPLE_POINTS), non-increasing.
     """
-    flags = np.asarray(tp_flags_sorted)
-    if flags.ndim != 1 or (flags.size and flags.dtype != np.bool_ and not np.isin(flags, (0, 1)).all()):
-        raise ValueError("tp_flags_sorted must be a 1-D sequence of booleans")
-    flags = flags.astype(bool)
-    if isinstance(num_gt, bool) or int(num_gt) != num_gt or num_gt < 0:
-        raise ValueError(f"num_gt must be a non-negative integer, got {num_gt!r}")
-    num_gt = int(num_gt)
+    step = 1.0 / (DEVKIT_SAMPLE_POINTS - 1.0)
+    last = len(tp_scores_desc) - 1
+    current = 0.0
+    kept = []
+    for i, score in enumerate(tp_scores_desc.tolist()):
+        l_recall = (i + 1) / num_gt
+        r_recall = (i + 2) / num_gt if i < last else l_recall
+        if (r_recall - current) < (current - l_recall) and i < last:
+            continue
+        kept.append(score)
+        current += step
+    return np.asarray(kept[:DEVKIT_SAMPLE_POINTS], dtype=np.float64)
+
+
+def _ap_devkit(flags: np.ndarray, num_gt: int, scores: np.ndarray) -> float:
+    """AP|R40 (percent) by the devkit's sampled sweep; see ``average_precision_r40``."""
+    thresholds = _devkit_thresholds(scores[flags], num_gt)
+    # Detections at or above each threshold (ties included): scores are non-increasing.
+    counted = np.searchsorted(-scores, -thresholds, side="right")
     cum_tp = np.cumsum(flags, dtype=np.int64)
-    if len(flags) and cum_tp[-1] > num_gt:
-        raise ValueError(f"{int(cum_tp[-1])} true positives exceed num_gt = {num_gt}")
-    if num_gt == 0:
-        return float("nan")
-    if len(flags) == 0:
-        return 0.0
+    precision = np.zeros(DEVKIT_SAMPLE_POINTS)
+    precision[: len(thresholds)] = cum_tp[counted - 1] / counted
+    precision = np.maximum.accumulate(precision[::-1])[::-1]
+    return float(100.0 * precision[1:].sum() / NUM_RECALL_POINTS)
+
+
+def _ap_exact_curve(flags: np.ndarray, num_gt: int, scores: np.ndarray | None) -> float:
+    """AP|R40 (percent) on the exact precision/recall curve; see ``average_precision_r40``."""
+    cum_tp = np.cumsum(flags, dtype=np.int64)
     cum_det = np.arange(1, len(flags) + 1, dtype=np.int64)
-    if scores_sorted is not None:
-        scores = _as_vector(scores_sorted, len(flags), "scores_sorted")
-        if np.any(np.diff(scores) > 0):
-            raise ValueError("scores_sorted must be non-increasing (descending score order)")
+    if scores is not None:
         last_of_tie = np.append(scores[1:] != scores[:-1], True)
         cum_tp, cum_det = cum_tp[last_of_tie], cum_det[last_of_tie]
     precision = cum_tp / cum_det
@@ -333,6 +359,79 @@ def average_precision_r40(
     reached = first < len(cum_tp)
     interpolated = np.where(reached, best_precision_beyond[np.minimum(first, len(cum_tp) - 1)], 0.0)
     return float(100.0 * interpolated.mean())
+
+
+def average_precision_r40(
+    tp_flags_sorted: Sequence[bool] | np.ndarray,
+    num_gt: int,
+    scores_sorted: Sequence[float] | np.ndarray | None = None,
+    rule: str = DEFAULT_AP_RULE,
+) -> float:
+    """AP|R40 in percent from detections ranked by descending score.
+
+    ``rule="devkit"`` (default) is the KITTI devkit's sampled sweep (``get_thresholds`` and
+    ``get_mAP_R40`` of ``kitti_object_eval_python``):
+
+    1. Sample thresholds among the TP scores: the TP nearest each recall point ``0, 1/40, ..``
+       (nearest, so it may lie just below the point) and always the last TP (see
+       ``_devkit_thresholds``); at most 41.
+    2. Precision at threshold ``t`` = TP / detections among those scoring ``>= t`` (ties in score all
+       enter); then ``p[i] = max(p[i:])`` over the sampled thresholds.
+    3. AP = ``sum(p[1..40]) / 40``, a missing threshold counting 0.
+
+    Thresholds are counted, not placed at recalls: the ``i``-th one stands for recall ``i/40`` even
+    when it was reached elsewhere, so a threshold beyond the last recall point reached still scores
+    the precision at maximum recall, and with fewer than 40 valid GTs every TP is a threshold (a
+    perfect detector of 10 GTs scores 22.5, not 100). That is the devkit's behaviour, kept on purpose.
+
+    ``rule="exact-curve"`` traces the whole curve: after the first ``k`` detections
+    ``precision = TP_k / k`` and ``recall = TP_k / num_gt`` (read only after the last of a tie when
+    ``scores_sorted`` is given); the interpolated precision at ``r = k / 40`` (k = 1..40) is the highest
+    precision at any recall >= r (0 if r is never reached); AP is their mean. Not the published rule.
+
+    Without ``scores_sorted`` the given order decides ties (every detection has its own score).
+
+    Args:
+        tp_flags_sorted: (K,) bool, True for a true positive, in descending score order. Ignored
+            detections must already be removed.
+        num_gt: number of valid ground truths: the recall denominator (exact curve) or the devkit's
+            ``total_num_valid_gt`` (devkit), >= the number of TPs.
+        scores_sorted: optional (K,) scores, non-increasing, used to group ties.
+        rule: one of ``AP_RULES``.
+
+    Returns:
+        AP in percent [0, 100]; NaN when ``num_gt`` is 0 (AP is undefined without ground truth).
+
+    Raises:
+        ValueError: malformed flags or scores, negative ``num_gt``, more TPs than ``num_gt``, or an
+            unknown rule.
+    """
+    if rule not in AP_RULES:
+        raise ValueError(f"rule must be one of {AP_RULES}, got {rule!r}")
+    flags = np.asarray(tp_flags_sorted)
+    if flags.ndim != 1 or (flags.size and flags.dtype != np.bool_ and not np.isin(flags, (0, 1)).all()):
+        raise ValueError("tp_flags_sorted must be a 1-D sequence of booleans")
+    flags = flags.astype(bool)
+    if isinstance(num_gt, bool) or int(num_gt) != num_gt or num_gt < 0:
+        raise ValueError(f"num_gt must be a non-negative integer, got {num_gt!r}")
+    num_gt = int(num_gt)
+    num_tp = int(flags.sum())
+    if num_tp > num_gt:
+        raise ValueError(f"{num_tp} true positives exceed num_gt = {num_gt}")
+    scores = None
+    if scores_sorted is not None:
+        scores = _as_vector(scores_sorted, len(flags), "scores_sorted")
+        if np.any(np.diff(scores) > 0):
+            raise ValueError("scores_sorted must be non-increasing (descending score order)")
+    if num_gt == 0:
+        return float("nan")
+    if num_tp == 0:
+        return 0.0
+    if rule == "exact-curve":
+        return _ap_exact_curve(flags, num_gt, scores)
+    if scores is None:  # the given order decides: each detection its own (rank) score
+        scores = -np.arange(len(flags), dtype=np.float64)
+    return _ap_devkit(flags, num_gt, scores)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -399,17 +498,22 @@ class _Tally:
         taken_by_ignored = absorbed[too_small]
         self.num_absorbed_gt += int(gt_valid[taken_by_ignored[taken_by_ignored >= 0]].sum())
 
-    def average_precision(self) -> float:
-        """AP|R40 in percent; NaN without valid GT."""
+    def average_precision(self, rule: str) -> float:
+        """AP|R40 in percent by ``rule`` (one of ``AP_RULES``); NaN without valid GT.
+
+        The exact curve's recall denominator leaves out the valid GTs taken by ignored detections
+        (they are neither TP nor FN); the devkit samples its thresholds against all valid GTs
+        (its ``total_num_valid_gt``), so that rule gets the full count.
+        """
         if self.num_valid_gt == 0:
             return float("nan")
-        num_gt = self.num_valid_gt - self.num_absorbed_gt
-        if num_gt == 0:  # every valid GT was taken by an ignored detection: no TP is possible
+        num_gt = self.num_valid_gt if rule == "devkit" else self.num_valid_gt - self.num_absorbed_gt
+        if self.num_valid_gt == self.num_absorbed_gt:  # every valid GT taken by an ignored detection
             return 0.0
         scores = np.concatenate(self.scores) if self.scores else np.zeros(0)
         is_tp = np.concatenate(self.is_tp) if self.is_tp else np.zeros(0, dtype=bool)
         order = np.argsort(-scores, kind="stable")
-        return average_precision_r40(is_tp[order], num_gt, scores[order])
+        return average_precision_r40(is_tp[order], num_gt, scores[order], rule=rule)
 
 
 def _resolve_thresholds(classes: Sequence[str], iou_thresholds: Mapping[str, float] | None) -> dict[str, float]:
@@ -445,6 +549,7 @@ def evaluate_detections(
     iou_thresholds: Mapping[str, float] | None = None,
     metric: str = "3d",
     difficulties: Sequence[Difficulty] = DIFFICULTIES,
+    ap_rule: str = DEFAULT_AP_RULE,
 ) -> dict[str, dict[str, float]]:
     """KITTI-style AP|R40 per class and difficulty over a set of frames.
 
@@ -463,17 +568,21 @@ def evaluate_detections(
             IoU strictly above the threshold.
         metric: ``"3d"`` (3D IoU) or ``"bev"`` (ground-plane IoU).
         difficulties: difficulty levels, by default ``DIFFICULTIES`` (easy, moderate, hard).
+        ap_rule: ``"devkit"`` (default: the KITTI devkit's sampled sweep, the published numbers' rule)
+            or ``"exact-curve"``; see ``average_precision_r40``.
 
     Returns:
         ``{class: {difficulty name: AP in percent}}``. The AP is NaN where the class has no valid GT
         at that difficulty in any frame (undefined, neither 0 nor 100).
 
     Raises:
-        ValueError: unknown metric, a class without a threshold, a threshold outside [0, 1), or a
-            malformed frame (the message names its index).
+        ValueError: unknown metric or AP rule, a class without a threshold, a threshold outside
+            [0, 1), or a malformed frame (the message names its index).
     """
     if metric not in _IOU_FUNCTIONS:
         raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
+    if ap_rule not in AP_RULES:
+        raise ValueError(f"ap_rule must be one of {AP_RULES}, got {ap_rule!r}")
     if isinstance(classes, str):
         raise ValueError("classes must be a sequence of class names, not a single string")
     classes = tuple(classes)
@@ -502,4 +611,4 @@ def evaluate_detections(
                     iou, scores, det_ignored[d.name][det_of_class], gt_valid[d.name][gt_of_class], thresholds[cls]
                 )
 
-    return {cls: {d.name: tallies[cls, d.name].average_precision() for d in difficulties} for cls in classes}
+    return {cls: {d.name: tallies[cls, d.name].average_precision(ap_rule) for d in difficulties} for cls in classes}
