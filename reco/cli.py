@@ -9,6 +9,7 @@ import click
 
 from reco import __version__
 from reco.model.config import PRECISIONS
+from reco.evaluation.kitti import AP_RULES, DEFAULT_AP_RULE
 
 
 class UserError(click.ClickException):
@@ -121,8 +122,12 @@ def format_results(results: list[dict], markdown: bool = False) -> list[str]:
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
               help="Convolutions in bfloat16 or float32 (auto: bfloat16 where the CPU runs it natively), as in "
                    "reco-monitor replay.")
+@click.option("--ap-rule", type=click.Choice(AP_RULES), default=DEFAULT_AP_RULE, show_default=True,
+              help="How AP|R40 samples recall: 'devkit' (the KITTI devkit's kitti_object_eval_python rule, that "
+                   "of the paper's and its peers' numbers) or 'exact-curve' (40 recall points on the exact "
+                   "precision/recall curve).")
 def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch_size, out_path, markdown,
-             precision) -> None:
+             precision, ap_rule) -> None:
     """AP|R40 (3D IoU; easy/moderate/hard), offset error and frames/s per perturbation setting."""
     import sys
 
@@ -175,7 +180,7 @@ def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch
             bar.n = done
             bar.refresh()
 
-        results += run_evaluation(model, cfg, frames, settings, v, batch_size, progress=on_eval)
+        results += run_evaluation(model, cfg, frames, settings, v, batch_size, progress=on_eval, ap_rule=ap_rule)
         bar.close()
     for line in format_results(results, markdown):
         click.echo(line)

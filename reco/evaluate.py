@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from reco.data.training import FrameCache, load_or_render, make_batch
-from reco.evaluation.kitti import evaluate_detections
+from reco.evaluation.kitti import DEFAULT_AP_RULE, evaluate_detections
 from reco.geometry import AXES, AXIS_UNITS
 from reco.model.config import Config, PerturbConfig
 from reco.model.reco import RECO
@@ -99,8 +99,13 @@ def _offset_errors(estimates: np.ndarray, truth: np.ndarray) -> dict:
 
 
 def evaluate(model: RECO, cfg: Config, frames: FrameCache, settings: list[Setting], variant: str | None = None,
-             batch_size: int = 8, seed: int = 0, progress: Callable[[int, int], None] | None = None) -> list[dict]:
-    """One result dict per setting (the ``settings`` entries of results.json)."""
+             batch_size: int = 8, seed: int = 0, progress: Callable[[int, int], None] | None = None,
+             ap_rule: str = DEFAULT_AP_RULE) -> list[dict]:
+    """One result dict per setting (the ``settings`` entries of results.json).
+
+    ``ap_rule``: how AP|R40 samples recall, ``"devkit"`` (the KITTI devkit's rule, that of the published
+    numbers) or ``"exact-curve"``; see ``reco.evaluation.average_precision_r40``. Recorded in each result.
+    """
     variant = variant or cfg.model.variant
     model.eval()
     results = []
@@ -130,10 +135,10 @@ def evaluate(model: RECO, cfg: Config, frames: FrameCache, settings: list[Settin
             est = np.zeros_like(est)
         elif variant == "global":
             est = est[:, :1]
-        ap = evaluate_detections(pairs, classes=tuple(cfg.model.classes))
+        ap = evaluate_detections(pairs, classes=tuple(cfg.model.classes), ap_rule=ap_rule)
         results.append({
             "perturb": setting.perturb, "mean": setting.mean, "sigma": setting.sigma, "variant": variant,
-            "frames": len(frames), "ap": ap,
+            "frames": len(frames), "ap": ap, "ap_rule": ap_rule,
             "offset_error": _offset_errors(est, np.concatenate(truths).astype(np.float64)),
             "fps": len(frames) / elapsed if elapsed > 0 else float("nan"),
             "precision": model.precision,
