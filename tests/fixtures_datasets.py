@@ -4,6 +4,11 @@ Each frame has a known camera (``reco.geometry.nominal_extrinsic(height, depress
 frame is exactly the one the loaders derive), known objects in the ego frame, and 2D boxes computed by
 projecting the 3D box corners. DAIR frames add a known planar transform to a "virtual LiDAR" frame; Rope3D frames
 store the ground plane, bottom centres and ``ry`` the way the Rope3D devkit reads them.
+
+Rows the loaders must drop or map by protocol are included: a Barrowlist (Rope3D: barrow) and a zero-size
+Motorcyclist (``0 0 0`` dimensions, as in real Rope3D files) in frame 2. DAIR's ``label/virtuallidar`` holds
+the same objects moved by ``VIRTUALLIDAR_SHIFT_M`` along virtual-LiDAR x (timed to the point cloud, not to the
+image); ``label/camera`` holds them where the image shows them.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ from reco.geometry import nominal_extrinsic
 
 IMAGE_W, IMAGE_H = 320, 180
 K = np.array([[250.0, 0.0, 160.0], [0.0, 250.0, 90.0], [0.0, 0.0, 1.0]])
+#: DAIR fixture: label/virtuallidar boxes are label/camera boxes moved by this much along virtual-LiDAR x (m).
+VIRTUALLIDAR_SHIFT_M = 0.8
 
 
 @dataclass
@@ -29,6 +36,7 @@ class TruthObject:
     truncated_state: int = 0  # DAIR's integer state
     truncation: float = 0.0  # Rope3D's stored number
     occluded: int = 0
+    rope3d_type: str | None = None  # Rope3D's spelling where it is not raw_type.lower() (barrow)
 
 
 @dataclass
@@ -101,6 +109,8 @@ def truth_frames() -> list[TruthFrame]:
         TruthFrame("000012", 5.0, _camera(5.0, 9.0, 0.0), [
             _obj("TrafficCone", 14.0, -1.0, 0.4, 0.7, 0.4, 0.0),
             _obj("Car", 28.0, 0.0, 1.9, 1.6, 4.6, -0.5),
+            _obj("Barrowlist", 18.0, 2.0, 0.6, 1.0, 1.2, 0.4, rope3d_type="barrow"),
+            _obj("Motorcyclist", 22.0, -2.0, 0.0, 0.0, 0.0, 0.0),  # zero-size row
         ], (90, 200, 40), ego_from_lidar=planar(3.0, 100.0, 40.0), plane_scale=0.5),
     ]
 
@@ -157,19 +167,23 @@ def write_dair(root: Path, frames: list[TruthFrame] | None = None, key_style: st
         _write_json(root / rel["calib_virtuallidar_to_camera_path"], {
             "rotation": T_lidar_to_cam[:3, :3].tolist(), "translation": T_lidar_to_cam[:3, 3:].tolist()})
         num = str if index == 1 else float
-        labels = []
-        for obj, b2 in zip(frame.objects, frame.boxes_2d()):
-            x, y, z, w, h, l, yaw = dair_lidar_box(obj, frame.ego_from_lidar)
-            labels.append({
-                "type": obj.raw_type, "truncated_state": obj.truncated_state, "occluded_state": obj.occluded,
-                "alpha": 0.0, "2d_box": dict(zip(("xmin", "ymin", "xmax", "ymax"), map(num, b2))),
-                "3d_dimensions": {"h": num(h), "w": num(w), "l": num(l)},
-                "3d_location": {"x": num(x), "y": num(y), "z": num(z)}, "rotation": num(yaw),
-            })
+
+        def labels(shift_x: float) -> list[dict]:
+            rows = []
+            for obj, b2 in zip(frame.objects, frame.boxes_2d()):
+                x, y, z, w, h, l, yaw = dair_lidar_box(obj, frame.ego_from_lidar)
+                rows.append({
+                    "type": obj.raw_type, "truncated_state": obj.truncated_state, "occluded_state": obj.occluded,
+                    "alpha": 0.0, "2d_box": dict(zip(("xmin", "ymin", "xmax", "ymax"), map(num, b2))),
+                    "3d_dimensions": {"h": num(h), "w": num(w), "l": num(l)},
+                    "3d_location": {"x": num(x + shift_x), "y": num(y), "z": num(z)}, "rotation": num(yaw),
+                })
+            return rows
+
         label_key = "label_virtuallidar_path" if key_style == "notes" else "label_lidar_std_path"
         camera_key = "label_camera_path" if key_style == "notes" else "label_camera_std_path"
-        _write_json(root / rel[label_key], labels)
-        _write_json(root / rel[camera_key], labels)
+        _write_json(root / rel[label_key], labels(VIRTUALLIDAR_SHIFT_M))
+        _write_json(root / rel[camera_key], labels(0.0))
         _write_jpeg(root / rel["image_path"], frame.image_bgr)
     _write_json(root / "data_info.json", infos)
     _write_json(root / "split.json", {"train": [f.frame_id for f in frames[:2]], "val": [frames[2].frame_id]})
@@ -208,7 +222,7 @@ def write_rope3d(root: Path, frames: list[TruthFrame] | None = None, image_dir: 
             ry = rope3d_ry(yaw, T)
             alpha = ry - math.atan2(bottom[0], bottom[2])
             values = [obj.truncation, obj.occluded, alpha, *b2, h, w, l, *bottom, ry]
-            lines.append(" ".join([obj.raw_type.lower()] + [repr(float(v)) for v in values]))
+            lines.append(" ".join([obj.rope3d_type or obj.raw_type.lower()] + [repr(float(v)) for v in values]))
         for sub, text in (
             ("label_2", "\n".join(lines) + "\n"),
             ("calib", "P2: " + " ".join(repr(float(v)) for v in np.hstack([K, np.zeros((3, 1))]).ravel()) + "\n"),

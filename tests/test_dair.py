@@ -9,14 +9,19 @@ import numpy as np
 import pytest
 import torch
 
-from fixtures_datasets import IMAGE_H, IMAGE_W, K, dair_lidar_box, write_dair
+from fixtures_datasets import IMAGE_H, IMAGE_W, VIRTUALLIDAR_SHIFT_M, K, dair_lidar_box, write_dair
 from reco.data.dair import DairV2XI, ego_from_lidar
 from reco.data.errors import DatasetError
 from reco.geometry import camera_height_and_depression, project
 from reco.sample import CLASSES, Sample
 
-MERGED = [["Car", "Car", "Pedestrian", "Cyclist"], ["Car", "Car", "Cyclist", "Cyclist"], ["Car"]]
-KEPT_MERGED = [[0, 1, 2, 4], [0, 1, 2, 3], [1]]  # indices of the truth objects that survive
+# BEVHeight's classes (the default): Tricyclist, Motorcyclist and Barrowlist are Cyclists; the zero-size
+# Motorcyclist of frame 2 (object 3) is dropped.
+MERGED = [["Car", "Car", "Pedestrian", "Cyclist"], ["Car", "Car", "Cyclist", "Cyclist"], ["Car", "Cyclist"]]
+KEPT_MERGED = [[0, 1, 2, 4], [0, 1, 2, 3], [1, 2]]  # indices of the truth objects that survive
+# DAIR-V2X's own evaluation: Tricyclist, Motorcyclist and Barrowlist are left out.
+OFFICIAL = [["Car", "Car", "Pedestrian"], ["Car", "Car", "Cyclist"], ["Car"]]
+KEPT_OFFICIAL = [[0, 1, 2], [0, 1, 2], [1]]
 SPLIT = [["Car", "Big Vehicle", "Pedestrian"], ["Car", "Big Vehicle", "Cyclist"], ["Car"]]
 KEPT_SPLIT = [[0, 1, 2], [0, 1, 2], [1]]
 
@@ -87,6 +92,49 @@ def test_unmerged_classes_split_vehicles(dair):
         np.testing.assert_allclose(sample.boxes_3d[:, :3], [frame.objects[i].box[:3] for i in kept], atol=1e-9)
 
 
+def test_official_protocol_leaves_out_tricyclists_motorcyclists_and_barrowlists(dair):
+    root, truth = dair
+    for sample, frame, classes, kept in zip(DairV2XI(root, protocol="official"), truth, OFFICIAL, KEPT_OFFICIAL):
+        assert list(sample.classes) == classes
+        np.testing.assert_allclose(sample.boxes_3d[:, :3], [frame.objects[i].box[:3] for i in kept], atol=1e-9)
+    with pytest.raises(ValueError, match="protocol must be one of"):
+        DairV2XI(root, protocol="kitti")
+
+
+def test_zero_size_rows_are_dropped(dair):
+    root, truth = dair
+    assert not truth[2].objects[3].box[3:6].any()  # the fixture's zero-size Motorcyclist ...
+    for protocol in ("bevheight", "official"):
+        sample = DairV2XI(root, protocol=protocol)[2]
+        assert (sample.boxes_3d[:, 3:6] > 0).all()  # ... is in no protocol's output
+
+
+def test_camera_labels_by_default_virtual_lidar_labels_on_request(tmp_path):
+    for key_style in ("notes", "release"):
+        root = tmp_path / key_style
+        truth = write_dair(root, key_style=key_style)
+        frame = truth[0]
+        camera = DairV2XI(root, frame="lidar")[0]  # label/camera: where the image shows the objects
+        want = np.array([dair_lidar_box(frame.objects[i], frame.ego_from_lidar) for i in KEPT_MERGED[0]])
+        np.testing.assert_allclose(camera.boxes_3d, want, atol=1e-12)
+        lidar = DairV2XI(root, frame="lidar", labels="virtuallidar")[0]  # timed to the point cloud
+        np.testing.assert_allclose(lidar.boxes_3d[:, 0], want[:, 0] + VIRTUALLIDAR_SHIFT_M, atol=1e-12)
+        np.testing.assert_allclose(lidar.boxes_3d[:, 1:], want[:, 1:], atol=1e-12)
+    with pytest.raises(ValueError, match="labels must be one of"):
+        DairV2XI(root, labels="lidar")
+
+
+def test_split_ids_missing_from_data_info_raise_unless_skipped_as_the_official_loader_does(tmp_path):
+    truth = write_dair(tmp_path)
+    split = tmp_path / "split.json"
+    split.write_text(json.dumps({"train": [truth[0].frame_id, "999999", truth[1].frame_id], "val": []}))
+    with pytest.raises(DatasetError, match=r"split\.json.*999999"):
+        DairV2XI(tmp_path, split="train", split_file=split)
+    ds = DairV2XI(tmp_path, split="train", split_file=split, skip_missing_ids=True)
+    assert ds.frame_ids == [truth[0].frame_id, truth[1].frame_id] and ds.skipped_ids == ["999999"]
+    assert DairV2XI(tmp_path).skipped_ids == []
+
+
 def test_splits_and_release_key_names(tmp_path):
     truth = write_dair(tmp_path, key_style="release")
     train = DairV2XI(tmp_path, split="train", split_file=tmp_path / "split.json")
@@ -126,7 +174,7 @@ def _raises_naming(path, match, load):
 def test_missing_files(dair):
     root, truth = dair
     fid = truth[0].frame_id
-    for rel in (f"label/virtuallidar/{fid}.json", f"calib/camera_intrinsic/{fid}.json", f"image/{fid}.jpg"):
+    for rel in (f"label/camera/{fid}.json", f"calib/camera_intrinsic/{fid}.json", f"image/{fid}.jpg"):
         (root / rel).unlink()
         _raises_naming(root / rel, "missing", lambda: DairV2XI(root)[0])
         write_dair(root)
@@ -136,7 +184,7 @@ def test_missing_files(dair):
 
 def test_malformed_json(dair):
     root, truth = dair
-    path = root / f"label/virtuallidar/{truth[0].frame_id}.json"
+    path = root / f"label/camera/{truth[0].frame_id}.json"
     path.write_text(path.read_text()[:-20])
     _raises_naming(path, "malformed JSON", lambda: DairV2XI(root)[0])
     (root / "data_info.json").write_text("[{")
@@ -146,7 +194,7 @@ def test_malformed_json(dair):
 def test_bad_fields(dair):
     root, truth = dair
     fid = truth[0].frame_id
-    label = root / f"label/virtuallidar/{fid}.json"
+    label = root / f"label/camera/{fid}.json"
     intrinsic = root / f"calib/camera_intrinsic/{fid}.json"
     extrinsic = root / f"calib/virtuallidar_to_camera/{fid}.json"
     info = root / "data_info.json"
@@ -167,9 +215,12 @@ def test_bad_fields(dair):
         write_dair(root)  # restore
     _edit_json(info, lambda frames: frames[2].pop("calib_virtuallidar_to_camera_path"))
     _raises_naming(info, "frame 2: missing key 'calib_virtuallidar_to_camera_path'", lambda: DairV2XI(root))
-    _edit_json(info, lambda frames: frames[0].pop("label_virtuallidar_path"))
-    _raises_naming(info, "frame 0: missing key 'label_virtuallidar_path' \\(or 'label_lidar_std_path'\\)",
+    _edit_json(info, lambda frames: frames[0].pop("label_camera_path"))
+    _raises_naming(info, "frame 0: missing key 'label_camera_std_path' \\(or 'label_camera_path'\\)",
                    lambda: DairV2XI(root))
+    _edit_json(info, lambda frames: frames[0].pop("label_virtuallidar_path"))
+    _raises_naming(info, "frame 0: missing key 'label_lidar_std_path' \\(or 'label_virtuallidar_path'\\)",
+                   lambda: DairV2XI(root, labels="virtuallidar"))
 
 
 def test_error_is_a_value_error_and_picklable():

@@ -15,7 +15,11 @@ from reco.geometry import camera_height_and_depression, project
 from reco.sample import CLASSES, Sample
 
 MERGED = [["Car", "Big Vehicle", "Pedestrian", "Cyclist"], ["Car", "Big Vehicle", "Cyclist", "Cyclist"], ["Car"]]
-KEPT_MERGED = [[0, 1, 2, 4], [0, 1, 2, 3], [1]]
+KEPT_MERGED = [[0, 1, 2, 4], [0, 1, 2, 3], [1]]  # BEVHeight's (default): barrow and the zero-size row dropped
+# Rope3D's devkit: barrow is a Pedestrian (frame 2, object 2); the zero-size motorcyclist is still dropped.
+OFFICIAL = [["Car", "Big Vehicle", "Pedestrian", "Cyclist"], ["Car", "Big Vehicle", "Cyclist", "Cyclist"],
+            ["Car", "Pedestrian"]]
+KEPT_OFFICIAL = [[0, 1, 2, 4], [0, 1, 2, 3], [1, 2]]
 SPLIT = [["Car", "Big Vehicle", "Pedestrian"], ["Car", "Big Vehicle", "Cyclist"], ["Car"]]
 KEPT_SPLIT = [[0, 1, 2], [0, 1, 2], [1]]
 
@@ -47,12 +51,32 @@ def test_recovers_ego_frame_boxes_and_camera_height(rope):
         np.testing.assert_allclose(sample.boxes_3d[:, :6], want[:, :6], atol=1e-9)
         np.testing.assert_allclose(_angle_diff(sample.boxes_3d[:, 6], want[:, 6]), 0.0, atol=1e-9)
         np.testing.assert_allclose(sample.boxes_2d, frame.boxes_2d()[kept], atol=1e-9)
-        np.testing.assert_allclose(sample.truncation, [min(frame.objects[i].truncation, 1.0) for i in kept])
+        np.testing.assert_array_equal(sample.truncation, 0.0)  # BEVHeight writes truncation 0 for every object
         np.testing.assert_array_equal(sample.occlusion, [frame.objects[i].occluded for i in kept])
         assert sample.image.shape == (IMAGE_H, IMAGE_W, 3) and sample.image.dtype == np.uint8
         b, g, r = frame.image_bgr
         np.testing.assert_allclose(sample.image.reshape(-1, 3).mean(0), [r, g, b], atol=3)
-    assert ds[0].truncation.max() == 1.0  # the tricyclist stores 1.7: clipped
+
+
+def test_official_protocol_maps_barrow_to_pedestrian_and_keeps_truncation(rope):
+    root, truth = rope
+    for sample, frame, classes, kept in zip(Rope3D(root, protocol="official"), truth, OFFICIAL, KEPT_OFFICIAL):
+        assert list(sample.classes) == classes
+        np.testing.assert_allclose(sample.boxes_3d[:, :3], [frame.objects[i].box[:3] for i in kept], atol=1e-9)
+        # The stored number clipped to [0, 1]: the truck's 0.25 stays, the tricyclist's 1.7 becomes 1.
+        np.testing.assert_allclose(sample.truncation, [min(frame.objects[i].truncation, 1.0) for i in kept])
+    assert Rope3D(root, protocol="official")[0].truncation.max() == 1.0
+    with pytest.raises(ValueError, match="protocol must be one of"):
+        Rope3D(root, protocol="kitti")
+
+
+def test_zero_size_rows_are_dropped(rope):
+    root, truth = rope
+    label = (root / "label_2" / f"{truth[2].frame_id}.txt").read_text()
+    assert any(line.startswith("motorcyclist") and line.split()[8:11] == ["0.0"] * 3 for line in label.splitlines())
+    for protocol in ("bevheight", "official"):
+        sample = Rope3D(root, protocol=protocol)[2]
+        assert "Cyclist" not in list(sample.classes) and (sample.boxes_3d[:, 3:6] > 0).all()
 
 
 def test_box_centres_project_inside_2d_boxes(rope):

@@ -6,7 +6,16 @@ On-disk layout (paths in ``data_info.json`` are relative to the root)::
     image/{id}.jpg
     calib/camera_intrinsic/{id}.json       cam_K: 9 numbers, row-major 3x3
     calib/virtuallidar_to_camera/{id}.json rotation: 3x3, translation: 3x1 (virtual LiDAR -> camera)
-    label/virtuallidar/{id}.json           list of objects, 3d_location = box centre in the virtual-LiDAR frame
+    label/camera/{id}.json                 list of objects annotated on the image (read by default)
+    label/virtuallidar/{id}.json           the same objects annotated on the point cloud (``labels="virtuallidar"``)
+
+Labels (``labels``). Both label folders hold box centres in the virtual-LiDAR frame. ``"camera"`` (default)
+reads ``label/camera`` (``data_info.json`` key ``label_camera_std_path``, the release's name, or
+``label_camera_path``): these are timed to the image, as DAIR-V2X's image configs (``--label-type camera``),
+its image visualiser and BEVHeight read them. ``"virtuallidar"`` reads ``label/virtuallidar``
+(``label_lidar_std_path`` or ``label_virtuallidar_path``), timed to the point cloud: moving objects can be
+frames away from where the image shows them. Rows whose dimensions are all zero are dropped (as every
+reference does): they are no box.
 
 Frames. The virtual-LiDAR frame is ground-aligned (z up, ground at z = 0) but its origin and heading are
 arbitrary. With ``frame="ego"`` (default) the loader re-expresses everything in the project's ego frame by a
@@ -16,17 +25,25 @@ camera's optical centre, and the frame turns about z so that +x is the optical a
 ``yaw_ego = yaw_lidar - heading`` with ``heading`` the optical axis' direction in the virtual-LiDAR frame.
 ``frame="lidar"`` keeps the raw virtual-LiDAR frame (``T_nominal = T_lidar_to_cam``).
 
-Classes (``merge_classes``):
-    * ``True`` (DAIR's usual evaluation): Car <- Car, Truck, Van, Bus; Cyclist <- Cyclist, Tricyclist,
-      Motorcyclist, Barrowlist; Pedestrian. Everything else (TrafficCone, ...) is dropped.
-    * ``False`` (vehicles split, as close to the raw types as :data:`reco.sample.CLASSES` allows):
+Classes (``protocol`` with ``merge_classes=True``):
+    * ``"bevheight"`` (default; BEVHeight's converter, whose numbers the RECO paper and its peers report):
+      Car <- Car, Truck, Van, Bus; Cyclist <- Cyclist, Tricyclist, Motorcyclist, Barrowlist; Pedestrian.
+    * ``"official"`` (DAIR-V2X's own evaluation): Car <- Car, Truck, Van, Bus; Pedestrian; Cyclist <- Cyclist
+      only: Tricyclist, Motorcyclist and Barrowlist are left out of the evaluation, so they are dropped.
+    Everything else (TrafficCone, ...) is dropped.
+    With ``merge_classes=False`` (either protocol; vehicles split, as close to the raw types as :data:`reco.sample.CLASSES` allows):
       Car <- Car, Van; "Big Vehicle" <- Truck, Bus; Pedestrian; Cyclist <- Cyclist only. Tricyclist,
       Motorcyclist and Barrowlist have no project class of their own and are dropped, as is TrafficCone.
     Type names are matched case-insensitively.
 
-Truncation: DAIR stores an integer ``truncated_state`` (0 none, 1 horizontal, 2 vertical); 1 and 2 map to
+Truncation (both protocols): DAIR stores an integer ``truncated_state`` (0 none, 1 horizontal, 2 vertical); 1 and 2 map to
 ``truncation = 1.0`` so that every truncated object is ignored at every difficulty, 0 maps to 0.0.
 Occlusion is ``occluded_state`` (0, 1, 2).
+
+Split ids missing from ``data_info.json`` raise ``DatasetError`` by default: a split that silently loses
+frames changes every AP computed on it. DAIR-V2X's own loader keeps the frames of ``data_info.json`` that
+are in the split, i.e. skips such ids; ``skip_missing_ids=True`` does the same and lists them in
+``DairV2XI.skipped_ids`` so that the caller can report them.
 """
 
 from __future__ import annotations
@@ -43,7 +60,10 @@ from reco.sample import Sample
 __all__ = [
     "DairV2XI",
     "DAIR_CLASS_MAP_MERGED",
+    "DAIR_CLASS_MAP_OFFICIAL",
     "DAIR_CLASS_MAP_SPLIT",
+    "LABEL_SOURCES",
+    "PROTOCOLS",
     "read_intrinsics",
     "read_lidar_to_camera",
     "read_labels",
@@ -57,6 +77,12 @@ DAIR_CLASS_MAP_MERGED: dict[str, str] = {
     "pedestrian": "Pedestrian",
     "cyclist": "Cyclist", "tricyclist": "Cyclist", "motorcyclist": "Cyclist", "barrowlist": "Cyclist",
 }
+#: Raw DAIR type (lower case) -> project class, DAIR-V2X's own evaluation (``protocol="official"``).
+DAIR_CLASS_MAP_OFFICIAL: dict[str, str] = {
+    "car": "Car", "truck": "Car", "van": "Car", "bus": "Car", "pedestrian": "Pedestrian", "cyclist": "Cyclist",
+}
+#: Class protocols: BEVHeight's (the paper's numbers) and DAIR-V2X's own evaluation.
+PROTOCOLS: tuple[str, ...] = ("bevheight", "official")
 #: Raw DAIR type (lower case) -> project class with ``merge_classes=False``.
 DAIR_CLASS_MAP_SPLIT: dict[str, str] = {
     "car": "Car", "van": "Car", "truck": "Big Vehicle", "bus": "Big Vehicle",
@@ -67,7 +93,13 @@ DAIR_CLASS_MAP_SPLIT: dict[str, str] = {
 _IMAGE_KEY = "image_path"
 _INTRINSIC_KEY = "calib_camera_intrinsic_path"
 _EXTRINSIC_KEY = "calib_virtuallidar_to_camera_path"
-_LABEL_KEYS = ("label_virtuallidar_path", "label_lidar_std_path")
+#: Label folder -> its ``data_info.json`` keys, the release's (``*_std_path``) first.
+_LABEL_KEYS: dict[str, tuple[str, str]] = {
+    "camera": ("label_camera_std_path", "label_camera_path"),
+    "virtuallidar": ("label_lidar_std_path", "label_virtuallidar_path"),
+}
+#: Label sources: ``label/camera`` (timed to the image, default) or ``label/virtuallidar``.
+LABEL_SOURCES: tuple[str, ...] = tuple(_LABEL_KEYS)
 _TIMESTAMP_KEY = "image_timestamp"  # microseconds, as a string or number
 
 
@@ -99,18 +131,27 @@ def read_lidar_to_camera(path: Path) -> np.ndarray:
     return T
 
 
-def read_labels(path: Path, merge_classes: bool = True) -> dict[str, np.ndarray]:
-    """Objects of a DAIR ``label/virtuallidar`` JSON, in the virtual-LiDAR frame.
+def _class_map(merge_classes: bool, protocol: str) -> dict[str, str]:
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+    if not merge_classes:
+        return DAIR_CLASS_MAP_SPLIT
+    return DAIR_CLASS_MAP_MERGED if protocol == "bevheight" else DAIR_CLASS_MAP_OFFICIAL
+
+
+def read_labels(path: Path, merge_classes: bool = True, protocol: str = "bevheight") -> dict[str, np.ndarray]:
+    """Objects of a DAIR ``label/camera`` or ``label/virtuallidar`` JSON, in the virtual-LiDAR frame.
 
     Returns:
         dict with ``boxes_3d`` (N, 7) ``x, y, z, w, h, l, yaw`` (centre in metres, yaw about z in radians),
         ``classes`` (N,), ``boxes_2d`` (N, 4) pixels, ``truncation`` (N,) in {0, 1}, ``occlusion`` (N,).
-        Objects whose type has no project class are dropped (see the module docstring).
+        Objects whose type has no project class under ``merge_classes`` / ``protocol`` and rows whose
+        dimensions are all zero are dropped (see the module docstring).
     """
+    class_map = _class_map(merge_classes, protocol)
     objects = load_json(path, "label JSON")
     if not isinstance(objects, list):
         raise DatasetError(path, f"label JSON must be a list of objects, got {type(objects).__name__}")
-    class_map = DAIR_CLASS_MAP_MERGED if merge_classes else DAIR_CLASS_MAP_SPLIT
     rows: list[tuple] = []
     for index, obj in enumerate(objects):
         where = f"object {index}"
@@ -137,6 +178,8 @@ def read_labels(path: Path, merge_classes: bool = True) -> dict[str, np.ndarray]
         if truncated not in (0, 1, 2) or occluded not in (0, 1, 2):
             raise DatasetError(path, f"{where}: truncated_state and occluded_state must be 0, 1 or 2, "
                                      f"got {truncated} and {occluded}")
+        if box_3d[3] == box_3d[4] == box_3d[5] == 0.0:  # a zero-size row: no box (dropped by every reference)
+            continue
         rows.append((box_3d, cls, box_2d, 1.0 if truncated else 0.0, occluded))
     return {
         "boxes_3d": np.array([r[0] for r in rows], dtype=np.float64).reshape(-1, 7),
@@ -209,6 +252,10 @@ class DairV2XI:
             or a plain list of ids (JSON list or text, one per line) used with ``split=None``.
         merge_classes: class mapping, see :data:`DAIR_CLASS_MAP_MERGED` and :data:`DAIR_CLASS_MAP_SPLIT`.
         frame: "ego" (project ego frame) or "lidar" (raw virtual-LiDAR frame).
+        labels: "camera" (``label/camera``, timed to the image; default) or "virtuallidar".
+        protocol: class rules, "bevheight" (default, the paper's) or "official" (DAIR-V2X's evaluation).
+        skip_missing_ids: skip split ids that ``data_info.json`` lacks, as DAIR-V2X's loader does (listed in
+            ``skipped_ids``), instead of raising ``DatasetError``.
 
     Each sample has ``sample_id`` = frame id (image file stem), ``camera = "dair"``, ``timestamp_s`` from
     ``image_timestamp`` (microseconds) when present else 0, and ``offset_true = None``. ``data_info.json``
@@ -224,9 +271,19 @@ class DairV2XI:
         split_file: str | Path | None = None,
         merge_classes: bool = True,
         frame: str = "ego",
+        labels: str = "camera",
+        protocol: str = "bevheight",
+        skip_missing_ids: bool = False,
     ) -> None:
         if frame not in ("ego", "lidar"):
             raise ValueError(f"frame must be 'ego' or 'lidar', got {frame!r}")
+        if labels not in LABEL_SOURCES:
+            raise ValueError(f"labels must be one of {LABEL_SOURCES}, got {labels!r}")
+        _class_map(merge_classes, protocol)  # validates protocol
+        self.labels = labels
+        self.protocol = protocol
+        #: Split ids not in ``data_info.json`` that were skipped (``skip_missing_ids=True``), in split order.
+        self.skipped_ids: list[str] = []
         if split not in (None, "train", "val"):
             raise ValueError(f"split must be None, 'train' or 'val', got {split!r}")
         if split is not None and split_file is None:
@@ -243,7 +300,10 @@ class DairV2XI:
             wanted = _read_split_ids(Path(split_file), split)
             by_id = {f["id"]: f for f in self._frames}
             missing = [i for i in wanted if i not in by_id]
-            if missing:
+            if missing and skip_missing_ids:
+                self.skipped_ids = missing
+                wanted = [i for i in wanted if i in by_id]
+            elif missing:
                 raise DatasetError(split_file, f"{len(missing)} frame id(s) of split {split!r} are not in "
                                                f"{info_path}, e.g. {missing[:3]}")
             self._frames = [by_id[i] for i in wanted]
@@ -253,9 +313,10 @@ class DairV2XI:
         paths = {}
         for name, key in (("image", _IMAGE_KEY), ("intrinsic", _INTRINSIC_KEY), ("extrinsic", _EXTRINSIC_KEY)):
             paths[name] = get_key(info, key, info_path, where)
-        label_key = next((k for k in _LABEL_KEYS if k in info), None)
+        keys = _LABEL_KEYS[self.labels]
+        label_key = next((k for k in keys if k in info), None)
         if label_key is None:
-            raise DatasetError(info_path, f"{where}: missing key '{_LABEL_KEYS[0]}' (or '{_LABEL_KEYS[1]}')")
+            raise DatasetError(info_path, f"{where}: missing key '{keys[0]}' (or '{keys[1]}')")
         paths["label"] = info[label_key]
         for name, value in paths.items():
             if not isinstance(value, str) or not value:
@@ -282,7 +343,7 @@ class DairV2XI:
         frame = self._frames[index]  # IndexError for an index out of range, as for a list
         K = read_intrinsics(frame["intrinsic"])
         T = read_lidar_to_camera(frame["extrinsic"])
-        labels = read_labels(frame["label"], self.merge_classes)
+        labels = read_labels(frame["label"], self.merge_classes, self.protocol)
         if self.frame == "ego":
             try:
                 E = ego_from_lidar(T)

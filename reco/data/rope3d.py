@@ -20,15 +20,24 @@ the heading direction in the camera frame is therefore ``R_tilt @ (cos ry, 0, -s
 ``(cos ry, 0, -sin ry)`` for a camera whose y axis is perpendicular to the ground). The ego box centre is
 the bottom centre raised by h/2 along ego z, and yaw is the heading's angle in the ego x-y plane.
 
-Classes (``merge_classes``):
-    * ``True`` (Rope3D's evaluation classes): Car <- car, van; "Big Vehicle" <- truck, bus; Pedestrian <-
-      pedestrian; Cyclist <- cyclist, tricyclist, motorcyclist. trafficcone and everything else are dropped.
-    * ``False`` (vehicles split, no renaming of two- and three-wheelers, as the DAIR loader's
+Protocols (``protocol``), where the references differ:
+    * ``"bevheight"`` (default; BEVHeight's ``rope2kitti`` converter, whose numbers the RECO paper and its
+      peers report): classes (``merge_classes=True``) Car <- car, van; "Big Vehicle" <- truck, bus;
+      Pedestrian <- pedestrian; Cyclist <- cyclist, tricyclist, motorcyclist; barrow, trafficcone and
+      everything else dropped. Truncation is set to 0 for every object (the converter writes 0), so no
+      object is ignored for truncation.
+    * ``"official"`` (Rope3D's devkit): the same classes except barrow -> Pedestrian. Truncation is the
+      stored number clipped to [0, 1]: Rope3D stores truncation levels, so every truncated object is
+      ignored at every difficulty (all limits are <= 0.5).
+    Rows whose dimensions are all zero (present in real files, e.g. a motorcyclist ``0 0 0``) are dropped
+    under both protocols, as every reference does: they are no box.
+
+Classes with ``merge_classes=False`` (either protocol; vehicles split, no renaming of two- and three-wheelers, as the DAIR loader's
       ``merge_classes=False``): Car <- car, van; "Big Vehicle" <- truck, bus; Pedestrian; Cyclist <- cyclist
       only; tricyclist and motorcyclist are dropped.
     Type names are matched case-insensitively.
 
-Truncation is the stored number clipped to [0, 1]; occlusion is ``int(occ)``.
+Occlusion is ``int(occ)``.
 """
 
 from __future__ import annotations
@@ -44,6 +53,8 @@ from reco.sample import Sample
 __all__ = [
     "Rope3D",
     "ROPE3D_CLASS_MAP_MERGED",
+    "ROPE3D_CLASS_MAP_OFFICIAL",
+    "PROTOCOLS",
     "ROPE3D_CLASS_MAP_SPLIT",
     "IMAGE_DIRS",
     "IMAGE_EXTENSIONS",
@@ -60,6 +71,10 @@ ROPE3D_CLASS_MAP_MERGED: dict[str, str] = {
     "car": "Car", "van": "Car", "truck": "Big Vehicle", "bus": "Big Vehicle", "pedestrian": "Pedestrian",
     "cyclist": "Cyclist", "tricyclist": "Cyclist", "motorcyclist": "Cyclist",
 }
+#: Raw Rope3D type (lower case) -> project class, Rope3D devkit's classes (``protocol="official"``).
+ROPE3D_CLASS_MAP_OFFICIAL: dict[str, str] = {**ROPE3D_CLASS_MAP_MERGED, "barrow": "Pedestrian"}
+#: Protocols: BEVHeight's converter (the paper's numbers) and Rope3D's devkit.
+PROTOCOLS: tuple[str, ...] = ("bevheight", "official")
 #: Raw Rope3D type (lower case) -> project class with ``merge_classes=False``.
 ROPE3D_CLASS_MAP_SPLIT: dict[str, str] = {
     "car": "Car", "van": "Car", "truck": "Big Vehicle", "bus": "Big Vehicle", "pedestrian": "Pedestrian",
@@ -156,15 +171,21 @@ def tilt_rotation(normal_up_cam: np.ndarray) -> np.ndarray:
     return np.eye(3) + vx + vx @ vx / (1.0 + cos)
 
 
-def read_labels(path: Path, merge_classes: bool = True) -> dict[str, np.ndarray]:
+def read_labels(path: Path, merge_classes: bool = True, protocol: str = "bevheight") -> dict[str, np.ndarray]:
     """Objects of a Rope3D ``label_2`` file, in the camera frame.
 
     Returns:
-        dict with ``classes`` (N,), ``truncation`` (N,) in [0, 1], ``occlusion`` (N,), ``boxes_2d`` (N, 4)
-        pixels, ``dims_hwl`` (N, 3) metres, ``bottom_cam`` (N, 3) bottom centres (camera frame, metres) and
-        ``ry`` (N,) radians. Objects whose type has no project class are dropped (see the module docstring).
+        dict with ``classes`` (N,), ``truncation`` (N,) in [0, 1] (all 0 under ``"bevheight"``),
+        ``occlusion`` (N,), ``boxes_2d`` (N, 4) pixels, ``dims_hwl`` (N, 3) metres, ``bottom_cam`` (N, 3)
+        bottom centres (camera frame, metres) and ``ry`` (N,) radians. Objects whose type has no project
+        class and zero-size rows are dropped (see the module docstring).
     """
-    class_map = ROPE3D_CLASS_MAP_MERGED if merge_classes else ROPE3D_CLASS_MAP_SPLIT
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+    if not merge_classes:
+        class_map = ROPE3D_CLASS_MAP_SPLIT
+    else:
+        class_map = ROPE3D_CLASS_MAP_MERGED if protocol == "bevheight" else ROPE3D_CLASS_MAP_OFFICIAL
     classes, values = [], []
     for number, line in enumerate(read_lines(path, "label file"), start=1):
         if not line:
@@ -175,13 +196,13 @@ def read_labels(path: Path, merge_classes: bool = True) -> dict[str, np.ndarray]
                                      f"(type trunc occ alpha x1 y1 x2 y2 h w l x y z ry), got {len(fields)}")
         row = _numbers(fields[1:], path, f"line {number}")  # checked before the class filter: no silent garbage
         cls = class_map.get(fields[0].lower())
-        if cls is not None:
+        if cls is not None and np.any(row[7:10] != 0.0):  # h w l all zero: no box
             classes.append(cls)
             values.append(row)
     table = np.array(values, dtype=np.float64).reshape(-1, _LABEL_COLUMNS - 1)
     return {
         "classes": np.array(classes, dtype=object).reshape(-1),
-        "truncation": np.clip(table[:, 0], 0.0, 1.0),
+        "truncation": np.clip(table[:, 0], 0.0, 1.0) if protocol == "official" else np.zeros(len(table)),
         "occlusion": table[:, 1].astype(np.int64),
         "boxes_2d": table[:, 3:7].copy(),
         "dims_hwl": table[:, 7:10].copy(),
@@ -217,6 +238,8 @@ class Rope3D:
         root: folder holding ``label_2``, ``calib``, ``denorm`` and ``image_2`` (or ``image``).
         split_file: text file with one frame id per line; None: every ``label_2/*.txt``, sorted.
         merge_classes: class mapping, see :data:`ROPE3D_CLASS_MAP_MERGED` and :data:`ROPE3D_CLASS_MAP_SPLIT`.
+        protocol: "bevheight" (default, the paper's) or "official" (Rope3D's devkit): classes and truncation,
+            see the module docstring.
 
     Each sample has ``sample_id`` = frame id, ``camera = "rope3d"``, ``timestamp_s = 0`` and ``offset_true = None``.
     Per-frame files are read (and checked) by ``__getitem__``.
@@ -224,9 +247,13 @@ class Rope3D:
 
     camera = "rope3d"
 
-    def __init__(self, root: str | Path, split_file: str | Path | None = None, merge_classes: bool = True) -> None:
+    def __init__(self, root: str | Path, split_file: str | Path | None = None, merge_classes: bool = True,
+                 protocol: str = "bevheight") -> None:
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
         self.root = Path(root)
         self.merge_classes = bool(merge_classes)
+        self.protocol = protocol
         if split_file is not None:
             self._ids = _read_id_list(Path(split_file))
         else:
@@ -266,7 +293,7 @@ class Rope3D:
         if abs(np.linalg.det(K)) < 1e-12:
             raise DatasetError(calib_path, "P2[:, :3] (the intrinsics) is singular")
         plane = read_denorm(denorm_path)
-        labels = read_labels(self.root / "label_2" / f"{frame_id}.txt", self.merge_classes)
+        labels = read_labels(self.root / "label_2" / f"{frame_id}.txt", self.merge_classes, self.protocol)
         # A non-zero 4th column of P2 = K @ [I | s] shifts the image camera by s from the label/denorm camera:
         # express plane and boxes in the image camera so that the ego origin lies below its optical centre.
         shift = np.linalg.solve(K, P2[:, 3])
