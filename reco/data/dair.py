@@ -31,13 +31,14 @@ Classes (``protocol`` with ``merge_classes=True``):
     * ``"official"`` (DAIR-V2X's own evaluation): Car <- Car, Truck, Van, Bus; Pedestrian; Cyclist <- Cyclist
       only: Tricyclist, Motorcyclist and Barrowlist are left out of the evaluation, so they are dropped.
     Everything else (TrafficCone, ...) is dropped.
-    With ``merge_classes=False`` (either protocol; vehicles split, as close to the raw types as :data:`reco.sample.CLASSES` allows):
+    With ``merge_classes=False`` (either protocol; vehicles split, as close to the raw types as
+    :data:`reco.sample.CLASSES` allows):
       Car <- Car, Van; "Big Vehicle" <- Truck, Bus; Pedestrian; Cyclist <- Cyclist only. Tricyclist,
       Motorcyclist and Barrowlist have no project class of their own and are dropped, as is TrafficCone.
     Type names are matched case-insensitively.
 
-Truncation (both protocols): DAIR stores an integer ``truncated_state`` (0 none, 1 horizontal, 2 vertical); 1 and 2 map to
-``truncation = 1.0`` so that every truncated object is ignored at every difficulty, 0 maps to 0.0.
+Truncation (both protocols): DAIR stores an integer ``truncated_state`` (0 none, 1 horizontal,
+2 vertical); 1 and 2 map to ``truncation = 1.0`` so that every truncated object is ignored at every difficulty, 0 maps to 0.0.
 Occlusion is ``occluded_state`` (0, 1, 2).
 
 Split ids missing from ``data_info.json`` raise ``DatasetError`` by default: a split that silently loses

@@ -27,15 +27,15 @@ Protocols (``protocol``), where the references differ:
       everything else dropped. Truncation is set to 0 for every object (the converter writes 0), so no
       object is ignored for truncation.
     * ``"official"`` (Rope3D's devkit): the same classes except barrow -> Pedestrian. Truncation is the
-      stored number clipped to [0, 1]: Rope3D stores truncation levels, so every truncated object is
-      ignored at every difficulty (all limits are <= 0.5).
+      stored number clipped to [0, 1] and compared with the difficulty limits (0.15 / 0.3 / 0.5), so an
+      object stored as truncated (>= 1) is ignored at every difficulty.
     Rows whose dimensions are all zero (present in real files, e.g. a motorcyclist ``0 0 0``) are dropped
     under both protocols, as every reference does: they are no box.
 
-Classes with ``merge_classes=False`` (either protocol; vehicles split, no renaming of two- and three-wheelers, as the DAIR loader's
-      ``merge_classes=False``): Car <- car, van; "Big Vehicle" <- truck, bus; Pedestrian; Cyclist <- cyclist
-      only; tricyclist and motorcyclist are dropped.
-    Type names are matched case-insensitively.
+Classes with ``merge_classes=False`` (either protocol; vehicles split, no renaming of two- and
+three-wheelers, as the DAIR loader's ``merge_classes=False``): Car <- car, van; "Big Vehicle" <- truck,
+bus; Pedestrian; Cyclist <- cyclist only; tricyclist, motorcyclist and barrow are dropped.
+Type names are matched case-insensitively.
 
 Occlusion is ``int(occ)``.
 """
