@@ -116,7 +116,7 @@ amplitude = 2.0
 
 @pytest.mark.slow
 def test_hostile_frame_ids_write_inside_out_only(tmp_path, tiny_checkpoint_480):
-    names = ["../../escaped-cam", "/abs/x", "a/b", "CON", "n" * 4000]
+    names = ["../../escaped-cam", "/abs/x", "a/b", "CON", "n" * 4000, "nul\x00byte"]
     text = _SCENARIO_HEAD + "".join(_STEPPING_CAMERA.format(name=json.dumps(f"cam{i}")) for i in range(len(names)))
     scenario = parse_scenario(text, "hostile.toml")
     # scenario files refuse such names; a stranger's recorder does not: rename the cameras behind the parser
@@ -185,3 +185,60 @@ def test_the_served_viewer_listens_on_loopback_only():
 def test_bind_without_serve_is_a_usage_error():
     result = CliRunner().invoke(main, ["replay", "--bind", "0.0.0.0", "--no-rerun"])
     assert result.exit_code != 0 and "--serve" in result.output
+
+
+def test_a_crafted_training_cache_runs_no_code(tmp_path):
+    import numpy as np
+
+    from reco.data.training import FrameCache
+
+    marker = tmp_path / "code-ran"
+    planted = tmp_path / "frames.npz"
+    np.savez(planted, counts=np.array([_RunsCode(marker)], dtype=object), images=np.zeros((1, 2, 2, 3), np.uint8))
+    with pytest.raises(ValueError):  # object arrays need allow_pickle, which the cache never gives
+        FrameCache.load(planted)
+    assert not marker.exists()
+    # the training path treats it as no cache at all: rendered again, and the planted file replaced
+    from reco.data.training import load_or_render
+    from reco.model.config import load_config
+
+    cfg = load_config("tiny")
+    frames = load_or_render(planted, cfg.data, 2, (64, 48), seed=0)
+    assert len(frames) == 2 and not marker.exists()
+    assert len(FrameCache.load(planted)) == 2
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.path.exists("/proc/net/tcp"), reason="reads the listening sockets from /proc/net")
+def test_replay_serve_listens_on_loopback_only_and_keeps_serving_after_the_replay(tmp_path, tiny_checkpoint):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from reco_monitor.rerun_server import RerunServerConfig
+
+    log = Path(__file__).resolve().parent.parent / "recordings" / "calm.mcap"
+    ports = {RerunServerConfig.grpc_port, RerunServerConfig.web_port}
+    if {p for _, p in _listening_sockets()} & ports:
+        pytest.skip(f"ports {sorted(ports)} are taken on this machine")
+    code = "from reco_monitor.cli import main; main()"
+    proc = subprocess.Popen([sys.executable, "-c", code, "replay", str(log), "--end", "2", "--out", str(tmp_path / "o"),
+                             "--checkpoint", str(tiny_checkpoint), "--serve", "-q"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline:  # until the replay has finished and the server still serves
+            line = proc.stdout.readline()
+            lines.append(line)
+            if "still serving" in line or proc.poll() is not None:
+                break
+        assert any("still serving http://127.0.0.1:" in line for line in lines), "".join(lines)
+        listening = {(a, p) for a, p in _listening_sockets() if p in ports}
+        assert {p for _, p in listening} == ports
+        assert all(a == "127.0.0.1" for a, _ in listening), listening
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+    assert not {p for _, p in _listening_sockets()} & ports  # the server ended with the command

@@ -19,6 +19,8 @@ rather than memorise one site.
 
 from __future__ import annotations
 
+import zipfile
+
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -135,10 +137,14 @@ def render_synthetic_frames(cfg: DataConfig, count: int, image_size: tuple[int, 
 
 def load_or_render(path: Path, cfg: DataConfig, count: int, image_size, seed: int, progress=None,
                    pose_spread: PerturbConfig | None = None) -> FrameCache:
-    """The cached frames at ``path`` if they match, else render them (and save them there)."""
+    """The cached frames at ``path`` if they match, else render them (and save them there). A cache that is
+    not one (damaged, or holding anything but plain arrays: it is never unpickled) is rendered again."""
     if path.exists():
-        cache = FrameCache.load(path)
-        if len(cache) == count and cache.images.shape[2] == image_size[0] and cache.images.shape[1] == image_size[1]:
+        try:
+            cache = FrameCache.load(path)
+        except (ValueError, KeyError, OSError, zipfile.BadZipFile, EOFError):
+            cache = None
+        if cache is not None and len(cache) == count and cache.images.shape[2] == image_size[0] and cache.images.shape[1] == image_size[1]:
             return cache
     cache = render_synthetic_frames(cfg, count, image_size, seed, progress, pose_spread)
     path.parent.mkdir(parents=True, exist_ok=True)
