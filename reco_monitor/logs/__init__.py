@@ -18,8 +18,8 @@ from reco_monitor.logs.reader import (
     LogFrame,
     LogReader,
     ReaderLimits,
-    open_log,
 )
+from reco_monitor.logs.sources import open_log
 from reco_monitor.logs.types import STATUS_BAD_DISTORTION, STATUS_UNKNOWN_DISTORTION_MODEL
 from reco_monitor.logs.writer import COMPRESSIONS, ENCODINGS, LogWriter
 
