@@ -462,7 +462,8 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
 
     from reco.model.checkpoint import CheckpointError
     from reco_monitor.logs import LogError
-    from reco_monitor.outputs import OutputError, plan_runs, reference_from_summary, replay_to_dir
+    from reco_monitor.outputs import (FolderLockedError, OutputError, OutputWriteError, plan_runs,
+                                      reference_from_summary, replay_to_dir)
     from reco_monitor.replay import load_replay_model
     from reco_monitor.logs.bags import is_bag_folder
     from reco_monitor.rerun_log import RerunSink
@@ -541,7 +542,7 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
         try:
             summary = replay_to_dir(path, out_dir, model, options, sink, path.stem, on_progress,
                                     resume=plan.state == "resume")
-        except LogError as exc:
+        except (LogError, FolderLockedError, OutputWriteError) as exc:  # OutputWriteError: e.g. a full disk
             raise UserError(str(exc)) from None
         except KeyboardInterrupt:
             click.echo(f"\ninterrupted: {out_dir} is marked incomplete (INCOMPLETE.json); run the same command "
@@ -717,7 +718,7 @@ def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_reru
                           engine=engine, workers=workers, address=address, per_camera=per_camera,
                           rerun=not no_rerun, on_job_done=on_job_done, threads=threads, overwrite=overwrite,
                           options=MonitorOptions(ReplayOptions(estimator=estimator), ego_frame=ego_frame))
-    except FleetError as exc:
+    except (FleetError, OSError) as exc:  # OSError: the fleet table could not be written (a full disk)
         raise UserError(str(exc)) from None
     _print_fleet(table)
     failed = int((table["status"] == "error").sum())

@@ -34,8 +34,12 @@ import dataclasses
 import json
 import logging
 import multiprocessing
+import os
+import shutil
+import signal
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sequence
@@ -45,16 +49,33 @@ import pandas as pd
 from reco_monitor.monitor import MonitorOptions
 from reco_monitor.names import unique_file_name
 from reco_monitor.rerun_log import RECORDING_FILE
+from reco_monitor.locks import FolderLockedError, folder_lock
 from reco_monitor.outputs import atomic_write, has_results
 from reco_monitor.replay import DISPLAY_NAMES
 
-__all__ = ["FleetError", "FleetJob", "JobResult", "ENGINES", "TABLE_COLUMNS", "SUMMARY_PARQUET", "SUMMARY_CSV",
+__all__ = ["FleetError", "FleetConfig", "FleetJob", "JobResult", "FAULT_KILL_WORKER_ENV", "ENGINES", "TABLE_COLUMNS", "SUMMARY_PARQUET", "SUMMARY_CSV",
            "RECORDING_FILE", "expand_inputs", "plan_jobs", "run_job", "run_fleet", "fleet_table"]
 
 ENGINES: tuple[str, ...] = ("local", "ray")
 SUMMARY_PARQUET = "fleet_summary.parquet"
 SUMMARY_CSV = "fleet_summary.csv"
 RAY_INSTALL_HINT = 'the ray engine needs Ray, which is not installed: pip install -e ".[fleet]"'
+#: Fault injection for the tests (never set in normal use): the path of a marker file. The first job of a
+#: local-pool worker to report progress while the marker does not exist creates it and SIGKILLs its own
+#: worker process, mid-log, as an out-of-memory kill would.
+FAULT_KILL_WORKER_ENV = "RECO_MONITOR_FAULT_KILL_WORKER"
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """How the fleet copes with lost workers."""
+
+    #: Times a job of the local engine is run again, in a fresh process pool, when its worker process died
+    #: under it (a SIGKILL, the OOM killer: ``BrokenProcessPool``). A dead worker breaks the whole pool, so
+    #: the jobs running or waiting beside it are run again too; a job's folder is emptied before its retry,
+    #: so its outputs are the retry's alone. A job that kills its worker every time fails after the retries,
+    #: with the jobs of the last pool it broke.
+    worker_retries: int = 1
 
 #: Columns of the fleet table, in order. One row per camera of each log (one row per failed job);
 #: ``persistent_<axis>`` is the persistent offset (degrees / metres) the drift tracker settled on.
@@ -218,10 +239,12 @@ def _rows(job: FleetJob, summary: dict, seconds: float, rrd: Path | None) -> lis
     return rows
 
 
-def run_job(model, job: FleetJob, options: MonitorOptions, rerun: bool = True) -> JobResult:
+def run_job(model, job: FleetJob, options: MonitorOptions, rerun: bool = True,
+            on_progress: Callable[[int, int | None], None] | None = None) -> JobResult:
     """Replay one job with a loaded ``model``; every error becomes the result's ``error`` (never raised).
 
-    Both engines run this in their workers; it is also the way to run one job in-process.
+    Both engines run this in their workers; it is also the way to run one job in-process. ``on_progress``:
+    as :func:`~reco_monitor.outputs.replay_to_dir`'s.
     """
     from reco_monitor.outputs import replay_to_dir
     from reco_monitor.rerun_log import RerunSink
@@ -232,7 +255,8 @@ def run_job(model, job: FleetJob, options: MonitorOptions, rerun: bool = True) -
     rrd = job.out_dir / RECORDING_FILE if rerun else None
     try:
         sink = RerunSink("rrd", path=rrd) if rrd is not None else None
-        summary = replay_to_dir(job.log, job.out_dir, model, _job_options(options, job), sink, job.recording_id)
+        summary = replay_to_dir(job.log, job.out_dir, model, _job_options(options, job), sink, job.recording_id,
+                                on_progress)
         seconds = time.perf_counter() - start
         return JobResult(job, _rows(job, summary, seconds, rrd), None, seconds)
     except Exception as exc:  # one bad log must not stop the fleet
@@ -265,7 +289,23 @@ class _Worker:
     def run(self, job: FleetJob, options: MonitorOptions, rerun: bool) -> JobResult:
         if self.error is not None:
             return JobResult(job, [_error_row(job, self.error)], self.error, fatal=True)
-        return run_job(self.model, job, options, rerun)
+        return run_job(self.model, job, options, rerun, _kill_once_hook())
+
+
+def _kill_once_hook() -> Callable[[int, int | None], None] | None:
+    """The :data:`FAULT_KILL_WORKER_ENV` fault injection as a progress callback (None when it is not set)."""
+    marker = os.environ.get(FAULT_KILL_WORKER_ENV)
+    if not marker:
+        return None
+
+    def kill_once(done: int, total: int | None) -> None:
+        try:
+            os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))  # once across all workers
+        except FileExistsError:
+            return
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    return kill_once
 
 
 # ----------------------------------------------------------------------------- engines
@@ -284,20 +324,37 @@ def _pool_run(job: FleetJob, options: MonitorOptions, rerun: bool) -> JobResult:
 
 
 def _run_local(jobs: list[FleetJob], checkpoint, variant, workers: int, threads: int, options: MonitorOptions,
-               rerun: bool) -> Iterator[JobResult]:
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_pool_init, initargs=(checkpoint, variant, threads))
-    try:
-        futures = {pool.submit(_pool_run, job, options, rerun): job for job in jobs}
-        for future in as_completed(futures):
-            try:
-                yield future.result()
-            except Exception as exc:  # the worker process died (BrokenProcessPool) or the result did not pickle
+               rerun: bool, retries: int = FleetConfig.worker_retries) -> Iterator[JobResult]:
+    """The jobs on a process pool; the jobs a dead worker took down with its pool run again in a fresh pool,
+    each at most ``retries`` times (see :class:`FleetConfig`), their folders emptied first."""
+    lost_times = {job: 0 for job in jobs}
+    todo = list(jobs)
+    while todo:
+        lost: set[FleetJob] = set()
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_pool_init, initargs=(checkpoint, variant, threads))
+        try:
+            futures = {pool.submit(_pool_run, job, options, rerun): job for job in todo}
+            for future in as_completed(futures):
                 job = futures[future]
-                error = f"worker failed: {_error_text(exc)}"
-                yield JobResult(job, [_error_row(job, error)], error)
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+                try:
+                    result = future.result()
+                except BrokenProcessPool as exc:  # a worker process died: every job not yet back is lost
+                    if lost_times[job] < retries:
+                        lost.add(job)
+                        continue
+                    error = f"worker failed: its worker process died {lost_times[job] + 1} time(s) ({_error_text(exc)})"
+                    result = JobResult(job, [_error_row(job, error)], error)
+                except Exception as exc:  # e.g. the result did not pickle
+                    error = f"worker failed: {_error_text(exc)}"
+                    result = JobResult(job, [_error_row(job, error)], error)
+                yield result
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)  # every worker gone: no writer is left in the folders
+        for job in lost:
+            lost_times[job] += 1
+            shutil.rmtree(job.out_dir, ignore_errors=True)  # a half-written run: the retry's outputs replace it
+        todo = [job for job in todo if job in lost]
 
 
 def _import_ray():
@@ -394,6 +451,7 @@ def run_fleet(
     *,
     threads: int = 1,
     overwrite: bool = False,
+    config: FleetConfig | None = None,
 ) -> pd.DataFrame:
     """Replay every log of ``inputs`` (files and folders of ``*.mcap``) into ``out_dir``; the fleet table.
 
@@ -407,10 +465,12 @@ def run_fleet(
         on_job_done: called in this process as each job finishes: ``(result, done, total)``.
         threads: torch threads per worker.
         overwrite: replace results already in the jobs' folders (else :class:`FleetError`).
+        config: retries of jobs whose worker died (:class:`FleetConfig`; None: its defaults).
 
     A job that fails (a log that cannot be read) is a row with ``status`` "error" and its ``error``; the other
     jobs run on. Raises :class:`FleetError` when nothing can run (no logs, results in the way, Ray missing, the
-    model cannot be loaded). Writes ``fleet_summary.parquet`` and ``fleet_summary.csv`` into ``out_dir``.
+    model cannot be loaded, another run writing into ``out_dir``). Writes ``fleet_summary.parquet`` and
+    ``fleet_summary.csv`` into ``out_dir``, whose lock (:mod:`reco_monitor.locks`) it holds while it runs.
     """
     if engine not in ENGINES:
         raise FleetError(f"unknown engine {engine!r}; use one of {', '.join(ENGINES)}")
@@ -432,6 +492,18 @@ def run_fleet(
             more = f" and {len(in_the_way) - 1} more" if len(in_the_way) > 1 else ""
             raise FleetError(f"{in_the_way[0]}{more}: already hold results; overwrite them or use another folder")
 
+    config = config if config is not None else FleetConfig()
+    try:
+        with folder_lock(out_dir):
+            return _run_jobs(jobs, out_dir, checkpoint, engine, address, workers, threads, rerun, options,
+                             on_job_done, config)
+    except FolderLockedError as exc:
+        raise FleetError(str(exc)) from None
+
+
+def _run_jobs(jobs: list[FleetJob], out_dir: Path, checkpoint, engine: str, address, workers: int, threads: int,
+              rerun: bool, options: MonitorOptions, on_job_done, config: FleetConfig) -> pd.DataFrame:
+    """:func:`run_fleet` once planned and its folder locked."""
     results: dict[FleetJob, JobResult] = {}
     total = len(jobs)
 
@@ -450,7 +522,7 @@ def run_fleet(
         n = min(workers, len(runnable))
         variant = options.replay.variant
         if engine == "local":
-            stream = _run_local(runnable, checkpoint, variant, n, threads, options, rerun)
+            stream = _run_local(runnable, checkpoint, variant, n, threads, options, rerun, config.worker_retries)
         else:
             stream = _run_ray(runnable, checkpoint, variant, n, threads, options, rerun, address)
         try:

@@ -10,6 +10,7 @@ original names to the files). ``summary.json`` is written last: a folder without
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -22,12 +23,13 @@ from typing import Callable
 import numpy as np
 
 from reco_monitor.frame_results import FrameResult, FrameResultStore
+from reco_monitor.locks import FolderLockedError, check_unlocked, folder_lock
 from reco_monitor.monitor import MonitorResult, summary_dict
 from reco_monitor.names import safe_file_names, unique_file_name
 
 __all__ = ["write_outputs", "atomic_write", "RESULT_FILES", "SUMMARY_FILE", "INCOMPLETE_FILE", "has_results",
            "is_incomplete", "replay_to_dir", "save_partial", "load_partial", "remove_partial", "OutputError",
-           "PlannedRun", "plan_runs", "reference_from_summary"]
+           "PlannedRun", "plan_runs", "reference_from_summary", "OutputWriteError", "FolderLockedError"]
 
 SUMMARY_FILE = "summary.json"
 #: Present while a run is in progress or after it was interrupted: the folder's results are not finished.
@@ -46,6 +48,15 @@ RESULT_FILES = ("estimates.parquet", "detections.parquet", "tracks.parquet", "ep
 
 class OutputError(ValueError):
     """An output folder that cannot be used as asked; the message names it and says what to do."""
+
+
+class OutputWriteError(OSError):
+    """A result file that could not be written (a full disk, no permission): ``filename`` is the file the
+    run meant to write (not its temporary name), and the message is one line naming it."""
+
+    def __str__(self) -> str:
+        hint = "; the disk is full" if self.errno == errno.ENOSPC else ""
+        return f"{self.filename}: cannot write: {self.strerror}{hint}"
 
 
 @dataclass(frozen=True)
@@ -79,6 +90,10 @@ def plan_runs(logs: Sequence[Path], out: Path | None, resume: bool = False, over
             out_dir = Path(out) / name if several else Path(out)
         if out_dir.exists() and not out_dir.is_dir():
             raise OutputError(f"{out_dir}: exists and is not a folder")
+        try:
+            check_unlocked(out_dir)  # a replay still writing there: refused before anything else is said
+        except FolderLockedError as exc:
+            raise OutputError(str(exc)) from None
         state = "new"
         if has_results(out_dir):
             if resume and not is_incomplete(out_dir):
@@ -184,16 +199,25 @@ def load_partial(out_dir: Path) -> dict:
 
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it over ``path``."""
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it over ``path``.
+
+    However the write fails, the temporary file is removed and ``path`` keeps what it held before (or stays
+    absent). An ``OSError`` (ENOSPC: the disk is full) comes out as :class:`OutputWriteError` naming ``path``.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise OutputWriteError(exc.errno, exc.strerror or str(exc), str(path)) from exc
     os.close(fd)
     try:
         write(Path(tmp))
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError) and not isinstance(exc, OutputWriteError):
+            raise OutputWriteError(exc.errno, exc.strerror or str(exc), str(path)) from exc
         raise
 
 
@@ -259,18 +283,28 @@ def replay_to_dir(log: Path, out_dir: Path, model, options, rerun_sink=None, rec
     folder holds ``INCOMPLETE.json`` (what was processed) and the per-frame results so far; ``resume=True``
     continues from them without recomputing those frames, and gives the same outputs as an uninterrupted run.
     Returns the summary dictionary (``summary.json``). Raises :class:`~reco_monitor.logs.LogError` for a log
-    that cannot be read at all. This is what ``reco-monitor replay`` and ``reco-monitor fleet`` run per log.
+    that cannot be read at all, :class:`FolderLockedError` when another replay is writing into ``out_dir``
+    (the lock is held until the run ends, however it ends), :class:`OutputWriteError` for a file that cannot
+    be written (a full disk: the folder stays marked incomplete, the files written before keep their content).
+    This is what ``reco-monitor replay`` and ``reco-monitor fleet`` run per log.
     """
-    import datetime
-
     from reco_monitor.logs import open_log
-    from reco_monitor.monitor import monitor_log
-    from reco_monitor.rerun_log import RerunLogger
 
     r = options.replay
     reader = open_log(log, r.camera, r.topic, r.start_s, r.end_s, ego_frame=options.ego_frame)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with folder_lock(out_dir):  # one writer per folder: a second replay into it refuses (FolderLockedError)
+        return _replay_locked(reader, log, out_dir, model, options, rerun_sink, recording_id, on_progress, resume)
+
+
+def _replay_locked(reader, log: Path, out_dir: Path, model, options, rerun_sink, recording_id, on_progress,
+                   resume: bool) -> dict:
+    """:func:`replay_to_dir` once the reader is open and the folder's lock is held."""
+    import datetime
+
+    from reco_monitor.monitor import monitor_log
+    from reco_monitor.rerun_log import RerunLogger
+
     precomputed = load_partial(out_dir) if resume else {}
     if not resume:
         remove_partial(out_dir)
