@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from reco.device import DEVICES
 from reco.model.config import PRECISIONS
 from reco_monitor import __version__
 from reco_monitor.monitor import MonitorOptions
@@ -430,6 +431,9 @@ def _print_summary(summary: dict) -> None:
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
               help="Convolutions in bfloat16 (about 2x faster where the CPU has AMX / AVX-512 BF16; the pose "
                    "heads stay float32) or float32. auto: bfloat16 where native.")
+@click.option("--device", type=click.Choice(DEVICES), default=ReplayOptions.device, show_default=True,
+              help="Where the network runs: auto is CUDA when a GPU is available, else the CPU (NMS and the "
+                   "estimators stay on the CPU).")
 @click.option("--score", is_flag=True, help="Score against the log's ground truth (simulated logs) too.")
 @click.option("--estimator", type=click.Choice(ESTIMATORS), default=None,
               help="Offsets from RECO alone (fastest; the bundled model confuses pitch and height), from a "
@@ -441,7 +445,7 @@ def _print_summary(summary: dict) -> None:
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resume, rrd_path, spawn, connect_url, serve,
            bind, no_rerun, maps_every, reference_s, reference_path, tolerance_m, range_m, hold_s, batch_size, threads,
-           precision, score, estimator, fail_on_alert, ego_frame, quiet) -> None:
+           precision, device, score, estimator, fail_on_alert, ego_frame, quiet) -> None:
     """Replay MCAP logs through RECO and report each camera's calibration health.
 
     Per camera: healthy, jitter (transient shaking that returns to nominal), drift (a persistent shift
@@ -460,6 +464,7 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
 
     from tqdm import tqdm
 
+    from reco.device import DeviceError, resolve_device
     from reco.model.checkpoint import CheckpointError
     from reco_monitor.logs import LogError
     from reco_monitor.outputs import (FolderLockedError, OutputError, OutputWriteError, plan_runs,
@@ -500,12 +505,17 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
         except LogError as exc:
             raise UserError(str(exc)) from None
     try:
-        model = load_replay_model(Path(checkpoint) if checkpoint else None, threads=threads, precision=precision)
+        resolve_device(device)  # --device cuda without a GPU: one line, before the model loads
+    except DeviceError as exc:
+        raise UserError(str(exc)) from None
+    try:
+        model = load_replay_model(Path(checkpoint) if checkpoint else None, threads=threads, precision=precision,
+                                  device=device)
     except (CheckpointError, ValueError) as exc:
         raise UserError(str(exc)) from None
     options = MonitorOptions(
         ReplayOptions(camera=camera, topic=topic, start_s=start_s, end_s=end_s, batch_size=batch_size,
-                      estimator=estimator),
+                      estimator=estimator, device=device),
         TrackerConfig(reference_s=reference_s, hold_s=hold_s, displacement_m=tolerance_m, range_m=range_m),
         reference=reference, maps_every=maps_every, ego_frame=ego_frame)
     interactive = sys.stderr.isatty() and not quiet
@@ -690,10 +700,12 @@ def _print_fleet(table) -> None:
 @click.option("--threads", type=click.IntRange(1), default=1, show_default=True, help="Torch threads per worker.")
 @click.option("--estimator", type=click.Choice(ESTIMATORS), default=ReplayOptions.estimator, show_default=True,
               help="As in reco-monitor replay.")
+@click.option("--device", type=click.Choice(DEVICES), default=ReplayOptions.device, show_default=True,
+              help="As in reco-monitor replay (every worker; on Ray, auto is resolved on each node).")
 @click.option("--ego-frame", default=None, help=_EGO_FRAME_HELP)
 @click.option("-q", "--quiet", is_flag=True, help="No line per finished job.")
 def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_rerun, overwrite, threads,
-          estimator, ego_frame, quiet) -> None:
+          estimator, device, ego_frame, quiet) -> None:
     """Replay many logs in parallel and summarise every camera in one table.
 
     INPUTS are .mcap logs and folders of them. Each job (a camera of a log, or a log with --per-log) is a
@@ -717,7 +729,8 @@ def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_reru
         table = run_fleet([Path(p) for p in inputs], Path(out), Path(checkpoint) if checkpoint else None,
                           engine=engine, workers=workers, address=address, per_camera=per_camera,
                           rerun=not no_rerun, on_job_done=on_job_done, threads=threads, overwrite=overwrite,
-                          options=MonitorOptions(ReplayOptions(estimator=estimator), ego_frame=ego_frame))
+                          options=MonitorOptions(ReplayOptions(estimator=estimator, device=device),
+                                                 ego_frame=ego_frame))
     except (FleetError, OSError) as exc:  # OSError: the fleet table could not be written (a full disk)
         raise UserError(str(exc)) from None
     _print_fleet(table)

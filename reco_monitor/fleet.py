@@ -268,7 +268,7 @@ def run_job(model, job: FleetJob, options: MonitorOptions, rerun: bool = True,
 class _Worker:
     """A worker's model, loaded once; the local pool keeps one per process, Ray one per actor."""
 
-    def __init__(self, checkpoint: Path | None, variant: str | None, threads: int) -> None:
+    def __init__(self, checkpoint: Path | None, variant: str | None, threads: int, device: str = "cpu") -> None:
         self.model = None
         self.error: str | None = None
         try:
@@ -282,7 +282,7 @@ class _Worker:
                 pass
             from reco_monitor.replay import load_replay_model
 
-            self.model = load_replay_model(checkpoint, variant, threads)
+            self.model = load_replay_model(checkpoint, variant, threads, device=device)
         except Exception as exc:
             self.error = f"cannot load the model: {_error_text(exc)}"
 
@@ -313,9 +313,9 @@ def _kill_once_hook() -> Callable[[int, int | None], None] | None:
 _POOL_WORKER: _Worker | None = None
 
 
-def _pool_init(checkpoint: Path | None, variant: str | None, threads: int) -> None:
+def _pool_init(checkpoint: Path | None, variant: str | None, threads: int, device: str) -> None:
     global _POOL_WORKER
-    _POOL_WORKER = _Worker(checkpoint, variant, threads)
+    _POOL_WORKER = _Worker(checkpoint, variant, threads, device)
 
 
 def _pool_run(job: FleetJob, options: MonitorOptions, rerun: bool) -> JobResult:
@@ -332,7 +332,7 @@ def _run_local(jobs: list[FleetJob], checkpoint, variant, workers: int, threads:
     while todo:
         lost: set[FleetJob] = set()
         pool = ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_pool_init, initargs=(checkpoint, variant, threads))
+                                   initializer=_pool_init, initargs=(checkpoint, variant, threads, options.replay.device))
         try:
             futures = {pool.submit(_pool_run, job, options, rerun): job for job in todo}
             for future in as_completed(futures):
@@ -384,7 +384,7 @@ def _run_ray(jobs: list[FleetJob], checkpoint, variant, workers: int, threads: i
     actors = []
     try:
         actor_class = ray.remote(_Worker).options(num_cpus=threads, max_restarts=1)
-        actors = [actor_class.remote(checkpoint, variant, threads) for _ in range(workers)]
+        actors = [actor_class.remote(checkpoint, variant, threads, options.replay.device) for _ in range(workers)]
         options_ref = ray.put(options)
         idle = list(actors)
         pending = list(reversed(jobs))
@@ -480,9 +480,15 @@ def run_fleet(
         raise FleetError("an address is for the ray engine")
     if engine == "ray":
         _import_ray()  # fail before any work
+    from reco.device import DeviceError, resolve_device
+
+    options = options if options is not None else MonitorOptions()
+    try:
+        resolve_device(options.replay.device)  # --device cuda without a GPU: before any work (here, not per node)
+    except DeviceError as exc:
+        raise FleetError(str(exc)) from None
     # Absolute paths: a Ray worker does not run in this folder (on a cluster, not even on this machine).
     out_dir = Path(out_dir).absolute()
-    options = options if options is not None else MonitorOptions()
     checkpoint = Path(checkpoint).absolute() if checkpoint is not None else None
     jobs = plan_jobs([p.absolute() for p in expand_inputs(inputs)], out_dir, per_camera)
     if not overwrite:

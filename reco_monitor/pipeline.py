@@ -207,21 +207,26 @@ class Inferred:
 
 def inferred_batches(batches: Iterator[list[Prepared]], model: RECO, variant: str) -> Iterator[Inferred]:
     """The network over each batch's usable frames, up to the tensor half of the detections' decoding (the
-    NumPy half, NMS, is left to the consumer, so that this stage is torch alone)."""
+    NumPy half, NMS, is left to the consumer, so that this stage is torch alone).
+
+    The batch moves to the model's device (its ``mean`` buffer's: a GPU with ``--device cuda``) and the
+    network's outputs come back to the CPU here, so everything after this stage is CPU NumPy either way.
+    """
+    device = model.mean.device
     for batch in batches:
         ready = [p for p in batch if p.status == "ok"]
         if not ready:
             yield Inferred(batch, ready)
             continue
-        images = torch.from_numpy(np.stack([p.image for p in ready]))
-        K = torch.from_numpy(np.stack([p.K for p in ready])).float()
-        T = torch.from_numpy(np.stack([p.frame.T_nominal for p in ready])).float()
+        images = torch.from_numpy(np.stack([p.image for p in ready])).to(device)
+        K = torch.from_numpy(np.stack([p.K for p in ready])).float().to(device)
+        T = torch.from_numpy(np.stack([p.frame.T_nominal for p in ready])).float().to(device)
         t0 = time.perf_counter()
         with torch.inference_mode():
             out = model(model.preprocess(images), K, T, variant)
-            candidates = model.detection_candidates(out)
-            offsets = offset_to_display(out.offsets.double()).numpy()
-            boundaries = out.boundaries.double().numpy()
+            candidates = model.detection_candidates(out)  # on the CPU (reco.model.reco)
+            offsets = offset_to_display(out.offsets.cpu().double()).numpy()
+            boundaries = out.boundaries.cpu().double().numpy()
         yield Inferred(batch, ready, offsets, boundaries, candidates, time.perf_counter() - t0)
 
 

@@ -72,6 +72,9 @@ class ReplayOptions:
     homography: HomographyConfig | None = None  # None: HomographyConfig() defaults
     fusion: FusionConfig | None = None  # "homography" / "fused": masks and weights (None: FusionConfig() defaults)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)  # threads and priorities
+    #: Where the network runs (reco.device: "auto" is CUDA when available, else the CPU); given to
+    #: load_replay_model. The batches move to the model's device; NMS and the estimators stay on CPU NumPy.
+    device: str = "auto"
 
     def __post_init__(self) -> None:
         if self.estimator not in ESTIMATORS:
@@ -236,14 +239,20 @@ def replay_frames(
 
 
 def load_replay_model(checkpoint: Path | None = None, variant: str | None = None,
-                      threads: int | None = None, precision: str = "auto") -> RECO:
+                      threads: int | None = None, precision: str = "auto", device: str = ReplayOptions.device) -> RECO:
     """The model for a replay (the bundled default when ``checkpoint`` is None), threads and precision set for
-    inference ("auto": bfloat16 convolutions where the CPU runs them natively, see reco.model.precision),
-    BatchNorm folded (:meth:`RECO.optimize_for_inference`), with its error card as ``model.card`` (the JSON
-    beside the checkpoint, :mod:`reco.model.card`; None without one)."""
+    inference ("auto": bfloat16 convolutions where the device runs them natively, see reco.model.precision),
+    BatchNorm folded (:meth:`RECO.optimize_for_inference`), on ``device`` (:func:`reco.device.resolve_device`,
+    which raises :class:`reco.device.DeviceError` for CUDA without a GPU), with its error card as
+    ``model.card`` (the JSON beside the checkpoint, :mod:`reco.model.card`; None without one)."""
+    from reco.device import resolve_device
+
+    target = resolve_device(device)
     path = Path(checkpoint) if checkpoint is not None else default_checkpoint_path()
     model, cfg, _ = load_model(path, variant)
     torch.set_num_threads(threads or cfg.train.threads)
+    if target.type != "cpu":
+        model = model.to(target)
     model = model.set_precision(precision).optimize_for_inference()
     model.card = load_card(card_path(path))  # its measured absolute error (None: the absolute check is uncertain)
     return model
