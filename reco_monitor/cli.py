@@ -383,6 +383,8 @@ def _print_summary(summary: dict) -> None:
         rms = cam.get("jitter_rms")
         if rms:
             click.echo(f"{pad} jitter RMS: " + ", ".join(f"{n} {v:.2f}" for n, v in rms.items()))
+        if isinstance(cam.get("jitter"), str):  # a sampled replay: say so rather than look calm
+            click.echo(f"{pad} jitter: {cam['jitter']}; sampled out: {cam.get('frames_sampled_out', 0)} frames")
         if cam.get("skipped_by_reason"):
             click.echo(f"{pad} skipped: " + ", ".join(f"{k} {v}" for k, v in cam["skipped_by_reason"].items()))
 
@@ -434,6 +436,10 @@ def _print_summary(summary: dict) -> None:
 @click.option("--device", type=click.Choice(DEVICES), default=ReplayOptions.device, show_default=True,
               help="Where the network runs: auto is CUDA when a GPU is available, else the CPU (NMS and the "
                    "estimators stay on the CPU).")
+@click.option("--sample-hz", type=click.FloatRange(min=0, min_open=True), default=ReplayOptions.sample_hz,
+              help="Run the model and the estimators on about this many frames per second per camera; the "
+                   "others are not decoded (video: decoded and dropped). Persistent drift is judged as at the "
+                   "full rate; jitter is not assessed. Default: every frame.")
 @click.option("--score", is_flag=True, help="Score against the log's ground truth (simulated logs) too.")
 @click.option("--estimator", type=click.Choice(ESTIMATORS), default=None,
               help="Offsets from RECO alone (fastest; the bundled model confuses pitch and height), from a "
@@ -445,7 +451,7 @@ def _print_summary(summary: dict) -> None:
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resume, rrd_path, spawn, connect_url, serve,
            bind, no_rerun, maps_every, reference_s, reference_path, tolerance_m, range_m, hold_s, batch_size, threads,
-           precision, device, score, estimator, fail_on_alert, ego_frame, quiet) -> None:
+           precision, device, sample_hz, score, estimator, fail_on_alert, ego_frame, quiet) -> None:
     """Replay MCAP logs through RECO and report each camera's calibration health.
 
     Per camera: healthy, jitter (transient shaking that returns to nominal), drift (a persistent shift
@@ -515,7 +521,7 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
         raise UserError(str(exc)) from None
     options = MonitorOptions(
         ReplayOptions(camera=camera, topic=topic, start_s=start_s, end_s=end_s, batch_size=batch_size,
-                      estimator=estimator, device=device),
+                      estimator=estimator, device=device, sample_hz=sample_hz),
         TrackerConfig(reference_s=reference_s, hold_s=hold_s, displacement_m=tolerance_m, range_m=range_m),
         reference=reference, maps_every=maps_every, ego_frame=ego_frame)
     interactive = sys.stderr.isatty() and not quiet
@@ -702,10 +708,12 @@ def _print_fleet(table) -> None:
               help="As in reco-monitor replay.")
 @click.option("--device", type=click.Choice(DEVICES), default=ReplayOptions.device, show_default=True,
               help="As in reco-monitor replay (every worker; on Ray, auto is resolved on each node).")
+@click.option("--sample-hz", type=click.FloatRange(min=0, min_open=True), default=ReplayOptions.sample_hz,
+              help="As in reco-monitor replay: about this many frames per second per camera.")
 @click.option("--ego-frame", default=None, help=_EGO_FRAME_HELP)
 @click.option("-q", "--quiet", is_flag=True, help="No line per finished job.")
 def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_rerun, overwrite, threads,
-          estimator, device, ego_frame, quiet) -> None:
+          estimator, device, sample_hz, ego_frame, quiet) -> None:
     """Replay many logs in parallel and summarise every camera in one table.
 
     INPUTS are .mcap logs and folders of them. Each job (a camera of a log, or a log with --per-log) is a
@@ -729,7 +737,7 @@ def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_reru
         table = run_fleet([Path(p) for p in inputs], Path(out), Path(checkpoint) if checkpoint else None,
                           engine=engine, workers=workers, address=address, per_camera=per_camera,
                           rerun=not no_rerun, on_job_done=on_job_done, threads=threads, overwrite=overwrite,
-                          options=MonitorOptions(ReplayOptions(estimator=estimator, device=device),
+                          options=MonitorOptions(ReplayOptions(estimator=estimator, device=device, sample_hz=sample_hz),
                                                  ego_frame=ego_frame))
     except (FleetError, OSError) as exc:  # OSError: the fleet table could not be written (a full disk)
         raise UserError(str(exc)) from None

@@ -33,10 +33,11 @@ from reco.model.card import domain_for
 from reco_monitor.calibration_check import AbsoluteCheckConfig, CalibrationCheck, check_calibration
 from reco_monitor.displacement import DisplacementGrid, displacement_maps, gate_profile
 from reco_monitor.logs.reader import LogFrame, LogReader
+from reco_monitor.pipeline import SAMPLED_OUT
 from reco_monitor.replay import DISPLAY_NAMES, FrameResult, LogRun, ReplayOptions, replay_frames
 from reco_monitor.tracking import DriftTracker, TrackedEpisode, TrackerConfig, tolerances_from_geometry
 
-__all__ = ["MonitorOptions", "CameraSegment", "MonitorResult", "monitor_log"]
+__all__ = ["MonitorOptions", "CameraSegment", "MonitorResult", "monitor_log", "jitter_not_assessed"]
 
 
 @dataclass
@@ -248,7 +249,7 @@ class _Monitor:
         if frame.truth is not None:
             self.truth_rows += _truth_episode_rows(result.camera, frame, self._truth_seen)
         if result.status != "ok":
-            if self.rerun is not None:
+            if self.rerun is not None and result.status != SAMPLED_OUT:  # left out on purpose: no event
                 self.rerun.log_event(result.camera, result.t_s, "WARN", f"frame {result.frame} skipped: "
                                      f"{result.status}")
             return
@@ -369,6 +370,12 @@ def _model_reference(rows, camera: str, start_s: float, reference_s: float) -> d
     return {region: {axis: float(v[a]) for a, axis in enumerate(AXES)} for region, v in levels.items()}
 
 
+def jitter_not_assessed(sample_hz: float) -> str:
+    """What a sampled replay's summary says of jitter: transient detection needs the full frame rate (a
+    shake of a second or two falls between samples), so a sampled replay reports no jitter RMS and no calm."""
+    return f"not assessed at {sample_hz:g} Hz"
+
+
 def summary_dict(result: MonitorResult) -> dict:
     """summary.json: per camera frame counts, verdict, jitter RMS, persistent offsets with uncertainty, onset."""
     run = result.run
@@ -386,13 +393,16 @@ def summary_dict(result: MonitorResult) -> dict:
             "calibration_changes_s": cam.calibration_changes,
             "reference_s": result.reference_s,
         }
+        if run.sample_hz is not None:  # a sampled replay: its frames apart, and transients not assessed
+            entry["frames_sampled_out"] = cam.sampled_out
+            entry["jitter"] = jitter_not_assessed(run.sample_hz)
         if seg is not None:
             level, sigma = seg.tracker.persistent_offset()
             rms = seg.tracker.jitter_rms()
             persistent = [e for e in seg.tracker.episodes if e.kind == "persistent"]
             onset = min((e.start_s for e in persistent), default=None)
             entry.update({
-                "jitter_rms": {n: float(v) for n, v in zip(DISPLAY_NAMES, rms)},
+                **({} if run.sample_hz is not None else {"jitter_rms": {n: float(v) for n, v in zip(DISPLAY_NAMES, rms)}}),
                 "persistent_offset": {n: float(v) for n, v in zip(DISPLAY_NAMES, level)},
                 "persistent_offset_sigma": {n: float(v) for n, v in zip(DISPLAY_NAMES, sigma)},
                 "onset_s": onset,
@@ -421,5 +431,6 @@ def summary_dict(result: MonitorResult) -> dict:
         "has_ground_truth": run.has_ground_truth,
         "estimator": run.estimator,
         "estimator_seconds": run.estimator_seconds,  # in the homography and the fusion (0 for reco)
+        **({} if run.sample_hz is None else {"sample_hz": run.sample_hz}),
         "cameras": cameras,
     }

@@ -28,7 +28,7 @@ from reco.sample import resize_sample
 from reco_monitor.logs.reader import LogError, LogFrame
 from reco_monitor.validation import calibration_problem
 
-__all__ = ["PipelineConfig", "Prepared", "Inferred", "PRECOMPUTED", "reduction_for", "frame_batches",
+__all__ = ["PipelineConfig", "Prepared", "Inferred", "PRECOMPUTED", "SAMPLED_OUT", "FrameSampler", "reduction_for", "frame_batches",
            "inferred_batches", "in_background", "setting"]
 
 
@@ -61,6 +61,38 @@ class PipelineConfig:
 _REDUCTIONS = (8, 4, 2, 1)
 #: The status of a frame whose result an interrupted run already has (it is neither decoded nor inferred).
 PRECOMPUTED = "precomputed"
+#: The status of a frame a sampled replay (``--sample-hz``) leaves out: not decoded (video: decoded, since a
+#: stream decodes in order, and dropped), not inferred, counted apart from the skipped frames.
+SAMPLED_OUT = "sampled_out"
+_VIDEO_FORMATS = ("h264", "h265")
+
+
+class FrameSampler:
+    """Which frames a replay at about ``hz`` frames per second per camera keeps: the first frame of each
+    camera in each ``1 / hz`` s slot of log time (``floor(t_s * hz)``), so the choice depends on the frame
+    times alone (the same frames on a resumed run) and a camera slower than ``hz`` keeps every frame."""
+
+    def __init__(self, hz: float) -> None:
+        if not hz > 0 or not math.isfinite(hz):
+            raise ValueError(f"sample rate must be a positive number of Hz, got {hz!r}")
+        self.hz = float(hz)
+        self._last_slot: dict[str, int] = {}
+
+    def keep(self, frame: LogFrame) -> bool:
+        slot = math.floor(frame.t_s * self.hz)
+        if self._last_slot.get(frame.camera) == slot:
+            return False
+        self._last_slot[frame.camera] = slot
+        return True
+
+
+def _sampled_out(frame: LogFrame, target: tuple[int, int], slack: float) -> Prepared:
+    if frame.format in _VIDEO_FORMATS and frame.usable:  # keep the stream's decoder in step; result unused
+        try:
+            frame.decode(reduction_for(frame, target, slack))
+        except LogError:
+            pass
+    return Prepared(frame, None, None, SAMPLED_OUT)
 
 
 @dataclass
@@ -165,13 +197,17 @@ def in_background(items: Iterator, maxsize: int, name: str, nice: int = 0) -> It
 
 
 def _decoded_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_size: int,
-                     skip: frozenset, slack: float) -> Iterator[list[Prepared]]:
+                     skip: frozenset, slack: float, sample_hz: float | None = None) -> Iterator[list[Prepared]]:
     batch: list[Prepared] = []
     last_t: dict[str, float] = {}
+    sampler = FrameSampler(sample_hz) if sample_hz is not None else None
     for frame in frames:
         if frame.camera in last_t and frame.t_s <= last_t[frame.camera]:
             # a duplicated or out-of-order timestamp: time must increase per camera for the tracker
             batch.append(Prepared(frame, None, None, "duplicate_or_out_of_order_timestamp"))
+        elif sampler is not None and not sampler.keep(frame):
+            last_t[frame.camera] = frame.t_s
+            batch.append(_sampled_out(frame, target, slack))
         else:
             last_t[frame.camera] = frame.t_s
             batch.append(_prepare(frame, target, skip, slack))
@@ -183,13 +219,15 @@ def _decoded_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_
 
 
 def frame_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_size: int, prefetch: int,
-                  skip: frozenset = frozenset(), config: PipelineConfig | None = None) -> Iterator[list[Prepared]]:
+                  skip: frozenset = frozenset(), config: PipelineConfig | None = None,
+                  sample_hz: float | None = None) -> Iterator[list[Prepared]]:
     """Batches of decoded frames at the network size ``target`` (width, height), decoded in a background
     thread (OpenCV releases the GIL) at a low priority (so that it fills the model's idle gaps) into a queue
-    of ``prefetch`` batches. Frames ``(camera, index)`` in ``skip`` come back as :data:`PRECOMPUTED`."""
+    of ``prefetch`` batches. Frames ``(camera, index)`` in ``skip`` come back as :data:`PRECOMPUTED`; with
+    ``sample_hz``, the frames :class:`FrameSampler` leaves out as :data:`SAMPLED_OUT`, undecoded."""
     config = config or PipelineConfig()
-    return in_background(_decoded_batches(frames, target, batch_size, skip, config.reduced_decode_slack), prefetch,
-                         "reco-monitor-decode", nice=config.decode_thread_nice)
+    return in_background(_decoded_batches(frames, target, batch_size, skip, config.reduced_decode_slack, sample_hz),
+                         prefetch, "reco-monitor-decode", nice=config.decode_thread_nice)
 
 
 @dataclass

@@ -47,7 +47,7 @@ from reco_monitor.estimators import FusedEstimator, FusionConfig, HomographyConf
 from reco_monitor.frame_results import FrameResult, FrameResultStore
 from reco_monitor.heap import release_free_heap
 from reco_monitor.logs.reader import LogFrame, LogReader
-from reco_monitor.pipeline import PRECOMPUTED, PipelineConfig, frame_batches, in_background, inferred_batches, setting
+from reco_monitor.pipeline import PRECOMPUTED, SAMPLED_OUT, PipelineConfig, frame_batches, in_background, inferred_batches, setting
 from reco_monitor.tables import DISPLAY_NAMES, detections_table, estimates_table
 from reco_monitor.tracking import reference_seconds
 
@@ -75,10 +75,16 @@ class ReplayOptions:
     #: Where the network runs (reco.device: "auto" is CUDA when available, else the CPU); given to
     #: load_replay_model. The batches move to the model's device; NMS and the estimators stay on CPU NumPy.
     device: str = "auto"
+    #: Frames per second per camera the model and the estimators see (None: every frame). The others are not
+    #: decoded (video: decoded and dropped) and count as ``frames_sampled_out``; the tracker's windows and
+    #: hold times are in seconds, so persistent verdicts keep their meaning, transients are not assessed.
+    sample_hz: float | None = None
 
     def __post_init__(self) -> None:
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
+        if self.sample_hz is not None and not (self.sample_hz > 0 and np.isfinite(self.sample_hz)):
+            raise ValueError(f"sample rate must be a positive number of Hz, got {self.sample_hz!r}")
 
 
 @dataclass
@@ -90,10 +96,11 @@ class CameraRun:
     frames_total: int = 0
     skipped: dict[str, int] = field(default_factory=dict)
     calibration_changes: list[float] = field(default_factory=list)
+    sampled_out: int = 0  # left out by a sampled replay (ReplayOptions.sample_hz): neither processed nor skipped
 
     @property
     def frames_processed(self) -> int:
-        return self.frames_total - sum(self.skipped.values())
+        return self.frames_total - sum(self.skipped.values()) - self.sampled_out
 
     def note_calibration(self, frame: LogFrame) -> None:
         """Record the calibration of a processed frame, and when it differs from the previous one."""
@@ -114,6 +121,7 @@ class LogRun:
     model_fps: float
     estimator: str = "reco"
     estimator_seconds: float = 0.0  # time spent in the classical estimator and the fusion (0 for "reco")
+    sample_hz: float | None = None  # ReplayOptions.sample_hz of the run (None: every frame)
 
     def _blocks(self) -> Iterator:
         """The rows as column blocks, one at a time (a spilled store reads each from its file)."""
@@ -170,7 +178,8 @@ def replay_frames(
     model_frames = 0
     start = time.perf_counter()
     skip = frozenset(precomputed)
-    batches = frame_batches(reader.iter_frames(), target, options.batch_size, options.prefetch_batches, skip, pipe)
+    batches = frame_batches(reader.iter_frames(), target, options.batch_size, options.prefetch_batches, skip, pipe,
+                            options.sample_hz)
     # Three stages overlap: decoding (its own thread), the network (its own thread: torch releases the GIL,
     # so it runs beside the per-frame work) and, here, NMS, the estimator, the trackers and Rerun
     # (``on_frame``). One batch waits between the last two.
@@ -196,7 +205,10 @@ def replay_frames(
                 f = p.frame
                 cam = cameras.setdefault(f.camera, CameraRun(f.camera))
                 cam.frames_total += 1
-                if p.status == PRECOMPUTED:
+                if p.status == SAMPLED_OUT:
+                    cam.sampled_out += 1
+                    result = FrameResult(f.camera, f.index, f.t_s, SAMPLED_OUT)
+                elif p.status == PRECOMPUTED:
                     result = precomputed[(f.camera, f.index)]
                     if result.status != "ok":
                         cam.skipped[result.status] = cam.skipped.get(result.status, 0) + 1
@@ -235,7 +247,7 @@ def replay_frames(
     return LogRun(Path(reader.path), cameras, rows, list(reader.warnings), reader.duration_s,
                   reader.has_ground_truth, time.perf_counter() - start,
                   model_frames / model_seconds if model_seconds else float("nan"), options.estimator,
-                  estimator_seconds)
+                  estimator_seconds, options.sample_hz)
 
 
 def load_replay_model(checkpoint: Path | None = None, variant: str | None = None,
