@@ -53,7 +53,8 @@ from reco_monitor.locks import FolderLockedError, folder_lock
 from reco_monitor.outputs import atomic_write, has_results
 from reco_monitor.replay import DISPLAY_NAMES
 
-__all__ = ["FleetError", "FleetConfig", "FleetJob", "JobResult", "FAULT_KILL_WORKER_ENV", "ENGINES", "TABLE_COLUMNS", "SUMMARY_PARQUET", "SUMMARY_CSV",
+__all__ = ["FleetError", "FleetConfig", "FleetJob", "JobResult", "FAULT_KILL_WORKER_ENV",
+           "ENGINES", "TABLE_COLUMNS", "SUMMARY_PARQUET", "SUMMARY_CSV",
            "RECORDING_FILE", "expand_inputs", "plan_jobs", "run_job", "run_fleet", "fleet_table"]
 
 ENGINES: tuple[str, ...] = ("local", "ray")
@@ -331,8 +332,9 @@ def _run_local(jobs: list[FleetJob], checkpoint, variant, workers: int, threads:
     todo = list(jobs)
     while todo:
         lost: set[FleetJob] = set()
-        pool = ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_pool_init, initargs=(checkpoint, variant, threads, options.replay.device))
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(todo)),
+                                   mp_context=multiprocessing.get_context("spawn"), initializer=_pool_init,
+                                   initargs=(checkpoint, variant, threads, options.replay.device))
         try:
             futures = {pool.submit(_pool_run, job, options, rerun): job for job in todo}
             for future in as_completed(futures):

@@ -399,10 +399,11 @@ def summary_dict(result: MonitorResult) -> dict:
         if seg is not None:
             level, sigma = seg.tracker.persistent_offset()
             rms = seg.tracker.jitter_rms()
+            jitter = {"jitter_rms": {n: float(v) for n, v in zip(DISPLAY_NAMES, rms)}} if run.sample_hz is None else {}
             persistent = [e for e in seg.tracker.episodes if e.kind == "persistent"]
             onset = min((e.start_s for e in persistent), default=None)
             entry.update({
-                **({} if run.sample_hz is not None else {"jitter_rms": {n: float(v) for n, v in zip(DISPLAY_NAMES, rms)}}),
+                **jitter,  # a sampled replay has no jitter RMS (see jitter_not_assessed)
                 "persistent_offset": {n: float(v) for n, v in zip(DISPLAY_NAMES, level)},
                 "persistent_offset_sigma": {n: float(v) for n, v in zip(DISPLAY_NAMES, sigma)},
                 "onset_s": onset,

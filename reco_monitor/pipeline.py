@@ -28,7 +28,8 @@ from reco.sample import resize_sample
 from reco_monitor.logs.reader import LogError, LogFrame
 from reco_monitor.validation import calibration_problem
 
-__all__ = ["PipelineConfig", "Prepared", "Inferred", "PRECOMPUTED", "SAMPLED_OUT", "FrameSampler", "reduction_for", "frame_batches",
+__all__ = ["PipelineConfig", "Prepared", "Inferred", "PRECOMPUTED", "SAMPLED_OUT", "FrameSampler",
+           "reduction_for", "frame_batches",
            "inferred_batches", "in_background", "setting"]
 
 

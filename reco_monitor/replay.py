@@ -47,7 +47,8 @@ from reco_monitor.estimators import FusedEstimator, FusionConfig, HomographyConf
 from reco_monitor.frame_results import FrameResult, FrameResultStore
 from reco_monitor.heap import release_free_heap
 from reco_monitor.logs.reader import LogFrame, LogReader
-from reco_monitor.pipeline import PRECOMPUTED, SAMPLED_OUT, PipelineConfig, frame_batches, in_background, inferred_batches, setting
+from reco_monitor.pipeline import (PRECOMPUTED, SAMPLED_OUT, PipelineConfig, frame_batches, in_background,
+                                   inferred_batches, setting)
 from reco_monitor.tables import DISPLAY_NAMES, detections_table, estimates_table
 from reco_monitor.tracking import reference_seconds
 
