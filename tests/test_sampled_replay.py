@@ -38,6 +38,13 @@ axis = "yaw"
 start_s = 4.0
 amplitude = 1.0
 """
+VIDEO = """
+duration_s = 3
+fps = 5
+seed = 4
+site = "intersection-b"
+image_size = [320, 180]
+"""
 #: The step holds for 4 s of the 8 s log: a 2 s hold time lets the tracker confirm it.
 TRACKER = TrackerConfig(hold_s=2.0)
 
@@ -109,3 +116,22 @@ def test_cli_table_says_jitter_was_not_assessed(tiny_checkpoint_480, step_log, t
     assert summary["sample_hz"] == 2.0 and summary["cameras"]["cam0"]["frames_sampled_out"] == 24
     bad = CliRunner().invoke(main, ["replay", str(step_log), "--out", str(tmp_path / "bad"), "--sample-hz", "0"])
     assert bad.exit_code == 2 and "--sample-hz" in bad.output
+
+
+def test_a_sampled_video_log_decodes_every_frame_and_keeps_the_same_results(tiny_checkpoint, tmp_path):
+    """A video stream decodes in order: the frames left out are decoded and dropped, so the frames kept give
+    exactly the results they give in a full-rate replay."""
+    log = tmp_path / "short-h264.mcap"
+    simulate(parse_scenario(VIDEO, "video.toml"), log, image_format="h264")
+    small = load_replay_model(tiny_checkpoint, threads=1)
+    runs = {}
+    for hz in (None, 2.0):
+        result = monitor_log(open_log(log), small, MonitorOptions(ReplayOptions(estimator="reco", sample_hz=hz),
+                                                                  maps_every=0))
+        runs[hz] = result.run.estimates_frame(result.regions).set_index("frame")
+    full, sampled = runs[None], runs[2.0]
+    kept = sampled.index[sampled["status"] == "ok"]
+    assert len(kept) == 6 and (sampled.drop(kept)["status"] == SAMPLED_OUT).all()
+    assert (full["status"] == "ok").all()  # no frame of the stream became undecodable
+    columns = [c for c in full.columns if c.startswith(("near_", "far_"))]
+    assert full.loc[kept, columns].equals(sampled.loc[kept, columns])
