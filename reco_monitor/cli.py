@@ -8,6 +8,7 @@ import click
 
 from reco.model.config import PRECISIONS
 from reco_monitor import __version__
+from reco_monitor.accuracy import MatrixConfig
 from reco_monitor.monitor import MonitorOptions
 from reco_monitor.replay import ESTIMATORS, ReplayOptions
 from reco_monitor.tracking import TrackerConfig
@@ -782,6 +783,82 @@ def compare(checkpoint, estimators, out, scenario_paths, threads, quiet) -> None
     click.echo(format_comparison(table))
     csv_path, json_path = write_comparison(table, Path(out))
     click.echo(f"wrote {csv_path} and {json_path}")
+
+
+@main.command()
+@click.option("--seed", type=int, default=0, show_default=True, help="Draws the matrix (a new seed: a new matrix).")
+@click.option("--quick", is_flag=True, help="The fixed small subset (one site, 3x-tolerance yaw/pitch/tz steps, a yaw "
+              "burst, a calm log; 20 s logs): a few minutes.")
+@click.option("--estimators", default="fused", show_default=True,
+              help="Comma-separated estimators to replay each log with (reco, homography, fused).")
+@click.option("--out", "out", type=click.Path(file_okay=False), default="accuracy", show_default=True,
+              help="Folder for accuracy_*.csv, accuracy.json and the cached simulated logs (logs/).")
+@click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
+              help="RECO checkpoint (default: the bundled model, reco/checkpoints/default.pt).")
+@click.option("--random-sites", type=click.IntRange(0), default=None,
+              help=f"Random sites beside the bundled ones (default {MatrixConfig.random_sites}; ignored with --quick).")
+@click.option("--sites", default=None, help="Comma-separated bundled sites (default: all five; ignored with --quick).")
+@click.option("--threads", type=click.IntRange(1), default=None, help="Torch threads (default: the checkpoint's).")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+def accuracy(seed, quick, estimators, out, checkpoint, random_sites, sites, threads, quiet) -> None:
+    """Generate the accuracy matrix from a seed, replay and score it, print the confusion matrices.
+
+    Every axis x kind (step, ramp, jitter burst) x magnitude (1x and 3x the axis's tolerance at the site) x
+    site (bundled and random), plus calm logs and combined changes; 480x272 logs cached in OUT/logs by their
+    scenario's hash. Prints true axis x reported axis for persistent and for transient episodes, then per
+    cell recall, false episodes on other axes, level and onset error and whether the goals are met. Writes
+    OUT/accuracy_confusion.csv, accuracy_cells.csv, accuracy_runs.csv and accuracy.json.
+    """
+    import dataclasses
+    import sys
+    import time
+
+    from tqdm import tqdm
+
+    from reco.model.checkpoint import CheckpointError
+    from reco_monitor.accuracy import generate_matrix, quick_config, run_matrix, score_matrix, format_matrix, \
+        write_matrix
+
+    names = [e.strip() for e in estimators.split(",") if e.strip()]
+    unknown = [e for e in names if e not in ESTIMATORS]
+    if unknown or not names:
+        raise UserError(f"--estimators: unknown {', '.join(unknown) or '(none given)'}; choose from "
+                        f"{', '.join(ESTIMATORS)}")
+    config = quick_config() if quick else MatrixConfig()
+    if not quick and random_sites is not None:
+        config = dataclasses.replace(config, random_sites=random_sites)
+    if not quick and sites:
+        config = dataclasses.replace(config, sites=tuple(s.strip() for s in sites.split(",") if s.strip()))
+    try:
+        cases = generate_matrix(config, seed)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    bars: dict = {}
+
+    def on_progress(stage: str, done: int, total: int) -> None:
+        if stage not in bars:
+            for bar in bars.values():
+                bar.close()
+            bars[stage] = tqdm(total=total, desc=stage, unit="log" if stage == "simulate" else "run",
+                               disable=quiet, file=sys.stderr)
+        bars[stage].update(done - bars[stage].n)
+
+    t0 = time.perf_counter()
+    try:
+        runs = run_matrix(cases, Path(checkpoint) if checkpoint else None, names, Path(out), on_progress,
+                          threads=threads)
+    except (CheckpointError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    finally:
+        for bar in bars.values():
+            bar.close()
+    score = score_matrix(runs, config)
+    score.info.update({"seed": seed, "quick": quick, "estimators": names, "checkpoint": checkpoint,
+                       "wall_s": round(time.perf_counter() - t0, 1), "logs": len(cases)})
+    click.echo(format_matrix(score))
+    paths = write_matrix(score, Path(out), cases)
+    click.echo(f"{len(cases)} logs x {len(names)} estimator(s) in {score.info['wall_s'] / 60:.1f} min; wrote "
+               + ", ".join(str(p) for p in paths))
 
 
 if __name__ == "__main__":  # pragma: no cover
