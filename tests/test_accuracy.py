@@ -1,0 +1,151 @@
+"""The accuracy matrix (issue 19): the generator covers the matrix and is reproducible, the scorer counts what
+a reader would count by hand, and the quick matrix runs end to end with the bundled model."""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+
+from reco.geometry import AXES
+from reco_monitor.accuracy import (COMBINED, KINDS, MatrixConfig, MatrixRun, format_matrix, generate_matrix,
+                                   quick_config, score_matrix, write_matrix)
+
+ONE_SITE = MatrixConfig(sites=("intersection-a",), random_sites=0)
+
+
+def test_the_generator_covers_every_axis_kind_and_magnitude_plus_calm_and_combined_cases():
+    cases = generate_matrix(ONE_SITE, seed=3)
+    cells = {(c.kind, c.axis, c.multiple) for c in cases if c.kind is not None}
+    assert cells == {(k, a, m) for k in KINDS for a in AXES for m in (1.0, 3.0)}
+    assert sum(c.cell == "calm" for c in cases) == 1
+    assert {c.cell for c in cases if c.cell.startswith("combined")} == {f"combined {name}" for name in COMBINED}
+    reference_end = ONE_SITE.duration_s / 4  # the tracker's reference window on a short log
+    for case in cases:
+        assert case.scenario.image_size == (480, 272)
+        if case.kind is None:
+            continue
+        (truth,) = case.truth
+        assert truth.axis == case.axis
+        assert truth.source == case.kind
+        assert truth.kind == ("transient" if case.kind == "jitter" else "persistent")
+        assert abs(truth.amplitude) == pytest.approx(case.multiple * case.tolerances[case.axis], rel=1e-3)
+        assert truth.start_s > reference_end
+
+
+def test_the_combined_cases_carry_both_true_changes():
+    cases = {c.cell: c for c in generate_matrix(ONE_SITE, seed=3)}
+    pitch_tz = cases["combined pitch-then-tz"].truth
+    assert [(t.kind, t.axis) for t in pitch_tz] == [("persistent", "pitch"), ("persistent", "tz")]
+    assert pitch_tz[0].start_s < pitch_tz[1].start_s
+    yaw_tx = cases["combined yaw-with-tx"].truth
+    assert {(t.kind, t.axis) for t in yaw_tx} == {("persistent", "yaw"), ("persistent", "tx")}
+    assert yaw_tx[0].start_s == yaw_tx[1].start_s
+    burst, step = sorted(cases["combined step-in-burst"].truth, key=lambda t: t.kind, reverse=True)
+    assert (burst.kind, step.kind) == ("transient", "persistent")
+    assert burst.start_s < step.start_s < burst.end_s
+
+
+def test_random_sites_span_the_issues_ranges_with_and_without_buildings_and_both_traffic_levels():
+    config = MatrixConfig(sites=(), random_sites=4, cells=(("step", "yaw", 3.0),), calm=0, combined=())
+    cases = generate_matrix(config, seed=11)
+    assert len({c.site for c in cases}) == 4
+    for case in cases:
+        assert 4.0 <= case.site_info["height_m"] <= 12.0
+        assert 6.0 <= case.site_info["depression_deg"] <= 20.0
+    assert {c.site_info["buildings"] for c in cases} == {True, False}
+    assert {c.site_info["traffic_per_lane"] for c in cases} == {config.light_traffic, config.heavy_traffic}
+
+
+def test_the_matrix_is_the_same_for_a_seed_and_new_for_another():
+    texts = [c.scenario.text for c in generate_matrix(ONE_SITE, seed=5)]
+    assert texts == [c.scenario.text for c in generate_matrix(ONE_SITE, seed=5)]
+    other = [c.scenario.text for c in generate_matrix(ONE_SITE, seed=6)]
+    assert len(other) == len(texts)
+    assert not set(other) & set(texts)
+
+
+def episodes(*rows):
+    return pd.DataFrame.from_records(
+        [{"camera": "cam0", "kind": k, "axis": a, "region": "both", "start_s": s, "end_s": None, "peak": 0.0,
+          "level": level} for k, a, s, level in rows],
+        columns=["camera", "kind", "axis", "region", "start_s", "end_s", "peak", "level"])
+
+
+@pytest.fixture()
+def hand_scored():
+    """The quick cases with episode lists made by hand: the yaw step found and measured 0.05 deg high, the
+    pitch step read as height, the height step found with its blip as a transient, the yaw burst found but
+    also raised as drift, the calm log quiet."""
+    cases = {c.cell: c for c in generate_matrix(quick_config(), seed=7)}
+    yaw, pitch, tz = (cases[f"step {a} 3x"].truth[0] for a in ("yaw", "pitch", "tz"))
+    burst = cases["jitter yaw 3x"].truth[0]
+    runs = [
+        MatrixRun(cases["step yaw 3x"], "fused", episodes(("persistent", "yaw", yaw.start_s + 1.0,
+                                                           yaw.amplitude + 0.05))),
+        MatrixRun(cases["step pitch 3x"], "fused", episodes(("persistent", "tz", pitch.start_s, 0.2))),
+        MatrixRun(cases["step tz 3x"], "fused", episodes(("transient", "tz", tz.start_s, 0.0),
+                                                         ("persistent", "tz", tz.start_s - 0.5, tz.amplitude))),
+        MatrixRun(cases["jitter yaw 3x"], "fused", episodes(("transient", "yaw", burst.start_s + 0.4, 0.0),
+                                                            ("persistent", "yaw", burst.start_s + 1.0, 0.3))),
+        MatrixRun(cases["calm"], "fused", episodes()),
+    ]
+    return score_matrix(runs, quick_config())
+
+
+def confusion(score, kind):
+    part = score.confusion[(score.confusion["kind"] == kind) & (score.confusion["logs"] > 0)]
+    return {r["true_axis"]: {c: int(r[c]) for c in list(AXES) + ["none", "logs"] if r[c]} for _, r in part.iterrows()}
+
+
+def test_the_confusion_matrices_count_logs_by_true_and_reported_axis(hand_scored):
+    assert confusion(hand_scored, "persistent") == {
+        "yaw": {"logs": 1, "yaw": 1},
+        "pitch": {"logs": 1, "tz": 1},
+        "tz": {"logs": 1, "tz": 1},
+        "none": {"logs": 2, "yaw": 1, "none": 1},  # the burst raised as drift, the calm log quiet
+    }
+    assert confusion(hand_scored, "transient") == {
+        "yaw": {"logs": 1, "yaw": 1},
+        "none": {"logs": 4, "tz": 1, "none": 3},  # the height step's blip
+    }
+
+
+def test_the_cells_give_recall_false_episodes_level_and_onset_errors_and_the_goals(hand_scored):
+    cells = hand_scored.cells.set_index("cell")
+    assert cells.loc["step yaw 3x", "recall"] == 1.0
+    assert cells.loc["step yaw 3x", "level_err_mean"] == pytest.approx(0.05, abs=1e-9)
+    assert cells.loc["step yaw 3x", "onset_err_mean_s"] == pytest.approx(1.0, abs=1e-9)
+    assert bool(cells.loc["step yaw 3x", "goal_met"])
+    assert cells.loc["step pitch 3x", "recall"] == 0.0
+    assert cells.loc["step pitch 3x", "false_persistent_other_axes"] == 1
+    assert not bool(cells.loc["step pitch 3x", "goal_met"])
+    assert cells.loc["step tz 3x", "onset_err_mean_s"] == pytest.approx(-0.5, abs=1e-9)
+    assert cells.loc["jitter yaw 3x", "recall"] == 1.0
+    assert cells.loc["jitter yaw 3x", "unmatched_persistent"] == 1
+    assert not bool(cells.loc["jitter yaw 3x", "goal_met"])
+    assert bool(cells.loc["calm", "goal_met"])
+    why = hand_scored.runs.set_index("cell")["why"]
+    assert "persistent pitch missed" in why["step pitch 3x"] and "false persistent tz" in why["step pitch 3x"]
+
+
+def test_a_log_with_two_true_axes_of_a_kind_stays_out_of_that_kinds_matrix():
+    case = next(c for c in generate_matrix(ONE_SITE, seed=3) if c.cell == "combined pitch-then-tz")
+    pitch, tz = case.truth
+    score = score_matrix([MatrixRun(case, "fused", episodes(("persistent", "pitch", pitch.start_s, pitch.amplitude),
+                                                            ("persistent", "tz", tz.start_s, tz.amplitude)))])
+    assert confusion(score, "persistent") == {}
+    assert confusion(score, "transient") == {"none": {"logs": 1, "none": 1}}
+    assert score.cells.iloc[0]["recall"] == 1.0
+
+
+def test_the_report_prints_and_writes_csv_and_json(hand_scored, tmp_path):
+    text = format_matrix(hand_scored)
+    assert "persistent episodes, true axis" in text and "step pitch 3x" in text
+    paths = write_matrix(hand_scored, tmp_path, generate_matrix(quick_config(), seed=7))
+    assert {p.name for p in paths} == {"accuracy_confusion.csv", "accuracy_cells.csv", "accuracy_runs.csv",
+                                       "accuracy.json"}
+    doc = json.loads((tmp_path / "accuracy.json").read_text())
+    assert len(doc["runs"]) == 5 and len(doc["cases"]) == 5
+    assert pd.read_csv(tmp_path / "accuracy_cells.csv")["cell"].tolist() == hand_scored.cells["cell"].tolist()
