@@ -80,7 +80,10 @@ class MatrixConfig:
         light_traffic, heavy_traffic: vehicles per lane (``Site.traffic_per_lane``) of light and heavy traffic.
         seeds: fresh repetitions of every cell (a new traffic / noise seed, sign, onset each).
         calm: calm logs per site and repetition; combined: the :data:`COMBINED` cases per site and repetition.
-        duration_s, fps, image_size: the simulated logs (short and small: the CPU model's input size).
+        duration_s, fps, image_size: the simulated logs (short and small: the CPU model's input size). 10 fps,
+            not 5: at 5 fps the tracker's transient detector (0.6 s energy window, 1 s Hampel filter) sees a
+            1-1.5 Hz burst in too few samples and misses it (measured: the quick yaw burst, seed 7, is missed
+            at 5 fps and found at 10), so a 5 fps matrix would measure the log rate, not the algorithm.
         onset_fraction: the onset is drawn in this fraction range of the log (after the tracker's reference
             window, the first quarter of a short log; early enough for the hold before the end).
         ramp_s, jitter_s, jitter_hz: a ramp's length, a burst's length and its frequency range (below the
@@ -104,8 +107,8 @@ class MatrixConfig:
     seeds: int = 1
     calm: int = 1
     combined: tuple[str, ...] = COMBINED
-    duration_s: float = 24.0
-    fps: float = 5.0
+    duration_s: float = 20.0
+    fps: float = 10.0
     image_size: tuple[int, int] = (480, 272)
     onset_fraction: tuple[float, float] = (0.33, 0.42)
     ramp_s: float = 3.0
@@ -132,10 +135,10 @@ class MatrixConfig:
 
 def quick_config() -> MatrixConfig:
     """The fixed small subset for the test suite (``--quick``): one site, yaw / pitch / tz steps and a yaw burst
-    at 3x tolerance and a calm log, 20 s at 5 fps; a few minutes with the bundled model on 2 cores."""
+    at 3x tolerance and a calm log (the default 20 s at 10 fps); a few minutes with the bundled model on 2 cores."""
     return MatrixConfig(cells=(("step", "yaw", 3.0), ("step", "pitch", 3.0), ("step", "tz", 3.0),
                                ("jitter", "yaw", 3.0)),
-                        sites=("intersection-a",), random_sites=0, calm=1, combined=(), duration_s=20.0)
+                        sites=("intersection-a",), random_sites=0, calm=1, combined=())
 
 
 @dataclass(frozen=True)
@@ -523,6 +526,10 @@ def _f(x, digits: int = 2) -> str:
     return f"{x:+.{digits}f}" if digits >= 0 else f"{x:g}"
 
 
+def _abs(x, digits: int) -> str:
+    return "-" if x is None or not math.isfinite(float(x)) else f"{float(x):.{digits}f}"
+
+
 def format_matrix(score: MatrixScore) -> str:
     """The printable report: per estimator the two confusion matrices, then the per-cell table, then the runs
     that miss a goal."""
@@ -540,15 +547,15 @@ def format_matrix(score: MatrixScore) -> str:
             lines.append("")
     lines.append("Per cell (recall: true episodes found on their axis and kind within "
                  f"{score.config.margin_s:g} s; FP other: episodes on axes with no truth; level and onset errors "
-                 "are reported - true, deg or m / s)")
+                 "are reported - true, deg or m / s: mean and largest |error|; goal: logs meeting the goals)")
     lines.append(f"{'estimator':<11}{'cell':<28}{'logs':>5}{'recall':>7}{'FP p':>5}{'FP t':>5}{'unm p':>6}"
                  f"{'level mean':>11}{'level max':>10}{'onset mean':>11}{'onset max':>10}{'goal':>6}")
     for _, r in score.cells.iterrows():
         lines.append(f"{r['estimator']:<11}{r['cell']:<28}{r['logs']:>5}{_f(r['recall'], -1):>7}"
                      f"{r['false_persistent_other_axes']:>5}{r['false_transient_other_axes']:>5}"
                      f"{r['unmatched_persistent']:>6}{_f(r['level_err_mean'], 3):>11}"
-                     f"{_f(r['level_err_max_abs'], 3):>10}{_f(r['onset_err_mean_s'], 1):>11}"
-                     f"{_f(r['onset_err_max_abs_s'], 1):>10}{r['goal_logs']:>3}/{r['logs']:<2}")
+                     f"{_abs(r['level_err_max_abs'], 3):>10}{_f(r['onset_err_mean_s'], 1):>11}"
+                     f"{_abs(r['onset_err_max_abs_s'], 1):>10}{r['goal_logs']:>3}/{r['logs']:<2}")
     missed = score.runs[~score.runs["goal"]] if len(score.runs) else score.runs
     lines.append("")
     if len(missed):

@@ -798,9 +798,11 @@ def compare(checkpoint, estimators, out, scenario_paths, threads, quiet) -> None
 @click.option("--random-sites", type=click.IntRange(0), default=None,
               help=f"Random sites beside the bundled ones (default {MatrixConfig.random_sites}; ignored with --quick).")
 @click.option("--sites", default=None, help="Comma-separated bundled sites (default: all five; ignored with --quick).")
+@click.option("--fps", type=click.FloatRange(min=1.0), default=None,
+              help=f"Frame rate of the simulated logs (default {MatrixConfig.fps:g}).")
 @click.option("--threads", type=click.IntRange(1), default=None, help="Torch threads (default: the checkpoint's).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
-def accuracy(seed, quick, estimators, out, checkpoint, random_sites, sites, threads, quiet) -> None:
+def accuracy(seed, quick, estimators, out, checkpoint, random_sites, sites, fps, threads, quiet) -> None:
     """Generate the accuracy matrix from a seed, replay and score it, print the confusion matrices.
 
     Every axis x kind (step, ramp, jitter burst) x magnitude (1x and 3x the axis's tolerance at the site) x
@@ -829,6 +831,8 @@ def accuracy(seed, quick, estimators, out, checkpoint, random_sites, sites, thre
         config = dataclasses.replace(config, random_sites=random_sites)
     if not quick and sites:
         config = dataclasses.replace(config, sites=tuple(s.strip() for s in sites.split(",") if s.strip()))
+    if fps is not None:
+        config = dataclasses.replace(config, fps=fps)
     try:
         cases = generate_matrix(config, seed)
     except ValueError as exc:
