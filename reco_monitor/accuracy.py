@@ -170,12 +170,14 @@ class MatrixCase:
 
 @dataclass
 class MatrixRun:
-    """One case replayed with one estimator: the episodes the tracker opened (``MonitorResult.episodes_frame``)."""
+    """One case replayed with one estimator: the episodes the tracker opened (``MonitorResult.episodes_frame``),
+    the replay's wall time and the tolerances the monitor itself used (to check them against the case's)."""
 
     case: MatrixCase
     estimator: str
     episodes: pd.DataFrame
     seconds: float = float("nan")
+    tolerances: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -366,7 +368,9 @@ def run_matrix(
                                          tracker or TrackerConfig(), maps_every=0)
                 t0 = time.perf_counter()
                 result = monitor_log(open_log(logs[case.name]), model, options)
-                runs.append(MatrixRun(case, est, result.episodes_frame(), time.perf_counter() - t0))
+                segment = result.current(result.cameras[0]) if result.cameras else None
+                runs.append(MatrixRun(case, est, result.episodes_frame(), time.perf_counter() - t0,
+                                      dict(segment.tolerances) if segment is not None else {}))
                 if on_progress is not None:
                     on_progress("replay", len(runs), total)
     finally:
@@ -445,6 +449,8 @@ def _score_run(run: MatrixRun, config: MatrixConfig) -> dict:
         "unmatched_persistent": len(unmatched_p),
         "level_errors": level_err, "onset_errors": onset_err,
         "goal": not reasons, "why": "; ".join(reasons), "seconds": run.seconds,
+        "tolerances_agree": (all(abs(run.tolerances[a] - run.case.tolerances[a]) <= 1e-6 for a in AXES)
+                             if run.tolerances else None),
         "episodes": episodes[[c for c in ("kind", "axis", "region", "start_s", "end_s", "level", "peak")
                               if c in episodes.columns]].to_dict(orient="records"),
     }

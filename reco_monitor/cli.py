@@ -788,8 +788,8 @@ def compare(checkpoint, estimators, out, scenario_paths, threads, quiet) -> None
 @main.command()
 @click.option("--seed", type=int, default=0, show_default=True, help="Draws the matrix (a new seed: a new matrix).")
 @click.option("--quick", is_flag=True, help="The fixed small subset (one site, 3x-tolerance yaw/pitch/tz steps, a yaw "
-              "burst, a calm log; 20 s logs): a few minutes.")
-@click.option("--estimators", default="fused", show_default=True,
+              "burst, a calm log): a few minutes.")
+@click.option("--estimators", default=ReplayOptions.estimator, show_default=True,
               help="Comma-separated estimators to replay each log with (reco, homography, fused).")
 @click.option("--out", "out", type=click.Path(file_okay=False), default="accuracy", show_default=True,
               help="Folder for accuracy_*.csv, accuracy.json and the cached simulated logs (logs/).")
