@@ -155,11 +155,12 @@ def test_the_report_prints_and_writes_csv_and_json(hand_scored, tmp_path):
 def test_the_quick_matrix_runs_end_to_end_and_meets_the_goals_it_is_known_to_meet(tmp_path):
     """``reco-monitor accuracy --quick --seed 7`` with the bundled model and the default (fused) estimator.
 
-    Asserted: the goals on the quick cells the current code meets (the yaw and pitch steps found on their axis
-    alone, dated and measured; the calm log quiet; the yaw burst raising no persistent episode; the height step
-    found on its axis in time). Not asserted, because the current code misses them (measured and listed in the
-    README, "Accuracy matrix"): the height step's level (-0.25 m for -0.45 m) and the false pitch drift it
-    raises, and the yaw burst, which is found as no transient at all.
+    Asserted: the goals on the quick cells the current code meets (the yaw and pitch steps found as persistent
+    on their axis alone, dated within 5 s and measured within 0.15 deg; the yaw burst found as transient with
+    no persistent episode; the calm log quiet) and the part of the height step's goal it meets (found as
+    persistent on tz, dated within 5 s). Not asserted, because the current code misses it (measured and listed
+    in the README, "Accuracy matrix"): the height step's level (-0.18 m for -0.45 m) and the false persistent
+    pitch it raises.
     """
     from click.testing import CliRunner
 
@@ -170,11 +171,12 @@ def test_the_quick_matrix_runs_end_to_end_and_meets_the_goals_it_is_known_to_mee
     assert result.exit_code == 0, result.output
     assert "persistent episodes, true axis" in result.output
     cells = pd.read_csv(out / "accuracy_cells.csv").set_index("cell")
-    for cell in ("step yaw 3x", "step pitch 3x", "calm"):
+    for cell in ("step yaw 3x", "step pitch 3x", "jitter yaw 3x", "calm"):
         assert bool(cells.loc[cell, "goal_met"]), (cell, result.output)
-    assert cells.loc["jitter yaw 3x", "unmatched_persistent"] == 0, result.output
     assert cells.loc["step tz 3x", "recall"] == 1.0, result.output
     assert cells.loc["step tz 3x", "onset_err_max_abs_s"] <= 5.0, result.output
     confusion = pd.read_csv(out / "accuracy_confusion.csv").set_index(["kind", "true_axis"])
-    assert confusion.loc[("persistent", "yaw"), ["yaw", "pitch", "roll", "tx", "ty", "tz"]].tolist() == [1, 0, 0, 0, 0, 0]
+    persistent_yaw = confusion.loc[("persistent", "yaw"), list(AXES) + ["none"]].tolist()
+    assert persistent_yaw == [0, 0, 1, 0, 0, 0, 0]
     assert confusion.loc[("persistent", "none"), "none"] == 2  # the burst and the calm log raise no drift
+    assert confusion.loc[("transient", "yaw"), "yaw"] == 1
