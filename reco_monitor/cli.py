@@ -8,7 +8,6 @@ import click
 
 from reco.model.config import PRECISIONS
 from reco_monitor import __version__
-from reco_monitor.accuracy import MatrixConfig
 from reco_monitor.monitor import MonitorOptions
 from reco_monitor.replay import ESTIMATORS, ReplayOptions
 from reco_monitor.tracking import TrackerConfig
@@ -783,6 +782,9 @@ def compare(checkpoint, estimators, out, scenario_paths, threads, quiet) -> None
     click.echo(format_comparison(table))
     csv_path, json_path = write_comparison(table, Path(out))
     click.echo(f"wrote {csv_path} and {json_path}")
+
+
+from reco_monitor.accuracy import MatrixConfig  # noqa: E402  (the accuracy command's defaults)
 
 
 @main.command()

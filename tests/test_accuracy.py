@@ -180,3 +180,14 @@ def test_the_quick_matrix_runs_end_to_end_and_meets_the_goals_it_is_known_to_mee
     assert persistent_yaw == [0, 0, 1, 0, 0, 0, 0]
     assert confusion.loc[("persistent", "none"), "none"] == 2  # the burst and the calm log raise no drift
     assert confusion.loc[("transient", "yaw"), "yaw"] == 1
+
+
+def test_the_command_refuses_an_unknown_estimator_or_site_in_one_line(tmp_path):
+    from click.testing import CliRunner
+
+    from reco_monitor.cli import main
+
+    result = CliRunner().invoke(main, ["accuracy", "--estimators", "magic", "--out", str(tmp_path)])
+    assert result.exit_code == 1 and "--estimators: unknown magic" in result.output
+    result = CliRunner().invoke(main, ["accuracy", "--sites", "nowhere", "--out", str(tmp_path)])
+    assert result.exit_code == 1 and "unknown site 'nowhere'" in result.output
