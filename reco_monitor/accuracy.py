@@ -272,7 +272,7 @@ def generate_matrix(config: MatrixConfig | None = None, seed: int = 0) -> list[M
              + ", ".join(f"{s:g}" for s in config.noise_sigma) + "]\n")
     width, height = config.image_size
     for label, base, overrides in _sites(config, rng):
-        site = site_with_overrides(base, overrides) if overrides else site_with_overrides(base, {})
+        site = site_with_overrides(base, overrides)
         tol = tolerances_for_site(site, config)
         info = {"base": base, "height_m": site.height_m, "depression_deg": site.depression_deg,
                 "buildings": site.buildings, "traffic_per_lane": site.traffic_per_lane}

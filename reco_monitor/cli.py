@@ -788,7 +788,7 @@ from reco_monitor.accuracy import MatrixConfig  # noqa: E402  (the accuracy comm
 
 
 @main.command()
-@click.option("--seed", type=int, default=0, show_default=True, help="Draws the matrix (a new seed: a new matrix).")
+@click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Draws the matrix (a new seed: a new matrix).")
 @click.option("--quick", is_flag=True, help="The fixed small subset (one site, 3x-tolerance yaw/pitch/tz steps, a yaw "
               "burst, a calm log): a few minutes.")
 @click.option("--estimators", default=ReplayOptions.estimator, show_default=True,
