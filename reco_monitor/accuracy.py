@@ -557,7 +557,7 @@ def format_matrix(score: MatrixScore) -> str:
     lines.append(f"{'estimator':<11}{'cell':<28}{'logs':>5}{'recall':>7}{'FP p':>5}{'FP t':>5}{'unm p':>6}"
                  f"{'level mean':>11}{'level max':>10}{'onset mean':>11}{'onset max':>10}{'goal':>6}")
     for _, r in score.cells.iterrows():
-        lines.append(f"{r['estimator']:<11}{r['cell']:<28}{r['logs']:>5}{_f(r['recall'], -1):>7}"
+        lines.append(f"{r['estimator']:<11}{r['cell']:<28}{r['logs']:>5}{_abs(r['recall'], 2):>7}"
                      f"{r['false_persistent_other_axes']:>5}{r['false_transient_other_axes']:>5}"
                      f"{r['unmatched_persistent']:>6}{_f(r['level_err_mean'], 3):>11}"
                      f"{_abs(r['level_err_max_abs'], 3):>10}{_f(r['onset_err_mean_s'], 1):>11}"
