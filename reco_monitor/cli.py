@@ -800,11 +800,13 @@ from reco_monitor.accuracy import MatrixConfig  # noqa: E402  (the accuracy comm
 @click.option("--random-sites", type=click.IntRange(0), default=None,
               help=f"Random sites beside the bundled ones (default {MatrixConfig.random_sites}; ignored with --quick).")
 @click.option("--sites", default=None, help="Comma-separated bundled sites (default: all five; ignored with --quick).")
+@click.option("--repeats", type=click.IntRange(1), default=None,
+              help=f"Fresh draws (traffic, noise, sign, onset) of every cell (default {MatrixConfig.seeds}).")
 @click.option("--fps", type=click.FloatRange(min=1.0), default=None,
               help=f"Frame rate of the simulated logs (default {MatrixConfig.fps:g}).")
 @click.option("--threads", type=click.IntRange(1), default=None, help="Torch threads (default: the checkpoint's).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
-def accuracy(seed, quick, estimators, out, checkpoint, random_sites, sites, fps, threads, quiet) -> None:
+def accuracy(seed, quick, estimators, out, checkpoint, random_sites, sites, repeats, fps, threads, quiet) -> None:
     """Generate the accuracy matrix from a seed, replay and score it, print the confusion matrices.
 
     Every axis x kind (step, ramp, jitter burst) x magnitude (1x and 3x the axis's tolerance at the site) x
@@ -835,6 +837,8 @@ def accuracy(seed, quick, estimators, out, checkpoint, random_sites, sites, fps,
         config = dataclasses.replace(config, sites=tuple(s.strip() for s in sites.split(",") if s.strip()))
     if fps is not None:
         config = dataclasses.replace(config, fps=fps)
+    if repeats is not None:
+        config = dataclasses.replace(config, seeds=repeats)
     try:
         cases = generate_matrix(config, seed)
     except ValueError as exc:

@@ -191,3 +191,10 @@ def test_the_command_refuses_an_unknown_estimator_or_site_in_one_line(tmp_path):
     assert result.exit_code == 1 and "--estimators: unknown magic" in result.output
     result = CliRunner().invoke(main, ["accuracy", "--sites", "nowhere", "--out", str(tmp_path)])
     assert result.exit_code == 1 and "unknown site 'nowhere'" in result.output
+
+
+def test_repeats_draw_every_cell_afresh():
+    cases = generate_matrix(MatrixConfig(sites=("junction-d",), random_sites=0, seeds=2, calm=1, combined=(),
+                                         cells=(("ramp", "yaw", 3.0),)), seed=2)
+    assert [c.cell for c in cases] == ["ramp yaw 3x", "calm", "ramp yaw 3x", "calm"]
+    assert cases[0].scenario.seed != cases[2].scenario.seed
