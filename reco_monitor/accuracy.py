@@ -50,7 +50,7 @@ from typing import Callable, Sequence
 import numpy as np
 import pandas as pd
 
-from reco.geometry import AXES, AXIS_UNITS, ROTATION_AXES
+from reco.geometry import AXES, ROTATION_AXES
 from reco_monitor.episodes import Episode
 from reco_monitor.replay import ESTIMATORS
 from reco_monitor.scenario import Scenario, parse_scenario
