@@ -56,7 +56,7 @@ from reco_monitor.frame_results import joined
 from reco_monitor.replay import ESTIMATORS
 from reco_monitor.scenario import Scenario, parse_scenario
 
-__all__ = ["SCENARIOS", "bundled_scenarios", "compare_estimators", "format_comparison", "write_comparison",
+__all__ = ["SCENARIOS", "bundled_scenarios", "cached_log", "compare_estimators", "format_comparison", "write_comparison",
            "fused_shortfalls", "TABLE_COLUMNS"]
 
 _HEADER = """image_size = [480, 272]
@@ -215,7 +215,9 @@ def _labelled(scenarios: Iterable[ScenarioSpec]) -> list[tuple[str, Scenario]]:
     return out
 
 
-def _cached_log(scenario: Scenario, label: str, logs_dir: Path, progress: Callable | None) -> Path:
+def cached_log(scenario: Scenario, label: str, logs_dir: Path, progress: Callable | None) -> Path:
+    """The simulated log of ``scenario`` in ``logs_dir``, simulated once and kept under a hash of the scenario
+    (its text, seed and the tool's version)."""
     from reco_monitor import __version__
     from reco_monitor.simulate import simulate
 
@@ -316,7 +318,7 @@ def compare_estimators(
         logs = {}
         for label, scenario in labelled:
             stage = f"simulate {label}"
-            logs[label] = _cached_log(scenario, label, work_dir / "logs", None if on_progress is None else
+            logs[label] = cached_log(scenario, label, work_dir / "logs", None if on_progress is None else
                                       (lambda done, total, s=stage: on_progress(s, done, total)))
         model = load_replay_model(Path(checkpoint) if checkpoint else None, threads=threads)
         runs: dict[str, dict[str, dict]] = {}
