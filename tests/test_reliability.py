@@ -251,7 +251,7 @@ def test_a_channel_with_an_unknown_schema_is_ignored(model, scene, tmp_path):
         w.add_camera("cam0", SIZE[0], SIZE[1], sample.K, sample.T_nominal)
         w.write_calibration(0, "cam0")
         w.write_transform(0)
-        mcap = w._mcap  # the underlying mcap writer: a vendor channel beside ours
+        mcap = w.mcap_writer  # a vendor channel beside ours
         schema = mcap.register_schema(name="acme.RadarBlob", encoding="protobuf", data=b"\x00\x01garbage")
         channel = mcap.register_channel(topic="/acme/radar", message_encoding="protobuf", schema_id=schema)
         for i in range(4):

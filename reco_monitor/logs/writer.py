@@ -300,6 +300,12 @@ class LogWriter:
         """A metadata record (string -> string), e.g. ``("scenario", {"toml": text})``."""
         self._mcap.add_metadata(name, {str(k): str(v) for k, v in data.items()})
 
+    @property
+    def mcap_writer(self) -> McapWriter:
+        """The underlying ``mcap.writer.Writer``, for channels of other schemas beside the cameras' (a recorder's
+        vendor topics, say); schemas and channels registered there are the caller's."""
+        return self._mcap
+
     def close(self) -> None:
         """Write the summary and close the file (idempotent)."""
         if self._closed:
