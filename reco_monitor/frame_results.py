@@ -118,6 +118,13 @@ class _Block:
         a, b = packed["start"][i], packed["start"][i + 1]
         return {key: packed[key][a:b] for key in _DETECTION_KEYS}
 
+    def has(self, name: str) -> np.ndarray:
+        """(n,) bool: the rows that carry the vector field ``name``."""
+        packed = self.vectors[name]
+        if isinstance(packed, list):
+            return np.array([v is not None for v in packed], dtype=bool)
+        return packed[1].copy()
+
     def matrix(self, name: str, width: int) -> np.ndarray:
         """(n, width) float64 of a vector field, NaN in the rows without it."""
         out = np.full((self.n, width), np.nan)

@@ -350,7 +350,7 @@ def monitor_log(
                                                                    "source", "amplitude"])
     damage = {"damaged": bool(reader.damaged), "lost_bytes": reader.lost_bytes, "lost_frames": reader.lost_frames,
               "undecodable_messages": int(getattr(reader, "undecodable_messages", 0))}
-    checks = {camera: _absolute_check(run.rows, segs[-1], reference_s, getattr(model, "card", None),
+    checks = {camera: _absolute_check(run, segs[-1], reference_s, getattr(model, "card", None),
                                       options.calibration)
               for camera, segs in monitor.segments.items() if segs}
     if rerun is not None:
@@ -363,30 +363,21 @@ def monitor_log(
                          list(getattr(rerun, "warnings", []) or []), damage, checks, options.calibration.min_frames)
 
 
-def _absolute_check(rows, seg: CameraSegment, reference_s: float, card: dict | None,
+def _absolute_check(run: LogRun, seg: CameraSegment, reference_s: float, card: dict | None,
                     config: AbsoluteCheckConfig) -> CalibrationCheck:
     """The absolute check of one camera's current calibration over its reference window: RECO's own offsets
     (the mean of near and far), as the model read them from the calibration."""
-    readings = []
-    for r in rows:
-        if r.camera != seg.camera or r.status != "ok" or not seg.start_s <= r.t_s < seg.start_s + reference_s:
-            continue
-        near, far = (r.near, r.far) if r.model_near is None else (r.model_near, r.model_far)
-        if near is not None and far is not None:
-            readings.append(0.5 * (np.asarray(near, np.float64) + np.asarray(far, np.float64)))
-    readings = np.stack(readings) if readings else np.zeros((0, 6))
-    return check_calibration(readings, seg.tolerances, domain_for(card, seg.K, seg.T_nominal, seg.image_size),
-                             config)
+    near, far = run.model_offsets(seg.camera, seg.start_s, seg.start_s + reference_s)
+    return check_calibration(0.5 * (near + far), seg.tolerances,
+                             domain_for(card, seg.K, seg.T_nominal, seg.image_size), config)
 
 
-def _model_reference(rows, camera: str, start_s: float, reference_s: float) -> dict | None:
+def _model_reference(run: LogRun, camera: str, start_s: float, reference_s: float) -> dict | None:
     """RECO's own reference levels (medians of its near/far offsets over the reference window of the camera's
     calibration starting at ``start_s``), in the form ``DriftTracker(reference=...)`` takes; None without any."""
-    picked = [r for r in rows if r.camera == camera and r.model_near is not None and r.model_far is not None
-              and start_s <= r.t_s < start_s + reference_s]
-    if not picked:
+    near, far = run.model_offsets(camera, start_s, start_s + reference_s)
+    if not len(near):
         return None
-    near, far = np.stack([r.model_near for r in picked]), np.stack([r.model_far for r in picked])
     levels = {"near": np.nanmedian(near, axis=0), "far": np.nanmedian(far, axis=0),
               "both": np.nanmedian(0.5 * (near + far), axis=0)}
     return {region: {axis: float(v[a]) for a, axis in enumerate(AXES)} for region, v in levels.items()}
@@ -436,7 +427,7 @@ def summary_dict(result: MonitorResult) -> dict:
                 "reference": seg.tracker.reference_level(),
             })
             if run.estimator != "reco":  # what a later --reference run (on the model alone) must start from
-                entry["model_reference"] = _model_reference(run.rows, name, seg.start_s, result.reference_s)
+                entry["model_reference"] = _model_reference(run, name, seg.start_s, result.reference_s)
             check = result.calibration.get(name)
             if check is not None:
                 entry["calibration"] = check.to_dict()

@@ -44,7 +44,7 @@ from reco.model.card import card_path, load_card
 from reco.model.checkpoint import default_checkpoint_path, load_model
 from reco.model.reco import RECO
 from reco_monitor.estimators import FusedEstimator, FusionConfig, HomographyConfig
-from reco_monitor.frame_results import FrameResult, FrameResultStore
+from reco_monitor.frame_results import FrameResult, FrameResultStore, joined
 from reco_monitor.heap import release_free_heap
 from reco_monitor.logs.reader import LogFrame, LogReader
 from reco_monitor.pipeline import (PRECOMPUTED, SAMPLED_OUT, PipelineConfig, frame_batches, in_background,
@@ -132,6 +132,20 @@ class LogRun:
     def latest_t_s(self) -> float:
         """The latest frame time among the rows (0 without any), from the blocks' time columns."""
         return max((float(b.scalars["t_s"].max()) for b in self._blocks()), default=0.0)
+
+    def model_offsets(self, camera: str, start_s: float, end_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """RECO's own near and far offsets, (N, 6) deg / m each, of ``camera``'s frames with
+        ``start_s <= t_s < end_s`` that carry them (the model's columns beside a classical estimator's, the
+        estimates themselves for "reco"), read from the blocks' columns in one pass."""
+        near_name, far_name = ("near", "far") if self.estimator == "reco" else ("model_near", "model_far")
+        near, far = [], []
+        for b in self._blocks():
+            t = b.scalars["t_s"]
+            keep = (b.scalars["camera"] == camera) & (t >= start_s) & (t < end_s) & b.has(near_name) & b.has(far_name)
+            if keep.any():
+                near.append(b.matrix(near_name, 6)[keep])
+                far.append(b.matrix(far_name, 6)[keep])
+        return joined(near, np.zeros((0, 6))), joined(far, np.zeros((0, 6)))
 
     def estimates_frame(self, regions: int) -> pd.DataFrame:
         """The estimates table: one row per camera frame (:func:`reco_monitor.tables.estimates_table`)."""
