@@ -51,6 +51,7 @@ import numpy as np
 import pandas as pd
 
 from reco.geometry import AXES, ROTATION_AXES
+from reco_monitor.compare import cached_log, jsonable
 from reco_monitor.episodes import Episode
 from reco_monitor.replay import ESTIMATORS
 from reco_monitor.scenario import Scenario, parse_scenario
@@ -337,7 +338,6 @@ def run_matrix(
     counting cases (simulate) and runs (replay)."""
     import tempfile
 
-    from reco_monitor.compare import cached_log
     from reco_monitor.logs import open_log
     from reco_monitor.monitor import MonitorOptions, monitor_log
     from reco_monitor.replay import ReplayOptions, load_replay_model
@@ -573,20 +573,6 @@ def format_matrix(score: MatrixScore) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.bool_,)):
-        return bool(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(float(x)) else None
-    return x
-
-
 def write_matrix(score: MatrixScore, out_dir: Path, cases: Sequence[MatrixCase] = ()) -> list[Path]:
     """``accuracy_confusion.csv``, ``accuracy_cells.csv``, ``accuracy_runs.csv`` and ``accuracy.json`` (all the
     tables, every run's episodes, the config and the cases' scenario TOML) in ``out_dir``."""
@@ -604,7 +590,7 @@ def write_matrix(score: MatrixScore, out_dir: Path, cases: Sequence[MatrixCase] 
            "runs": score.runs.to_dict(orient="records"), "episodes": score.runs.attrs.get("episodes", {}),
            "cases": {c.name: {"site": c.site, "site_info": c.site_info, "cell": c.cell,
                               "tolerances": c.tolerances, "toml": c.scenario.text} for c in cases}}
-    text = json.dumps(_jsonable(doc), indent=2)
+    text = json.dumps(jsonable(doc), indent=2)
     path = out_dir / "accuracy.json"
     atomic_write(path, lambda p: p.write_text(text))
     paths.append(path)

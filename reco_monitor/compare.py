@@ -56,7 +56,7 @@ from reco_monitor.frame_results import joined
 from reco_monitor.replay import ESTIMATORS
 from reco_monitor.scenario import Scenario, parse_scenario
 
-__all__ = ["SCENARIOS", "bundled_scenarios", "cached_log", "compare_estimators", "format_comparison", "write_comparison",
+__all__ = ["SCENARIOS", "bundled_scenarios", "cached_log", "jsonable", "compare_estimators", "format_comparison", "write_comparison",
            "fused_shortfalls", "TABLE_COLUMNS"]
 
 _HEADER = """image_size = [480, 272]
@@ -478,12 +478,16 @@ def format_comparison(table: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(x):
+def jsonable(x):
+    """``x`` with NumPy scalars as Python ones, tuples as lists, keys as strings and non-finite floats as None
+    (what ``json.dumps`` takes and any JSON reader parses)."""
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.integer,)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.bool_):
+        return bool(x)
+    if isinstance(x, np.integer):
         return int(x)
     if isinstance(x, (float, np.floating)):
         return float(x) if math.isfinite(float(x)) else None
@@ -501,6 +505,6 @@ def write_comparison(table: pd.DataFrame, out_dir: Path) -> tuple[Path, Path]:
     doc = {"table": table.to_dict(orient="records"), "fused_shortfalls": fused_shortfalls(table),
            "checkpoint": table.attrs.get("checkpoint"), "runs": table.attrs.get("runs", {}),
            "scenarios": table.attrs.get("scenarios", {})}
-    text = json.dumps(_jsonable(doc), indent=2)
+    text = json.dumps(jsonable(doc), indent=2)
     atomic_write(json_path, lambda p: p.write_text(text))
     return csv_path, json_path
