@@ -10,6 +10,7 @@ is kept in the outputs that list the files (``summary.json``).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import re
 from collections.abc import Iterable
@@ -28,6 +29,7 @@ def _digest(name: str) -> str:
     return hashlib.sha256(name.encode("utf-8", "surrogatepass")).hexdigest()[:_HASH_CHARS]
 
 
+@functools.lru_cache(maxsize=4096)  # pure; called for every entity path of every logged frame
 def safe_file_name(name: str) -> str:
     """``name`` as one path component that stays inside its folder on every common file system.
 
