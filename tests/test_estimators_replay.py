@@ -22,22 +22,12 @@ from reco_monitor.pipeline import PipelineConfig
 from reco_monitor.replay import ReplayOptions, load_replay_model
 from reco_monitor.scenario import parse_scenario
 from reco_monitor.simulate import simulate
+from scenarios import yaw_step
 
 cv2.setNumThreads(1)
 
 STEP_S = 4.0
-YAW_STEP = """
-duration_s = 8
-fps = 5
-seed = 3
-site = "intersection-b"
-image_size = [480, 272]
-[[perturbation]]
-kind = "step"
-axis = "yaw"
-start_s = 4.0
-amplitude = 1.0
-"""
+YAW_STEP = yaw_step()
 
 
 @pytest.fixture(scope="module")

@@ -24,25 +24,7 @@ from reco_monitor.outputs import replay_to_dir
 from reco_monitor.replay import ReplayOptions, load_replay_model
 from reco_monitor.scenario import parse_scenario
 from reco_monitor.simulate import simulate
-
-TWO_CAMERAS = """
-duration_s = 4
-fps = 5
-seed = 3
-site = "intersection-b"
-image_size = [320, 180]
-[[camera]]
-name = "cam0"
-[[camera.perturbation]]
-kind = "ramp"
-axis = "pitch"
-start_s = 1.0
-end_s = 2.5
-amplitude = 0.8
-[[camera]]
-name = "cam1"
-site = { name = "intersection-b", yaw_deg = -20.0 }
-"""
+from scenarios import FLEET_TWO_CAMERAS
 
 ONE_CAMERA = """
 duration_s = 4
@@ -68,7 +50,7 @@ CAMERAS = {"alpha": ["cam0", "cam1"], "beta": ["north"]}
 def logs_dir(tmp_path_factory):
     """alpha.mcap (cam0, cam1), beta.mcap (north) and broken.mcap (garbage bytes)."""
     folder = tmp_path_factory.mktemp("fleet_logs")
-    simulate(parse_scenario(TWO_CAMERAS, "alpha.toml"), folder / "alpha.mcap", jpeg_quality=70)
+    simulate(parse_scenario(FLEET_TWO_CAMERAS, "alpha.toml"), folder / "alpha.mcap", jpeg_quality=70)
     simulate(parse_scenario(ONE_CAMERA, "beta.toml"), folder / "beta.mcap", jpeg_quality=70)
     (folder / "broken.mcap").write_bytes(b"\x89MCAP0\r\n this is not a log at all" * 10)
     (folder / "notes.txt").write_text("not a log")

@@ -19,25 +19,8 @@ from reco_monitor.outputs import replay_to_dir
 from reco_monitor.replay import ReplayOptions, load_replay_model
 from reco_monitor.scenario import parse_scenario
 from reco_monitor.simulate import simulate
+from scenarios import FLEET_TWO_CAMERAS
 
-TWO_CAMERAS = """
-duration_s = 4
-fps = 5
-seed = 3
-site = "intersection-b"
-image_size = [320, 180]
-[[camera]]
-name = "cam0"
-[[camera.perturbation]]
-kind = "ramp"
-axis = "pitch"
-start_s = 1.0
-end_s = 2.5
-amplitude = 0.8
-[[camera]]
-name = "cam1"
-site = { name = "intersection-b", yaw_deg = -20.0 }
-"""
 OPTIONS = MonitorOptions(ReplayOptions(estimator="reco"))
 #: Files whose content depends on the wall clock, compared without their timing fields.
 TIMING_KEYS = ("seconds", "frames_per_s", "model_frames_per_s", "estimator_seconds")
@@ -46,7 +29,7 @@ TIMING_KEYS = ("seconds", "frames_per_s", "model_frames_per_s", "estimator_secon
 @pytest.fixture(scope="module")
 def log(tmp_path_factory):
     path = tmp_path_factory.mktemp("fleet_faults") / "alpha.mcap"
-    simulate(parse_scenario(TWO_CAMERAS, "alpha.toml"), path, jpeg_quality=70)
+    simulate(parse_scenario(FLEET_TWO_CAMERAS, "alpha.toml"), path, jpeg_quality=70)
     return path
 
 

@@ -27,6 +27,7 @@ from reco_monitor.monitor import MonitorOptions, monitor_log, summary_dict
 from reco_monitor.replay import ReplayOptions, load_replay_model
 from reco_monitor.scenario import parse_scenario
 from reco_monitor.simulate import simulate
+from scenarios import yaw_step
 
 SIZE = (160, 96)
 NS = 1_000_000_000
@@ -299,18 +300,7 @@ def test_the_simulator_says_so_when_this_pyav_build_cannot_encode_h265(tmp_path,
 
 # ----------------------------------------------------------------------------- verdicts (slow)
 
-YAW_STEP = """
-duration_s = 12
-fps = 5
-seed = 3
-site = "intersection-b"
-image_size = [480, 272]
-[[perturbation]]
-kind = "step"
-axis = "yaw"
-start_s = 3.0
-amplitude = 1.0
-"""
+YAW_STEP = yaw_step(12, 3.0)
 
 
 @pytest.mark.slow

@@ -17,21 +17,9 @@ from reco_monitor.monitor import MonitorOptions, monitor_log, summary_dict
 from reco_monitor.replay import ReplayOptions, load_replay_model
 from reco_monitor.scenario import parse_scenario
 from reco_monitor.simulate import simulate
+from scenarios import yaw_step
 
 foxglove = pytest.importorskip("foxglove")
-
-YAW_STEP = """
-duration_s = {duration}
-fps = 5
-seed = 3
-site = "intersection-b"
-image_size = [480, 272]
-[[perturbation]]
-kind = "step"
-axis = "yaw"
-start_s = 3.0
-amplitude = 1.0
-"""
 
 
 def write_with_foxglove_sdk(source, path):
@@ -72,7 +60,7 @@ def write_with_foxglove_sdk(source, path):
 
 def test_a_foxglove_sdk_log_of_the_same_frames_gives_the_same_offsets_and_episodes(tiny_checkpoint_480, tmp_path):
     ours = tmp_path / "simulated.mcap"
-    simulate(parse_scenario(YAW_STEP.format(duration=12), "yaw-step.toml"), ours, jpeg_quality=85)
+    simulate(parse_scenario(yaw_step(12, 3.0), "yaw-step.toml"), ours, jpeg_quality=85)
     frames = 12 * 5
     theirs = write_with_foxglove_sdk(ours, tmp_path / "foxglove-sdk.mcap")
     reader = open_log(theirs)
@@ -101,7 +89,7 @@ def test_raw_images_and_video_written_by_foxglove_sdk_decode_to_our_pixels(tmp_p
     from foxglove import messages as m
 
     ours = tmp_path / f"simulated-{fmt}.mcap"
-    simulate(parse_scenario(YAW_STEP.format(duration=4).replace("[480, 272]", "[160, 96]"), "short.toml"), ours,
+    simulate(parse_scenario(yaw_step(4, 3.0, (160, 96)), "short.toml"), ours,
              image_format=fmt)
     ctx = foxglove.Context()
     theirs = tmp_path / f"foxglove-sdk-{fmt}.mcap"
