@@ -213,10 +213,10 @@ def measure_absolute_error(model: RECO, config: AbsoluteErrorConfig = AbsoluteEr
             "axes": {n: {"bias": float(b), "sigma": float(s)} for n, b, s in zip(names, bias, spread)},
         }
         if domain == "training_sites":
+            views = [SyntheticWorld(site, image_size=size) for site in bundled]
             domains[domain]["sites"] = [
-                {"name": site.name, **dataclasses.asdict(CameraFingerprint.of(
-                    SyntheticWorld(site, image_size=size).K, SyntheticWorld(site, image_size=size).T_nominal, size))}
-                for site in bundled]
+                {"name": view.site.name, **dataclasses.asdict(CameraFingerprint.of(view.K, view.T_nominal, size))}
+                for view in views]
         else:  # the ranges these cameras spanned: a camera outside them is not judged with this error
             domains[domain]["covers"] = {
                 name: [min(getattr(f, name) for f in fingerprints), max(getattr(f, name) for f in fingerprints)]
