@@ -249,5 +249,81 @@ def card(checkpoint, cameras, frames, seed, out_path, precision) -> None:
     click.echo(f"wrote {out}")
 
 
+def _image_size(value: str) -> tuple[int, int]:
+    """``WxH`` -> (width, height) pixels, both positive."""
+    width, sep, height = value.lower().partition("x")
+    if not sep or not width.strip().isdigit() or not height.strip().isdigit() or int(width) < 1 or int(height) < 1:
+        raise click.BadParameter(f"expected WIDTHxHEIGHT in pixels, e.g. 1920x1080, got {value!r}")
+    return int(width), int(height)
+
+
+@main.command(name="export")
+@click.option("--format", "fmt", type=click.Choice(["dair", "rope3d"]), required=True,
+              help="Data-set layout to write: DAIR-V2X-I or Rope3D (read back by reco.data.dair / reco.data.rope3d).")
+@click.option("--frames", type=click.IntRange(1), required=True, help="Synthetic frames to render and write.")
+@click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Output folder.")
+@click.option("--seed", type=int, default=None, help="Render seed (default: the default config's data.seed).")
+@click.option("--sites", default=None,
+              help="mixed, bundled, random or comma-separated bundled site names (default: the default config's).")
+@click.option("--image-size", "image_size", default="1920x1080", show_default=True,
+              callback=lambda ctx, param, value: _image_size(value), help="WIDTHxHEIGHT of the written images (the data sets' own size by default).")
+@click.option("--lossless", is_flag=True, help="PNG images (pixels read back exactly) instead of JPEG quality 95.")
+@click.option("--val-fraction", type=click.FloatRange(0.0, 1.0), default=0.2, show_default=True,
+              help="Share of the frames (the last ones) listed in the val split.")
+@click.option("--overwrite", is_flag=True,
+              help="Write into a non-empty folder, removing what an earlier export of this format wrote there.")
+def export(fmt, frames, out_dir, seed, sites, image_size, lossless, val_fraction, overwrite) -> None:
+    """Render synthetic frames and write them as a DAIR-V2X-I or Rope3D data set (calibration = the true pose)."""
+    import dataclasses
+    import sys
+
+    from tqdm import tqdm
+
+    from reco.data.export import export_frames, remove_export
+    from reco.data.training import render_synthetic_frames
+    from reco.model.config import load_config
+
+    size = image_size
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise UserError(f"{out} is not empty: choose an empty folder or pass --overwrite")
+    cfg = load_config("cpu-default")
+    data = dataclasses.replace(cfg.data, **{k: v for k, v in (("seed", seed), ("sites", sites)) if v is not None})
+    spread = cfg.train.perturb if data.pose_spread == "perturb" else None  # as `reco train` renders
+    interactive = sys.stderr.isatty()
+
+    def bar_callback(bar):
+        def on_progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+        return on_progress
+
+    with tqdm(total=frames, desc="render", unit="frame", disable=not interactive) as bar:
+        try:
+            cache = render_synthetic_frames(data, frames, size, data.seed, bar_callback(bar), spread)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+    if overwrite and out.is_dir():
+        remove_export(out, fmt)  # only once the frames exist: a bad option leaves the old export as it was
+    with tqdm(total=frames, desc=f"write {fmt}", unit="frame", disable=not interactive) as bar:
+        summary = export_frames(cache, out, fmt, val_fraction=val_fraction, lossless=lossless,
+                                progress=bar_callback(bar))
+    splits = summary["splits"]
+    click.echo(f"wrote {summary['frames']} frames ({splits['train']} train, {splits['val']} val; "
+               f"{summary['objects']} objects; {summary['image_format']} images {size[0]}x{size[1]}) "
+               f"as {fmt} to {out}")
+    for name in ("train", "val"):
+        if not splits[name] and (name == "train" or val_fraction > 0):
+            click.echo(f"note: the {name} split is empty ({frames} frames, --val-fraction {val_fraction})")
+    if summary["dropped_zero_size"]:
+        click.echo(f"left out {summary['dropped_zero_size']} zero-size objects (the loaders drop them)")
+    click.echo(f"loader root: {summary['loader_root']}; split files: "
+               + ", ".join(sorted(set(summary["split_files"].values()))))
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()
