@@ -211,6 +211,15 @@ def test_big_vehicle_type_names(cache, tmp_path):
     assert list(Rope3D(rope)[0].classes) == list(classes)
 
 
+def test_frame_without_objects(cache, tmp_path):
+    empty = _with_objects(cache, 1, boxes_3d=np.zeros((0, 7)), classes=np.zeros(0, object),
+                          boxes_2d=np.zeros((0, 4)), truncation=np.zeros(0), occlusion=np.zeros(0, np.int64))
+    for fmt in FORMATS:
+        root = export_frames(empty, tmp_path / fmt, fmt)["loader_root"]
+        sample = (DairV2XI(root) if fmt == "dair" else Rope3D(root))[1]
+        assert sample.num_objects == 0 and sample.image.shape == (IMAGE_SIZE[1], IMAGE_SIZE[0], 3)
+
+
 def test_bad_input(cache, tmp_path):
     with pytest.raises(ValueError, match="format must be one of"):
         export_frames(cache, tmp_path, "kitti")

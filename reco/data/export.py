@@ -50,7 +50,6 @@ written (both loaders would drop them silently) and are counted in the summary.
 from __future__ import annotations
 
 import json
-import math
 import shutil
 from pathlib import Path
 from typing import Callable
@@ -264,7 +263,8 @@ def export_frames(cache: FrameCache, root: Path, fmt: str, *, val_fraction: floa
     Args:
         cache: frames: images (N, H, W, 3) uint8 RGB written at their stored size, K (N, 3, 3) pixels,
             ``T_true`` (N, 4, 4) ego -> camera written as the calibration, ego-frame boxes (metres / radians).
-        root: output folder (created; files already there with the same names are replaced).
+        root: output folder (created; files already there with the same names are replaced, others are
+            kept: clear an earlier, larger export with :func:`remove_export` first).
         fmt: ``"dair"`` or ``"rope3d"`` (:data:`FORMATS`).
         val_fraction: the last ``round(N * val_fraction)`` frames form the val split, the others train.
         lossless: PNG images (pixels read back exactly) instead of JPEG quality 95 (the data sets' encoding).
