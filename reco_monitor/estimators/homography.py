@@ -16,6 +16,13 @@ sky above the horizon are masked - and for a new frame
    the ray is above the horizon or meets the ground beyond ``far_range_m``. Rotation alone moves every
    feature by ``K R K^-1`` independently of that depth, so building faces (whose ground depth is wrong) are
    exact for rotations; height and position changes are measured by the parallax of ground features;
+   Three hypotheses of the same images are refined and judged by the same score (:meth:`_support`): the
+   rotation seed; the **near ground** alone with the rotation held first (a height change moves near ground
+   points much more than far ones, a pitch change moves all by the same angle: the near ground carries the
+   translation, and the off-ground structure, whose depth the reference cannot know, must not be read at
+   infinity and turn a height step into pitch); and the **explanation held** on the last frame, which another
+   replaces only when it explains ``switch_margin`` more of the features (a re-seed does not flip it).
+   A line search between the two best supported refines along the direction the images confuse.
 5. reports a 1-sigma per axis from the residual-scaled Gauss-Newton covariance, and NaN for an axis whose
    sigma is beyond what the data can tell (translation along the ground is weakly observable for a camera
    looking far down the road: a weak prior keeps the solve well posed and the axis is reported
@@ -122,6 +129,13 @@ class HomographyConfig:
     min_depth_m: float = 2.0  # a freed feature is at least this far from the camera
     rounds: int = 5  # rounds of (fit, depth update, inlier re-selection)
     max_rotation_deg: float = 15.0  # a seed rotation larger than this is "degenerate" (not a small offset)
+    # --- hypotheses (the same images explained two ways: the better supported explanation wins)
+    ground_hypothesis: bool = True  # also refine from the near ground alone (height / sideways changes)
+    near_ground_m: float = 60.0  # ... the features whose reference ray meets the ground nearer than this
+    hold_explanation: bool = True  # also refine from the last ok frame's offset, and keep it unless ...
+    freed_support: float = 0.5  # a feature below the horizon explained only off the ground counts this much
+    switch_margin: float = 0.02  # ... another hypothesis explains this fraction more features
+    line_search: tuple[float, ...] = (-0.25, 0.0, 0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0, 1.25)
     # --- translation and observability
     translation_prior_m: tuple[float, float, float] = (3.0, 3.0, 3.0)  # weak zero-mean prior on (tx, ty, tz), m
     max_sigma_deg: float = 0.5  # a rotation axis with a 1-sigma beyond this is reported NaN (not observable)
@@ -276,6 +290,9 @@ class HomographyEstimator:
         # last ok frame: seeds and gates the next frame's tracks
         self._previous_H: tuple[np.ndarray, float] | None = None
         self._last_offset: np.ndarray | None = None  # offset (display units) of the last ok frame
+        self._last_d: np.ndarray | None = None  # ... and the model's offset (rad, m) from the reference pose
+        #: the last frame's hypotheses: (name, support, offset rad/m) each (diagnostics)
+        self.last_hypotheses: list = []
         self._sky_cache: tuple | None = None  # (image size, scale, K, T) -> sky mask of that calibration
         feature = self.config.feature_type
         self._feature = feature
@@ -329,6 +346,7 @@ class HomographyEstimator:
                                      corners, c_rays, c_inv, np.zeros(len(corners), np.int64))
         self._previous_H = None
         self._last_offset = None
+        self._last_d = None
 
     def update_reference(self, image: np.ndarray, K: np.ndarray, T_nominal: np.ndarray,
                          boxes_2d: np.ndarray | None = None) -> HomographyEstimate:
@@ -426,35 +444,77 @@ class HomographyEstimator:
         kind = "desc"
         if not from_tracks:
             rays, inv_depth = ref.rays_ego[ref_idx], ref.inv_depth[ref_idx]
+            p_ref_used = p_ref
             use = ransac_in
         if tracks is not None and len(tracks[0]) >= 2 * cfg.min_inliers:
             kind = "lk"
             ref_idx, p_cur = tracks
             rays, inv_depth = ref.corner_rays[ref_idx], ref.corner_inv_depth[ref_idx]
+            p_ref_used = ref.corners[ref_idx]
             p_h = cv2.perspectiveTransform(ref.corners[ref_idx][None], H)[0]
             use = np.linalg.norm(p_h - p_cur, axis=1) < thr
             if not from_tracks:
                 agreement = float(use.mean())
             if use.sum() < cfg.min_inliers:
                 return HomographyEstimate.failed("too_few_inliers", n_matches, int(use.sum())), None
-        d = np.concatenate([seed, np.zeros(3)])
         inl_thr = cfg.inlier_threshold_px / frame.scale
         huber = cfg.huber_px / frame.scale
-        ground_inv_depth = inv_depth
-        for _round in range(cfg.rounds):
-            d, cov, ok = self._gauss_newton(d, rays[use], inv_depth[use], p_cur[use], K, ref.T, huber)
-            if not ok:
-                return HomographyEstimate.failed("degenerate", n_matches, int(use.sum())), None
-            if cfg.free_depth:
-                inv_depth = self._free_depth(d, rays, ground_inv_depth, p_cur, K, ref.T,
-                                             cfg.free_depth_gain_px / frame.scale)
-            residual = np.linalg.norm(self.predict_pixels(d, rays, inv_depth, K, ref.T) - p_cur, axis=1)
-            new_use = np.isfinite(residual) & (residual < inl_thr)
-            if new_use.sum() < cfg.min_inliers:
-                return HomographyEstimate.failed("too_few_inliers", n_matches, int(new_use.sum())), None
-            if np.array_equal(new_use, use):
-                break
-            use = new_use
+        # Hypotheses of the same images, each refined by the rounds below and judged by the same rule (the
+        # images' support): the rotation nearest to the homography (every static point moved by K R K^-1);
+        # the near ground alone (a height or sideways change moves the near ground much more than the far
+        # structure; a rotation-only seed reads it as pitch / yaw and the off-ground structure, whose depth
+        # the reference cannot know, then agrees with that); and the explanation held on the last frame (a
+        # re-seed must not replace it unless the images support the new one better).
+        self.last_hypotheses = []
+        starts = [("seed", np.concatenate([seed, np.zeros(3)]), use)]
+        if cfg.ground_hypothesis:
+            # the ground plane: the dominant plane among the features whose reference ray meets the ground
+            # near the camera (not only the first homography's inliers, which a height change moves off it)
+            near = np.nonzero(np.isfinite(p_cur[:, 0]) & (inv_depth >= 1.0 / cfg.near_ground_m))[0]
+            if len(near) >= max(cfg.min_inliers, 12):
+                Hg, mg = cv2.findHomography(p_ref_used[near], p_cur[near], cv2.RANSAC, thr,
+                                            maxIters=cfg.ransac_max_iters, confidence=cfg.ransac_confidence)
+                if Hg is not None and mg is not None and mg.sum() >= cfg.min_inliers:
+                    ground_use = np.zeros(len(p_cur), bool)
+                    ground_use[near[mg.ravel().astype(bool)]] = True
+                    held_rot = self._last_d[:3] if self._last_d is not None else np.zeros(3)
+                    starts.append(("ground", np.concatenate([held_rot, np.zeros(3)]), ground_use))
+        if cfg.hold_explanation and self._last_d is not None:
+            starts.append(("held", self._last_d.copy(), use))
+        best, failure = None, "degenerate"
+        fits = []
+        for name, d0, use0 in starts:
+            fit = self._refine(d0, rays, inv_depth, p_cur, use0, K, ref.T, huber, inl_thr,
+                               cfg.free_depth_gain_px / frame.scale, hold_rotation_first=name == "ground")
+            if isinstance(fit, str):
+                if name == "seed":
+                    failure = fit
+                continue
+            fits.append((name, fit))
+        if len(fits) > 1:
+            # The hypotheses differ along the direction the images confuse (rotation vs translation): search
+            # the line through the two best supported for the best supported point and refine from there.
+            ranked = sorted(fits, key=lambda f: -f[1][3])
+            d1, d2 = ranked[0][1][0], ranked[1][1][0]
+            if np.abs(d1 - d2).max() > 1e-6:
+                line = [d1 + a * (d2 - d1) for a in cfg.line_search]
+                scores = [self._support(x, rays, inv_depth, p_cur, K, ref.T, inl_thr) for x in line]
+                x = line[int(np.argmax(scores))]
+                if max(scores) > ranked[0][1][3]:
+                    fit = self._refine(x, rays, inv_depth, p_cur, np.ones(len(p_cur), bool) & np.isfinite(p_cur[:, 0]),
+                                       K, ref.T, huber, inl_thr, cfg.free_depth_gain_px / frame.scale)
+                    if not isinstance(fit, str):
+                        fits.append(("line", fit))
+        for name, fit in fits:
+            support = fit[3]
+            self.last_hypotheses.append((name, support, fit[0].copy()))
+            if best is None or support > best[3] * (1.0 + cfg.switch_margin):
+                best = fit
+            elif name == "held" and support >= best[3] * (1.0 - cfg.switch_margin):
+                best = fit  # the held explanation stays unless another is clearly better supported
+        if best is None:
+            return HomographyEstimate.failed(failure, n_matches, int(use.sum())), None
+        d, use, inv_depth = best[0], best[1], best[2]
         n_in = int(use.sum())
         if n_in < cfg.min_inliers or n_in < cfg.min_inlier_fraction * n_matches:
             return HomographyEstimate.failed("too_few_inliers", n_matches, n_in), None
@@ -485,7 +545,53 @@ class HomographyEstimator:
             # set); once fewer tracks agree with it (track_min_agreement) the descriptors seed again.
             self._previous_H = (H, agreement)
         self._last_offset = offset
+        self._last_d = d.copy()
         return HomographyEstimate(offset, sigma, "ok", n_in, n_matches), (kind, ref_idx[use])
+
+    def _refine(self, d, rays, inv_depth_ground, p_cur, use, K, T_ref, huber, inl_thr, gain,
+                hold_rotation_first: bool = False):
+        """Rounds of (robust fit, free depths, inlier re-selection) from ``d`` on the features ``use``:
+        (offset, inliers, inverse depths, support) or the failure status. ``support``: features (of all the
+        candidates) that the offset explains within ``inl_thr`` with a physical depth (on the reference ray, no
+        farther than the ground): the count every hypothesis of one frame is judged by."""
+        cfg = self.config
+        inv_depth = inv_depth_ground
+        for _round in range(cfg.rounds + int(hold_rotation_first)):
+            d, cov, ok = self._gauss_newton(d, rays[use], inv_depth[use], p_cur[use], K, T_ref, huber,
+                                            hold_rotation_first and _round == 0)
+            if not ok:
+                return "degenerate"
+            if cfg.free_depth:
+                inv_depth = self._free_depth(d, rays, inv_depth_ground, p_cur, K, T_ref, gain)
+            residual = np.linalg.norm(self.predict_pixels(d, rays, inv_depth, K, T_ref) - p_cur, axis=1)
+            new_use = np.isfinite(residual) & (residual < inl_thr)
+            if new_use.sum() < cfg.min_inliers:
+                return "too_few_inliers"
+            if np.array_equal(new_use, use):
+                break
+            use = new_use
+        return d, use, inv_depth, self._support(d, rays, inv_depth_ground, p_cur, K, T_ref, inl_thr)
+
+    def _support(self, d, rays, inv_depth_ground, p_cur, K, T_ref, thr) -> float:
+        """How well the offset ``d`` explains the features: per feature the truncated quadratic score
+        ``1 - min(r, thr)^2 / thr^2`` of its residual ``r`` at the reference depth (the ground below the horizon,
+        infinity above it), or of its residual at its best physical depth (on its reference ray, no farther than
+        the ground) times ``freed_support`` where that depth is not the ground's below the horizon. Above the
+        horizon the reference depth is a guess and a feature's depth is free; below it most features are the
+        ground, and an explanation that needs them lifted off it is weaker: without that, a translation with
+        freed depths explains any rotation (and the reverse with a rotation seed, the off-ground structure at
+        infinity explains a height change as pitch)."""
+        def score(w):
+            r = np.linalg.norm(self.predict_pixels(d, rays, w, K, T_ref) - p_cur, axis=1)
+            r = np.where(np.isfinite(r), np.minimum(r, thr), thr)
+            return 1.0 - (r / thr) ** 2
+
+        s0 = score(inv_depth_ground)
+        if not self.config.free_depth:
+            return float(s0.sum())
+        s1 = score(self._free_depth(d, rays, inv_depth_ground, p_cur, K, T_ref, 0.0))
+        s1 = np.where(inv_depth_ground > 0, self.config.freed_support * s1, s1)
+        return float(np.maximum(s0, s1).sum())
 
     def _agrees_with_last(self, offset: np.ndarray) -> bool:
         """Whether ``offset`` (display units) is within the seed tolerances of the last ok frame's offset."""
@@ -744,13 +850,19 @@ class HomographyEstimator:
         return angles if np.all(np.isfinite(angles)) else None
 
     def _gauss_newton(self, d0: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, p_cur: np.ndarray,
-                      K: np.ndarray, T_ref: np.ndarray, huber: float) -> tuple[np.ndarray, np.ndarray, bool]:
-        """Robust Gauss-Newton over the 6 offsets (IRLS, Huber); returns the offset, its covariance and success."""
+                      K: np.ndarray, T_ref: np.ndarray, huber: float, hold_rotation: bool = False
+                      ) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Robust Gauss-Newton over the 6 offsets (IRLS, Huber); returns the offset, its covariance and success.
+        ``hold_rotation``: the rotation stays at ``d0``'s (only the translation is fitted)."""
         n = len(rays)
         if n < 6:
             return d0, np.full((6, 6), np.inf), False
         prior_info = np.zeros((6, 6))
         prior_info[3:, 3:] = np.diag(1.0 / np.square(np.asarray(self.config.translation_prior_m, np.float64)))
+        prior_mean = np.zeros(6)
+        if hold_rotation:
+            prior_info[:3, :3] = np.eye(3) * 1e12
+            prior_mean[:3] = d0[:3]
         d = d0.astype(np.float64).copy()
         info = None
         for _ in range(self.config.gn_iterations):
@@ -767,7 +879,7 @@ class HomographyEstimator:
             dof = max(2 * n - 6, 1)
             s2 = max(float((w2 * r * r).sum()) / dof, 1e-8)
             info = jtw @ J / s2 + prior_info
-            grad = jtw @ r / s2 + prior_info @ d
+            grad = jtw @ r / s2 + prior_info @ (d - prior_mean)
             try:
                 delta = -np.linalg.solve(info, grad)
             except np.linalg.LinAlgError:
