@@ -233,10 +233,13 @@ class PersistentDetector:
         return [episode]
 
     def update(self, t: float, deviation: np.ndarray, sd: np.ndarray, tolerance: np.ndarray,
-               settled: Settled) -> tuple[list[RegionEpisode], list[Confirmation]]:
+               settled: Settled, onset: Callable[[int, float, float, float], float] | None = None
+               ) -> tuple[list[RegionEpisode], list[Confirmation]]:
         """One frame: ``deviation`` = level - reference, ``sd`` its 1-sigma, ``tolerance`` (each (>= 2 * n_axes,),
         the "both" channels after near and far). Returns the episodes to record (in order: confirmed ones and the
-        transients released by a dropped excursion) and the confirmations; :attr:`threshold` is this frame's."""
+        transients released by a dropped excursion) and the confirmations; :attr:`threshold` is this frame's.
+        ``onset(channel, t, deviation, provisional onset)``: the dated onset of an excursion confirmed now (the
+        tracker reads it off the per-frame values); None: the provisional one (band exit minus the lag)."""
         c = self.config
         thr = self.thresholds(tolerance, sd)
         self.threshold = thr
@@ -263,6 +266,10 @@ class PersistentDetector:
                     self._last_beyond[ch] = t
                     self._exc_peak[ch] = max(self._exc_peak[ch], abs(float(dv)))
                     if t - self._exc_cross[ch] >= c.hold_s:
+                        if onset is not None:
+                            dated = onset(ch, t, float(dv), float(self._exc_onset[ch]))
+                            if np.isfinite(dated):
+                                self._exc_onset[ch] = max(float(dated), self._t0)
                         conf = self._confirm(ch, t, dv, thr[ch], settled)
                         record.append(conf.episode)
                         confirmed.append(conf)

@@ -29,8 +29,10 @@ Detectors (:mod:`reco_monitor.tracking.detectors`, one object per job) run on th
   ``thr = max(tolerance, level_noise_k * sigma(level - reference))``; a *warn* alert fires at once
   (``warn_fraction`` of ``thr``); if it is still beyond after ``hold_s`` the episode is confirmed and one
   *recalibrate* alert fires per axis. An excursion that comes back within ``thr`` for ``clear_s`` is dropped.
-  The onset is found retrospectively: the last time the level was within ``band_k`` sigmas of the reference,
-  minus half the level window (the trailing median's lag). A confirmed episode stays open (``end_s`` None)
+  The onset is dated retrospectively at confirmation from the filtered per-frame values
+  (:meth:`DriftTracker._onset`: the earliest frame from which they stay beyond ``onset_fraction`` of the
+  change), so a step is dated to its first frame and a ramp near its start; where the values say nothing,
+  the last time the level was within ``band_k`` sigmas of the reference, minus half the level window. A confirmed episode stays open (``end_s`` None)
   unless the level returns within ``thr`` for ``hold_s``.
 * **Transient** on the transient part: ``amp``, the amplitude of an oscillation with the energy of the
   transient part over ``transient_window_s`` (a trimmed mean of squares, noise removed, so that an outlier
@@ -115,7 +117,11 @@ class TrackerConfig:
     transient_clear_s: float = 0.5  # a transient ends when its amplitude stayed below threshold this long
     transient_noise_k: float = 2.5  # transient threshold >= this many noise sigmas (amplitude)
     level_noise_k: float = 5.0  # persistent threshold >= this many sigmas of (level - reference)
-    band_k: float = 2.0  # onset: last time the level was within band_k sigmas of the reference
+    band_k: float = 2.0  # provisional onset: last time the level was within band_k sigmas of the reference
+    onset_fraction: float = 0.3  # dated onset: the per-frame values stay beyond this fraction of the change ...
+    onset_stay: float = 0.9  # ... on at least this share of the frames from then to the confirmation ...
+    onset_smooth_s: float = 0.5  # ... smoothed by a centred median over this long ...
+    onset_lookback_s: float = 20.0  # ... looking back at most this far from the confirmation
     segment_k: float = 4.0  # settled level restarts when the level leaves it by this many sigmas
     settle_clip_k: float = 3.0  # settled level: samples are clipped this many noise sigmas from its mean
     clear_s: float = 1.0  # an unconfirmed excursion is dropped after this long back within tolerance
@@ -439,11 +445,47 @@ class DriftTracker:
         began at or after ``since_s`` (the episode's onset) and ended less than ``hold_s`` ago: a wobble at the
         end of a log then does not replace the level the camera sat at.
         """
-        mean, n = self._settle.mean(ch, self._t_last, since_s)
+        # (a segment starts with its level window's samples: one the onset began can start that much before it)
+        mean, n = self._settle.mean(ch, self._t_last, since_s - self.config.level_window_s)
         if n <= 0:
             return float("nan"), float("nan")
         sig = self._sigma[ch] if np.isfinite(self._sigma[ch]) else 0.0
         return float(mean - self._ref[ch]), float(math.hypot(sig / math.sqrt(n), self._ref_sigma[ch]))
+
+    def _onset(self, ch: int, t: float, dev: float, provisional: float) -> float:
+        """When the change confirmed now on channel ``ch`` (level - reference ``dev``) began, read off the
+        filtered per-frame values rather than the trailing level (whose lag and whose wander in a tight band
+        date a step seconds early): the earliest frame, within ``onset_lookback_s``, from which the values
+        smoothed over ``onset_smooth_s`` stay beyond ``onset_fraction`` of ``dev`` (from the reference, on its
+        side) on at least ``onset_stay`` of the frames up to now. A step is dated to its first frame, a ramp
+        to the time it passed that fraction (its start plus that fraction of its length). NaN when the
+        values say nothing (the provisional onset stands)."""
+        c = self.config
+        if not math.isfinite(dev) or dev == 0.0:
+            return float("nan")
+        times = self._out_t.array()[:, 0]
+        keep = times >= t - c.onset_lookback_s
+        times = times[keep]
+        y = math.copysign(1.0, dev) * (self._out_clean.array()[keep, ch] - self._ref[ch])
+        if len(times) < 3:
+            return float("nan")
+        half = max(1, int(round(0.5 * c.onset_smooth_s / max(np.median(np.diff(times)), 1e-6))))
+        yf = np.where(np.isfinite(y), y, np.nan)
+        pad = np.pad(yf, half, mode="edge")
+        win = np.lib.stride_tricks.sliding_window_view(pad, 2 * half + 1)
+        smooth, _ = nanmedian_columns(win.T)
+        beyond = (smooth > c.onset_fraction * abs(dev)).astype(float)
+        beyond[~np.isfinite(smooth)] = np.nan
+        # share of the frames from i to now that are beyond (finite ones only)
+        finite = np.isfinite(beyond)
+        cnt = np.cumsum(finite[::-1])[::-1]
+        hit = np.cumsum(np.where(finite, beyond, 0.0)[::-1])[::-1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            share = np.where(cnt > 0, hit / np.maximum(cnt, 1), 0.0)
+        ok = (share >= c.onset_stay) & (beyond == 1.0)
+        if not ok.any():
+            return float("nan")
+        return float(times[int(np.argmax(ok))])
 
     # ------------------------------------------------------------------ detectors
 
@@ -470,7 +512,7 @@ class DriftTracker:
     def _detect_persistent(self, t: float, level: np.ndarray, sigma_level: np.ndarray) -> None:
         dev = level - self._ref
         sd = np.sqrt(sigma_level**2 + self._ref_sigma**2)
-        record, confirmed = self._persistent.update(t, dev, sd, self._tol, self._settled)
+        record, confirmed = self._persistent.update(t, dev, sd, self._tol, self._settled, self._onset)
         self._raw_episodes.extend(record)
         for conf in confirmed:
             self._alert_rules.recalibrate(t, conf)
