@@ -135,6 +135,9 @@ class HomographyConfig:
     hold_explanation: bool = True  # also refine from the last ok frame's offset, and keep it unless ...
     freed_support: float = 0.5  # a feature below the horizon explained only off the ground counts this much
     switch_margin: float = 0.02  # ... another hypothesis explains this fraction more features
+    pair_search: bool = True  # where the hypotheses disagree: search the support over (pitch, tz), (yaw, ty), (roll, tx)
+    pair_search_trigger_deg: float = 0.05  # ... when they differ by more than this in a rotation ...
+    pair_search_trigger_m: float = 0.05  # ... or this in a translation
     line_search: tuple[float, ...] = (-0.25, 0.0, 0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0, 1.25)
     # --- translation and observability
     translation_prior_m: tuple[float, float, float] = (3.0, 3.0, 3.0)  # weak zero-mean prior on (tx, ty, tz), m
@@ -512,6 +515,16 @@ class HomographyEstimator:
                 best = fit
             elif name == "held" and support >= best[3] * (1.0 - cfg.switch_margin):
                 best = fit  # the held explanation stays unless another is clearly better supported
+        if best is not None and cfg.pair_search and len(fits) > 1:
+            spread = np.ptp(np.stack([f[0] for _, f in fits]), axis=0)
+            if spread[:3].max() > math.radians(cfg.pair_search_trigger_deg) or spread[3:].max() > cfg.pair_search_trigger_m:
+                x = self._pair_search(best[0], rays, inv_depth, p_cur, K, ref.T, inl_thr, best[3])
+                if x is not None:
+                    fit = self._polish(x, rays, inv_depth, p_cur, K, ref.T, huber, inl_thr)
+                    if not isinstance(fit, str):
+                        self.last_hypotheses.append(("pairs", fit[3], fit[0].copy()))
+                        if fit[3] > best[3]:
+                            best = fit
         if best is None:
             return HomographyEstimate.failed(failure, n_matches, int(use.sum())), None
         d, use, inv_depth = best[0], best[1], best[2]
@@ -571,6 +584,63 @@ class HomographyEstimator:
                 break
             use = new_use
         return d, use, inv_depth, self._support(d, rays, inv_depth_ground, p_cur, K, T_ref, inl_thr)
+
+    def _pair_search(self, d, rays, inv_depth_ground, p_cur, K, T_ref, thr, score):
+        """Coordinate search of :meth:`_support` over the pairs the images confuse (pitch with height, yaw with
+        sideways, roll with forward: a rotation and the translation whose near-ground parallax it mimics),
+        from ``d``; the best supported offset, or None when nothing beats ``score``."""
+        best, best_s = d.copy(), score
+        steps = [(1, 5, 0.02), (2, 4, 0.02), (0, 3, 0.02)]  # (rotation index, translation index, rad per m)
+        for scale_m in (0.4, 0.2, 0.1, 0.05, 0.025):
+            improved = True
+            while improved:
+                improved = False
+                for ri, ti, _ in steps:
+                    for dt in (scale_m, -scale_m):
+                        for keep in (None, "far", "near"):
+                            x = best.copy()
+                            x[ti] += dt
+                            if keep:  # and the rotation that keeps the far structure / the near ground in place
+                                x[ri] += self._compensating_rotation(best, x, ri, rays, inv_depth_ground, K, T_ref,
+                                                                     keep)
+                            sc = self._support(x, rays, inv_depth_ground, p_cur, K, T_ref, thr)
+                            if sc > best_s + 1e-6:
+                                best, best_s, improved = x, sc, True
+        return best if best_s > score else None
+
+    def _polish(self, d, rays, w0, p_cur, K, T_ref, huber, thr):
+        """One robust fit from ``d`` on the features it explains, each at the depth :meth:`_support` gives it
+        (the ground's or its freed one): (offset, inliers, inverse depths, support) or a failure status."""
+        cfg = self.config
+        w_free = self._free_depth(d, rays, w0, p_cur, K, T_ref, 0.0) if cfg.free_depth else w0
+        r0 = np.linalg.norm(self.predict_pixels(d, rays, w0, K, T_ref) - p_cur, axis=1)
+        r1 = np.linalg.norm(self.predict_pixels(d, rays, w_free, K, T_ref) - p_cur, axis=1)
+        q0 = 1.0 - (np.minimum(np.nan_to_num(r0, nan=thr), thr) / thr) ** 2
+        q1 = 1.0 - (np.minimum(np.nan_to_num(r1, nan=thr), thr) / thr) ** 2
+        q1 = np.where(w0 > 0, cfg.freed_support * q1, q1)
+        w = np.where(q1 > q0, w_free, w0)
+        use = np.minimum(np.nan_to_num(np.where(q1 > q0, r1, r0), nan=np.inf), np.inf) < thr
+        if use.sum() < cfg.min_inliers:
+            return "too_few_inliers"
+        x, cov, ok = self._gauss_newton(d, rays[use], w[use], p_cur[use], K, T_ref, huber)
+        if not ok:
+            return "degenerate"
+        return x, use, w, self._support(x, rays, w0, p_cur, K, T_ref, thr)
+
+    def _compensating_rotation(self, d_old, d_new, ri, rays, w0, K, T_ref, keep: str) -> float:
+        """The change of rotation ``ri`` that best restores, for the features at infinity or far away
+        (``keep="far"``) or on the near ground (``"near"``), the pixels they had under ``d_old`` after the
+        translation changed to ``d_new``'s (least squares)."""
+        far = (w0 < 1.0 / 80.0) if keep == "far" else (w0 >= 1.0 / self.config.near_ground_m)
+        if far.sum() < 6:
+            return 0.0
+        p_old = self.predict_pixels(d_old, rays[far], w0[far], K, T_ref)
+        pred, jac = self.predict_pixels_with_jacobian(d_new, rays[far], w0[far], K, T_ref)
+        r = (pred - p_old).ravel()
+        j = jac[:, :, ri].ravel()
+        ok = np.isfinite(r) & np.isfinite(j)
+        den = float((j[ok] ** 2).sum())
+        return float(-(j[ok] * r[ok]).sum() / den) if den > 0 else 0.0
 
     def _support(self, d, rays, inv_depth_ground, p_cur, K, T_ref, thr) -> float:
         """How well the offset ``d`` explains the features: per feature the truncated quadratic score
