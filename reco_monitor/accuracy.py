@@ -58,7 +58,7 @@ from reco_monitor.scenario import Scenario, parse_scenario
 from reco_monitor.tracking import TrackerConfig
 
 __all__ = ["MatrixConfig", "MatrixCase", "MatrixRun", "MatrixScore", "KINDS", "COMBINED", "generate_matrix",
-           "run_matrix", "score_matrix", "format_matrix", "write_matrix", "tolerances_for_site", "quick_config"]
+           "run_matrix", "score_matrix", "issue_goals", "format_matrix", "write_matrix", "tolerances_for_site", "quick_config"]
 
 #: Perturbation kinds of the matrix cells (the scenario file's ``kind``).
 KINDS: tuple[str, ...] = ("step", "ramp", "jitter")
@@ -120,9 +120,12 @@ class MatrixConfig:
     displacement_m: float = TrackerConfig.displacement_m
     range_m: float = TrackerConfig.range_m
     margin_s: float = 5.0
-    onset_goal_s: float = 5.0
-    level_goal_deg: float = 0.15
-    level_goal_m: float = 0.08
+    onset_goal_s: float = 5.0  # no later than this after the true start ...
+    onset_early_goal_s: float = 1.0  # ... and no earlier than this before it
+    level_goal_deg: float = 0.1  # level error at most max(this, level_goal_fraction x |true change|) ...
+    level_goal_m: float = 0.05
+    level_goal_fraction: float = 0.1
+    false_transients_per_10min: float = 1.0  # goal: unmatched transient episodes per 10 minutes of log
 
     def cell_list(self) -> tuple[tuple[str, str, float], ...]:
         """The ``(kind, axis, multiple)`` cells drawn per site and repetition."""
@@ -130,8 +133,9 @@ class MatrixConfig:
             return tuple(self.cells)
         return tuple((k, a, float(m)) for k in self.kinds for a in self.axes for m in self.multiples)
 
-    def level_goal(self, axis: str) -> float:
-        return self.level_goal_deg if axis in ROTATION_AXES else self.level_goal_m
+    def level_goal(self, axis: str, amplitude: float = 0.0) -> float:
+        floor = self.level_goal_deg if axis in ROTATION_AXES else self.level_goal_m
+        return max(floor, self.level_goal_fraction * abs(float(amplitude)))
 
 
 def quick_config() -> MatrixConfig:
@@ -411,6 +415,7 @@ def _score_run(run: MatrixRun, config: MatrixConfig) -> dict:
     matches = _match(episodes, truth, config.margin_s)
     true_axes = {t.axis for t in truth}
     level_err, onset_err, reasons = [], [], []
+    level_ok = onset_ok = 0
     found = [False] * len(truth)
     for i, j in matches:
         t = truth[j]
@@ -420,10 +425,14 @@ def _score_run(run: MatrixRun, config: MatrixConfig) -> dict:
         if t.kind == "persistent":
             err = float(episodes.loc[i, "level"]) - t.amplitude
             level_err.append(err)
-            if abs(err) > config.level_goal(t.axis) + 1e-12:
+            if abs(err) > config.level_goal(t.axis, t.amplitude) + 1e-12:
                 reasons.append(f"{t.axis} level off by {err:+.3f} {t.unit}")
-            if abs(onset) > config.onset_goal_s + 1e-12:
+            else:
+                level_ok += 1
+            if onset > config.onset_goal_s + 1e-12 or onset < -config.onset_early_goal_s - 1e-12:
                 reasons.append(f"{t.axis} onset off by {onset:+.1f} s")
+            else:
+                onset_ok += 1
     for t, hit in zip(truth, found):
         if not hit:
             reasons.append(f"{t.kind} {t.axis} missed")
@@ -433,6 +442,7 @@ def _score_run(run: MatrixRun, config: MatrixConfig) -> dict:
     unmatched_p = [i for i in persistent.index if i not in matched]
     other_p = [i for i in persistent.index if persistent.loc[i, "axis"] not in true_axes]
     other_t = [i for i in transient.index if transient.loc[i, "axis"] not in true_axes]
+    unmatched_t = [i for i in transient.index if i not in matched]
     for i in unmatched_p:
         reasons.append(f"false persistent {episodes.loc[i, 'axis']}")
     if not truth and len(transient):
@@ -446,8 +456,10 @@ def _score_run(run: MatrixRun, config: MatrixConfig) -> dict:
         "reported_persistent": reported["persistent"], "reported_transient": reported["transient"],
         "true_episodes": len(truth), "found": int(sum(found)),
         "false_persistent_other_axes": len(other_p), "false_transient_other_axes": len(other_t),
-        "unmatched_persistent": len(unmatched_p),
-        "level_errors": level_err, "onset_errors": onset_err,
+        "unmatched_persistent": len(unmatched_p), "unmatched_transient": len(unmatched_t),
+        "duration_s": float(run.case.scenario.duration_s),
+        "level_errors": level_err, "onset_errors": onset_err, "level_ok": level_ok, "onset_ok": onset_ok,
+        "false_persistent_axes": len(set(reported["persistent"]) - {t.axis for t in truth if t.kind == "persistent"}),
         "goal": not reasons, "why": "; ".join(reasons), "seconds": run.seconds,
         "tolerances_agree": (all(abs(run.tolerances[a] - run.case.tolerances[a]) <= 1e-6 for a in AXES)
                              if run.tolerances else None),
@@ -502,6 +514,7 @@ def _cells(rows: list[dict], estimators: list[str]) -> pd.DataFrame:
                 "false_persistent_other_axes": sum(r["false_persistent_other_axes"] for r in rs),
                 "false_transient_other_axes": sum(r["false_transient_other_axes"] for r in rs),
                 "unmatched_persistent": sum(r["unmatched_persistent"] for r in rs),
+                "unmatched_transient": sum(r["unmatched_transient"] for r in rs),
                 "level_err_mean": _mean(level), "level_err_max_abs": _max_abs(level),
                 "onset_err_mean_s": _mean(onset), "onset_err_max_abs_s": _max_abs(onset),
                 "goal_logs": sum(r["goal"] for r in rs), "goal_met": all(r["goal"] for r in rs),
@@ -517,6 +530,57 @@ def score_matrix(runs: Sequence[MatrixRun], config: MatrixConfig | None = None) 
     table = pd.DataFrame.from_records([{k: v for k, v in r.items() if k != "episodes"} for r in rows])
     table.attrs["episodes"] = {f"{r['case']}/{r['estimator']}": r["episodes"] for r in rows}
     return MatrixScore(_confusion(rows, estimators), _cells(rows, estimators), table, config)
+
+
+def issue_goals(score: MatrixScore) -> pd.DataFrame:
+    """The done-when checks of issue 19 per estimator, from the runs: (estimator, goal, value, bound, met).
+
+    * ``recall persistent 3x <axis>``: steps and ramps at 3x tolerance found on their axis (bound 1.0);
+    * ``recall persistent 1x <axis>`` for rotations and tz (bound 0.9);
+    * ``persistent on an axis that did not move``: logs x axes with a persistent episode and no true persistent
+      change there, whole matrix (bound 0);
+    * ``false transients per 10 min``: transient episodes matched to no true burst, per 10 minutes of log (bound
+      ``false_transients_per_10min``);
+    * ``level within goal`` / ``onset within goal``: share of the found persistent changes (bound 1.0);
+    * ``recall burst 3x <axis>``: bursts at 3x tolerance found as transient on their axis (bound 0.9);
+    * ``calm logs with an episode`` (bound 0).
+    """
+    cfg = score.config
+    runs = score.runs
+    records = []
+    if not len(runs):
+        return pd.DataFrame(columns=["estimator", "goal", "value", "bound", "met"])
+    for est, rs in runs.groupby("estimator", sort=False):
+        def add(goal, value, bound, at_least):
+            met = (value >= bound - 1e-12) if at_least else (value <= bound + 1e-12)
+            records.append({"estimator": est, "goal": goal, "value": float(value), "bound": float(bound),
+                            "met": bool(met) if math.isfinite(float(value)) else None})
+
+        for multiple, axes, bound in ((3.0, AXES, 1.0), (1.0, ("roll", "pitch", "yaw", "tz"), 0.9)):
+            for axis in axes:
+                cells = [f"{k} {axis} {multiple:g}x" for k in ("step", "ramp")]
+                part = rs[rs["cell"].isin(cells)]
+                if len(part):
+                    add(f"recall persistent {multiple:g}x {axis}", part["found"].sum() / part["true_episodes"].sum(),
+                        bound, True)
+        add("persistent on an axis that did not move", rs["false_persistent_axes"].sum(), 0, False)
+        minutes = rs["duration_s"].sum() / 60.0
+        add("false transients per 10 min", 10.0 * rs["unmatched_transient"].sum() / minutes if minutes else math.nan,
+            cfg.false_transients_per_10min, False)
+        found_p = sum(len(x) for x in rs["level_errors"])
+        if found_p:
+            add("level within goal (share of found drifts)", rs["level_ok"].sum() / found_p, 1.0, True)
+            add("onset within goal (share of found drifts)", rs["onset_ok"].sum() / found_p, 1.0, True)
+        for axis in AXES:
+            part = rs[rs["cell"] == f"jitter {axis} 3x"]
+            if len(part):
+                add(f"recall burst 3x {axis}", part["found"].sum() / part["true_episodes"].sum(), 0.9, True)
+        calm = rs[rs["cell"] == "calm"]
+        if len(calm):
+            add("calm logs with an episode", int(sum(bool(a or b) for a, b in zip(calm["reported_persistent"],
+                                                                                  calm["reported_transient"]))),
+                0, False)
+    return pd.DataFrame.from_records(records, columns=["estimator", "goal", "value", "bound", "met"])
 
 
 # ----------------------------------------------------------------------------- reporting
@@ -562,6 +626,13 @@ def format_matrix(score: MatrixScore) -> str:
                      f"{r['unmatched_persistent']:>6}{_f(r['level_err_mean'], 3):>11}"
                      f"{_abs(r['level_err_max_abs'], 3):>10}{_f(r['onset_err_mean_s'], 1):>11}"
                      f"{_abs(r['onset_err_max_abs_s'], 1):>10}{r['goal_logs']:>3}/{r['logs']:<2}")
+    goals = issue_goals(score)
+    if len(goals):
+        lines.append("")
+        lines.append("Issue 19's goals (value, bound, met)")
+        for _, g in goals.iterrows():
+            met = "-" if g["met"] is None else ("yes" if g["met"] else "NO")
+            lines.append(f"{g['estimator']:<11}{g['goal']:<46}{g['value']:>8.2f}{g['bound']:>7.2f}  {met}")
     missed = score.runs[~score.runs["goal"]] if len(score.runs) else score.runs
     lines.append("")
     if len(missed):
@@ -581,12 +652,14 @@ def write_matrix(score: MatrixScore, out_dir: Path, cases: Sequence[MatrixCase] 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    for name, table in (("confusion", score.confusion), ("cells", score.cells), ("runs", score.runs)):
+    for name, table in (("confusion", score.confusion), ("cells", score.cells), ("runs", score.runs),
+                        ("goals", issue_goals(score))):
         path = out_dir / f"accuracy_{name}.csv"
         atomic_write(path, lambda p, t=table: t.to_csv(p, index=False))
         paths.append(path)
     doc = {"config": asdict(score.config), "info": score.info,
            "confusion": score.confusion.to_dict(orient="records"), "cells": score.cells.to_dict(orient="records"),
+           "goals": issue_goals(score).to_dict(orient="records"),
            "runs": score.runs.to_dict(orient="records"), "episodes": score.runs.attrs.get("episodes", {}),
            "cases": {c.name: {"site": c.site, "site_info": c.site_info, "cell": c.cell,
                               "tolerances": c.tolerances, "toml": c.scenario.text} for c in cases}}

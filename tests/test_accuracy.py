@@ -10,7 +10,7 @@ import pytest
 
 from reco.geometry import AXES
 from reco_monitor.accuracy import (COMBINED, KINDS, MatrixConfig, MatrixRun, format_matrix, generate_matrix,
-                                   quick_config, score_matrix, write_matrix)
+                                   quick_config, score_matrix, write_matrix, issue_goals)
 
 ONE_SITE = MatrixConfig(sites=("intersection-a",), random_sites=0)
 
@@ -130,6 +130,32 @@ def test_the_cells_give_recall_false_episodes_level_and_onset_errors_and_the_goa
     assert "persistent pitch missed" in why["step pitch 3x"] and "false persistent tz" in why["step pitch 3x"]
 
 
+def test_the_issue_goals_are_counted_from_the_runs(hand_scored):
+    goals = issue_goals(hand_scored).set_index("goal")
+    assert goals.loc["recall persistent 3x yaw", "value"] == 1.0 and goals.loc["recall persistent 3x yaw", "met"]
+    assert goals.loc["recall persistent 3x pitch", "value"] == 0.0 and not goals.loc["recall persistent 3x pitch", "met"]
+    # the pitch step read as tz and the burst read as a yaw drift: the persistent matrix's off-diagonal
+    assert goals.loc["persistent on an axis that did not move", "value"] == 2
+    # the height step's blip is a transient matched to no burst: 1 in 5 logs of 20 s = 6 per 10 min
+    assert goals.loc["false transients per 10 min", "value"] == pytest.approx(6.0)
+    assert not goals.loc["false transients per 10 min", "met"]
+    assert goals.loc["recall burst 3x yaw", "value"] == 1.0
+    assert goals.loc["calm logs with an episode", "value"] == 0
+
+
+def test_onsets_more_than_a_second_early_and_levels_beyond_10_percent_miss_the_goal():
+    cases = {c.cell: c for c in generate_matrix(quick_config(), seed=7)}
+    yaw = cases["step yaw 3x"].truth[0]
+    goal = quick_config().level_goal("yaw", yaw.amplitude)
+    assert goal == pytest.approx(max(0.1, 0.1 * abs(yaw.amplitude)))
+    runs = [MatrixRun(cases["step yaw 3x"], "fused", episodes(("persistent", "yaw", yaw.start_s - 1.5, yaw.amplitude))),
+            MatrixRun(cases["step yaw 3x"], "reco", episodes(("persistent", "yaw", yaw.start_s + 4.5,
+                                                              yaw.amplitude + 1.2 * goal)))]
+    rows = score_matrix(runs, quick_config()).runs.set_index("estimator")
+    assert "onset off by -1.5 s" in rows.loc["fused", "why"]
+    assert "level off" in rows.loc["reco", "why"] and "onset" not in rows.loc["reco", "why"]
+
+
 def test_a_log_with_two_true_axes_of_a_kind_stays_out_of_that_kinds_matrix():
     case = next(c for c in generate_matrix(ONE_SITE, seed=3) if c.cell == "combined pitch-then-tz")
     pitch, tz = case.truth
@@ -145,7 +171,7 @@ def test_the_report_prints_and_writes_csv_and_json(hand_scored, tmp_path):
     assert "persistent episodes, true axis" in text and "step pitch 3x" in text
     paths = write_matrix(hand_scored, tmp_path, generate_matrix(quick_config(), seed=7))
     assert {p.name for p in paths} == {"accuracy_confusion.csv", "accuracy_cells.csv", "accuracy_runs.csv",
-                                       "accuracy.json"}
+                                       "accuracy_goals.csv", "accuracy.json"}
     doc = json.loads((tmp_path / "accuracy.json").read_text())
     assert len(doc["runs"]) == 5 and len(doc["cases"]) == 5
     assert pd.read_csv(tmp_path / "accuracy_cells.csv")["cell"].tolist() == hand_scored.cells["cell"].tolist()
