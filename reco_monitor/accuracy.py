@@ -117,6 +117,9 @@ class MatrixConfig:
     jitter_hz: tuple[float, float] = (1.0, 1.5)
     noise_axes: tuple[str, ...] = ("roll", "pitch", "yaw", "tz")
     noise_sigma: tuple[float, ...] = (0.01, 0.02, 0.02, 0.003)
+    #: the estimator whose tolerances (its height floor, reco_monitor.tracking.HEIGHT_FLOOR_M) size the cells:
+    #: the default one; another estimator's 1x height cells then sit below or above its own tolerance
+    tolerance_estimator: str = "fused"
     displacement_m: float = TrackerConfig.displacement_m
     range_m: float = TrackerConfig.range_m
     margin_s: float = 5.0
@@ -201,15 +204,17 @@ class MatrixScore:
 
 
 def tolerances_for_site(site, config: MatrixConfig) -> dict[str, float]:
-    """The tracker's per-axis tolerances (display units) at ``site``'s geometry and the matrix's image size."""
+    """The tracker's per-axis tolerances (display units) at ``site``'s geometry and the matrix's image size, with
+    the height floor of ``config.tolerance_estimator``."""
     from reco.data.synthetic import intrinsics_for
     from reco.geometry import nominal_extrinsic
-    from reco_monitor.tracking import tolerances_from_geometry
+    from reco_monitor.tracking import height_floor_m, tolerances_from_geometry
 
     K = intrinsics_for(site, config.image_size)
     T = nominal_extrinsic(site.height_m, math.radians(site.depression_deg), math.radians(site.yaw_deg),
                           math.radians(site.roll_deg)).numpy()
-    return tolerances_from_geometry(K, T, config.image_size, config.displacement_m, config.range_m)
+    return tolerances_from_geometry(K, T, config.image_size, config.displacement_m, config.range_m,
+                                    min_height_m=height_floor_m(config.tolerance_estimator))
 
 
 def _sites(config: MatrixConfig, rng: np.random.Generator) -> list[tuple[str, str, dict]]:

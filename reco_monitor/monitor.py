@@ -35,7 +35,9 @@ from reco_monitor.displacement import DisplacementGrid, displacement_maps, gate_
 from reco_monitor.logs.reader import LogFrame, LogReader
 from reco_monitor.pipeline import SAMPLED_OUT
 from reco_monitor.replay import DISPLAY_NAMES, FrameResult, LogRun, ReplayOptions, replay_frames
-from reco_monitor.tracking import DriftTracker, TrackedEpisode, TrackerConfig, tolerances_from_geometry
+from reco_monitor.estimators import FusionConfig
+from reco_monitor.tracking import (DriftTracker, TrackedEpisode, TrackerConfig, height_floor_m,
+                                   tolerances_from_geometry)
 
 __all__ = ["MonitorOptions", "CameraSegment", "MonitorResult", "monitor_log", "jitter_not_assessed"]
 
@@ -62,6 +64,8 @@ class CameraSegment:
     tolerances: dict[str, float]
     tracker: DriftTracker
     end_s: float | None = None
+    carrier: str = "fused"  # "fused": the homography's floors apply; "reco": RECO carries after a long gap
+    homography_ok_s: float | None = None  # the homography's last ok frame (fused)
 
     def corrected_extrinsic(self, absolute_display: np.ndarray | None = None) -> np.ndarray:
         """The ego -> camera extrinsic that the evidence supports: the nominal one moved by the persistent
@@ -229,8 +233,10 @@ class _Monitor:
                 self.rerun.log_event(result.camera, result.t_s, "WARN",
                                      f"calibration changed at {result.t_s:.1f} s: tracking restarts with a new "
                                      "reference")
+        # the floors of the estimator that carries each axis (the homography's in "fused" while it measures)
         tolerances = tolerances_from_geometry(frame.K, frame.T_nominal, frame.image_size,
-                                              self.options.tracker.displacement_m, self.options.tracker.range_m)
+                                              self.options.tracker.displacement_m, self.options.tracker.range_m,
+                                              min_height_m=height_floor_m(self.options.replay.estimator))
         tolerances.update(self.options.tracker.tolerance_overrides)
         cfg = self.options.tracker
         reference = None
@@ -245,6 +251,24 @@ class _Monitor:
             self.rerun.log_camera(result.camera, frame.K, frame.T_nominal, frame.image_size)
         return seg
 
+    def _carrier(self, seg: CameraSegment, result: FrameResult) -> None:
+        """The fused estimator hands an axis to RECO after ``disagreement_max_age_s`` without a homography
+        measurement (the whole segment so far, or since its last ok frame): from then on RECO's height floor
+        applies, and the homography's again once it measures."""
+        if self.options.replay.estimator != "fused":
+            return
+        fusion = self.options.replay.fusion or FusionConfig()
+        if result.estimator_status == "ok":
+            seg.homography_ok_s = result.t_s
+        since = seg.homography_ok_s if seg.homography_ok_s is not None else seg.start_s
+        carrier = "reco" if result.t_s - since >= fusion.disagreement_max_age_s else "fused"
+        if carrier != seg.carrier:
+            seg.carrier = carrier
+            tol = tolerances_from_geometry(seg.K, seg.T_nominal, seg.image_size, self.options.tracker.displacement_m,
+                                           self.options.tracker.range_m, min_height_m=height_floor_m(carrier))
+            seg.tracker.set_tolerances({"tz": tol["tz"]})
+            seg.tolerances = dict(seg.tracker.tolerances)
+
     def __call__(self, result: FrameResult, frame: LogFrame) -> None:
         if frame.truth is not None:
             self.truth_rows += _truth_episode_rows(result.camera, frame, self._truth_seen)
@@ -255,6 +279,7 @@ class _Monitor:
             return
         seg = self._segment(result, frame)
         tracker = seg.tracker
+        self._carrier(seg, result)
         tracker.update(result.t_s, result.near, result.far)
         if self.rerun is None:
             return

@@ -19,6 +19,7 @@ from reco_monitor.tracking import (
     TrackerConfig,
     nanmedian_columns,
     reference_seconds,
+    height_floor_m,
     tolerances_from_geometry,
 )
 from reco_monitor.tracking.detectors import TransientConfig, TransientDetector
@@ -96,6 +97,34 @@ def test_tolerances_from_geometry_typical_pole(tolerances):
     geometric = tolerances_from_geometry(*typical_pole(), min_height_m=0.0)
     assert geometric["tz"] == pytest.approx(0.3 * 6.0 / 50.0, rel=0.2)
     assert tolerances["tz"] == pytest.approx(0.15)
+
+
+def test_the_height_floor_is_the_carrying_estimators():
+    """RECO's tracked height wanders by ~0.15 m with traffic; the homography's (which carries height in
+    "fused") by at most 0.014 m on calm matrix logs: a 0.15 m height change is within the fused tolerance."""
+    assert height_floor_m("reco") == 0.15 and height_floor_m(None) == 0.15
+    assert height_floor_m("fused") == height_floor_m("homography") == 0.05
+    fused = tolerances_from_geometry(*typical_pole(), min_height_m=height_floor_m("fused"))
+    assert fused["tz"] == pytest.approx(0.05)  # the geometric 0.036 m raised to the homography's floor
+    assert 3 * fused["tz"] <= 0.15 + 1e-9  # a 0.15 m height shake is three fused tolerances
+
+
+def test_a_tolerance_changed_mid_log_applies_from_then_on(tolerances):
+    t, near, far = noisy_series(40.0, seed=4, outlier_rate=0.0)
+    add(near, far, AXES.index("tz"), np.where(t >= 25.0, 0.1, 0.0))
+    fixed = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+    assert not [e for e in only(fixed.episodes, "persistent") if e.axis == "tz"]  # 0.1 m < 0.15 m floor
+    tracker = DriftTracker(TrackerConfig(reference_s=10.0), tolerances)
+    for i in range(len(t)):
+        if t[i] == 15.0:
+            tracker.set_tolerances({"tz": 0.05})
+        tracker.update(t[i], near[i], far[i])
+    tracker.finish(float(t[-1]))
+    assert tracker.tolerances["tz"] == 0.05 and tracker.thresholds()["persistent"][2, 5] >= 0.05
+    found = [e for e in only(tracker.episodes, "persistent") if e.axis == "tz"]
+    assert len(found) == 1 and found[0].level == pytest.approx(0.1, abs=0.03)
+    with pytest.raises(ValueError):
+        tracker.set_tolerances({"bogus": 1.0})
 
 
 def test_tolerances_scale_with_range_and_overrides():

@@ -13,7 +13,20 @@ import numpy as np
 
 from reco.geometry import AXES, AXIS_UNITS, ROTATION_AXES
 
-__all__ = ["tolerances_from_geometry"]
+__all__ = ["tolerances_from_geometry", "HEIGHT_FLOOR_M", "height_floor_m"]
+
+#: The height tolerance's floor per estimator that carries the axis (metres): about three times the largest
+#: wander of that estimator's tracked tz level on calm logs. RECO's tracked height wanders with passing
+#: traffic by about 0.15 m on the bundled sites (the floor this project always had); the homography's, which
+#: carries height in "fused" wherever it measures, wanders by at most 0.014 m on the calm logs of the seed-7
+#: accuracy matrix (highway-c, junction-d and an 11.3 m random pole: 0.008, 0.005, 0.014 m) against RECO's
+#: 0.056, 0.060, 0.031 m on the same logs, so its floor is 0.05 m (also its reported 1-sigma floor).
+HEIGHT_FLOOR_M: dict[str, float] = {"reco": 0.15, "homography": 0.05, "fused": 0.05}
+
+
+def height_floor_m(estimator: str | None) -> float:
+    """:data:`HEIGHT_FLOOR_M` of ``estimator`` (None or unknown: RECO's, the conservative one)."""
+    return HEIGHT_FLOOR_M.get(estimator or "reco", HEIGHT_FLOOR_M["reco"])
 
 
 def tolerances_from_geometry(
@@ -28,8 +41,8 @@ def tolerances_from_geometry(
     # a tolerance of a few hundredths of a degree at 50 m).
     rotation_bounds_deg: tuple[float, float] = (0.1, 2.0),
     translation_bounds_m: tuple[float, float] = (0.03, 1.0),
-    # Height is the bundled model's noisiest axis: with passing traffic its tracked tz level wanders by about
-    # this much on calm logs, so smaller height changes cannot be confirmed.
+    # Height: the floor of the estimator that carries it (HEIGHT_FLOOR_M; this default is RECO's: with passing
+    # traffic its tracked tz level wanders by about this much on calm logs).
     min_height_m: float = 0.15,
     half_width_m: float = 10.0,
 ) -> dict[str, float]:

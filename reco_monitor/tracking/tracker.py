@@ -289,6 +289,21 @@ class DriftTracker:
         self._alert_rules = AlertRules(c.alert(), self.tolerances, _NA)
         self._raw_episodes: list[RegionEpisode] = []
 
+    def set_tolerances(self, tolerances: Mapping[str, float]) -> None:
+        """Change some axes' tolerances from now on (display units; ``config.tolerance_overrides`` still win):
+        when the estimator that carries an axis changes (the fused estimator falls back to RECO after a long
+        homography gap, and back)."""
+        for axis, value in tolerances.items():
+            if axis not in AXES:
+                raise ValueError(f"unknown axis {axis!r}")
+            if axis in self.config.tolerance_overrides:
+                continue
+            if not (math.isfinite(float(value)) and float(value) > 0):
+                raise ValueError(f"tolerance of {axis} must be finite and positive, got {value}")
+            self.tolerances[axis] = float(value)
+        self._tol = np.tile(np.array([self.tolerances[a] for a in AXES]), len(REGIONS))
+        self._alert_rules.tolerances = dict(self.tolerances)
+
     # ------------------------------------------------------------------ construction helpers
 
     @staticmethod
