@@ -100,6 +100,8 @@ class HomographyConfig:
     track_min_agreement: float = 0.95  # ... while the share of tracks within the RANSAC threshold of that
     # homography stays at least this fraction of what it was when the descriptors gave it (a height step moves
     # the near ground off it while far structure stays: gated by a stale homography the fit reads pitch)
+    track_fallback: bool = True  # where the descriptors fail a frame, LK from the last ok homography is tried
+    fallback_lk_levels: int = 2  # ... over this many pyramid levels (measured: 4 keeps fewer tracks than 2)
     track_seed_deg: float = 0.2  # a frame found by the descriptors seeds tracking only if its offset is this close
     track_seed_m: float = 0.1  # ... (and this close in translation) to the previous ok frame's: one wrong
     # solution (a plane of unmasked traffic) then stays a lone outlier instead of being tracked for a second
@@ -294,6 +296,7 @@ class HomographyEstimator:
         self._previous_H: tuple[np.ndarray, float] | None = None
         self._last_offset: np.ndarray | None = None  # offset (display units) of the last ok frame
         self._last_d: np.ndarray | None = None  # ... and the model's offset (rad, m) from the reference pose
+        self._last_H: np.ndarray | None = None  # ... and its homography (seeds the tracking fallback)
         #: the last frame's hypotheses: (name, support, offset rad/m) each (diagnostics)
         self.last_hypotheses: list = []
         self._sky_cache: tuple | None = None  # (image size, scale, K, T) -> sky mask of that calibration
@@ -350,6 +353,7 @@ class HomographyEstimator:
         self._previous_H = None
         self._last_offset = None
         self._last_d = None
+        self._last_H = None
 
     def update_reference(self, image: np.ndarray, K: np.ndarray, T_nominal: np.ndarray,
                          boxes_2d: np.ndarray | None = None) -> HomographyEstimate:
@@ -416,11 +420,23 @@ class HomographyEstimator:
         # tracks agreeing with it falls back to the descriptor path.
         tracks = None if previous_H is None else self._tracks_agreeing_with(ref, frame, *previous_H)
         from_tracks = tracks is not None
+        if not from_tracks and cfg.track_fallback:
+            # a fast shake: the descriptors may match too little of a moved frame (too few features survive
+            # the ratio test and RANSAC), while LK seeded by the last ok frame's homography still follows it
+            frame_d = self._describe(frame)
+            fallback = self._descriptor_fit_is_weak(ref, frame_d, thr)
+            if fallback:
+                fb = self._fallback_tracks(ref, frame, thr)
+                if fb is not None:
+                    H, agreement, tracks = fb
+                    previous_H = (H, agreement)
+                    from_tracks = True
+            frame = frame_d
         if from_tracks:
             H, agreement = previous_H
             n_matches = len(tracks[0])
         else:
-            frame = self._describe(frame)
+            frame = self._describe(frame) if frame.descriptors is None else frame
             if len(frame.points) < cfg.min_features or frame.descriptors is None:
                 return HomographyEstimate.failed("too_few_features"), None
 
@@ -557,6 +573,7 @@ class HomographyEstimator:
             # inliers: the 6-DoF fit's weak axes, roll above all, depend on which tracks start in its inlier
             # set); once fewer tracks agree with it (track_min_agreement) the descriptors seed again.
             self._previous_H = (H, agreement)
+        self._last_H = H
         self._last_offset = offset
         self._last_d = d.copy()
         return HomographyEstimate(offset, sigma, "ok", n_in, n_matches), (kind, ref_idx[use])
@@ -662,6 +679,39 @@ class HomographyEstimator:
         s1 = score(self._free_depth(d, rays, inv_depth_ground, p_cur, K, T_ref, 0.0))
         s1 = np.where(inv_depth_ground > 0, self.config.freed_support * s1, s1)
         return float(np.maximum(s0, s1).sum())
+
+    def _descriptor_fit_is_weak(self, ref: _Reference, frame: _Frame, thr: float) -> bool:
+        """Whether the descriptors alone fail this frame (too few features, matches or RANSAC inliers)."""
+        cfg = self.config
+        if len(frame.points) < cfg.min_features or frame.descriptors is None:
+            return True
+        ref_idx, cur_idx = self._match(ref.frame.descriptors, frame.descriptors)
+        if len(ref_idx) < max(cfg.min_matches, 8):
+            return True
+        H, mask = cv2.findHomography(ref.frame.points[ref_idx], frame.points[cur_idx], cv2.RANSAC, thr,
+                                     maxIters=cfg.ransac_max_iters, confidence=cfg.ransac_confidence)
+        return H is None or mask is None or int(mask.sum()) < cfg.min_inliers
+
+    def _fallback_tracks(self, ref: _Reference, frame: _Frame, thr: float):
+        """LK tracks of the reference corners seeded by the last ok frame's homography (identity before one),
+        over a deeper pyramid, and the RANSAC homography of those tracks: (H, share of tracks within ``thr``
+        of it, tracks) or None."""
+        cfg = self.config
+        seed_H = self._last_H if self._last_H is not None else np.eye(3)
+        saved = cfg.lk_levels
+        try:
+            cfg.lk_levels = max(saved, cfg.fallback_lk_levels)
+            tracks = self._track(ref, frame, seed_H)
+        finally:
+            cfg.lk_levels = saved
+        if tracks is None or len(tracks[0]) < 2 * cfg.min_inliers:
+            return None
+        idx, p_cur = tracks
+        H, mask = cv2.findHomography(ref.corners[idx], p_cur, cv2.RANSAC, thr, maxIters=cfg.ransac_max_iters,
+                                     confidence=cfg.ransac_confidence)
+        if H is None or mask is None or int(mask.sum()) < 2 * cfg.min_inliers or not np.all(np.isfinite(H)):
+            return None
+        return H, float(mask.mean()), tracks
 
     def _agrees_with_last(self, offset: np.ndarray) -> bool:
         """Whether ``offset`` (display units) is within the seed tolerances of the last ok frame's offset."""
