@@ -101,3 +101,18 @@ def test_a_failed_homography_frame_is_a_gap_until_the_homography_has_been_gone_3
             for i in range(400)]
     assert np.all(np.isnan(lost[0])) and np.all(np.isnan(lost[290]))  # 29 s after the last measurement
     assert lost[-1][YAW] == pytest.approx(0.3, abs=0.05)  # 40 s without it: RECO (relative to its reference)
+
+
+def test_a_shake_reco_does_not_follow_is_the_homography_s_alone():
+    """Where RECO has been as good as the homography (calm frames: averaged in), a frame on which they differ
+    by far more than their combined uncertainty (a roll shake RECO does not see) is the homography's: averaged
+    in, RECO's steady reading cancelled most of a 0.9 deg roll burst and it was missed."""
+    rng = np.random.default_rng(3)
+    camera = fused_camera()
+    for i in range(150):
+        feed(camera, 0.1 * i, rng.normal(0, 0.005, 6), rng.normal(0, 0.005, 6))
+    level = camera.hom.level[0]
+    shake = np.zeros(6)
+    shake[0] = -0.9
+    fused = feed(camera, 15.0, rng.normal(0, 0.005, 6), shake)
+    assert fused[0] == pytest.approx(-0.9 - level, abs=0.01)

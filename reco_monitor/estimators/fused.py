@@ -20,7 +20,8 @@ pitch), which its agreement in calm frames cannot reveal, and a tracker fed the 
 frames does better than one fed gaps filled with a worse one. RECO alone carries the axes the homography has
 not measured for that long (unobservable translations, a scene that lost its texture). Where the homography
 measures, RECO joins the average only on the channels where its measured sigma is at most the homography's
-(there it lowers the noise); elsewhere the homography's value stands alone (even at a third of the weight, a
+(there it lowers the noise), and not on a frame where the two differ by more than ``gate_k`` sigmas of their
+combined uncertainty (a fast shake that RECO does not follow); elsewhere the homography's value stands alone (even at a third of the weight, a
 RECO reading a height step as pitch can lift the homography over the tolerance).
 """
 
@@ -97,6 +98,9 @@ class FusionConfig:
     #: first: a detector that sees objects everywhere (an untrained or confused model) must not blind the
     #: homography, and in dense traffic unmasked vehicles are only RANSAC outliers.
     max_mask_fraction: float = 0.3
+    #: Where both measure, RECO is left out of a frame on which it and the homography differ by more than
+    #: this many sigmas of their combined uncertainty.
+    gate_k: float = 3.0
     #: Frames needed in a channel before a measured level, noise or disagreement 1-sigma is used.
     min_noise_samples: int = 10
 
@@ -252,6 +256,11 @@ class FusedEstimator:
         # to be at least as good: averaged in at a third of the weight, a RECO that reads a height step as
         # 0.2 deg of pitch is still enough to lift a homography at 0.1 deg over the tolerance.
         reco_rel = np.where(informed & ~proven, np.nan, reco_rel)
+        # ... and not on a frame where the two disagree beyond their combined uncertainty (a fast shake RECO
+        # does not follow: averaged in, its steady reading cancels the homography's and the burst is missed)
+        with np.errstate(invalid="ignore"):
+            apart = np.abs(reco_rel - hom_rel) > cfg.gate_k * np.sqrt(reco_sigma ** 2 + hom_sigma ** 2)
+        reco_rel = np.where(informed & apart, np.nan, reco_rel)
         near, _ = fuse([(reco_rel[:6], reco_sigma[:6]), (hom_rel[:6], hom_sigma[:6])])
         far, _ = fuse([(reco_rel[6:], reco_sigma[6:]), (hom_rel[6:], hom_sigma[6:])])
         return near, far
