@@ -177,35 +177,51 @@ def test_the_report_prints_and_writes_csv_and_json(hand_scored, tmp_path):
     assert pd.read_csv(tmp_path / "accuracy_cells.csv")["cell"].tolist() == hand_scored.cells["cell"].tolist()
 
 
-@pytest.mark.slow
-def test_the_quick_matrix_runs_end_to_end_and_meets_the_goals_it_is_known_to_meet(tmp_path):
-    """``reco-monitor accuracy --quick --seed 7`` with the bundled model and the default (fused) estimator.
-
-    Asserted: the goals on the quick cells the current code meets (the yaw and pitch steps found as persistent
-    on their axis alone, dated within 5 s and measured within 0.15 deg; the yaw burst found as transient with
-    no persistent episode; the calm log quiet) and the part of the height step's goal it meets (found as
-    persistent on tz, dated within 5 s). Not asserted, because the current code misses it (measured and listed
-    in the README, "Accuracy matrix"): the height step's level (-0.18 m for -0.45 m) and the false persistent
-    pitch it raises.
-    """
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    """``reco-monitor accuracy --quick --seed 7`` with the bundled model and the default (fused) estimator."""
     from click.testing import CliRunner
 
     from reco_monitor.cli import main
 
-    out = tmp_path / "quick"
+    out = tmp_path_factory.mktemp("accuracy") / "quick"
     result = CliRunner().invoke(main, ["accuracy", "--quick", "--seed", "7", "--out", str(out), "--quiet"])
     assert result.exit_code == 0, result.output
-    assert "persistent episodes, true axis" in result.output
+    return out, result.output
+
+
+@pytest.mark.slow
+def test_the_quick_matrix_runs_end_to_end_and_meets_the_issue_s_goals(quick_run):
+    """Issue 19's bounds on the quick cells: every persistent change found on its axis alone, dated within
+    [-1 s, +5 s], measured within max(0.1 deg, 10 %) / max(0.05 m, 10 %) (the height step too: it was read as
+    -0.18 m plus a false pitch drift before the hypotheses of the homography); the burst found as transient
+    with no drift; the calm log quiet; no persistent episode on an axis that did not move."""
+    out, output = quick_run
+    assert "persistent episodes, true axis" in output and "Issue 19's goals" in output
     cells = pd.read_csv(out / "accuracy_cells.csv").set_index("cell")
-    for cell in ("step yaw 3x", "step pitch 3x", "jitter yaw 3x", "calm"):
-        assert bool(cells.loc[cell, "goal_met"]), (cell, result.output)
-    assert cells.loc["step tz 3x", "recall"] == 1.0, result.output
-    assert cells.loc["step tz 3x", "onset_err_max_abs_s"] <= 5.0, result.output
+    for cell in ("step yaw 3x", "step pitch 3x", "step tz 3x", "jitter yaw 3x", "calm"):
+        assert bool(cells.loc[cell, "goal_met"]), (cell, output)
     confusion = pd.read_csv(out / "accuracy_confusion.csv").set_index(["kind", "true_axis"])
-    persistent_yaw = confusion.loc[("persistent", "yaw"), list(AXES) + ["none"]].tolist()
-    assert persistent_yaw == [0, 0, 1, 0, 0, 0, 0]
+    labels = list(AXES) + ["none"]
+    for axis in ("yaw", "pitch", "tz"):
+        row = confusion.loc[("persistent", axis), labels]
+        assert row[axis] == 1 and row.sum() == 1, (axis, output)  # on its axis alone
     assert confusion.loc[("persistent", "none"), "none"] == 2  # the burst and the calm log raise no drift
     assert confusion.loc[("transient", "yaw"), "yaw"] == 1
+    goals = pd.read_csv(out / "accuracy_goals.csv").set_index("goal")
+    for goal in ("recall persistent 3x yaw", "recall persistent 3x pitch", "recall persistent 3x tz",
+                 "persistent on an axis that did not move", "level within goal (share of found drifts)",
+                 "onset within goal (share of found drifts)", "recall burst 3x yaw", "calm logs with an episode"):
+        assert bool(goals.loc[goal, "met"]), (goal, output)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-16: one transient matched to no burst (tz, on the pitch "
+                   "step's log) in 100 s of quick logs, 6 per 10 min against the issue's 1 (README, limits)")
+def test_the_quick_matrix_raises_at_most_one_false_transient_per_ten_minutes(quick_run):
+    out, output = quick_run
+    goals = pd.read_csv(out / "accuracy_goals.csv").set_index("goal")
+    assert bool(goals.loc["false transients per 10 min", "met"]), output
 
 
 def test_the_command_refuses_an_unknown_estimator_or_site_in_one_line(tmp_path):
