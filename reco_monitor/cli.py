@@ -348,10 +348,19 @@ def info(log: str, ego_frame: str | None) -> None:
 EXIT_RECALIBRATE = 3
 
 
+def _table_title(summary: dict) -> str:
+    """The line above a replay's table: which log (its file name) and which camera(s) the rows are."""
+    cameras = list(summary.get("cameras", {}))
+    which = f"camera {cameras[0]}" if len(cameras) == 1 else \
+        (f"cameras {', '.join(cameras)}" if cameras else "no cameras")
+    return f"== log {Path(str(summary.get('log', '?'))).name}: {which} =="
+
+
 def _print_summary(summary: dict) -> None:
     from reco.geometry import AXES, AXIS_UNITS
 
     names = [f"{a}_{AXIS_UNITS[a]}" for a in AXES]
+    click.echo(_table_title(summary))
     width = max([len("camera"), *(len(n) for n in summary["cameras"])])
     click.echo(f"{'camera':<{width}} {'frames':>7} {'ok':>6} {'skip':>5}  {'verdict':<13} {'onset_s':>7}  "
                + " ".join(f"{n:>14}" for n in names))
@@ -663,6 +672,9 @@ def _print_fleet(table) -> None:
     def cell(value, fmt: str) -> str:
         return "-" if value is None or pd.isna(value) else format(value, fmt)
 
+    logs = list(dict.fromkeys(Path(str(p)).name for p in table["log_path"]))
+    cameras = int(table["camera"].notna().sum())
+    click.echo(f"== fleet: {cameras} camera(s) of {len(logs)} log(s): {', '.join(logs)} ==")
     width = max([len("camera"), *(len(str(c)) for c in table["camera"].fillna("-"))])
     log_width = max([len("log"), *(len(str(c)) for c in table["log"])])
     click.echo(f"{'camera':<{width}} {'log':<{log_width}} {'status':<6} {'verdict':<13} {'frames':>7} {'ok':>6} "
@@ -826,6 +838,29 @@ def snapshot(recording: str, out_dir: str, size: str, load_s: float, chromium: s
         raise UserError(str(exc)) from None
     for path in paths:
         click.echo(f"wrote {path}")
+@main.command()
+@click.argument("folder", type=click.Path())
+@click.option("-o", "--out", "out_path", type=click.Path(dir_okay=False), default="report.html", show_default=True,
+              help="The HTML file to write.")
+def report(folder: str, out_path: str) -> None:
+    """Write one self-contained HTML report of a replay's output FOLDER or a fleet folder.
+
+    Per camera: the verdict, the absolute calibration check with its uncertainty, the offsets over time with
+    the tolerance band and the episodes shaded, the BEV compensation and residual maps and a frame with its
+    detections (decoded from the log the run names; said so when the log is gone). A fleet adds one sortable
+    table of every camera, worst first, and each camera's history. Images are inlined: the file opens
+    anywhere, without network access.
+    """
+    from reco_monitor.outputs import OutputWriteError
+    from reco_monitor.report import ReportError, write_report
+
+    try:
+        path = write_report(Path(folder), Path(out_path))
+    except (ReportError, OutputWriteError) as exc:
+        raise UserError(str(exc)) from None
+    click.echo(f"wrote {path}")
+
+
 @main.command()
 @click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Draws the matrix (a new seed: a new matrix).")
 @click.option("--quick", is_flag=True, help="The fixed small subset (one site, 3x-tolerance yaw/pitch/tz steps, a yaw "
