@@ -47,6 +47,7 @@ VERDICT_ORDER: tuple[str, ...] = ("miscalibrated", "drift", "error", "jitter", "
 VERDICT_COLORS = {"miscalibrated": "#8e44ad", "drift": "#c0392b", "error": "#7f8c8d", "jitter": "#e67e22",
                   "unknown": "#95a5a6", "healthy": "#27ae60"}
 _FLEET_FILES = ("fleet_summary.parquet", "fleet_summary.csv")
+_FRAME_WINDOW_S = 0.5  # the log is read this far either side of the frame shown
 
 
 class ReportError(ValueError):
@@ -286,7 +287,8 @@ def _read_frame(log: Path, camera: str, t_s: float):
     """The log frame of ``camera`` closest to ``t_s`` (an :class:`~reco_monitor.logs.LogFrame`), or None."""
     from reco_monitor.logs import open_log
 
-    reader = open_log(log, camera)
+    # only a window around it is read (the reader pairs it with the calibration in force all the same)
+    reader = open_log(log, camera, None, max(0.0, t_s - _FRAME_WINDOW_S), t_s + _FRAME_WINDOW_S)
     best = None
     for frame in reader.iter_frames():
         if frame.camera != camera:

@@ -127,7 +127,9 @@ def test_replay_table_starts_with_its_log_and_cameras(run_dir, capsys):
 @pytest.fixture(scope="module")
 def fleet_dir(tiny_checkpoint, logs, tmp_path_factory):
     out = tmp_path_factory.mktemp("report_fleet") / "fleet"
-    run_fleet([logs / "alpha.mcap", logs / "beta.mcap"], out, tiny_checkpoint, workers=1, rerun=False)
+    (logs / "broken.mcap").write_bytes(b"\x89MCAP0\r\n not a log" * 10)  # a failed job: an error row
+    run_fleet([logs / "alpha.mcap", logs / "beta.mcap", logs / "broken.mcap"], out, tiny_checkpoint, workers=1,
+              rerun=False)
     return out
 
 
@@ -138,15 +140,17 @@ def test_fleet_report_table_worst_first_and_a_history_per_camera(fleet_dir):
     _no_network_references(text)
     body = text[text.index('id="fleet-table"'):text.index("</table>", text.index('id="fleet-table"'))]
     rows = re.findall(r'<tr data-camera="([^"]+)" data-log="([^"]+)">', body)
-    assert sorted(rows) == sorted(zip(table["camera"], table["log"]))
+    assert sorted(rows) == sorted(zip(table["camera"].fillna("-"), table["log"]))
+    assert len(table) == 4 and ("-", "broken") in rows
     order = ("miscalibrated", "drift", "error", "jitter", "unknown", "healthy")
     verdicts = re.findall(r'<td data-sort="(\d+)"><span class="verdict"', body)
     assert [int(v) for v in verdicts] == sorted(int(v) for v in verdicts)
-    assert len(verdicts) == len(table) and set(table["verdict"]) <= set(order)
-    for camera in set(table["camera"]):  # cam0 of alpha and cam0 of beta share a history
-        assert f'<section class="history" id' in text and f'data-camera="{camera}"' in text
+    assert len(verdicts) == len(table) and set(table["verdict"].dropna()) <= set(order)
+    for camera in set(table["camera"].dropna()):  # cam0 of alpha and cam0 of beta share one history
+        assert re.search(rf'<section class="history" id="history-\d+" data-camera="{camera}">', text)
     assert text.count('<section class="history"') == table["camera"].nunique()
-    assert text.count('<section class="camera"') == len(table)
+    assert text.count('<section class="camera"') == len(table) - 1  # not the failed job's
+    assert "broken.mcap" in text
     assert "no history.csv in the fleet folder" in text
     # with the fleet's history table, the histories come from it
     history = pd.DataFrame([
@@ -166,7 +170,7 @@ def test_fleet_report_table_worst_first_and_a_history_per_camera(fleet_dir):
 def test_fleet_table_starts_with_its_logs(fleet_dir, capsys):
     _print_fleet(pd.read_parquet(fleet_dir / "fleet_summary.parquet"))
     lines = capsys.readouterr().out.splitlines()
-    assert lines[0] == "== fleet: 3 camera(s) of 2 log(s): alpha.mcap, beta.mcap =="
+    assert lines[0] == "== fleet: 3 camera(s) of 3 log(s): alpha.mcap, beta.mcap, broken.mcap =="
     assert lines[1].startswith("camera ")
 
 
@@ -232,7 +236,7 @@ def test_fleet_report_opens_offline_and_sorts(fleet_dir, tmp_path):
     def check(page):
         rows = lambda: page.eval_on_selector_all("#fleet-table tbody tr", "rs => rs.map(r => r.dataset.camera)")
         first = rows()
-        assert len(first) == 3
+        assert len(first) == 4
         page.click("#fleet-table th:nth-child(1)")  # by camera, ascending
         assert rows() == sorted(first)
         page.click("#fleet-table th:nth-child(1)")
@@ -240,7 +244,7 @@ def test_fleet_report_opens_offline_and_sorts(fleet_dir, tmp_path):
         for section in page.locator("section.camera").all():
             section.scroll_into_view_if_needed()
             assert section.is_visible()
-        assert page.locator("section.history").count() == len(set(first))
+        assert page.locator("section.history").count() == len(set(first) - {"-"})
         _images_loaded(page)
 
     assert _open_offline(path, check) == []
