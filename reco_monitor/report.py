@@ -61,7 +61,8 @@ class ReportConfig:
     dpi, width_in: figure resolution and width (inches). bev_max_m: top of the BEV maps' colour scale
     (metres of ground displacement). bev_cell_m: BEV cell size. tau_m, variant: the model's region gate
     used to recompute the compensation map (runs do not store it; the default is the bundled model's).
-    frame_width_px: width of the frame image. jpeg_quality: of that image. fleet_sections: a fleet page
+    frame_width_px: width of the frame image. jpeg_quality: of that image. max_points: frames drawn per
+    offset series at most (a longer log is thinned to every n-th frame). fleet_sections: a fleet page
     also holds every run's full camera section (not only the table and the histories).
     """
 
@@ -73,6 +74,7 @@ class ReportConfig:
     variant: str = ModelConfig.variant
     frame_width_px: int = 720
     jpeg_quality: int = 80
+    max_points: int = 20000
     fleet_sections: bool = True
 
 
@@ -84,7 +86,6 @@ class _Run:
     folder: Path
     summary: dict
     estimates: pd.DataFrame
-    detections: pd.DataFrame | None
     episodes: pd.DataFrame
     alerts: list[dict]
 
@@ -122,7 +123,6 @@ def _load_run(folder: Path) -> _Run:
     if not (folder / "estimates.parquet").is_file():
         raise ReportError(f"{folder}: a run without estimates.parquet (its per-frame offsets)")
     estimates = pd.read_parquet(folder / "estimates.parquet")
-    detections = pd.read_parquet(folder / "detections.parquet") if (folder / "detections.parquet").is_file() else None
     episodes = pd.DataFrame()
     if (folder / "episodes.csv").is_file():
         try:
@@ -132,7 +132,15 @@ def _load_run(folder: Path) -> _Run:
     alerts = []
     if (folder / "alerts.jsonl").is_file():
         alerts = [json.loads(line) for line in (folder / "alerts.jsonl").read_text().splitlines() if line.strip()]
-    return _Run(folder, summary, estimates, detections, episodes, alerts)
+    return _Run(folder, summary, estimates, episodes, alerts)
+
+
+def _frame_detections(run: _Run, camera: str, frame: int) -> pd.DataFrame | None:
+    """The stored detections of one frame (only those rows are read), or None without detections.parquet."""
+    path = run.folder / "detections.parquet"
+    if not path.is_file():
+        return None
+    return pd.read_parquet(path, filters=[("camera", "==", camera), ("frame", "==", int(frame))])
 
 
 def _log_path(run: _Run) -> Path | None:
@@ -179,6 +187,8 @@ def _offsets_plot(run: _Run, camera: str, cam: dict, config: ReportConfig) -> st
     ok = rows[rows["status"] == "ok"]
     if ok.empty:
         return None
+    if len(ok) > config.max_points:  # a long log: every n-th frame (the episodes and alerts are drawn in full)
+        ok = ok.iloc[::math.ceil(len(ok) / config.max_points)]
     fig = _figure(config, 6.2)
     axes = fig.subplots(3, 2, sharex=True).T.reshape(-1)  # rotations left, translations right
     reference = (cam.get("reference") or {}).get("both", {})
@@ -370,10 +380,9 @@ def _frame_section(run: _Run, camera: str, cam: dict, config: ReportConfig) -> t
     # the frame with the stored detections, drawn with the poses the model compensated with
     image = np.ascontiguousarray(sample.image)
     K = np.asarray(sample.K, np.float64)
-    dets = run.detections
+    mine = _frame_detections(run, camera, int(row["frame"]))
     count = 0
-    if dets is not None and not dets.empty:
-        mine = dets[(dets["camera"].astype(str) == camera) & (dets["frame"] == int(row["frame"]))]
+    if mine is not None:
         count = len(mine)
         if count:
             boxes = mine[["x_m", "y_m", "z_m", "w_m", "h_m", "l_m", "yaw_rad"]].to_numpy(np.float64)
@@ -429,7 +438,7 @@ def _calibration_html(cam: dict, config: ReportConfig) -> str:
             + (f', {check["frames"]} frames' if check.get("frames") is not None else "") + ")"
             + (f': {html.escape(str(check["reason"]))}' if check.get("reason") else "") + "</p>")
     rows = "".join(
-        f"<tr><td>{n}</td><td>{_fmt(a.get('value'), '+.3f')}</td><td>{_fmt(a.get('sigma'), '.3f')}</td>"
+        f"<tr><td>{html.escape(n)}</td><td>{_fmt(a.get('value'), '+.3f')}</td><td>{_fmt(a.get('sigma'), '.3f')}</td>"
         f"<td>{_fmt(a.get('tolerance'), '.3f')}</td><td class=\"st-{html.escape(str(a.get('status')))}\">"
         f"{html.escape(str(a.get('status')))}</td></tr>"
         for n, a in check.get("axes", {}).items())
@@ -635,7 +644,13 @@ def _history_plot(camera: str, history: pd.DataFrame | None, runs: list[tuple[_R
         if labels is not None:
             ax.set_xticks(x, labels, rotation=30, ha="right", fontsize="small")
         else:
-            ax.tick_params(axis="x", labelrotation=30, labelsize="small")
+            from matplotlib.dates import AutoDateLocator, ConciseDateFormatter
+
+            if ax is axes[0]:  # the axes share their x ticker
+                locator = AutoDateLocator(minticks=2, maxticks=6)
+                ax.xaxis.set_major_locator(locator)
+                ax.xaxis.set_major_formatter(ConciseDateFormatter(locator))
+            ax.tick_params(axis="x", labelsize="small")
     return _png(fig), note
 
 
