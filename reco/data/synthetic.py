@@ -36,6 +36,8 @@ __all__ = [
     "site_with_overrides",
     "random_site",
     "SyntheticWorld",
+    "Appearance",
+    "APPEARANCE_RANGES",
     "intrinsics_for",
 ]
 
@@ -149,6 +151,88 @@ def random_site(rng: np.random.Generator, name: str = "random") -> Site:
     )
 
 
+# ----------------------------------------------------------------------------- appearance (light and weather)
+
+#: Allowed range of each numeric :class:`Appearance` field (inclusive; brightness must be above 0).
+APPEARANCE_RANGES: dict[str, tuple[float, float]] = {
+    "sun_elevation_deg": (0.0, 90.0),
+    "sun_azimuth_deg": (-360.0, 360.0),
+    "brightness": (0.0, 4.0),
+    "color_temperature_k": (1500.0, 15000.0),
+}
+_NEUTRAL_K = 6500.0
+_DUSK_LIGHT = 0.16  # global light at dusk, relative to the day's
+_DUSK_NOISE_GAIN = 2.5  # sensor gain at dusk: the noise grows by this factor
+_DUSK_SKY_HORIZON = np.array([64.0, 54.0, 72.0], np.float32)  # final sky colours at dusk (before brightness)
+_DUSK_SKY_ZENITH = np.array([12.0, 17.0, 40.0], np.float32)
+_SHADOW_DEPTH = 0.55  # fraction of the ground's light a cast shadow takes away (sun high enough; ambient stays)
+_WATER_F0 = 0.02  # Fresnel reflectance of water at normal incidence
+
+
+@dataclass(frozen=True)
+class Appearance:
+    """Light and weather of a render (a scenario's ``[appearance]``). The default renders exactly today's images.
+
+    Attributes:
+        sun_elevation_deg: sun above the horizon, 0-90 deg.  sun_azimuth_deg: counter-clockwise from the camera's
+            heading (ego x) seen from above: 0 the sun faces the camera, 180 it is behind it. Either one set: the
+            faces are shaded by that sun (the other angle from the site) and buildings, poles and traffic cast
+            shadows on the ground (their boxes projected along the sun onto z = 0; the ambient light stays).
+            Both None: the site's sun shades the faces and nothing casts a shadow (today's images).
+        brightness: scales the radiance (1.0 = today's) before the sensor clips at 255.
+        color_temperature_k: colour temperature of the light, 1500-15000 K; the camera's white balance is fixed
+            at 6500 K (neutral), so lower is warmer (orange), higher bluer.
+        wet: a wet road: darker, more saturated ground (asphalt most) that mirrors the sky, buildings and
+            traffic (a mirrored render, Fresnel-weighted, smeared vertically into streaks).
+        dusk: low light (x0.16), a dark sky, the sensor's noise x2.5, headlights and taillights on the traffic
+            with their light on the road ahead.
+    """
+
+    sun_elevation_deg: float | None = None
+    sun_azimuth_deg: float | None = None
+    brightness: float = 1.0
+    color_temperature_k: float = _NEUTRAL_K
+    wet: bool = False
+    dusk: bool = False
+
+    def __post_init__(self) -> None:
+        for name, (lo, hi) in APPEARANCE_RANGES.items():
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"appearance {name} must be a finite number, got {value!r}")
+            if not lo <= value <= hi or (name == "brightness" and value <= 0):
+                bound = f"(0, {hi:g}]" if name == "brightness" else f"[{lo:g}, {hi:g}]"
+                raise ValueError(f"appearance {name} {value:g} outside {bound}")
+        for name in ("wet", "dusk"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"appearance {name} must be true or false, got {getattr(self, name)!r}")
+
+    @property
+    def is_default(self) -> bool:
+        """Whether this renders today's images (no shadows, daylight, neutral, dry)."""
+        return self == Appearance()
+
+    @property
+    def casts_shadows(self) -> bool:
+        return self.sun_elevation_deg is not None or self.sun_azimuth_deg is not None
+
+    def white_balance(self) -> np.ndarray:
+        """(3,) RGB gains of the light's colour under a 6500 K white balance, at unit luma."""
+        gains = _blackbody_rgb(self.color_temperature_k) / _blackbody_rgb(_NEUTRAL_K)
+        return (gains / float(gains @ np.array([0.299, 0.587, 0.114]))).astype(np.float32)
+
+
+def _blackbody_rgb(kelvin: float) -> np.ndarray:
+    """Approximate sRGB colour of a black body (Tanner Helland's fit to the CIE data), 0-255."""
+    t = kelvin / 100.0
+    r = 255.0 if t <= 66 else 329.698727446 * (t - 60) ** -0.1332047592
+    g = 99.4708025861 * math.log(t) - 161.1195681661 if t <= 66 else 288.1221695283 * (t - 60) ** -0.0755148492
+    b = 255.0 if t >= 66 else (0.0 if t <= 19 else 138.5177312231 * math.log(t - 10) - 305.0447927307)
+    return np.clip(np.array([r, g, b], np.float64), 1.0, 255.0)
+
+
 def intrinsics_for(site: Site, image_size: tuple[int, int]) -> np.ndarray:
     """(3, 3) intrinsics at ``image_size`` (width, height): the 1920x1080 camera scaled to fit, principal point centred."""
     width, height = image_size
@@ -176,6 +260,7 @@ class _Texture:
     x_far_m: float
     y_left_m: float
     cell_m: float
+    road: np.ndarray | None = None  # (rows, cols) uint8, 255 on asphalt (what a wet road makes shiny)
 
     def ground_from_texture(self) -> np.ndarray:
         """3x3 map from texture pixel (col, row, 1) to ego ground (x, y, 1)."""
@@ -282,7 +367,7 @@ def _ground_texture(site: Site) -> _Texture:
 
     tex_img = np.clip(img, 0, 255).astype(np.uint8)
     tex_img = cv2.GaussianBlur(tex_img, (3, 3), 0.6)  # anti-alias the painted edges
-    return replace(tex, image=tex_img)
+    return replace(tex, image=tex_img, road=road_mask.astype(np.uint8) * np.uint8(255))
 
 
 # ----------------------------------------------------------------------------- static structures and traffic
@@ -515,6 +600,43 @@ def _fill(img: np.ndarray, pix: np.ndarray, color) -> None:
     cv2.fillConvexPoly(img, pts, color, lineType=cv2.LINE_8, shift=_SUBPIXEL_BITS)
 
 
+def _glow(img: np.ndarray, u: float, v: float, radius: float, color) -> None:
+    """A lamp at pixel (u, v): a saturated core of ``radius`` pixels and a Gaussian glow added around it."""
+    height, width = img.shape[:2]
+    reach = int(math.ceil(4 * radius)) + 1
+    u0, u1 = max(0, int(u) - reach), min(width, int(u) + reach + 1)
+    v0, v1 = max(0, int(v) - reach), min(height, int(v) + reach + 1)
+    if u0 >= u1 or v0 >= v1:
+        return
+    du = np.arange(u0, u1, dtype=np.float32) + 0.5 - np.float32(u)
+    dv = np.arange(v0, v1, dtype=np.float32) + 0.5 - np.float32(v)
+    r2 = dv[:, None] ** 2 + du[None, :] ** 2
+    weight = np.exp(-r2 / np.float32(2 * (1.5 * radius) ** 2))
+    weight[r2 <= radius * radius] = 4.0  # the core: saturates
+    img[v0:v1, u0:u1] += weight[..., None] * np.asarray(color, np.float32)
+
+
+class _RayGeometry:
+    """Per-pixel rays of a camera: ego z of ``K^-1 [u, v, 1]`` (``dz``), the ray's length, which pixels see the
+    sky and the ground's distance haze (as :meth:`SyntheticWorld._render_background` computes them)."""
+
+    def __init__(self, cam: _Camera, image_size: tuple[int, int]):
+        width, height = image_size
+        k_inv = np.linalg.inv(cam.K)
+        a, b, c = cam.R.T[2] @ k_inv
+        u = (np.arange(width, dtype=np.float32) + 0.5) * np.float32(a)
+        v = (np.arange(height, dtype=np.float32) + 0.5) * np.float32(b) + np.float32(c)
+        self.dz = v[:, None] + u[None, :]
+        self.ray_norm = np.float32(np.linalg.norm(k_inv @ np.array([width / 2, height / 2, 1.0])))
+        self.sky = self.dz >= -1e-4
+        fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
+        xu = ((np.arange(width, dtype=np.float32) + 0.5 - np.float32(cx)) / np.float32(fx)) ** 2
+        yv = ((np.arange(height, dtype=np.float32) + 0.5 - np.float32(cy)) / np.float32(fy)) ** 2
+        self.length = np.sqrt(yv[:, None] + xu[None, :] + np.float32(1.0))
+        distance = np.float32(cam.center[2]) * self.ray_norm / np.maximum(-self.dz, np.float32(1e-4))
+        self.fog = 1.0 - np.exp(-distance / np.float32(450.0))
+
+
 # ----------------------------------------------------------------------------- the world
 
 
@@ -527,12 +649,14 @@ class SyntheticWorld:
         image_size: ``(width, height)`` pixels of the rendered images.
         seed: traffic seed; frames are deterministic in (site, seed, time).
         camera: camera name written into the samples.
+        appearance: light and weather (:class:`Appearance`); None or the default: today's images, byte for byte.
     """
 
     site: Site | str = "intersection-a"
     image_size: tuple[int, int] = (480, 272)
     seed: int = 0
     camera: str = "cam0"
+    appearance: Appearance | None = None
     _noise: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -558,11 +682,14 @@ class SyntheticWorld:
             raise ValueError(f"offset_true must be finite, got {offset}")
         T_true = geometry.apply_offset(torch.from_numpy(self.T_nominal), torch.from_numpy(offset)).numpy()
         cam = _Camera(self.K, T_true)
-        image = self._render_background(cam)
         objects = _traffic(self.site, self.seed, time_s)
-        id_buffer = np.zeros(image.shape[:2], np.int32)
-        self._draw_cuboids(image, id_buffer, cam, objects, time_s)
-        self._add_sensor_noise(image, time_s)
+        id_buffer = np.zeros((self.image_size[1], self.image_size[0]), np.int32)
+        if self.appearance is None or self.appearance.is_default:
+            image = self._render_background(cam)
+            self._draw_cuboids(image, id_buffer, cam, objects, time_s)
+            self._add_sensor_noise(image, time_s)
+        else:
+            image = self._render_lit(cam, objects, id_buffer, time_s, self.appearance)
         annotations = self._annotate(cam, objects, id_buffer)
         return Sample(
             image=image,
@@ -612,7 +739,12 @@ class SyntheticWorld:
     # ------------------------------------------------------------------ cuboids
 
     def _sun(self) -> np.ndarray:
-        az, el = math.radians(self.site.sun_azimuth_deg), math.radians(self.site.sun_elevation_deg)
+        """Unit ego vector towards the sun: the appearance's angles where it sets them, else the site's."""
+        a = self.appearance
+        az_deg = a.sun_azimuth_deg if a is not None and a.sun_azimuth_deg is not None else self.site.sun_azimuth_deg
+        el_deg = (a.sun_elevation_deg if a is not None and a.sun_elevation_deg is not None
+                  else self.site.sun_elevation_deg)
+        az, el = math.radians(az_deg), math.radians(el_deg)
         return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
 
     def _vehicle_cuboids(self, objects) -> list[_Cuboid]:
@@ -634,9 +766,10 @@ class SyntheticWorld:
                 cuboids.append(_Cuboid(centre, agent.size_wlh, yaw, agent.color, index))
         return cuboids
 
-    def _draw_cuboids(self, image, id_buffer, cam: _Camera, objects, time_s: float) -> None:
+    def _draw_cuboids(self, image, id_buffer, cam: _Camera, objects, time_s: float, cuboids=None) -> None:
         """Painter's algorithm over all visible faces (far to near), vectorised up to the fill calls."""
-        cuboids = list(_structures(self.site)) + self._vehicle_cuboids(objects)
+        if cuboids is None:
+            cuboids = list(_structures(self.site)) + self._vehicle_cuboids(objects)
         if not cuboids:
             return
         corners = np.stack([c.corners for c in cuboids])  # (N, 8, 3)
@@ -688,13 +821,157 @@ class SyntheticWorld:
         pts = np.round(pix * (1 << _SUBPIXEL_BITS)).astype(np.int32)
         cv2.fillPoly(image, list(pts), tuple(0.35 * c for c in wall_color), lineType=cv2.LINE_8, shift=_SUBPIXEL_BITS)
 
-    def _add_sensor_noise(self, image: np.ndarray, time_s: float) -> None:
-        height, width = image.shape[:2]
+    def _noise_at(self, time_s: float) -> np.ndarray:
+        height, width = self.image_size[1], self.image_size[0]
         shift = int(time_s * 997) % 64
-        noise = self._noise[shift:shift + height, (shift * 7) % 64:(shift * 7) % 64 + width]
+        return self._noise[shift:shift + height, (shift * 7) % 64:(shift * 7) % 64 + width]
+
+    def _add_sensor_noise(self, image: np.ndarray, time_s: float) -> None:
+        noise = self._noise_at(time_s)
         out = image.astype(np.int16) + noise.astype(np.int16)
         np.clip(out, 0, 255, out=out)
         image[:] = out.astype(np.uint8)
+
+    # ------------------------------------------------------------------ appearance
+
+    def _render_lit(self, cam: _Camera, objects, id_buffer: np.ndarray, time_s: float, a: Appearance) -> np.ndarray:
+        """The frame under appearance ``a``: today's ground and sky as the day's radiance, then cast shadows, a wet
+        road, dusk's sky and headlight beams on the ground, the cuboids, the exposure (brightness, white balance,
+        dusk's low light), the lamps themselves, and the sensor's noise and clipping."""
+        img = self._render_background(cam).astype(np.float32)
+        rays = _RayGeometry(cam, self.image_size)
+        cuboids = list(_structures(self.site)) + self._vehicle_cuboids(objects)
+        if a.casts_shadows:
+            self._cast_shadows(img, cam, cuboids, a)
+        if a.wet:
+            self._wet_ground(img, cam, rays, objects, time_s, cuboids)
+        light = _DUSK_LIGHT if a.dusk else 1.0
+        if a.dusk:
+            img[rays.sky] = self._dusk_sky(rays)[rays.sky] / light  # the gain below brings it to the dusk colour
+            self._headlight_beams(img, cam, objects)
+        self._draw_cuboids(img, id_buffer, cam, objects, time_s, cuboids)
+        img *= (a.brightness * light) * a.white_balance()
+        if a.dusk:
+            self._draw_lamps(img, id_buffer, cam, objects)
+        noise = self._noise_at(time_s)
+        img += noise * np.float32(_DUSK_NOISE_GAIN) if a.dusk else noise
+        np.clip(img, 0.0, 255.0, out=img)
+        img += 0.5
+        return img.astype(np.uint8)
+
+    def _cast_shadows(self, img: np.ndarray, cam: _Camera, cuboids, a: Appearance) -> None:
+        """Darken the ground where a box's shadow falls: its 8 corners projected along the sun onto z = 0, hulled."""
+        if not cuboids:
+            return
+        sun = self._sun()
+        sun_z = max(float(sun[2]), math.sin(math.radians(2.0)))  # a sun on the horizon: long, not infinite, shadows
+        corners = np.stack([c.corners for c in cuboids])  # (N, 8, 3)
+        ground = corners[..., :2] - (np.clip(corners[..., 2:3], 0.0, None) / sun_z) * sun[:2]
+        height, width = img.shape[:2]
+        mask = np.zeros((height, width), np.uint8)
+        for hull_src in ground.astype(np.float32):
+            hull = cv2.convexHull(hull_src)[:, 0, :].astype(np.float64)
+            poly = cam.to_cam(np.concatenate([hull, np.zeros((len(hull), 1))], axis=1))
+            if (poly[:, 2] < 0.2).any():
+                poly = _clip_near(poly)
+                if len(poly) < 3:
+                    continue
+            _fill(mask, cam.pix(poly), 255)
+        if not mask.any():
+            return
+        elevation_deg = math.degrees(math.asin(min(1.0, max(0.0, float(sun[2])))))
+        depth = _SHADOW_DEPTH * min(1.0, elevation_deg / 10.0) * (0.4 if a.dusk else 1.0)
+        mask = cv2.blur(mask, (3, 3))  # a penumbra of about a pixel
+        factor = 1.0 - np.float32(depth / 255.0) * mask.astype(np.float32)
+        img *= factor[..., None]
+
+    def _wet_ground(self, img: np.ndarray, cam: _Camera, rays: "_RayGeometry", objects, time_s: float,
+                    cuboids) -> None:
+        """A wet road: the ground darker and more saturated, mirroring (Fresnel) a render of the world seen from
+        the camera mirrored in z = 0, smeared vertically (a rippled film of water makes streaks)."""
+        width, height = self.image_size
+        tex = _ground_texture(self.site)
+        H = cam.K @ np.stack([cam.R[:, 0], cam.R[:, 1], cam.t], axis=1) @ tex.ground_from_texture()
+        road = cv2.warpPerspective(tex.road, H, (width, height), flags=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32) / 255.0
+        wetness = 0.35 + 0.65 * road  # asphalt holds a film of water; sidewalks and verges less
+        ground = ~rays.sky
+        grey = img.mean(axis=-1, keepdims=True)
+        wet = grey + (img - grey) * np.float32(1.35)
+        wet *= (1.0 - 0.45 * wetness)[..., None]
+        # The mirrored world: sky along the reflected ray (same gradient and haze as the sky), then the cuboids.
+        haze = np.array([178, 186, 196], np.float32) * self.site.brightness
+        zenith = np.array([95, 140, 205], np.float32) * self.site.brightness
+        elevation = np.clip(-rays.dz / rays.ray_norm * 4.0, 0, 1)[..., None]
+        mirror = haze + (zenith - haze) * elevation
+        flip = np.diag([1.0, 1.0, -1.0])
+        T_mirror = cam.T.copy()
+        T_mirror[:3, :3] = cam.R @ flip  # X_cam = R (M X) + t: the image of the mirrored world
+        self._draw_cuboids(mirror, np.zeros((height, width), np.int32), _Camera(cam.K, T_mirror), objects, time_s,
+                           cuboids)
+        mirror += rays.fog[..., None] * (haze - mirror)
+        mirror = cv2.blur(mirror, (3, max(3, height // 30)))
+        cos_i = np.clip(-rays.dz / rays.length, 0.0, 1.0)
+        fresnel = _WATER_F0 + (1.0 - _WATER_F0) * (1.0 - cos_i) ** 5
+        k = (fresnel * wetness)[..., None]
+        out = wet + k * (mirror - wet)
+        img[ground] = out[ground]
+
+    def _dusk_sky(self, rays: "_RayGeometry") -> np.ndarray:
+        elevation = np.clip(rays.dz / rays.ray_norm * 4.0, 0, 1)[..., None]
+        return _DUSK_SKY_HORIZON + (_DUSK_SKY_ZENITH - _DUSK_SKY_HORIZON) * elevation
+
+    def _vehicle_lamps(self, objects):
+        """Per vehicle with lamps: (index, kind, centre, heading unit (2,), lateral unit (2,), w, l)."""
+        for index, (agent, centre, yaw) in enumerate(objects):
+            if agent.kind in ("pedestrian",):
+                continue
+            w, l, _ = agent.size_wlh
+            fwd = np.array([math.cos(yaw), math.sin(yaw)])
+            yield index, agent.kind, centre, fwd, np.array([-fwd[1], fwd[0]]), w, l
+
+    def _headlight_beams(self, img: np.ndarray, cam: _Camera, objects) -> None:
+        """Headlight light on the road ahead of each vehicle: a trapezoid from the bumper to 14 m ahead."""
+        height, width = img.shape[:2]
+        mask = np.zeros((height, width), np.uint8)
+        for _, kind, centre, fwd, lat, w, l in self._vehicle_lamps(objects):
+            front = centre[:2] + fwd * (l / 2)
+            reach, spread = (8.0, 0.8) if kind == "cyclist" else (14.0, 1.6)
+            quad = np.array([front + lat * w / 2, front - lat * w / 2,
+                             front + fwd * reach - lat * (w / 2 + spread), front + fwd * reach + lat * (w / 2 + spread)])
+            poly = cam.to_cam(np.concatenate([quad, np.zeros((4, 1))], axis=1))
+            if (poly[:, 2] < 0.2).any():
+                poly = _clip_near(poly)
+                if len(poly) < 3:
+                    continue
+            _fill(mask, cam.pix(poly), 255)
+        if mask.any():
+            mask = cv2.blur(mask, (max(3, width // 120), max(3, width // 120)))
+            img *= (1.0 + np.float32(2.5 / 255.0) * mask.astype(np.float32))[..., None]
+
+    def _draw_lamps(self, img: np.ndarray, id_buffer: np.ndarray, cam: _Camera, objects) -> None:
+        """Headlights (white) on visible front faces and taillights (red) on visible backs: a saturated core with
+        a glow, where the vehicle itself is what the pixel shows (nothing nearer hides the lamp)."""
+        height, width = img.shape[:2]
+        f = float(cam.K[0, 0])
+        for index, kind, centre, fwd, lat, w, l in self._vehicle_lamps(objects):
+            z = 0.9 if kind == "cyclist" else (0.85 if kind in ("truck", "bus") else 0.65)
+            insets = (0.0,) if kind == "cyclist" else (w / 2 - 0.3, -(w / 2 - 0.3))
+            for sign, color in ((1.0, (255.0, 248.0, 230.0)), (-1.0, (230.0, 25.0, 20.0))):
+                face = centre[:2] + sign * fwd * (l / 2 + 0.02)
+                if float(sign * fwd @ (cam.center[:2] - face)) <= 0:
+                    continue  # that face looks away from the camera
+                for inset in insets:
+                    p = np.array([*(face + lat * inset), z])
+                    pc = cam.to_cam(p[None])[0]
+                    if pc[2] < 0.5:
+                        continue
+                    u, v = cam.pix(pc[None])[0]
+                    iu, iv = int(u), int(v)
+                    if not (0 <= iu < width and 0 <= iv < height) or id_buffer[iv, iu] != index + 1:
+                        continue
+                    radius = max(0.8, f * (0.12 if sign > 0 else 0.08) / pc[2])
+                    _glow(img, u, v, radius, color)
 
     # ------------------------------------------------------------------ annotations
 
