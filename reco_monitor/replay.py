@@ -123,6 +123,8 @@ class LogRun:
     estimator: str = "reco"
     estimator_seconds: float = 0.0  # time spent in the classical estimator and the fusion (0 for "reco")
     sample_hz: float | None = None  # ReplayOptions.sample_hz of the run (None: every frame)
+    start_ns: int | None = None  # the log's first and last message log time (ns since the epoch), whole log
+    end_ns: int | None = None
 
     def _blocks(self) -> Iterator:
         """The rows as column blocks, one at a time (a spilled store reads each from its file)."""
@@ -262,7 +264,7 @@ def replay_frames(
     return LogRun(Path(reader.path), cameras, rows, list(reader.warnings), reader.duration_s,
                   reader.has_ground_truth, time.perf_counter() - start,
                   model_frames / model_seconds if model_seconds else float("nan"), options.estimator,
-                  estimator_seconds, options.sample_hz)
+                  estimator_seconds, options.sample_hz, reader.start_ns, reader.end_ns)
 
 
 def load_replay_model(checkpoint: Path | None = None, variant: str | None = None,

@@ -75,6 +75,7 @@ ramp or step is a *persistent* episode, active from ``start_s`` on (until a reca
 
 from __future__ import annotations
 
+import datetime
 import math
 import re
 import tomllib
@@ -109,8 +110,12 @@ JITTER_END_FRACTION = 0.05
 
 _KINDS = ("jitter", "ramp", "step")
 _TOP_KEYS = {"name", "description", "duration_s", "fps", "seed", "site", "image_size", "perturbation", "noise",
-             "recalibration", "camera", "lens"}
-_CAMERA_KEYS = {"name", "site", "seed", "perturbation", "noise", "recalibration", "lens"}
+             "recalibration", "camera", "lens", "start_utc", "appearance"}
+_CAMERA_KEYS = {"name", "site", "seed", "perturbation", "noise", "recalibration", "lens", "appearance"}
+_APPEARANCE_KEYS = {"sun_elevation_deg", "sun_azimuth_deg", "brightness", "color_temperature_k", "wet", "dusk"}
+#: Latest log end ``start_utc + duration_s`` may reach: ROS 2 stamps count seconds in an int32.
+_LATEST_UTC = datetime.datetime(2038, 1, 19, 3, 14, 7, tzinfo=datetime.timezone.utc)
+_EPOCH = datetime.datetime(1970, 1, 1, tzinfo=datetime.timezone.utc)
 _LENS_KEYS = {"model", "coefficients", "in_calibration"}
 _PERTURBATION_KEYS = {"kind", "axis", "start_s", "duration_s", "end_s", "amplitude", "frequency_hz"}
 _NOISE_KEYS = {"axes", "sigma"}
@@ -213,6 +218,8 @@ class CameraScenario:
         recalibrations_s: sorted times of recalibrations.
         lens: the lens its images are rendered through (None: a pinhole).
         lens_in_calibration: whether its calibration messages carry the lens (False: D = 0 is written).
+        appearance: light and weather of its images (``reco.data.synthetic.Appearance``; the top-level
+            ``[appearance]`` with the camera's ``[camera.appearance]`` keys over it); None: today's look.
     """
 
     name: str
@@ -226,6 +233,7 @@ class CameraScenario:
     recalibrations_s: tuple[float, ...] = ()
     lens: Lens | None = None
     lens_in_calibration: bool = True
+    appearance: Any = None  # reco.data.synthetic.Appearance | None (imported lazily, as the sites are)
 
     def make_site(self):
         """The ``reco.data.synthetic.Site`` of this camera."""
@@ -342,6 +350,8 @@ class Scenario:
         cameras: one entry per camera.
         source: where it came from (a path, or ``preset:NAME``).
         text: the TOML text (stored in the log's metadata).
+        start_utc: wall-clock time of the first frame (an aware UTC datetime); None: the simulator's fixed
+            default (``reco_monitor.simulate.BASE_TIME_NS``, 2026-01-01T00:00:00Z).
     """
 
     name: str
@@ -353,6 +363,14 @@ class Scenario:
     cameras: tuple[CameraScenario, ...]
     source: str = "<string>"
     text: str = field(default="", repr=False)
+    start_utc: datetime.datetime | None = None
+
+    @property
+    def start_ns(self) -> int | None:
+        """``start_utc`` in nanoseconds since the Unix epoch (exact to the microsecond); None without one."""
+        if self.start_utc is None:
+            return None
+        return ((self.start_utc - _EPOCH) // datetime.timedelta(microseconds=1)) * 1000
 
     @property
     def n_frames(self) -> int:
@@ -655,6 +673,60 @@ def _parse_lens(check: _Checker, key: str, value: Any) -> tuple[Lens | None, boo
     return lens, in_calibration
 
 
+def _parse_start_utc(check: _Checker, value: Any, duration_s: float) -> datetime.datetime:
+    """``start_utc``: an ISO 8601 string (or a TOML date-time) with a time zone, as an aware UTC datetime."""
+    if isinstance(value, str):
+        text = value.strip()
+        try:
+            when = datetime.datetime.fromisoformat(text[:-1] + "+00:00" if text[-1:] in ("Z", "z") else text)
+        except ValueError:
+            check.fail("start_utc", f"{value!r} is not an ISO 8601 date-time (e.g. \"2026-12-14T07:30:00Z\")")
+    elif isinstance(value, datetime.datetime):
+        when = value
+    else:
+        check.fail("start_utc", f"must be an ISO 8601 date-time string such as \"2026-12-14T07:30:00Z\", "
+                   f"got {_type_name(value)}")
+    if when.tzinfo is None or when.utcoffset() is None:
+        check.fail("start_utc", f"{value!s} has no time zone: add Z (UTC) or an offset such as +01:00")
+    when = when.astimezone(datetime.timezone.utc)
+    if when < _EPOCH or when + datetime.timedelta(seconds=duration_s) > _LATEST_UTC:
+        check.fail("start_utc", f"{when.isoformat()} puts the log outside 1970-01-01 .. 2038-01-19 UTC "
+                   "(ROS 2 stamps count int32 seconds)")
+    return when
+
+
+def _parse_appearance_table(check: _Checker, key: str, value: Any) -> dict[str, Any]:
+    """The validated keys of one ``[appearance]`` table (only those it sets)."""
+    from reco.data.synthetic import APPEARANCE_RANGES
+
+    t = check.table(key, value, _APPEARANCE_KEYS)
+    out: dict[str, Any] = {}
+    for name, item in t.items():
+        where = f"{key}.{name}"
+        if name in ("wet", "dusk"):
+            if not isinstance(item, bool):
+                check.fail(where, f"must be true or false, got {_type_name(item)}")
+            out[name] = item
+            continue
+        x = check.number(where, item)
+        lo, hi = APPEARANCE_RANGES[name]
+        if name == "brightness" and not 0 < x <= hi:
+            check.fail(where, f"{x:g} outside (0, {hi:g}] (1.0 is the default light)")
+        elif not lo <= x <= hi:
+            unit = {"sun_elevation_deg": "deg", "sun_azimuth_deg": "deg", "color_temperature_k": "K"}[name]
+            check.fail(where, f"{x:g} {unit} outside [{lo:g}, {hi:g}]")
+        out[name] = x
+    return out
+
+
+def _appearance(values: Mapping[str, Any]):
+    """An ``Appearance`` of validated keys; None when they render today's images."""
+    from reco.data.synthetic import Appearance
+
+    appearance = Appearance(**values)
+    return None if appearance.is_default else appearance
+
+
 def _build(data: Mapping[str, Any], source: str, text: str, default_name: str) -> Scenario:
     check = _Checker(source)
     check.table("", data, _TOP_KEYS)
@@ -678,8 +750,10 @@ def _build(data: Mapping[str, Any], source: str, text: str, default_name: str) -
     name = check.string("name", data.get("name", default_name))
     description = check.string("description", data.get("description", ""))
 
+    start_utc = _parse_start_utc(check, data["start_utc"], duration) if "start_utc" in data else None
     cameras: list[CameraScenario] = []
     default_lens = _parse_lens(check, "lens", data["lens"]) if "lens" in data else (None, True)
+    default_look = _parse_appearance_table(check, "appearance", data["appearance"]) if "appearance" in data else {}
     if "camera" in data:
         for bad in ("perturbation", "noise", "recalibration"):
             if bad in data:
@@ -700,14 +774,18 @@ def _build(data: Mapping[str, Any], source: str, text: str, default_name: str) -
             cam_seed = check.integer(f"camera[{i}].seed", body.get("seed", seed))
             perturbations, sigma, recal = _parse_camera_body(check, prefix, body, duration)
             lens = _parse_lens(check, f"camera[{i}].lens", body["lens"]) if "lens" in body else default_lens
+            look = dict(default_look)
+            if "appearance" in body:
+                look.update(_parse_appearance_table(check, f"camera[{i}].appearance", body["appearance"]))
             cameras.append(CameraScenario(cam_name, i, site_name, overrides, cam_seed, (seed, i), perturbations,
-                                          sigma, recal, *lens))
+                                          sigma, recal, *lens, _appearance(look)))
     else:
         site_name, overrides = _parse_site(check, "site", data.get("site", _DEFAULT_SITE))
         perturbations, sigma, recal = _parse_camera_body(check, "", data, duration)
         cameras.append(CameraScenario("cam0", 0, site_name, overrides, seed, (seed, 0), perturbations, sigma, recal,
-                                      *default_lens))
-    return Scenario(name, description, duration, fps, seed, (width, height), tuple(cameras), source, text)
+                                      *default_lens, _appearance(default_look)))
+    return Scenario(name, description, duration, fps, seed, (width, height), tuple(cameras), source, text,
+                    start_utc)
 
 
 def _camera_name(check: _Checker, key: str, value: Any) -> str:

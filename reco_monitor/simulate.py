@@ -21,8 +21,10 @@ With ``bag_folder=True`` the log is a ROS 2 bag folder (``metadata.yaml`` beside
 tree, ``ego -> <camera>_mount`` (the mount at the camera's optical centre, axes of ego) and
 ``<camera>_mount -> <camera>``, whose product is the camera's extrinsic (:data:`TRANSFORM_CHAINS`).
 
-Log times start at :data:`BASE_TIME_NS` (fixed, so the output is byte-for-byte deterministic for a given
-scenario, seed and options). The scenario TOML is stored in the metadata record ``scenario``
+Log times start at the scenario's ``start_utc`` (frame ``i`` at ``start_utc + i / fps``: the MCAP log and
+publish times and every header stamp), or at :data:`BASE_TIME_NS` when it has none; either way fixed, so the
+output is byte-for-byte deterministic for a given scenario, seed and options. Each camera's images are
+rendered under its appearance (``[appearance]``: sun, brightness, colour temperature, wet, dusk). The scenario TOML is stored in the metadata record ``scenario``
 (key ``toml``), and every camera's episode list in the record ``episodes`` (one JSON list per camera).
 """
 
@@ -60,7 +62,7 @@ VIDEO_GOP_S = 1.0
 #: blurs them: a height step was then measured as pitch). The ground truth comes from the pinhole render.
 LENS_SUPERSAMPLING = 2
 
-#: Log time of the first frame: 2026-01-01T00:00:00Z.
+#: Log time of the first frame when the scenario has no ``start_utc``: 2026-01-01T00:00:00Z.
 BASE_TIME_NS = 1_767_225_600 * 1_000_000_000
 #: How each camera's extrinsic is published: "direct" (ego -> camera) or "mount" (ego -> mount -> camera).
 TRANSFORM_CHAINS = ("direct", "mount")
@@ -97,7 +99,8 @@ def encode_image(rgb: np.ndarray, image_format: str = "jpeg", jpeg_quality: int 
 def _default_world_factory(camera, image_size: tuple[int, int]):
     from reco.data.synthetic import SyntheticWorld
 
-    return SyntheticWorld(site=camera.make_site(), image_size=image_size, seed=camera.seed, camera=camera.name)
+    return SyntheticWorld(site=camera.make_site(), image_size=image_size, seed=camera.seed, camera=camera.name,
+                          appearance=getattr(camera, "appearance", None))
 
 
 def simulate(
@@ -168,7 +171,8 @@ def simulate(
     else:
         part_file = part
     n = scenario.n_frames
-    times_ns = [BASE_TIME_NS + int(round(i * 1e9 / scenario.fps)) for i in range(n)]
+    start_ns = BASE_TIME_NS if scenario.start_ns is None else scenario.start_ns
+    times_ns = [start_ns + int(round(i * 1e9 / scenario.fps)) for i in range(n)]
     cams = []
     for cam in scenario.cameras:
         world = factory(cam, scenario.image_size)
