@@ -847,7 +847,7 @@ class SyntheticWorld:
             self._wet_ground(img, cam, rays, objects, time_s, cuboids)
         light = _DUSK_LIGHT if a.dusk else 1.0
         if a.dusk:
-            img[rays.sky] = self._dusk_sky(rays)[rays.sky] / light  # the gain below brings it to the dusk colour
+            img[rays.sky] = self._dusk_sky(rays) / light  # the gain below brings it to the dusk colour
             self._headlight_beams(img, cam, objects)
         self._draw_cuboids(img, id_buffer, cam, objects, time_s, cuboids)
         img *= (a.brightness * light) * a.white_balance()
@@ -894,11 +894,7 @@ class SyntheticWorld:
         H = cam.K @ np.stack([cam.R[:, 0], cam.R[:, 1], cam.t], axis=1) @ tex.ground_from_texture()
         road = cv2.warpPerspective(tex.road, H, (width, height), flags=cv2.INTER_LINEAR,
                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32) / 255.0
-        wetness = 0.35 + 0.65 * road  # asphalt holds a film of water; sidewalks and verges less
-        ground = ~rays.sky
-        grey = img.mean(axis=-1, keepdims=True)
-        wet = grey + (img - grey) * np.float32(1.35)
-        wet *= (1.0 - 0.45 * wetness)[..., None]
+        wetness = (0.35 + 0.65 * road) * (~rays.sky)  # asphalt holds a film of water; sidewalks, verges less
         # The mirrored world: sky along the reflected ray (same gradient and haze as the sky), then the cuboids.
         haze = np.array([178, 186, 196], np.float32) * self.site.brightness
         zenith = np.array([95, 140, 205], np.float32) * self.site.brightness
@@ -911,14 +907,23 @@ class SyntheticWorld:
                            cuboids)
         mirror += rays.fog[..., None] * (haze - mirror)
         mirror = cv2.blur(mirror, (3, max(3, height // 30)))
-        cos_i = np.clip(-rays.dz / rays.length, 0.0, 1.0)
-        fresnel = _WATER_F0 + (1.0 - _WATER_F0) * (1.0 - cos_i) ** 5
-        k = (fresnel * wetness)[..., None]
-        out = wet + k * (mirror - wet)
-        img[ground] = out[ground]
+        t = 1.0 - np.clip(-rays.dz / rays.length, 0.0, 1.0)
+        fresnel = t * t
+        fresnel *= fresnel
+        fresnel *= t
+        k = (_WATER_F0 + (1.0 - _WATER_F0) * fresnel) * wetness  # reflectance (0 on the sky: nothing changes)
+        # wet = (grey + (img - grey) * sat) * dark, sat = 1 + 0.35 w, dark = 1 - 0.45 w (darker, more saturated);
+        # out = wet (1 - k) + k mirror, as per-pixel gains on img, an offset and the mirror.
+        grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+        sat = 1.0 + 0.35 * wetness
+        keep = (1.0 - 0.45 * wetness) * (1.0 - k)
+        img *= (sat * keep)[..., None]
+        img += ((1.0 - sat) * keep * grey)[..., None]
+        img += mirror * k[..., None]
 
     def _dusk_sky(self, rays: "_RayGeometry") -> np.ndarray:
-        elevation = np.clip(rays.dz / rays.ray_norm * 4.0, 0, 1)[..., None]
+        """(n, 3) dusk colours of the sky pixels (in ``rays.sky`` order)."""
+        elevation = np.clip(rays.dz[rays.sky] / rays.ray_norm * 4.0, 0, 1)[:, None]
         return _DUSK_SKY_HORIZON + (_DUSK_SKY_ZENITH - _DUSK_SKY_HORIZON) * elevation
 
     def _vehicle_lamps(self, objects):
