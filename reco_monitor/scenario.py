@@ -44,17 +44,40 @@ A scenario is a TOML file (or a bundled preset, ``reco_monitor/presets/*.toml``)
     in_calibration = true            # false: the image is distorted but the calibration says D = 0
                                      # (a recorder that drops D: what ignoring the lens costs)
 
+    start_utc = "2026-12-14T07:30:00Z"   # optional, top level (before any table): the wall-clock time of the
+                                     # first frame, ISO 8601 with a time zone (Z or +01:00; a TOML date-time
+                                     # with an offset works too; a naive time is an error). Every MCAP log and
+                                     # publish time and header stamp is start_utc + t_s. Default: 2026-01-01T00:00:00Z
+
+    [appearance]                     # optional: light and weather of the images (reco.data.synthetic.Appearance)
+    sun_elevation_deg = 12           # 0..90. Setting either sun angle shades the faces by that sun and casts
+    sun_azimuth_deg = 70             # shadows of buildings, poles, sign arms and traffic on the ground;
+                                     # azimuth -360..360, counter-clockwise from the camera's heading (ego x)
+                                     # seen from above: 0 = the sun faces the camera, 180 = behind it, 90 = left.
+                                     # Neither set: the site's sun shades the faces, no cast shadows (today's look)
+    brightness = 0.9                 # (0, 4]: scales the radiance before the sensor clips; 1.0 = today's
+    color_temperature_k = 4500       # 1500..15000: light colour under a fixed 6500 K white balance (neutral);
+                                     # lower is warmer (orange), higher bluer
+    wet = false                      # a wet road: darker, more saturated asphalt mirroring sky, buildings and
+                                     # traffic (Fresnel-weighted, smeared into vertical streaks)
+    dusk = false                     # low light (x0.16), dark sky, sensor noise x2.5, headlights/taillights
+                                     # on the traffic with their beams on the road
+
 Several cameras: a ``[[camera]]`` list; each has ``name`` and its own ``site`` (string or table: the pose
 is set by the site overrides ``height_m``, ``depression_deg``, ``yaw_deg``, ``roll_deg``, ...),
 ``[[camera.perturbation]]``, ``[camera.noise]``, ``[[camera.recalibration]]``, ``[camera.lens]`` (default the
-top-level ``[lens]``) and optional ``seed``
+top-level ``[lens]``), ``[camera.appearance]`` (its keys replace the top-level ``[appearance]``'s one by one; the
+sun azimuth is relative to each camera's own heading) and optional ``seed``
 (the traffic seed; cameras of one site with the same seed see the same traffic). A top-level ``site``
 is the default for cameras without one; top-level perturbations, noise and recalibrations are not
 allowed next to ``[[camera]]``.
 
 Semantics (all deterministic for a given file):
 
-* Frame ``i`` is at ``t_s = i / fps`` for ``0 <= t_s < duration_s``.
+* Frame ``i`` is at ``t_s = i / fps`` for ``0 <= t_s < duration_s``; its log time is ``start_utc + t_s``.
+* An ``[appearance]`` whose values are all defaults (brightness 1, 6500 K, dry, not dusk, no sun angle) renders
+  exactly today's images (byte for byte); ``Scenario.start_utc`` / ``start_ns`` and
+  ``CameraScenario.appearance`` (None for today's look) carry the values.
 * Perturbations add up per axis. Values are in display units (deg, m) until converted with
   :meth:`CameraTimeline.offset_rad_m`.
 * jitter: ``A * env(tau) * sin(2 pi f tau)``, ``tau = t - start_s`` in ``[0, duration_s]``, with
