@@ -51,9 +51,13 @@ def test_the_default_appearance_renders_todays_bytes(key):
         assert hashlib.sha256(image.tobytes()).hexdigest() == GOLDEN[key]
 
 
-def test_bundled_presets_have_no_appearance_and_no_start():
+def test_bundled_presets_have_no_appearance_and_no_start_but_dusk():
     for name in list_presets():
         scenario = load_preset(name)
+        if name == "dusk":
+            assert scenario.cameras[0].appearance == Appearance(color_temperature_k=3800, dusk=True)
+            assert scenario.start_utc.isoformat() == "2026-12-14T16:40:00+00:00"
+            continue
         assert scenario.start_utc is None and scenario.start_ns is None
         assert all(cam.appearance is None for cam in scenario.cameras), name
 
