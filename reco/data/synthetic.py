@@ -850,7 +850,8 @@ class SyntheticWorld:
             img[rays.sky] = self._dusk_sky(rays) / light  # the gain below brings it to the dusk colour
             self._headlight_beams(img, cam, objects)
         self._draw_cuboids(img, id_buffer, cam, objects, time_s, cuboids)
-        img *= (a.brightness * light) * a.white_balance()
+        gain = (a.brightness * light) * a.white_balance()
+        cv2.multiply(img, (float(gain[0]), float(gain[1]), float(gain[2]), 0.0), dst=img)
         if a.dusk:
             self._draw_lamps(img, id_buffer, cam, objects)
         noise = self._noise_at(time_s)
@@ -895,18 +896,26 @@ class SyntheticWorld:
         road = cv2.warpPerspective(tex.road, H, (width, height), flags=cv2.INTER_LINEAR,
                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32) / 255.0
         wetness = (0.35 + 0.65 * road) * (~rays.sky)  # asphalt holds a film of water; sidewalks, verges less
-        # The mirrored world: sky along the reflected ray (same gradient and haze as the sky), then the cuboids.
+        # The mirrored world: sky along the reflected ray (same gradient and haze as the sky), then the cuboids; at
+        # half the size from 960 pixels wide (it is smeared anyway), then scaled up.
+        scale = 2 if width >= 960 else 1
+        K_m = cam.K.copy()
+        K_m[:2] /= scale
+        size_m = (width // scale, height // scale)
+        rays_m = rays if scale == 1 else _RayGeometry(_Camera(K_m, cam.T), size_m)
         haze = np.array([178, 186, 196], np.float32) * self.site.brightness
         zenith = np.array([95, 140, 205], np.float32) * self.site.brightness
-        elevation = np.clip(-rays.dz / rays.ray_norm * 4.0, 0, 1)[..., None]
+        elevation = np.clip(-rays_m.dz / rays_m.ray_norm * 4.0, 0, 1)[..., None]
         mirror = haze + (zenith - haze) * elevation
         flip = np.diag([1.0, 1.0, -1.0])
         T_mirror = cam.T.copy()
         T_mirror[:3, :3] = cam.R @ flip  # X_cam = R (M X) + t: the image of the mirrored world
-        self._draw_cuboids(mirror, np.zeros((height, width), np.int32), _Camera(cam.K, T_mirror), objects, time_s,
-                           cuboids)
-        mirror += rays.fog[..., None] * (haze - mirror)
-        mirror = cv2.blur(mirror, (3, max(3, height // 30)))
+        self._draw_cuboids(mirror, np.zeros((size_m[1], size_m[0]), np.int32), _Camera(K_m, T_mirror), objects,
+                           time_s, cuboids)
+        mirror += rays_m.fog[..., None] * (haze - mirror)
+        mirror = cv2.blur(mirror, (3, max(3, size_m[1] // 30)))
+        if scale != 1:
+            mirror = cv2.resize(mirror, (width, height), interpolation=cv2.INTER_LINEAR)
         t = 1.0 - np.clip(-rays.dz / rays.length, 0.0, 1.0)
         fresnel = t * t
         fresnel *= fresnel
