@@ -52,8 +52,9 @@ A scenario is a TOML file (or a bundled preset, ``reco_monitor/presets/*.toml``)
     [appearance]                     # optional: light and weather of the images (reco.data.synthetic.Appearance)
     sun_elevation_deg = 12           # 0..90. Setting either sun angle shades the faces by that sun and casts
     sun_azimuth_deg = 70             # shadows of buildings, poles, sign arms and traffic on the ground;
-                                     # azimuth -360..360, counter-clockwise from the camera's heading (ego x)
-                                     # seen from above: 0 = the sun faces the camera, 180 = behind it, 90 = left.
+                                     # azimuth -360..360, counter-clockwise from the site's ego x seen from
+                                     # above (the camera's heading when the site's yaw_deg is 0, else the road
+                                     # axis): 0 = the sun faces the camera, 180 = behind it, 90 = on its left.
                                      # Neither set: the site's sun shades the faces, no cast shadows (today's look)
     brightness = 0.9                 # (0, 4]: scales the radiance before the sensor clips; 1.0 = today's
     color_temperature_k = 4500       # 1500..15000: light colour under a fixed 6500 K white balance (neutral);
@@ -67,7 +68,8 @@ Several cameras: a ``[[camera]]`` list; each has ``name`` and its own ``site`` (
 is set by the site overrides ``height_m``, ``depression_deg``, ``yaw_deg``, ``roll_deg``, ...),
 ``[[camera.perturbation]]``, ``[camera.noise]``, ``[[camera.recalibration]]``, ``[camera.lens]`` (default the
 top-level ``[lens]``), ``[camera.appearance]`` (its keys replace the top-level ``[appearance]``'s one by one; the
-sun azimuth is relative to each camera's own heading) and optional ``seed``
+sun azimuth is in the site's ego frame, so cameras of one site that differ only in ``yaw_deg`` share a sun)
+and optional ``seed``
 (the traffic seed; cameras of one site with the same seed see the same traffic). A top-level ``site``
 is the default for cameras without one; top-level perturbations, noise and recalibrations are not
 allowed next to ``[[camera]]``.

@@ -174,8 +174,9 @@ class Appearance:
     """Light and weather of a render (a scenario's ``[appearance]``). The default renders exactly today's images.
 
     Attributes:
-        sun_elevation_deg: sun above the horizon, 0-90 deg.  sun_azimuth_deg: counter-clockwise from the camera's
-            heading (ego x) seen from above: 0 the sun faces the camera, 180 it is behind it. Either one set: the
+        sun_elevation_deg: sun above the horizon, 0-90 deg.  sun_azimuth_deg: counter-clockwise from the site's ego
+            x seen from above (the camera's heading when the site's ``yaw_deg`` is 0, else the road axis): 0 the sun
+            faces such a camera, 180 it is behind it, 90 on its left. Either one set: the
             faces are shaded by that sun (the other angle from the site) and buildings, poles and traffic cast
             shadows on the ground (their boxes projected along the sun onto z = 0; the ambient light stays).
             Both None: the site's sun shades the faces and nothing casts a shadow (today's images).
