@@ -34,7 +34,8 @@ from reco.model.config import DataConfig, PerturbConfig
 from reco.perturb import calibration_error, sample_offsets
 from reco.sample import Sample
 
-__all__ = ["FrameCache", "render_synthetic_frames", "load_or_render", "Batch", "make_batch"]
+__all__ = ["FrameCache", "render_synthetic_frames", "load_or_render", "Frame", "FrameBatch", "collate_frames",
+           "frames_of", "Batch", "perturb_batch", "make_batch"]
 
 _FRAMES_PER_RANDOM_SITE = 10
 _BUNDLED_SHARE = 0.3
@@ -153,6 +154,75 @@ def load_or_render(path: Path, cfg: DataConfig, count: int, image_size, seed: in
 
 
 @dataclass
+class Frame:
+    """One training frame at the network size, as a frame source hands it to the batcher.
+
+    image (H, W, 3) uint8; K (3, 3) pixels at that size; T_true (4, 4) ego->camera pose the image was taken at;
+    T_site (4, 4) the site's nominal calibration (T_true when unknown, as for a data set's frames);
+    annotations as in :class:`reco.sample.Sample`.
+    """
+
+    image: np.ndarray
+    K: np.ndarray
+    T_true: np.ndarray
+    T_site: np.ndarray
+    boxes_3d: np.ndarray
+    classes: np.ndarray
+    boxes_2d: np.ndarray
+    truncation: np.ndarray
+    occlusion: np.ndarray
+
+    @classmethod
+    def of_sample(cls, sample: Sample) -> "Frame":
+        """A data set's sample (already at the network size): its calibration is taken as the truth."""
+        return cls(sample.image, sample.K, sample.T_nominal, sample.T_nominal, sample.boxes_3d, sample.classes,
+                   sample.boxes_2d, sample.truncation, sample.occlusion)
+
+
+def frames_of(cache: FrameCache, index: int) -> Frame:
+    """Frame ``index`` of an in-memory cache."""
+    return Frame(cache.images[index], cache.K[index], cache.T_true[index], cache.T_site[index],
+                 cache.boxes_3d[index], cache.classes[index], cache.boxes_2d[index], cache.truncation[index],
+                 cache.occlusion[index])
+
+
+@dataclass
+class FrameBatch:
+    """Frames stacked for one step (before a calibration is drawn): images (B, H, W, 3) uint8, K (B, 3, 3)
+    float64, T_true and T_site (B, 4, 4) float64, annotations per frame."""
+
+    images: torch.Tensor
+    K: torch.Tensor
+    T_true: torch.Tensor
+    T_site: torch.Tensor
+    boxes_3d: list[np.ndarray]
+    classes: list[np.ndarray]
+    boxes_2d: list[np.ndarray]
+    truncation: list[np.ndarray]
+    occlusion: list[np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def pin_memory(self) -> "FrameBatch":
+        """Page-locked images (the DataLoader calls this with ``pin_memory=True``), for asynchronous copies."""
+        self.images = self.images.pin_memory()
+        return self
+
+
+def collate_frames(frames: list[Frame]) -> FrameBatch:
+    """Stack frames into a :class:`FrameBatch` (the DataLoader's ``collate_fn``; runs in its workers)."""
+    return FrameBatch(
+        images=torch.from_numpy(np.stack([f.image for f in frames])),
+        K=torch.from_numpy(np.stack([f.K for f in frames]).astype(np.float64)),
+        T_true=torch.from_numpy(np.stack([f.T_true for f in frames]).astype(np.float64)),
+        T_site=torch.from_numpy(np.stack([f.T_site for f in frames]).astype(np.float64)),
+        boxes_3d=[f.boxes_3d for f in frames], classes=[f.classes for f in frames],
+        boxes_2d=[f.boxes_2d for f in frames], truncation=[f.truncation for f in frames],
+        occlusion=[f.occlusion for f in frames])
+
+
+@dataclass
 class Batch:
     images: torch.Tensor  # (B, H, W, 3) uint8
     K: torch.Tensor  # (B, 3, 3)
@@ -165,33 +235,37 @@ class Batch:
     occlusion: list[np.ndarray]
 
 
-def make_batch(cache: FrameCache, indices: np.ndarray, perturb: PerturbConfig, rng: np.random.Generator,
-               offsets: np.ndarray | None = None, given: str = "error", given_scale: float = 1.0) -> Batch:
-    """A batch with a fresh calibration per frame (see the module doc for ``given``).
+def perturb_batch(frames: FrameBatch, perturb: PerturbConfig, rng: np.random.Generator,
+                  offsets: np.ndarray | None = None, given: str = "error", given_scale: float = 1.0,
+                  share: tuple[int, int] = (0, 1)) -> Batch:
+    """Draw a calibration per frame of ``frames`` (see the module doc for ``given``) and hand back the batch.
 
     ``"error"``: calibration error ``d`` ~ ``perturb`` (or the given ``offsets`` (B, 6) rad/m), target ``d``.
     ``"independent"``: calibration ``apply_offset(T_site, c)``, ``c`` ~ ``perturb`` scaled by ``given_scale``,
     target the offset from it to ``T_true``.
+    ``share = (rank, world_size)``: ``frames`` are share ``rank`` of a joined batch of ``world_size`` equal
+    shares; the draw is made for the joined batch and this share's rows kept, so every process of a
+    data-parallel run draws what one process training the joined batch would (and their rngs stay equal).
     """
-    indices = np.asarray(indices)
+    rank, world = share
+    n = len(frames)
+    rows = slice(rank * n, (rank + 1) * n)
     if given == "independent":
-        c = sample_offsets(rng, perturb, len(indices)) * given_scale
-        T_given = geometry.apply_offset(torch.from_numpy(cache.T_site[indices]).double(),
-                                        torch.from_numpy(c)).numpy()
-        d = geometry.relative_offset(torch.from_numpy(T_given), torch.from_numpy(cache.T_true[indices]).double()).numpy()
+        c = sample_offsets(rng, perturb, n * world)[rows] * given_scale
+        T_given = geometry.apply_offset(frames.T_site.double(), torch.from_numpy(c)).numpy()
+        d = geometry.relative_offset(torch.from_numpy(T_given), frames.T_true.double()).numpy()
     elif given == "error":
-        d = sample_offsets(rng, perturb, len(indices)) if offsets is None else np.asarray(offsets, np.float64)
-        T_given = calibration_error(cache.T_true[indices], d)
+        d = sample_offsets(rng, perturb, n * world)[rows] if offsets is None else np.asarray(offsets, np.float64)
+        T_given = calibration_error(frames.T_true.numpy(), d)
     else:
         raise ValueError(f"given must be 'error' or 'independent', got {given!r}")
-    return Batch(
-        images=torch.from_numpy(cache.images[indices]),
-        K=torch.from_numpy(cache.K[indices]).float(),
-        T_given=torch.from_numpy(T_given).float(),
-        offset_true=torch.from_numpy(d).float(),
-        boxes_3d=[cache.boxes_3d[i] for i in indices],
-        classes=[cache.classes[i] for i in indices],
-        boxes_2d=[cache.boxes_2d[i] for i in indices],
-        truncation=[cache.truncation[i] for i in indices],
-        occlusion=[cache.occlusion[i] for i in indices],
-    )
+    return Batch(images=frames.images, K=frames.K.float(), T_given=torch.from_numpy(T_given).float(),
+                 offset_true=torch.from_numpy(d).float(), boxes_3d=frames.boxes_3d, classes=frames.classes,
+                 boxes_2d=frames.boxes_2d, truncation=frames.truncation, occlusion=frames.occlusion)
+
+
+def make_batch(cache: FrameCache, indices: np.ndarray, perturb: PerturbConfig, rng: np.random.Generator,
+               offsets: np.ndarray | None = None, given: str = "error", given_scale: float = 1.0) -> Batch:
+    """A batch of the cache's frames ``indices`` with a fresh calibration per frame (:func:`perturb_batch`)."""
+    frames = collate_frames([frames_of(cache, int(i)) for i in np.asarray(indices)])
+    return perturb_batch(frames, perturb, rng, offsets, given, given_scale)

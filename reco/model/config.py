@@ -87,6 +87,9 @@ class DataConfig:
     # that the image, not the handed calibration, tells the pose (see reco.data.training).
     pose_spread: str = "jitter"
     seed: int = 0
+    # Split file of a data-set source (dair: a JSON {"train": [ids], "val": [ids]}; rope3d: one id per line);
+    # empty: looked for in the data set's folder (see reco.data.loader.open_source).
+    split_file: str = ""
 
 
 @dataclass
@@ -111,10 +114,19 @@ class TrainConfig:
     log_every: int = 25
     threads: int = 2
     precision: str = "fp32"  # fp32 | bf16 | auto: convolutions in bfloat16 where native (reco.model.precision)
+    cuda_precision: str = "auto"  # the same on a CUDA device: automatic mixed precision, bf16 where supported
+    device: str = "auto"  # auto | cpu | cuda (reco.device); under torchrun each process takes cuda:LOCAL_RANK
+    workers: int = 0  # DataLoader worker processes that read, decode and resize the frames (0: in the trainer)
+    prefetch_batches: int = 2  # batches each worker prepares ahead (DataLoader prefetch_factor)
+    compile: bool = False  # torch.compile the network's forward (off by default; first steps compile)
     seed: int = 0
     perturb: PerturbConfig = field(default_factory=PerturbConfig)
 
     def __post_init__(self):
+        if self.workers < 0 or self.prefetch_batches < 1:
+            raise ValueError("train.workers must be >= 0 and train.prefetch_batches >= 1")
+        if self.batch_size < 1:
+            raise ValueError("train.batch_size must be at least 1")
         if len(self.offset_axis_weights) != 6 or any(w < 0 for w in self.offset_axis_weights):
             raise ValueError("train.offset_axis_weights needs 6 non-negative numbers (roll, pitch, yaw, tx, ty, tz)")
 

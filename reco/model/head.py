@@ -95,23 +95,35 @@ def build_targets(boxes_list, classes_list, class_names, bev_x_m, bev_y_m, cell_
             "mask": torch.from_numpy(mask)}
 
 
-def focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, beta: float = 4.0) -> torch.Tensor:
-    """Gaussian focal loss (CornerNet), normalised by the number of peaks."""
+def local_normaliser(count: torch.Tensor) -> torch.Tensor:
+    """The divisor of a summed loss: the batch's own count, at least 1 (see :func:`focal_loss`)."""
+    return count.clamp(min=1.0)
+
+
+def focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, beta: float = 4.0,
+               normaliser=local_normaliser) -> torch.Tensor:
+    """Gaussian focal loss (CornerNet), summed and divided by ``normaliser(number of peaks)``.
+
+    ``normaliser`` maps the batch's count (a 0-d float tensor) to the divisor; the default is the count itself
+    (at least 1). Data-parallel training passes one that all-reduces the count over the processes (divided by
+    the world size), so that the averaged gradient is that of the joined batch (see reco.distributed).
+    """
     prob = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
     pos = target.eq(1).float()
     neg = 1.0 - pos
     pos_loss = -torch.log(prob) * (1 - prob) ** alpha * pos
     neg_loss = -torch.log(1 - prob) * prob**alpha * (1 - target) ** beta * neg
-    return (pos_loss.sum() + neg_loss.sum()) / pos.sum().clamp(min=1.0)
+    return (pos_loss.sum() + neg_loss.sum()) / normaliser(pos.sum().detach())
 
 
-def regression_loss(regression: torch.Tensor, targets: dict) -> torch.Tensor:
-    """L1 between predicted and target regression at the centre cells."""
+def regression_loss(regression: torch.Tensor, targets: dict, normaliser=local_normaliser) -> torch.Tensor:
+    """L1 between predicted and target regression at the centre cells, summed and divided by
+    ``normaliser(centre cells x channels)`` (see :func:`focal_loss`)."""
     b, ch = regression.shape[:2]
     flat = regression.view(b, ch, -1).transpose(1, 2)  # (B, cells, 8)
     pred = flat.gather(1, targets["index"][..., None].expand(-1, -1, ch))
     mask = targets["mask"][..., None]
-    return (F.l1_loss(pred, targets["regression"], reduction="none") * mask).sum() / (mask.sum() * ch).clamp(min=1.0)
+    return (F.l1_loss(pred, targets["regression"], reduction="none") * mask).sum() / normaliser((mask.sum() * ch).detach())
 
 
 def rotated_nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,

@@ -14,7 +14,8 @@ from reco import geometry
 from reco.model.backbone import FPNNeck, ResNet
 from reco.model.bev import CompensatedBEVSampler, region_weights
 from reco.model.config import VARIANTS, ModelConfig
-from reco.model.head import CenterHead, build_targets, detection_candidates, focal_loss, regression_loss, select_detections
+from reco.model.head import (CenterHead, build_targets, detection_candidates, focal_loss, local_normaliser,
+                             regression_loss, select_detections)
 from reco.model.precision import resolve_precision
 from reco.model.region import RegionAwareModule
 
@@ -112,9 +113,11 @@ class RECO(nn.Module):
         return build_targets(boxes_list, classes_list, self.cfg.classes, self.cfg.bev_x_m, self.cfg.bev_y_m,
                              self.cfg.bev_cell_m, self.sampler.bev_shape)
 
-    def detection_loss(self, out: RecoOutput, targets: dict) -> dict[str, torch.Tensor]:
-        return {"heatmap": focal_loss(out.heatmap, targets["heatmap"]),
-                "regression": regression_loss(out.regression, targets) * 2.0}
+    def detection_loss(self, out: RecoOutput, targets: dict, normaliser=local_normaliser) -> dict[str, torch.Tensor]:
+        """Heatmap and regression losses; ``normaliser`` turns each summed loss's count into its divisor (see
+        reco.model.head.focal_loss: the batch's own count by default, the joined batch's under DDP)."""
+        return {"heatmap": focal_loss(out.heatmap, targets["heatmap"], normaliser=normaliser),
+                "regression": regression_loss(out.regression, targets, normaliser) * 2.0}
 
     # ------------------------------------------------------------------ inference
 
@@ -163,9 +166,11 @@ def _corners(boxes: torch.Tensor) -> torch.Tensor:
 
 
 def reprojection_loss(out: RecoOutput, K: torch.Tensor, T: torch.Tensor, boxes_list, boxes2d_list, truncation_list,
-                      image_size: tuple[int, int], variant: str, tau_m: float) -> torch.Tensor:
+                      image_size: tuple[int, int], variant: str, tau_m: float,
+                      normaliser=local_normaliser) -> torch.Tensor:
     """Squared L2 between the 2D boxes of the GT 3D boxes projected through the compensated projection and
-    the 2D annotations, in image-normalised units (resolution independent), over valid instances.
+    the 2D annotations, in image-normalised units (resolution independent), summed over valid instances and
+    divided by ``normaliser(number of valid instances)`` (the mean by default; see reco.model.head.focal_loss).
 
     The compensated projection of an object is the gated blend (at the object's ground range) of its
     corners projected through each region's corrected extrinsic.
@@ -188,6 +193,7 @@ def reprojection_loss(out: RecoOutput, K: torch.Tensor, T: torch.Tensor, boxes_l
     blended = (pixels * weights.permute(0, 2, 1)[..., None, None]).sum(1)  # (B, M, 8, 2)
     in_front = (depth.view(b, k, m, 8) > 0.5).all(-1).all(1)
     valid = mask & in_front
+    divisor = normaliser(valid.sum().float())  # before any early return: under DDP every process joins the count
     if not bool(valid.any()):
         return out.offsets.sum() * 0.0
     width, height = image_size
@@ -196,7 +202,7 @@ def reprojection_loss(out: RecoOutput, K: torch.Tensor, T: torch.Tensor, boxes_l
     hi = blended.max(2).values / scale
     pred = torch.cat([lo, hi], -1).clamp(0.0, 1.0)  # the annotations are clipped to the image too
     target = boxes2d / torch.cat([scale, scale])
-    return ((pred - target) ** 2).sum(-1)[valid].mean()
+    return ((pred - target) ** 2).sum(-1)[valid].sum() / divisor
 
 
 def offset_loss(out: RecoOutput, offset_true: torch.Tensor, pose_scale: torch.Tensor,
