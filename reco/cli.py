@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from reco import __version__
+from reco.device import DEVICES
 from reco.model.config import PRECISIONS
 from reco.evaluation.kitti import AP_RULES, DEFAULT_AP_RULE
 
@@ -33,35 +34,58 @@ def main() -> None:
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a config value (TOML syntax), e.g. --set train.lambda_offset=0 --set train.steps=500. "
                    "Repeat for several; give --run-dir to keep the run apart from the config's own.")
+@click.option("--data", "data_spec", default=None,
+              help="Training frames: synthetic, dair:/path/to/DAIR-V2X-I or rope3d:/path/to/Rope3D (their train "
+                   "split). Default: the config's data.source.")
+@click.option("--device", type=click.Choice(DEVICES), default=None,
+              help="Where to train (default: the config's train.device, normally auto: a CUDA GPU if there is "
+                   "one). Under torchrun each process takes cuda:LOCAL_RANK.")
+@click.option("--workers", type=click.IntRange(0), default=None,
+              help="DataLoader worker processes reading and resizing frames (default: the config's train.workers).")
 def train(config_name: str, run_dir: str | None, fresh: bool, max_minutes: float | None,
-          stop_at_step: int | None, overrides: tuple[str, ...]) -> None:
-    """Train a model; checkpoints every few hundred steps and resumes where it stopped."""
+          stop_at_step: int | None, overrides: tuple[str, ...], data_spec: str | None, device: str | None,
+          workers: int | None) -> None:
+    """Train a model; checkpoints every few hundred steps and resumes where it stopped.
+
+    Several GPUs or machines: launch with torchrun, e.g. `torchrun --nproc-per-node 4 -m reco.cli train ...`
+    (train.batch_size is the batch of all processes together; only rank 0 writes and prints)."""
     import sys
 
     from tqdm import tqdm
 
+    from reco.data.loader import open_source
+    from reco.device import DeviceError
+    from reco.distributed import from_env
     from reco.model.config import load_config, override_config
-    from reco.train import train as run_training
+    from reco.train import train as run_training, train_device
 
+    extra = [f"data.source={json.dumps(data_spec)}"] if data_spec else []
+    extra += [f"train.device={json.dumps(device)}"] if device else []
+    extra += [f"train.workers={workers}"] if workers is not None else []
     try:
-        cfg = override_config(load_config(config_name), overrides)
-    except ValueError as exc:
+        cfg = override_config(load_config(config_name), [*overrides, *extra])
+        train_device(cfg)
+        if cfg.data.source != "synthetic":
+            open_source(cfg.data.source, tuple(cfg.model.image_size), "train", cfg.data.split_file)
+    except (DeviceError, ValueError) as exc:
         raise UserError(str(exc)) from None
     out = Path(run_dir or Path("runs") / cfg.name)
-    interactive = sys.stderr.isatty()
-    render_bar = tqdm(total=cfg.data.train_frames, desc="render", unit="frame", disable=not interactive)
+    main_process = from_env().is_main
+    interactive = sys.stderr.isatty() and main_process
+    render_bar = tqdm(total=cfg.data.train_frames, desc="render", unit="frame",
+                      disable=not interactive or cfg.data.source != "synthetic")
     bar = tqdm(total=cfg.train.steps, desc="train", unit="step", disable=not interactive)
 
     def on_render(done: int, total: int) -> None:
         render_bar.n = done
         render_bar.refresh()
-        if not interactive and done % 500 == 0:
+        if not interactive and main_process and done % 500 == 0:
             click.echo(f"rendered {done}/{total} frames", err=True)
 
     def on_progress(p) -> None:
         bar.n = p.step
         bar.set_postfix(loss=f"{p.losses['total']:.3f}", img_s=f"{p.images_per_s:.1f}")
-        if not interactive:
+        if not interactive and main_process:
             terms = " ".join(f"{k}={v:.4f}" for k, v in p.losses.items())
             click.echo(f"step {p.step}/{p.total} {terms} images/s={p.images_per_s:.1f}", err=True)
 
@@ -70,7 +94,8 @@ def train(config_name: str, run_dir: str | None, fresh: bool, max_minutes: float
     bar.close()
     render_bar.close()
     state = "finished" if result["finished"] else "stopped (resume with the same command)"
-    click.echo(f"{state} at step {result['step']} in {result['seconds'] / 60:.1f} min: {out}")
+    if main_process:
+        click.echo(f"{state} at step {result['step']} in {result['seconds'] / 60:.1f} min: {out}")
 
 
 def _floats(value: str) -> list[float]:
@@ -126,8 +151,10 @@ def format_results(results: list[dict], markdown: bool = False) -> list[str]:
               help="How AP|R40 samples recall: 'devkit' (the KITTI devkit's kitti_object_eval_python rule, that "
                    "of the paper's and its peers' numbers) or 'exact-curve' (40 recall points on the exact "
                    "precision/recall curve).")
+@click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True,
+              help="Where to run the network (auto: a CUDA GPU if there is one).")
 def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch_size, out_path, markdown,
-             precision, ap_rule) -> None:
+             precision, ap_rule, device) -> None:
     """AP|R40 (3D IoU; easy/moderate/hard), offset error and frames/s per perturbation setting."""
     import sys
 
@@ -135,15 +162,17 @@ def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch
     from tqdm import tqdm
 
     from reco.evaluate import Setting, evaluate as run_evaluation, frames_from_source, validation_frames
+    from reco.device import DeviceError, resolve_device
     from reco.geometry import AXES
     from reco.model.checkpoint import CheckpointError, load_model
 
     if perturb not in (*AXES, "pitch-roll", "none"):
         raise UserError(f"--perturb {perturb!r}: use one of {', '.join(AXES)}, pitch-roll or none")
     try:
+        where = resolve_device(device)
         model, cfg, _ = load_model(checkpoint)
-        model.set_precision(precision).optimize_for_inference()
-    except (CheckpointError, ValueError) as exc:
+        model.to(where).set_precision(precision).optimize_for_inference()
+    except (CheckpointError, DeviceError, ValueError) as exc:
         raise UserError(str(exc)) from None
     torch.set_num_threads(cfg.train.threads)
     interactive = sys.stderr.isatty()

@@ -82,9 +82,11 @@ def frames_from_source(source: str, cfg: Config, limit: int | None = None) -> Fr
 
 @torch.inference_mode()
 def predict(model: RECO, images_uint8: torch.Tensor, K: torch.Tensor, T: torch.Tensor, variant: str | None = None):
-    """Detections (list of dicts), offsets (B, k, 6) rad/m and boundaries (B, k-1) m for one batch."""
-    out = model(model.preprocess(images_uint8), K, T, variant)
-    return model.decode(out), out.offsets.float(), out.boundaries.float()
+    """Detections (list of dicts), offsets (B, k, 6) rad/m and boundaries (B, k-1) m for one batch (CPU
+    tensors; the inputs are moved to the model's device)."""
+    device = model.mean.device
+    out = model(model.preprocess(images_uint8.to(device)), K.to(device), T.to(device), variant)
+    return model.decode(out), out.offsets.float().cpu(), out.boundaries.float().cpu()
 
 
 def _offset_errors(estimates: np.ndarray, truth: np.ndarray) -> dict:
