@@ -16,7 +16,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -76,8 +75,9 @@ def open_source(source: str, image_size: tuple[int, int], split: str = "train", 
     """``dair:DIR`` or ``rope3d:DIR`` -> its ``split`` ("train" or "val") as a frame source at ``image_size``.
 
     The split comes from ``split_file`` when given, else from the data set's folder: DAIR-V2X-I's split JSON
-    (:data:`DAIR_SPLIT_FILES`), Rope3D's id lists (:data:`ROPE3D_SPLIT_FILES`) or, for Rope3D, the release's
-    ``training`` / ``validation`` sub-folders. Raises ValueError when the source or its split is not found.
+    (:data:`DAIR_SPLIT_FILES`), Rope3D's id lists (:data:`ROPE3D_SPLIT_FILES`, in DIR or DIR/training, as
+    ``reco export --format rope3d`` writes them) or, for Rope3D, the release's ``training`` / ``validation``
+    sub-folders. Raises ValueError when the source or its split is not found.
     """
     kind, sep, root_text = source.partition(":")
     if not sep or not root_text or kind not in ("dair", "rope3d"):
@@ -94,20 +94,32 @@ def open_source(source: str, image_size: tuple[int, int], split: str = "train", 
         if path is None:
             raise ValueError(f"data source {source!r}: no split file ({', '.join(DAIR_SPLIT_FILES)} in {root}); "
                              "set data.split_file")
-        dataset = DairV2XI(root, split=split, split_file=path) if path.suffix.lower() == ".json" and \
-            isinstance(json.loads(path.read_text()), dict) else DairV2XI(root, split_file=path)
+        try:
+            dataset = DairV2XI(root, split=split, split_file=path)
+        except ValueError as exc:
+            if "plain list" not in str(exc):
+                raise
+            dataset = DairV2XI(root, split_file=path)  # a plain id list named by data.split_file: that split
     else:
         from reco.data.rope3d import Rope3D
 
+        # The release keeps its frames in training/ (and validation/); an exported set lists its train and
+        # val ids in training/{train,val}.txt. DIR may be the release root or the folder holding label_2.
+        bases = [b for b in (root, root / "training") if (b / "label_2").is_dir()]
         sub = root / ("training" if split == "train" else "validation")
-        path = Path(split_file) if split_file else _find(root, ROPE3D_SPLIT_FILES, split)
-        if path is not None:
-            dataset = Rope3D(root, split_file=path)
+        found = [(b, _find(b, ROPE3D_SPLIT_FILES, split)) for b in bases]
+        found = [(b, p) for b, p in found if p is not None]
+        if split_file:
+            if not bases:
+                raise ValueError(f"data source {source!r}: no label_2 folder in {root} or {root / 'training'}")
+            dataset = Rope3D(bases[0], split_file=Path(split_file))
+        elif found:
+            dataset = Rope3D(found[0][0], split_file=found[0][1])
         elif (sub / "label_2").is_dir():
             dataset = Rope3D(sub)
         else:
-            raise ValueError(f"data source {source!r}: no {split} split ({', '.join(ROPE3D_SPLIT_FILES)} or "
-                             f"{sub.name}/ in {root}); set data.split_file")
+            raise ValueError(f"data source {source!r}: no {split} split ({', '.join(ROPE3D_SPLIT_FILES)} in "
+                             f"{root} or {root / 'training'}, or a {sub.name}/ folder); set data.split_file")
     if len(dataset) == 0:
         raise ValueError(f"data source {source!r}: the {split} split holds no frames")
     return DatasetFrames(dataset, image_size)
