@@ -134,7 +134,8 @@ def format_results(results: list[dict], markdown: bool = False) -> list[str]:
 @click.option("--data", "data_spec", default="synthetic:val", show_default=True,
               help="synthetic:val (the checkpoint's own validation split: its data seed + 1000), "
                    "synthetic:val:SEED (that split, e.g. to compare models trained on other seeds), "
-                   "dair:/path/to/DAIR-V2X-I or rope3d:/path/to/Rope3D.")
+                   "dair:/path/to/DAIR-V2X-I or rope3d:/path/to/Rope3D (their val split when the data set has a "
+                   "split file, as `reco train --data` finds its train split; else every frame).")
 @click.option("--perturb", default="yaw", show_default=True,
               help="Axis with the calibration error (roll, pitch, yaw, tx, ty, tz), 'pitch-roll' (the paper's "
                    "N(1, 1.67) deg on both) or 'none'.")

@@ -63,20 +63,39 @@ def validation_frames(cfg: Config, count: int | None = None, cache_dir: Path | N
     return load_or_render(cache_dir / name, cfg.data, count, size, seed, progress)
 
 
-def frames_from_source(source: str, cfg: Config, limit: int | None = None) -> FrameCache:
-    """Frames of a public data set (``dair:/root`` or ``rope3d:/root``) at the network size; its calibration is the truth."""
+def frames_from_source(source: str, cfg: Config, limit: int | None = None, split: str = "auto") -> FrameCache:
+    """Frames of a public data set (``dair:/root`` or ``rope3d:/root``) at the network size; its calibration is
+    the truth.
+
+    ``split``: "val" or "train" (the data set's own split, found as training finds it:
+    reco.data.loader.open_source), "all" (every frame the loader lists) or "auto" (the val split when the
+    data set has a split file, else every frame).
+    """
+    from reco.data.loader import DatasetFrames, SplitNotFound, open_source
+
     kind, _, root = source.partition(":")
-    if kind == "dair":
-        from reco.data.dair import DairV2XI
-
-        dataset = DairV2XI(root)
-    elif kind == "rope3d":
-        from reco.data.rope3d import Rope3D
-
-        dataset = Rope3D(root)
-    else:
+    if kind not in ("dair", "rope3d"):
         raise ValueError(f"unknown data source {source!r}; use synthetic:val, dair:/path or rope3d:/path")
-    samples = [resize_sample(dataset[i], tuple(cfg.model.image_size)) for i in range(min(len(dataset), limit or len(dataset)))]
+    size = tuple(cfg.model.image_size)
+    frames = None
+    if split != "all":
+        try:
+            frames = open_source(source, size, "val" if split == "auto" else split, cfg.data.split_file)
+        except SplitNotFound:
+            if split != "auto":
+                raise
+    if frames is None:
+        if kind == "dair":
+            from reco.data.dair import DairV2XI
+
+            dataset = DairV2XI(root)
+        else:
+            from reco.data.rope3d import Rope3D
+
+            dataset = Rope3D(root)
+        frames = DatasetFrames(dataset, size)
+    samples = [frames.dataset[i] for i in range(min(len(frames), limit or len(frames)))]
+    samples = [resize_sample(s, size) for s in samples]
     return FrameCache.from_samples(samples, [s.T_nominal for s in samples])
 
 

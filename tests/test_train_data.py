@@ -94,6 +94,17 @@ def test_open_source_finds_the_exported_splits(exported):
         open_source(f"dair:{root}", size)  # no split file there
 
 
+def test_evaluate_reads_the_val_split_of_an_exported_set(exported):
+    from reco.evaluate import frames_from_source
+
+    cache, root = exported
+    cfg = load_config("tiny")
+    for fmt in ("dair", "rope3d"):
+        frames = frames_from_source(f"{fmt}:{root / fmt}", cfg)
+        assert len(frames) == 2 and np.array_equal(frames.images, cache.images[8:])  # the last 20 %: val
+    assert len(frames_from_source(f"dair:{root / 'dair'}", cfg, split="all")) == 10
+
+
 def _same_losses_from_dair_and_synthetic(exported, tmp_path, steps):
     """Training from ``dair:`` on an exported set (two DataLoader workers) and from the cache of the same frames
     (no workers) gives the same losses step by step.

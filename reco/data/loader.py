@@ -25,14 +25,17 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from reco.data.training import Frame, FrameCache, collate_frames, frames_of
 from reco.sample import resize_sample
 
-__all__ = ["CacheFrames", "DatasetFrames", "StepBatchSampler", "open_source", "make_loader", "DAIR_SPLIT_FILES",
+__all__ = ["SplitNotFound", "CacheFrames", "DatasetFrames", "StepBatchSampler", "open_source", "make_loader", "DAIR_SPLIT_FILES",
            "ROPE3D_SPLIT_FILES"]
 
 #: Where ``dair:DIR`` looks for its split JSON (``{"train": [ids], "val": [ids]}``), relative to DIR.
-DAIR_SPLIT_FILES = ("single-infrastructure-split-data.json", "split_datas/single-infrastructure-split-data.json",
-                    "split.json")
+DAIR_SPLIT_FILES = ("single-infrastructure-split-data.json", "split_datas/single-infrastructure-split-data.json")
 #: Where ``rope3d:DIR`` looks for its split lists (``{split}`` is train or val), relative to DIR.
 ROPE3D_SPLIT_FILES = ("ImageSets/{split}.txt", "{split}.txt", "split/{split}.txt")
+
+
+class SplitNotFound(ValueError):
+    """A data set folder without the split asked for (no split file, no split sub-folder)."""
 
 
 class CacheFrames(Dataset):
@@ -77,7 +80,7 @@ def open_source(source: str, image_size: tuple[int, int], split: str = "train", 
     The split comes from ``split_file`` when given, else from the data set's folder: DAIR-V2X-I's split JSON
     (:data:`DAIR_SPLIT_FILES`), Rope3D's id lists (:data:`ROPE3D_SPLIT_FILES`, in DIR or DIR/training, as
     ``reco export --format rope3d`` writes them) or, for Rope3D, the release's ``training`` / ``validation``
-    sub-folders. Raises ValueError when the source or its split is not found.
+    sub-folders. Raises ValueError when the source is not found (:class:`SplitNotFound` when only its split is not).
     """
     kind, sep, root_text = source.partition(":")
     if not sep or not root_text or kind not in ("dair", "rope3d"):
@@ -92,7 +95,7 @@ def open_source(source: str, image_size: tuple[int, int], split: str = "train", 
 
         path = Path(split_file) if split_file else _find(root, DAIR_SPLIT_FILES, split)
         if path is None:
-            raise ValueError(f"data source {source!r}: no split file ({', '.join(DAIR_SPLIT_FILES)} in {root}); "
+            raise SplitNotFound(f"data source {source!r}: no split file ({', '.join(DAIR_SPLIT_FILES)} in {root}); "
                              "set data.split_file")
         try:
             dataset = DairV2XI(root, split=split, split_file=path)
@@ -118,7 +121,7 @@ def open_source(source: str, image_size: tuple[int, int], split: str = "train", 
         elif (sub / "label_2").is_dir():
             dataset = Rope3D(sub)
         else:
-            raise ValueError(f"data source {source!r}: no {split} split ({', '.join(ROPE3D_SPLIT_FILES)} in "
+            raise SplitNotFound(f"data source {source!r}: no {split} split ({', '.join(ROPE3D_SPLIT_FILES)} in "
                              f"{root} or {root / 'training'}, or a {sub.name}/ folder); set data.split_file")
     if len(dataset) == 0:
         raise ValueError(f"data source {source!r}: the {split} split holds no frames")
