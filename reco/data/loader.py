@@ -163,11 +163,19 @@ class StepBatchSampler(Sampler[list[int]]):
             yield self.joined_batch(step)[self.rank * share:(self.rank + 1) * share].tolist()
 
 
+def _one_thread(worker_id: int) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
 def make_loader(source: Dataset, sampler: StepBatchSampler, workers: int = 0, pin_memory: bool = False,
                 prefetch_batches: int = 2, seed: int = 0) -> DataLoader:
     """The DataLoader of a run: one :class:`FrameBatch` per step, ``workers`` processes reading ahead.
 
-    Its own seeded generator keeps it off torch's global RNG (nothing random happens in the workers)."""
-    extra = {"prefetch_factor": prefetch_batches} if workers > 0 else {}
+    Its own seeded generator keeps it off torch's global RNG (nothing random happens in the workers). Each
+    worker runs OpenCV and torch on one thread: the workers are the parallelism."""
+    extra = {"prefetch_factor": prefetch_batches, "worker_init_fn": _one_thread} if workers > 0 else {}
     return DataLoader(source, batch_sampler=sampler, num_workers=workers, collate_fn=collate_frames,
                       pin_memory=pin_memory, generator=torch.Generator().manual_seed(seed), **extra)
