@@ -94,6 +94,17 @@ def test_open_source_finds_the_exported_splits(exported):
         open_source(f"dair:{root}", size)  # no split file there
 
 
+def test_paper_r50_config_takes_a_dair_source(exported):
+    from reco.model.config import override_config
+
+    _, root = exported
+    cfg = override_config(load_config("paper-r50"), [f'data.source="dair:{root / "dair"}"'])
+    assert cfg.model.backbone_depth == 50 and tuple(cfg.model.image_size) == (1536, 864)
+    assert cfg.train.given == "error" and cfg.train.lambda_offset == 0.0 and cfg.train.workers > 0
+    frames = open_source(cfg.data.source, tuple(cfg.model.image_size), "train", cfg.data.split_file)
+    assert len(frames) == 8 and frames[0].image.shape == (864, 1536, 3)
+
+
 def test_evaluate_reads_the_val_split_of_an_exported_set(exported):
     from reco.evaluate import frames_from_source
 

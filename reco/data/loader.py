@@ -174,8 +174,15 @@ def make_loader(source: Dataset, sampler: StepBatchSampler, workers: int = 0, pi
                 prefetch_batches: int = 2, seed: int = 0) -> DataLoader:
     """The DataLoader of a run: one :class:`FrameBatch` per step, ``workers`` processes reading ahead.
 
-    Its own seeded generator keeps it off torch's global RNG (nothing random happens in the workers). Each
-    worker runs OpenCV and torch on one thread: the workers are the parallelism."""
-    extra = {"prefetch_factor": prefetch_batches, "worker_init_fn": _one_thread} if workers > 0 else {}
+    Its own seeded generator keeps it off torch's global RNG (nothing random happens in the workers).
+    Workers are started from a fresh ``forkserver`` process, not forked from the trainer: a child forked from a
+    process whose OpenMP or OpenCV thread pools have run can deadlock in them (seen with OpenCV). Each worker
+    runs OpenCV and torch on one thread: the workers are the parallelism. An in-memory :class:`CacheFrames`
+    is always read in the trainer (workers would only copy it).
+    """
+    if isinstance(source, CacheFrames):
+        workers = 0
+    extra = {"prefetch_factor": prefetch_batches, "worker_init_fn": _one_thread,
+             "multiprocessing_context": "forkserver"} if workers > 0 else {}
     return DataLoader(source, batch_sampler=sampler, num_workers=workers, collate_fn=collate_frames,
                       pin_memory=pin_memory, generator=torch.Generator().manual_seed(seed), **extra)
