@@ -116,8 +116,8 @@ def test_evaluate_reads_the_val_split_of_an_exported_set(exported):
     assert len(frames_from_source(f"dair:{root / 'dair'}", cfg, split="all")) == 10
 
 
-def _same_losses_from_dair_and_synthetic(exported, tmp_path, steps):
-    """Training from ``dair:`` on an exported set (two DataLoader workers) and from the cache of the same frames
+def _same_losses_from_dair_and_synthetic(exported, tmp_path, steps, workers):
+    """Training from ``dair:`` on an exported set (``workers`` DataLoader workers) and from the cache of the same frames
     (no workers) gives the same losses step by step.
 
     The exported set knows only T_true as calibration, while the cache also holds the site's nominal T_site:
@@ -128,7 +128,7 @@ def _same_losses_from_dair_and_synthetic(exported, tmp_path, steps):
     train_count, _ = split_counts(len(cache), 0.2)
     cfg = tiny(steps, workers=0)
     train(cfg, tmp_path / "synthetic", resume=False, cache=as_dair_stores_it(cache, train_count))
-    cfg = tiny(steps, workers=2)
+    cfg = tiny(steps, workers=workers)
     cfg.data.source = f"dair:{root / 'dair'}"
     train(cfg, tmp_path / "dair", resume=False)
     a, b = losses_of(tmp_path / "synthetic"), losses_of(tmp_path / "dair")
@@ -140,12 +140,12 @@ def _same_losses_from_dair_and_synthetic(exported, tmp_path, steps):
 
 
 def test_dair_and_synthetic_paths_give_the_same_losses_for_a_few_steps(exported, tmp_path):
-    _same_losses_from_dair_and_synthetic(exported, tmp_path, 3)
+    _same_losses_from_dair_and_synthetic(exported, tmp_path, 3, workers=0)
 
 
 @pytest.mark.slow
 def test_dair_and_synthetic_paths_give_the_same_losses_for_50_steps(exported, tmp_path):
-    rows = _same_losses_from_dair_and_synthetic(exported, tmp_path, 50)
+    rows = _same_losses_from_dair_and_synthetic(exported, tmp_path, 50, workers=2)
     assert rows[-1]["total"] < rows[0]["total"]  # and it learns
 
 
