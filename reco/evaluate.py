@@ -63,28 +63,49 @@ def validation_frames(cfg: Config, count: int | None = None, cache_dir: Path | N
     return load_or_render(cache_dir / name, cfg.data, count, size, seed, progress)
 
 
-def frames_from_source(source: str, cfg: Config, limit: int | None = None) -> FrameCache:
-    """Frames of a public data set (``dair:/root`` or ``rope3d:/root``) at the network size; its calibration is the truth."""
+def frames_from_source(source: str, cfg: Config, limit: int | None = None, split: str = "auto") -> FrameCache:
+    """Frames of a public data set (``dair:/root`` or ``rope3d:/root``) at the network size; its calibration is
+    the truth.
+
+    ``split``: "val" or "train" (the data set's own split, found as training finds it:
+    reco.data.loader.open_source), "all" (every frame the loader lists) or "auto" (the val split when the
+    data set has a split file, else every frame).
+    """
+    from reco.data.loader import DatasetFrames, SplitNotFound, open_source
+
     kind, _, root = source.partition(":")
-    if kind == "dair":
-        from reco.data.dair import DairV2XI
-
-        dataset = DairV2XI(root)
-    elif kind == "rope3d":
-        from reco.data.rope3d import Rope3D
-
-        dataset = Rope3D(root)
-    else:
+    if kind not in ("dair", "rope3d"):
         raise ValueError(f"unknown data source {source!r}; use synthetic:val, dair:/path or rope3d:/path")
-    samples = [resize_sample(dataset[i], tuple(cfg.model.image_size)) for i in range(min(len(dataset), limit or len(dataset)))]
+    size = tuple(cfg.model.image_size)
+    frames = None
+    if split != "all":
+        try:
+            frames = open_source(source, size, "val" if split == "auto" else split, cfg.data.split_file)
+        except SplitNotFound:
+            if split != "auto":
+                raise
+    if frames is None:
+        if kind == "dair":
+            from reco.data.dair import DairV2XI
+
+            dataset = DairV2XI(root)
+        else:
+            from reco.data.rope3d import Rope3D
+
+            dataset = Rope3D(root)
+        frames = DatasetFrames(dataset, size)
+    samples = [frames.dataset[i] for i in range(min(len(frames), limit or len(frames)))]
+    samples = [resize_sample(s, size) for s in samples]
     return FrameCache.from_samples(samples, [s.T_nominal for s in samples])
 
 
 @torch.inference_mode()
 def predict(model: RECO, images_uint8: torch.Tensor, K: torch.Tensor, T: torch.Tensor, variant: str | None = None):
-    """Detections (list of dicts), offsets (B, k, 6) rad/m and boundaries (B, k-1) m for one batch."""
-    out = model(model.preprocess(images_uint8), K, T, variant)
-    return model.decode(out), out.offsets.float(), out.boundaries.float()
+    """Detections (list of dicts), offsets (B, k, 6) rad/m and boundaries (B, k-1) m for one batch (CPU
+    tensors; the inputs are moved to the model's device)."""
+    device = model.mean.device
+    out = model(model.preprocess(images_uint8.to(device)), K.to(device), T.to(device), variant)
+    return model.decode(out), out.offsets.float().cpu(), out.boundaries.float().cpu()
 
 
 def _offset_errors(estimates: np.ndarray, truth: np.ndarray) -> dict:
