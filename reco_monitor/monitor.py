@@ -30,6 +30,7 @@ import torch
 from reco.geometry import AXES, AXIS_UNITS, apply_offset, offset_from_display
 from reco.model.reco import RECO
 from reco.model.card import domain_for
+from reco_monitor.baseline import calibration_fingerprint, utc_from_ns
 from reco_monitor.calibration_check import AbsoluteCheckConfig, CalibrationCheck, check_calibration
 from reco_monitor.displacement import DisplacementGrid, displacement_maps, gate_profile
 from reco_monitor.logs.reader import LogFrame, LogReader
@@ -45,6 +46,10 @@ class MonitorOptions:
     replay: ReplayOptions = field(default_factory=ReplayOptions)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)  # its reference window applies to the replay too
     reference: dict[str, dict] | None = None  # camera -> DriftTracker.reference_level() of an earlier run
+    #: A reco_monitor.baseline.Baseline: the cameras whose calibration it matches are measured against it (the
+    #: estimators' references and levels, the tracker's reference), from the first frame; the others fall back
+    #: to the in-log reference, which their summary says.
+    baseline: object | None = None
     maps_every: int = 10  # displacement maps to Rerun every N frames per camera (0: never)
     ego_frame: str | None = None  # frame the extrinsics are composed from (logs.transforms); None: ego or common names
     calibration: AbsoluteCheckConfig = field(default_factory=AbsoluteCheckConfig)  # the model's absolute check
@@ -62,6 +67,9 @@ class CameraSegment:
     tolerances: dict[str, float]
     tracker: DriftTracker
     end_s: float | None = None
+    reference_source: str = "in-log"  # "baseline": measured against MonitorOptions.baseline
+    baseline: object | None = None  # the CameraBaseline used ("baseline"), else None
+    baseline_fallback: str | None = None  # a baseline was given but does not apply: why
 
     def corrected_extrinsic(self, absolute_display: np.ndarray | None = None) -> np.ndarray:
         """The ego -> camera extrinsic that the evidence supports: the nominal one moved by the persistent
@@ -87,6 +95,9 @@ class MonitorResult:
     damage: dict = field(default_factory=dict)  # what the reader lost to a damaged log (bytes, frames)
     calibration: dict[str, CalibrationCheck] = field(default_factory=dict)  # camera -> the absolute check
     min_frames: int = AbsoluteCheckConfig.min_frames  # processed frames a verdict needs
+    start_ns: int | None = None  # the log's first and last message times (MCAP log time, ns since the epoch)
+    end_ns: int | None = None
+    baseline_given: bool = False  # MonitorOptions.baseline was set
 
     @property
     def cameras(self) -> list[str]:
@@ -236,10 +247,20 @@ class _Monitor:
         reference = None
         if not segs and self.options.reference:  # an earlier run's reference applies to the first calibration
             reference = self.options.reference.get(result.camera)
+        cb, fallback = None, None
+        if self.options.baseline is not None:
+            cb, fallback = self.options.baseline.for_camera(result.camera, frame.K, frame.T_nominal,
+                                                            frame.image_size)
+        if cb is not None:
+            # the classical estimators measure from the baseline already (reco_monitor.replay); RECO alone is
+            # measured from the calibration, so its reference is the baseline's model level
+            reference = (cb.model_level if self.options.replay.estimator == "reco"
+                         else {r: {a: 0.0 for a in AXES} for r in ("near", "far", "both")})
         cfg = dataclasses.replace(cfg, reference_s=self.reference_s)
         tracker = DriftTracker(cfg, tolerances, reference)
         seg = CameraSegment(result.camera, result.t_s, frame.K.copy(), frame.T_nominal.copy(), frame.image_size,
-                            tolerances, tracker)
+                            tolerances, tracker, reference_source="in-log" if cb is None else "baseline",
+                            baseline=cb, baseline_fallback=fallback)
         segs.append(seg)
         if self.rerun is not None:
             self.rerun.log_camera(result.camera, frame.K, frame.T_nominal, frame.image_size)
@@ -344,7 +365,7 @@ def monitor_log(
     if rerun is not None:
         rerun.send_blueprint([c.name for c in reader.cameras])
     run = replay_frames(reader, model, options.replay, monitor, on_progress, precomputed, rows,
-                        reference_s=reference_s)
+                        reference_s=reference_s, baseline=options.baseline)
     monitor.finish(max(run.duration_s, run.latest_t_s()))
     truth = pd.DataFrame.from_records(monitor.truth_rows, columns=["camera", "kind", "axis", "start_s", "end_s",
                                                                    "source", "amplitude"])
@@ -360,7 +381,9 @@ def monitor_log(
             rerun.log_event(camera, monitor.segments[camera][-1].start_s + reference_s,
                             "ERROR" if check.status == "off" else "INFO", f"calibration check: {check.status}: {text}")
     return MonitorResult(Path(reader.path), run, monitor.segments, truth, int(model.cfg.regions), reference_s,
-                         list(getattr(rerun, "warnings", []) or []), damage, checks, options.calibration.min_frames)
+                         list(getattr(rerun, "warnings", []) or []), damage, checks, options.calibration.min_frames,
+                         getattr(reader, "start_ns", None), getattr(reader, "end_ns", None),
+                         options.baseline is not None)
 
 
 def _absolute_check(run: LogRun, seg: CameraSegment, reference_s: float, card: dict | None,
@@ -424,8 +447,14 @@ def summary_dict(result: MonitorResult) -> dict:
                 "transient_episodes": sum(e.kind == "transient" for e in seg.tracker.episodes),
                 "tolerances": {f"{a}_{AXIS_UNITS[a]}": float(seg.tolerances[a]) for a in AXES},
                 "nominal_extrinsic": seg.T_nominal.tolist(),
+                "calibration_fingerprint": calibration_fingerprint(seg.K, seg.T_nominal, seg.image_size),
+                "reference_source": seg.reference_source,
                 "reference": seg.tracker.reference_level(),
             })
+            if seg.baseline is not None:
+                entry["baseline"] = {**seg.baseline.info(), "keyframe": cam.keyframe}
+            elif result.baseline_given:
+                entry["baseline_fallback"] = seg.baseline_fallback
             if run.estimator != "reco":  # what a later --reference run (on the model alone) must start from
                 entry["model_reference"] = _model_reference(run, name, seg.start_s, result.reference_s)
             check = result.calibration.get(name)
@@ -436,6 +465,8 @@ def summary_dict(result: MonitorResult) -> dict:
         cameras[name] = entry
     return {
         "log": str(result.log),
+        "start_utc": utc_from_ns(result.start_ns),
+        "end_utc": utc_from_ns(result.end_ns),
         "duration_s": run.duration_s,
         "seconds": run.seconds,
         "frames_per_s": (sum(c.frames_total for c in run.cameras.values()) / run.seconds) if run.seconds else None,

@@ -98,6 +98,7 @@ class CameraRun:
     skipped: dict[str, int] = field(default_factory=dict)
     calibration_changes: list[float] = field(default_factory=list)
     sampled_out: int = 0  # left out by a sampled replay (ReplayOptions.sample_hz): neither processed nor skipped
+    keyframe: int | None = None  # with a baseline: the stored keyframe the homography measures against
 
     @property
     def frames_processed(self) -> int:
@@ -165,6 +166,7 @@ def replay_frames(
     precomputed: dict[tuple[str, int], FrameResult] | None = None,
     rows: list[FrameResult] | None = None,
     reference_s: float | None = None,
+    baseline=None,
 ) -> LogRun:
     """Run the model over every frame of an open log, in log-time order.
 
@@ -244,8 +246,10 @@ def replay_frames(
                         if state is None or not state.matches(f.K, f.T_nominal):
                             state = states[f.camera] = FusedEstimator(
                                 f.K, f.T_nominal, reference_s, options.homography, options.fusion,
-                                homography_only=options.estimator == "homography")
+                                homography_only=options.estimator == "homography",
+                                **_stored_reference(baseline, f))
                         near, far, est_status = state.step(f.t_s, p.image, p.K, f.T_nominal, off[0], off[-1], det)
+                        cam.keyframe = state.keyframe
                         estimator_seconds += time.perf_counter() - t0
                         result = FrameResult(f.camera, f.index, f.t_s, "ok", near, far, bnd, det, truth, est_status,
                                              off[0], off[-1])
@@ -263,6 +267,20 @@ def replay_frames(
                   reader.has_ground_truth, time.perf_counter() - start,
                   model_frames / model_seconds if model_seconds else float("nan"), options.estimator,
                   estimator_seconds, options.sample_hz)
+
+
+def _stored_reference(baseline, frame: LogFrame) -> dict:
+    """FusedEstimator's baseline arguments for ``frame``'s camera and calibration (none without a baseline
+    that applies)."""
+    if baseline is None:
+        return {}
+    cb, _ = baseline.for_camera(frame.camera, frame.K, frame.T_nominal, frame.image_size)
+    if cb is None:
+        return {}
+    from reco_monitor.estimators import StoredReference
+
+    stored = [StoredReference(kf.image, kf.K, kf.T, kf.boxes_2d, kf.level) for kf in cb.keyframes]
+    return {"stored": stored, "reco_level": cb.model_level_array()}
 
 
 def load_replay_model(checkpoint: Path | None = None, variant: str | None = None,

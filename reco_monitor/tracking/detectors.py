@@ -190,10 +190,16 @@ class PersistentDetector:
         self.n_channels = 2 * n_axes
         self.fit(0.0)
 
-    def fit(self, t0_s: float) -> "PersistentDetector":
-        """Start (again) at log time ``t0_s`` (no onset is placed before it), every channel idle."""
+    def fit(self, t0_s: float, external_reference: bool = False) -> "PersistentDetector":
+        """Start (again) at log time ``t0_s`` (no onset is placed before it), every channel idle.
+
+        ``external_reference``: the reference comes from elsewhere (an earlier log, a baseline), so the level
+        may be off it from the first frame: a channel that has never been within the band dates its onset at
+        ``t0_s``. Otherwise the reference is this log's own start, and a channel's first assessed frame counts
+        as within the band."""
         n = self.n_channels
         self._t0 = t0_s
+        self._external = external_reference
         self._state = np.zeros(n, dtype=int)
         self._last_in_band = np.full(n, np.nan)
         self._exc_cross = np.full(n, np.nan)
@@ -250,12 +256,14 @@ class PersistentDetector:
             beyond = abs(dv) > thr[ch]
             state = self._state[ch]
             if state == _IDLE:
-                if abs(dv) <= band[ch] or not np.isfinite(self._last_in_band[ch]):
+                if abs(dv) <= band[ch] or (not np.isfinite(self._last_in_band[ch]) and not self._external):
                     self._last_in_band[ch] = t
                 if beyond:
                     self._state[ch] = _EXCURSION
                     self._exc_cross[ch] = t
-                    self._exc_onset[ch] = min(t, max(self._last_in_band[ch] - c.onset_lag_s, self._t0))
+                    last_in = self._last_in_band[ch]
+                    self._exc_onset[ch] = (self._t0 if not np.isfinite(last_in)
+                                           else min(t, max(last_in - c.onset_lag_s, self._t0)))
                     self._exc_peak[ch] = abs(dv)
                     self._last_beyond[ch] = t
             elif state == _EXCURSION:

@@ -245,6 +245,7 @@ class DriftTracker:
         self._sigma = np.full(_NCH, np.nan)
         self._ref_fixed = False
         self._noise_fixed = False
+        self._external_reference = reference is not None
         if reference is not None:
             self._ref = self._parse_reference(reference, "level")
             self._ref_fixed = True
@@ -338,7 +339,7 @@ class DriftTracker:
         x = np.concatenate([near, far, both])
         if self._t0 is None:
             self._t0 = t
-            self._persistent.fit(t)
+            self._persistent.fit(t, external_reference=self._external_reference)
         self._t_last = t
         c = self.config
         elapsed = t - self._t0

@@ -1,0 +1,421 @@
+"""Baselines: what later audits of a camera compare against, taken from an earlier (healthy) log.
+
+Per camera - identified by its frame id, its calibration by :func:`calibration_fingerprint` (a hash of the
+nominal K, T and image size, rounded) - a :class:`CameraBaseline` holds
+
+* a few **keyframes**: network-size images of the static scene from the log, chosen for texture (keypoints on
+  static structure, moving objects masked by RECO's detections) and spread over the log (one per equal slice
+  of it, from frames outside any episode), each with its intrinsics, extrinsic and the 2D boxes masked;
+* the **levels** of each estimator over the log: RECO's own offsets (median near, far and both; display units)
+  and, per keyframe, the homography's reading of the log's level pose against that keyframe (how far the
+  keyframe's frame sat from the log's median pose; about 0 for a still camera);
+* the nominal extrinsic, the log it came from, its start and end time, the verdict of that log, and the
+  baseline **epoch**: 1 for a camera's first baseline, one more each time the camera's nominal calibration
+  changed (it was recalibrated; the earlier epochs are listed in ``previous_epochs``).
+
+``replay --baseline DIR`` measures each frame against it (:mod:`reco_monitor.monitor`): the homography's
+reference is the stored keyframe that matches the first frames best, RECO's offsets are taken relative to the
+baseline's model level, and the tracker's reference is the baseline itself, so a change between the two logs
+is a persistent offset from the first frame. A camera without a baseline, or whose calibration fingerprint
+differs from its baseline's, falls back to the in-log reference (and the model's absolute check), and the
+summary says so.
+
+On disk (:func:`save_baseline` / :func:`load_baseline`): a folder with ``baseline.json`` (``schema_version``
+:data:`SCHEMA_VERSION`, ``cameras``: frame id -> entry) and ``keyframes/<safe camera name>-<i>.png`` (names
+made safe by :mod:`reco_monitor.names`: frame ids come from strangers). Loading validates everything (one-line
+:class:`BaselineError` naming the file and what is wrong) and never unpickles. The library never prints.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+
+from reco.geometry import AXES
+from reco_monitor.names import safe_file_name
+
+__all__ = ["SCHEMA_VERSION", "BASELINE_FILE", "KEYFRAME_DIR", "BaselineError", "Keyframe", "CameraBaseline",
+           "Baseline", "calibration_fingerprint", "create_baseline", "save_baseline", "load_baseline",
+           "utc_from_ns", "BaselineConfig"]
+
+SCHEMA_VERSION = 1
+BASELINE_FILE = "baseline.json"
+KEYFRAME_DIR = "keyframes"
+_REGIONS = ("near", "far", "both")
+
+
+class BaselineError(ValueError):
+    """A baseline that cannot be made or read; the message is one line naming the file and the problem."""
+
+
+def utc_from_ns(t_ns: int | None) -> str | None:
+    """An MCAP log time (ns since the epoch) as ISO 8601 UTC with milliseconds, None for None."""
+    if t_ns is None:
+        return None
+    t = datetime.datetime.fromtimestamp(int(t_ns) // 1_000_000 / 1000.0, tz=datetime.timezone.utc)
+    return t.isoformat(timespec="milliseconds")
+
+
+def calibration_fingerprint(K: np.ndarray, T: np.ndarray, image_size: Sequence[int]) -> str:
+    """16 hex digits of a SHA-256 over the nominal calibration, rounded (K to 1e-3 px, T to 1e-6) so that
+    the float noise of a re-encoded calibration does not start a new epoch while any real recalibration does."""
+    K = np.round(np.asarray(K, np.float64), 3) + 0.0  # + 0.0: no negative zero
+    T = np.round(np.asarray(T, np.float64), 6) + 0.0
+    text = json.dumps({"K": K.tolist(), "T": T.tolist(), "size": [int(s) for s in image_size]}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@dataclass
+class Keyframe:
+    """One stored reference image of the static scene (network size) and what it was taken with."""
+
+    file: str  # relative to the baseline folder
+    t_s: float  # seconds from its log's start
+    K: np.ndarray  # (3, 3) intrinsics of ``image``
+    T: np.ndarray  # (4, 4) ego -> camera extrinsic (the nominal one of its log)
+    boxes_2d: np.ndarray  # (N, 4) moving objects masked (x1, y1, x2, y2 pixels of ``image``)
+    features: int  # keypoints on static structure
+    level: np.ndarray  # (6,) display units: the log's level pose as the homography reads it against this keyframe
+    image: np.ndarray | None = field(default=None, repr=False)  # (H, W, 3) uint8 RGB
+
+
+@dataclass
+class CameraBaseline:
+    camera: str
+    fingerprint: str
+    K: np.ndarray  # (3, 3) the log's intrinsics at ``image_size``
+    T_nominal: np.ndarray  # (4, 4)
+    image_size: tuple[int, int]
+    source_log: str
+    source_start_utc: str | None
+    source_end_utc: str | None
+    created_utc: str
+    source_verdict: str
+    model_level: dict[str, dict[str, float]]  # "near" | "far" | "both" -> axis -> value (display units)
+    keyframes: list[Keyframe]
+    epoch: int = 1
+    previous_epochs: list[dict] = field(default_factory=list)  # fingerprint, source_log, source_start_utc, epoch
+
+    def matches(self, K: np.ndarray, T: np.ndarray, image_size: Sequence[int]) -> bool:
+        """Whether a log's calibration is this baseline's (the same fingerprint)."""
+        return calibration_fingerprint(K, T, image_size) == self.fingerprint
+
+    def model_level_array(self) -> np.ndarray:
+        """(12,) RECO's near then far level (display units), as the fused estimator orders its channels."""
+        return np.array([self.model_level[r][a] for r in ("near", "far") for a in AXES], np.float64)
+
+    def info(self) -> dict:
+        """What a replay's summary.json says of the baseline it used."""
+        return {"epoch": self.epoch, "fingerprint": self.fingerprint, "source_log": self.source_log,
+                "source_start_utc": self.source_start_utc, "source_end_utc": self.source_end_utc,
+                "keyframes": len(self.keyframes)}
+
+
+@dataclass
+class Baseline:
+    cameras: dict[str, CameraBaseline] = field(default_factory=dict)
+    path: Path | None = None
+
+    def for_camera(self, camera: str, K: np.ndarray | None, T: np.ndarray | None,
+                   image_size: Sequence[int] | None) -> tuple[CameraBaseline | None, str | None]:
+        """``(the camera's baseline, None)`` when it applies to this calibration, else ``(None, why not)``."""
+        cb = self.cameras.get(camera)
+        if cb is None:
+            return None, "no baseline for this camera: measured against the log's own first window"
+        if K is None or T is None or image_size is None or not cb.matches(K, T, image_size):
+            return None, (f"recalibrated: the nominal calibration differs from the baseline's (epoch {cb.epoch}); "
+                          f"a new baseline epoch starts, measured against the log's own first window")
+        return cb, None
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    keyframes: int = 3  # one per equal slice of the log
+    candidates_per_slice: int = 4  # frames tried per slice (decoded and described)
+    episode_margin_s: float = 1.0  # candidates keep this far from any episode
+    level_window_s: float = 1.0  # a keyframe's pose: the homography's median within this of it
+
+
+# ----------------------------------------------------------------------------- creating
+
+
+def create_baseline(logs: Sequence[str | Path], model, options=None, config: BaselineConfig | None = None,
+                    existing: Baseline | None = None, on_progress=None) -> tuple[Baseline, dict[str, dict]]:
+    """Baselines of every camera in ``logs``: each camera from the earliest log (by start time) it is in.
+
+    Each log is replayed once with the homography estimator against its first frame (RECO's offsets beside
+    it), which gives the levels, the episodes to keep the keyframes away from, and the detections that mask
+    moving objects; the chosen keyframes are then decoded again. ``existing``: a baseline to extend; a camera
+    whose fingerprint differs from its entry there gets the next epoch (the old one listed in
+    ``previous_epochs``), one with the same fingerprint keeps its epoch and is retaken.
+    Returns ``(baseline, summaries)``: the log path -> the in-log replay's summary dictionary.
+    """
+    import dataclasses
+
+    from reco_monitor.logs import open_log
+    from reco_monitor.monitor import MonitorOptions, monitor_log, summary_dict
+
+    config = config or BaselineConfig()
+    options = options or MonitorOptions()
+    options = dataclasses.replace(options, replay=dataclasses.replace(options.replay, estimator="homography"),
+                                  reference=None, baseline=None, maps_every=0)
+    opened = []
+    for log in map(Path, logs):
+        reader = open_log(log, options.replay.camera, options.replay.topic, options.replay.start_s,
+                          options.replay.end_s, ego_frame=options.ego_frame)
+        opened.append((reader.start_ns, str(log), log))
+    baseline = Baseline(dict(existing.cameras) if existing is not None else {})
+    taken: set[str] = set()
+    summaries = {}
+    for _, _, log in sorted(opened):
+        reader = open_log(log, options.replay.camera, options.replay.topic, options.replay.start_s,
+                          options.replay.end_s, ego_frame=options.ego_frame)
+        result = monitor_log(reader, model, options, on_progress=on_progress)
+        summary = summary_dict(result)
+        summaries[str(log)] = summary
+        for camera in result.cameras:
+            if camera in taken or result.current(camera) is None:
+                continue
+            cb = _camera_baseline(log, camera, result, summary, model, options, config)
+            if cb is None:
+                continue
+            old = baseline.cameras.get(camera)
+            if old is not None:
+                if old.fingerprint == cb.fingerprint:
+                    cb.epoch, cb.previous_epochs = old.epoch, list(old.previous_epochs)
+                else:
+                    cb.epoch = old.epoch + 1
+                    cb.previous_epochs = [*old.previous_epochs, {
+                        "epoch": old.epoch, "fingerprint": old.fingerprint, "source_log": old.source_log,
+                        "source_start_utc": old.source_start_utc, "created_utc": old.created_utc}]
+            baseline.cameras[camera] = cb
+            taken.add(camera)
+    return baseline, summaries
+
+
+def _camera_baseline(log: Path, camera: str, result, summary: dict, model, options, config: BaselineConfig
+                     ) -> CameraBaseline | None:
+    from reco_monitor.estimators import FusionConfig, HomographyConfig, HomographyEstimator
+    from reco_monitor.estimators.fused import finite_medians
+    from reco_monitor.estimators.masks import detection_boxes_2d
+    from reco_monitor.logs import open_log
+    from reco_monitor.pipeline import PipelineConfig, _prepare
+
+    seg = result.current(camera)
+    rows = [r for r in result.run.rows if r.camera == camera and r.status == "ok"
+            and r.t_s >= seg.start_s and r.model_near is not None]  # the camera's current calibration
+    if not rows:
+        return None
+    model_near = np.stack([r.model_near for r in rows])
+    model_far = np.stack([r.model_far for r in rows])
+    levels = {"near": finite_medians(model_near), "far": finite_medians(model_far),
+              "both": finite_medians(0.5 * (model_near + model_far))}
+    t = np.array([r.t_s for r in rows])
+    hom = np.stack([r.near if r.estimator_status == "ok" else np.full(6, np.nan) for r in rows])
+    hom_level = finite_medians(hom)
+    busy = [(e.start_s, math.inf if e.end_s is None else e.end_s) for e in seg.tracker.episodes]
+    calm = [i for i, r in enumerate(rows) if r.estimator_status == "ok" and not any(
+        a - config.episode_margin_s <= r.t_s <= b + config.episode_margin_s for a, b in busy)]
+    if not calm:
+        calm = [i for i, r in enumerate(rows) if r.estimator_status == "ok"]
+    if not calm:  # the homography never measured this camera: no scene to keep
+        return None
+    # candidates: per equal time slice of the calm frames, a few evenly spaced ones
+    t0, t1 = t[calm[0]], t[calm[-1]]
+    edges = np.linspace(t0, t1 + 1e-9, config.keyframes + 1)
+    slices = []
+    for k in range(config.keyframes):
+        members = [i for i in calm if edges[k] <= t[i] < edges[k + 1]]
+        if members:
+            pick = np.unique(np.linspace(0, len(members) - 1, config.candidates_per_slice).round().astype(int))
+            slices.append([members[j] for j in pick])
+    wanted = {rows[i].frame: i for s in slices for i in s}
+    hcfg = options.replay.homography or HomographyConfig()
+    fcfg = options.replay.fusion or FusionConfig()
+    target = tuple(model.cfg.image_size)
+    images: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]] = {}
+    reader = open_log(log, camera, None, options.replay.start_s, options.replay.end_s, ego_frame=options.ego_frame)
+    for frame in reader.iter_frames():
+        if frame.camera != camera or frame.index not in wanted:
+            continue
+        p = _prepare(frame, target, frozenset(), PipelineConfig.reduced_decode_slack)
+        if p.status != "ok":
+            continue
+        row = rows[wanted[frame.index]]
+        size = (p.image.shape[1], p.image.shape[0])
+        boxes = detection_boxes_2d(row.detections, p.K, frame.T_nominal, size, fcfg.max_mask_fraction,
+                                   hcfg.box_padding_px, hcfg.box_padding_frac)
+        est = HomographyEstimator(hcfg)
+        try:
+            est.set_reference(p.image, p.K, frame.T_nominal, boxes)
+        except ValueError:  # too little static texture
+            continue
+        images[frame.index] = (p.image, p.K.copy(), frame.T_nominal.copy(), boxes, est.reference_features)
+    keyframes = []
+    safe = safe_file_name(camera)
+    for members in slices:
+        scored = [(images[rows[i].frame][4], -i, i) for i in members if rows[i].frame in images]
+        if not scored:
+            continue
+        _, _, i = max(scored)
+        image, K, T, boxes, features = images[rows[i].frame]
+        near_t = np.abs(t - t[i]) <= config.level_window_s
+        pose = finite_medians(hom[near_t])
+        level = np.where(np.isfinite(hom_level - pose), hom_level - pose, 0.0)
+        keyframes.append(Keyframe(f"{KEYFRAME_DIR}/{safe}-{len(keyframes)}.png", float(t[i]), K, T, boxes,
+                                  int(features), level, image))
+    if not keyframes:
+        return None
+    start_utc, end_utc = summary.get("start_utc"), summary.get("end_utc")
+    now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    return CameraBaseline(
+        camera=camera, fingerprint=calibration_fingerprint(seg.K, seg.T_nominal, seg.image_size), K=seg.K.copy(),
+        T_nominal=seg.T_nominal.copy(), image_size=tuple(int(s) for s in seg.image_size), source_log=str(log),
+        source_start_utc=start_utc, source_end_utc=end_utc, created_utc=now, source_verdict=result.verdict(camera),
+        model_level={r: {a: float(levels[r][k]) for k, a in enumerate(AXES)} for r in _REGIONS},
+        keyframes=keyframes)
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def save_baseline(baseline: Baseline, folder: str | Path) -> Path:
+    """Write ``baseline`` into ``folder`` (keyframes first, ``baseline.json`` last, each atomically)."""
+    from reco_monitor.outputs import atomic_write
+
+    folder = Path(folder)
+    cameras = {}
+    for camera, cb in baseline.cameras.items():
+        frames = []
+        for kf in cb.keyframes:
+            if kf.image is None:
+                raise BaselineError(f"{folder / kf.file}: keyframe of {camera!r} has no image to save")
+            ok, buf = cv2.imencode(".png", cv2.cvtColor(kf.image, cv2.COLOR_RGB2BGR))
+            if not ok:
+                raise BaselineError(f"{folder / kf.file}: OpenCV could not encode the keyframe")
+            atomic_write(folder / kf.file, lambda p, b=buf: p.write_bytes(b.tobytes()))
+            frames.append({"file": kf.file, "t_s": kf.t_s, "K": kf.K.tolist(), "T": kf.T.tolist(),
+                           "boxes_2d": np.asarray(kf.boxes_2d, np.float64).reshape(-1, 4).tolist(),
+                           "features": kf.features, "homography_level": dict(zip(_display_names(), kf.level.tolist()))})
+        cameras[camera] = {
+            "camera": camera, "fingerprint": cb.fingerprint, "epoch": cb.epoch, "previous_epochs": cb.previous_epochs,
+            "K": cb.K.tolist(), "T_nominal": cb.T_nominal.tolist(), "image_size": list(cb.image_size),
+            "source_log": cb.source_log, "source_start_utc": cb.source_start_utc,
+            "source_end_utc": cb.source_end_utc, "created_utc": cb.created_utc, "source_verdict": cb.source_verdict,
+            "model_level": cb.model_level, "keyframes": frames}
+    doc = {"schema_version": SCHEMA_VERSION, "kind": "reco-monitor baseline", "cameras": cameras}
+    atomic_write(folder / BASELINE_FILE, lambda p: p.write_text(json.dumps(doc, indent=2)))
+    baseline.path = folder
+    return folder
+
+
+def _display_names() -> list[str]:
+    from reco.geometry import AXIS_UNITS
+
+    return [f"{a}_{AXIS_UNITS[a]}" for a in AXES]
+
+
+def _matrix(where: str, value: Any, shape: tuple[int, int]) -> np.ndarray:
+    try:
+        m = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise BaselineError(f"{where}: not a {shape[0]}x{shape[1]} matrix of numbers") from None
+    if m.shape != shape or not np.all(np.isfinite(m)):
+        raise BaselineError(f"{where}: not a finite {shape[0]}x{shape[1]} matrix")
+    return m
+
+
+def _number(where: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise BaselineError(f"{where}: not a finite number")
+    return float(value)
+
+
+def load_baseline(folder: str | Path) -> Baseline:
+    """Read and validate a baseline folder (see the module docstring); raises :class:`BaselineError`."""
+    folder = Path(folder)
+    path = folder / BASELINE_FILE
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise BaselineError(f"{path}: no such file (is {folder} a baseline folder?)") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise BaselineError(f"{path}: not readable JSON ({exc})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("cameras"), dict):
+        raise BaselineError(f"{path}: not a reco-monitor baseline (no cameras table)")
+    version = doc.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise BaselineError(f"{path}: schema_version {version!r}, this reco-monitor reads {SCHEMA_VERSION}")
+    root = folder.resolve()
+    cameras = {}
+    for camera, e in doc["cameras"].items():
+        where = f"{path}: camera {camera!r}"
+        if not isinstance(e, dict):
+            raise BaselineError(f"{where}: not a table")
+        try:
+            K = _matrix(f"{where}: K", e["K"], (3, 3))
+            T = _matrix(f"{where}: T_nominal", e["T_nominal"], (4, 4))
+            size = e["image_size"]
+            if not (isinstance(size, list) and len(size) == 2 and all(isinstance(s, int) and s > 0 for s in size)):
+                raise BaselineError(f"{where}: image_size is not [width, height]")
+            fingerprint = str(e["fingerprint"])
+            if calibration_fingerprint(K, T, size) != fingerprint:
+                raise BaselineError(f"{where}: fingerprint does not match its K, T_nominal and image_size")
+            level = e["model_level"]
+            if not isinstance(level, dict):
+                raise BaselineError(f"{where}: model_level is not a table")
+            model_level = {r: {a: _number(f"{where}: model_level.{r}.{a}", (level.get(r) or {}).get(a))
+                               for a in AXES} for r in _REGIONS}
+            epoch = e["epoch"]
+            if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 1:
+                raise BaselineError(f"{where}: epoch is not a positive integer")
+            frames = []
+            if not isinstance(e["keyframes"], list) or not e["keyframes"]:
+                raise BaselineError(f"{where}: no keyframes")
+            for k, f in enumerate(e["keyframes"]):
+                kwhere = f"{where}: keyframe {k}"
+                name = f.get("file") if isinstance(f, dict) else None
+                if not isinstance(name, str):
+                    raise BaselineError(f"{kwhere}: no file name")
+                file = (folder / name)
+                if not file.resolve().is_relative_to(root) or ".." in Path(name).parts or Path(name).is_absolute():
+                    raise BaselineError(f"{kwhere}: file {name!r} is outside the baseline folder")
+                if not file.is_file():
+                    raise BaselineError(f"{file}: keyframe of {camera!r} is missing")
+                image = cv2.imread(str(file), cv2.IMREAD_COLOR)
+                if image is None:
+                    raise BaselineError(f"{file}: not a readable PNG image")
+                boxes = np.asarray(f.get("boxes_2d", []), np.float64).reshape(-1, 4) if f.get("boxes_2d") else np.zeros((0, 4))
+                if not np.all(np.isfinite(boxes)):
+                    raise BaselineError(f"{kwhere}: boxes_2d are not finite")
+                hl = f.get("homography_level")
+                if not isinstance(hl, dict):
+                    raise BaselineError(f"{kwhere}: homography_level is not a table")
+                frames.append(Keyframe(name, _number(f"{kwhere}: t_s", f.get("t_s")),
+                                       _matrix(f"{kwhere}: K", f.get("K"), (3, 3)),
+                                       _matrix(f"{kwhere}: T", f.get("T"), (4, 4)), boxes,
+                                       int(_number(f"{kwhere}: features", f.get("features"))),
+                                       np.array([_number(f"{kwhere}: homography_level.{n}", hl.get(n))
+                                                 for n in _display_names()]),
+                                       cv2.cvtColor(image, cv2.COLOR_BGR2RGB)))
+            cameras[camera] = CameraBaseline(
+                camera=str(camera), fingerprint=fingerprint, K=K, T_nominal=T, image_size=(size[0], size[1]),
+                source_log=str(e.get("source_log")), source_start_utc=e.get("source_start_utc"),
+                source_end_utc=e.get("source_end_utc"), created_utc=str(e.get("created_utc")),
+                source_verdict=str(e.get("source_verdict")), model_level=model_level, keyframes=frames,
+                epoch=epoch, previous_epochs=list(e.get("previous_epochs") or []))
+        except KeyError as exc:
+            raise BaselineError(f"{where}: missing {exc.args[0]!r}") from None
+        except (TypeError, AttributeError, ValueError) as exc:
+            if isinstance(exc, BaselineError):
+                raise
+            raise BaselineError(f"{where}: malformed entry ({exc})") from None
+    return Baseline(cameras, folder)
