@@ -422,6 +422,12 @@ def _print_summary(summary: dict) -> None:
                    "log shorter than four minutes).")
 @click.option("--reference", "reference_path", type=click.Path(dir_okay=False), default=None,
               help="Take each camera's reference level from an earlier run's summary.json instead.")
+@click.option("--baseline", "baseline_dir", type=click.Path(file_okay=False), default=None,
+              help="Measure each camera against its baseline (reco-monitor baseline create): a change since the "
+                   "baseline's log is a persistent offset from the first frame. A camera without one, or "
+                   "recalibrated since, falls back to the in-log reference (the summary says so).")
+@click.option("--registry", "registry_path", type=click.Path(dir_okay=False), default=None,
+              help="Append every camera's result to this registry (SQLite; see reco-monitor history).")
 @click.option("--tolerance-m", type=float, default=TrackerConfig.displacement_m, show_default=True,
               help="Tolerance: metres of ground displacement at --range-m, converted per axis.")
 @click.option("--range-m", type=float, default=TrackerConfig.range_m, show_default=True,
@@ -451,8 +457,9 @@ def _print_summary(summary: dict) -> None:
 @click.option("--ego-frame", default=None, help=_EGO_FRAME_HELP)
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resume, rrd_path, spawn, connect_url, serve,
-           bind, no_rerun, maps_every, reference_s, reference_path, tolerance_m, range_m, hold_s, batch_size, threads,
-           precision, device, sample_hz, score, estimator, fail_on_alert, ego_frame, quiet) -> None:
+           bind, no_rerun, maps_every, reference_s, reference_path, baseline_dir, registry_path, tolerance_m, range_m,
+           hold_s, batch_size, threads, precision, device, sample_hz, score, estimator, fail_on_alert, ego_frame,
+           quiet) -> None:
     """Replay MCAP logs through RECO and report each camera's calibration health.
 
     Per camera: healthy, jitter (transient shaking that returns to nominal), drift (a persistent shift
@@ -499,10 +506,21 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
     if reference_path and estimator != "reco":
         raise UserError(f"--reference needs --estimator reco: {estimator} offsets are measured from this log's "
                         "first frame, not from the calibration")
+    if reference_path and baseline_dir:
+        raise UserError("give --reference or --baseline, not both")
     try:
         plans = plan_runs(paths, Path(out) if out is not None else None, resume=resume, overwrite=overwrite)
         reference = reference_from_summary(Path(reference_path)) if reference_path else None
     except OutputError as exc:
+        raise UserError(str(exc)) from None
+    from reco_monitor.baseline import BaselineError, load_baseline
+    from reco_monitor.registry import RegistryError, connect, record_summary
+
+    try:
+        baseline = load_baseline(Path(baseline_dir)) if baseline_dir else None
+        if registry_path:
+            connect(Path(registry_path)).close()
+    except (BaselineError, RegistryError) as exc:
         raise UserError(str(exc)) from None
     from reco_monitor.logs import open_log
 
@@ -524,7 +542,7 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
         ReplayOptions(camera=camera, topic=topic, start_s=start_s, end_s=end_s, batch_size=batch_size,
                       estimator=estimator, device=device, sample_hz=sample_hz),
         TrackerConfig(reference_s=reference_s, hold_s=hold_s, displacement_m=tolerance_m, range_m=range_m),
-        reference=reference, maps_every=maps_every, ego_frame=ego_frame)
+        reference=reference, maps_every=maps_every, ego_frame=ego_frame, baseline=baseline)
     interactive = sys.stderr.isatty() and not quiet
     any_drift = False
     import signal
@@ -574,6 +592,18 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
         click.echo(f"{path}: {summary['duration_s']:.1f} s, {fps:.1f} frames/s{via} -> {out_dir}")
         for warning in summary["warnings"]:
             click.echo(f"warning: {warning}", err=True)
+        for cam, entry in summary["cameras"].items():
+            if entry.get("baseline"):
+                b = entry["baseline"]
+                click.echo(f"{cam}: measured against its baseline (epoch {b['epoch']}, from {b['source_log']}"
+                           f"{', ' + b['source_start_utc'] if b.get('source_start_utc') else ''})")
+            elif entry.get("baseline_fallback"):
+                click.echo(f"{cam}: {entry['baseline_fallback']}", err=True)
+        if registry_path:
+            try:
+                record_summary(Path(registry_path), summary, path.stem, str(path.absolute()), str(out_dir.absolute()))
+            except RegistryError as exc:
+                raise UserError(str(exc)) from None
         _print_summary(summary)
         for cam, files in summary.get("corrected_calibrations", {}).items():
             click.echo(f"{cam}: needs recalibration; corrected extrinsic in {out_dir / files['json']} and "
@@ -712,19 +742,29 @@ def _print_fleet(table) -> None:
 @click.option("--sample-hz", type=click.FloatRange(min=0, min_open=True), default=ReplayOptions.sample_hz,
               help="As in reco-monitor replay: about this many frames per second per camera.")
 @click.option("--ego-frame", default=None, help=_EGO_FRAME_HELP)
+@click.option("--baseline", "baseline_dir", type=click.Path(file_okay=False), default=None,
+              help="Measure every camera against this baseline folder. Default: per camera, its earliest log (by "
+                   "log start time; after a recalibration, the first log with the new calibration) is its "
+                   "baseline, and its later logs are measured against it (per-camera jobs).")
+@click.option("--registry", "registry_path", type=click.Path(dir_okay=False), default=None,
+              help="The registry every job appends to (default: OUT/registry.sqlite); OUT/history.csv and "
+                   "OUT/history.parquet are its history of the fleet's cameras.")
 @click.option("-q", "--quiet", is_flag=True, help="No line per finished job.")
 def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_rerun, overwrite, threads,
-          estimator, device, sample_hz, ego_frame, quiet) -> None:
+          estimator, device, sample_hz, ego_frame, baseline_dir, registry_path, quiet) -> None:
     """Replay many logs in parallel and summarise every camera in one table.
 
     INPUTS are .mcap logs and folders of them. Each job (a camera of a log, or a log with --per-log) is a
     full replay with its own outputs and Rerun recording; all recordings of a log share its recording id, so
     `rerun OUT/<log>/*/recording.rrd` opens them together. Prints the fleet table and writes it to
     OUT/fleet_summary.parquet and OUT/fleet_summary.csv. A log that cannot be read is a row with status
-    "error"; the other jobs still run. Exit status: 0 when the fleet ran (whatever the verdicts), 1 for bad
-    input.
+    "error"; the other jobs still run. Each camera's logs are ordered by log start time and measured against
+    a baseline (--baseline, else the camera's earliest log); every result is appended to the registry, and
+    OUT/history.csv / OUT/history.parquet hold one row per camera and log in time order, so a change between
+    logs is a step there, dated between the two logs. Exit status: 0 when the fleet ran (whatever the
+    verdicts), 1 for bad input.
     """
-    from reco_monitor.fleet import SUMMARY_CSV, SUMMARY_PARQUET, FleetError, run_fleet
+    from reco_monitor.fleet import HISTORY_CSV, SUMMARY_CSV, SUMMARY_PARQUET, FleetError, run_fleet
 
     if address and engine != "ray":
         raise UserError("--address needs --engine ray")
@@ -739,13 +779,108 @@ def fleet(inputs, out, engine, workers, address, checkpoint, per_camera, no_reru
                           engine=engine, workers=workers, address=address, per_camera=per_camera,
                           rerun=not no_rerun, on_job_done=on_job_done, threads=threads, overwrite=overwrite,
                           options=MonitorOptions(ReplayOptions(estimator=estimator, device=device, sample_hz=sample_hz),
-                                                 ego_frame=ego_frame))
+                                                 ego_frame=ego_frame),
+                          baseline=Path(baseline_dir) if baseline_dir else None,
+                          registry=Path(registry_path) if registry_path else None)
     except (FleetError, OSError) as exc:  # OSError: the fleet table could not be written (a full disk)
         raise UserError(str(exc)) from None
     _print_fleet(table)
     failed = int((table["status"] == "error").sum())
-    click.echo(f"wrote {Path(out) / SUMMARY_PARQUET} and {Path(out) / SUMMARY_CSV}"
+    click.echo(f"wrote {Path(out) / SUMMARY_PARQUET}, {Path(out) / SUMMARY_CSV} and {Path(out) / HISTORY_CSV}"
                + (f" ({failed} failed job(s))" if failed else ""))
+
+
+@main.group()
+def baseline() -> None:
+    """Baselines: what later audits of each camera compare against (replay --baseline, fleet --baseline)."""
+
+
+@baseline.command("create")
+@click.argument("logs", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option("--out", "out", type=click.Path(file_okay=False), required=True,
+              help="Baseline folder (baseline.json + keyframes/). An existing one is extended: a camera whose "
+                   "calibration changed gets the next epoch.")
+@click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
+              help="Model checkpoint (default: the bundled model).")
+@click.option("--camera", default=None, help="Only this camera (name / frame id).")
+@click.option("--registry", "registry_path", type=click.Path(dir_okay=False), default=None,
+              help="Record each camera's baseline epoch in this registry (its epoch numbering wins).")
+@click.option("--threads", type=click.IntRange(1), default=None, help="Torch threads (default: the checkpoint's).")
+@click.option("--device", type=click.Choice(DEVICES), default=ReplayOptions.device, show_default=True,
+              help="As in reco-monitor replay.")
+@click.option("--ego-frame", default=None, help=_EGO_FRAME_HELP)
+def baseline_create(logs, out, checkpoint, camera, registry_path, threads, device, ego_frame) -> None:
+    """Take each camera's baseline from LOGS (healthy ones): a few keyframes of the static scene chosen for
+    texture and spread over the log (moving objects masked), RECO's and the homography's levels, the nominal
+    extrinsic and fingerprint, the log and its times. A camera in several logs takes the earliest (by log
+    start time)."""
+    from reco.device import DeviceError, resolve_device
+    from reco.model.checkpoint import CheckpointError
+    from reco_monitor.baseline import (BASELINE_FILE, BaselineError, create_baseline, load_baseline,
+                                       save_baseline)
+    from reco_monitor.logs import LogError
+    from reco_monitor.registry import RegistryError, record_baseline
+    from reco_monitor.replay import load_replay_model
+
+    out_dir = Path(out)
+    try:
+        existing = load_baseline(out_dir) if (out_dir / BASELINE_FILE).exists() else None
+        resolve_device(device)
+        model = load_replay_model(Path(checkpoint) if checkpoint else None, threads=threads, device=device)
+        made, summaries = create_baseline([Path(p) for p in logs], model, MonitorOptions(
+            ReplayOptions(camera=camera, device=device), ego_frame=ego_frame), existing=existing)
+        if registry_path:
+            for cb in made.cameras.values():
+                if existing is None or existing.cameras.get(cb.camera) is not cb:
+                    cb.epoch = record_baseline(Path(registry_path), cb.camera, cb.fingerprint, cb.source_log,
+                                               cb.source_start_utc, cb.source_end_utc, str(out_dir.absolute()))
+        save_baseline(made, out_dir)
+    except (BaselineError, RegistryError, LogError, DeviceError, CheckpointError) as exc:
+        raise UserError(str(exc)) from None
+    for cb in made.cameras.values():
+        if existing is not None and existing.cameras.get(cb.camera) is cb:
+            continue
+        level = cb.model_level["both"]
+        click.echo(f"{cb.camera}: epoch {cb.epoch}, {len(cb.keyframes)} keyframe(s) at "
+                   + ", ".join(f"{k.t_s:.1f} s" for k in cb.keyframes)
+                   + f" from {cb.source_log} ({cb.source_start_utc}); fingerprint {cb.fingerprint}; model level "
+                   + ", ".join(f"{a} {v:+.2f}" for a, v in level.items()))
+        if cb.source_verdict not in ("healthy", "jitter"):
+            click.echo(f"warning: {cb.camera}: its log's verdict is {cb.source_verdict}; a baseline should come "
+                       "from a healthy log", err=True)
+    click.echo(f"wrote {out_dir / BASELINE_FILE}")
+
+
+@main.command()
+@click.option("--registry", "registry_path", type=click.Path(dir_okay=False, exists=True), required=True,
+              help="The registry (replay --registry, fleet).")
+@click.option("--since", default=None, help="Only logs starting at or after this ISO 8601 date or time.")
+@click.option("--until", default=None, help="Only logs starting before this ISO 8601 date or time.")
+@click.option("--camera", default=None, help="Only this camera.")
+@click.option("-o", "--out", "out", type=click.Path(dir_okay=False), default=None,
+              help="Write the table to this .csv or .parquet (default: print it).")
+def history(registry_path, since, until, camera, out) -> None:
+    """Each camera's history across logs from the registry: one row per camera and log in time order, with
+    its verdict, per-axis level against its baseline (and sigma) and episodes; a change between logs is a step,
+    dated between the two logs (changed_after_utc .. start_utc)."""
+    from reco_monitor.registry import LEVEL_NAMES, RegistryError, export_history, history_frame
+
+    try:
+        table = history_frame(Path(registry_path), since, until, camera)
+        if out:
+            export_history(table, Path(out))
+            click.echo(f"wrote {out} ({len(table)} row(s))")
+            return
+    except RegistryError as exc:
+        raise UserError(str(exc)) from None
+    import pandas as pd
+
+    click.echo(f"{'camera':<12} {'log':<16} {'start_utc':<24} {'verdict':<13} " + " ".join(f"{n:>9}" for n in LEVEL_NAMES))
+    for row in table.to_dict("records"):
+        levels = ["-" if pd.isna(row[n]) or row[n] == 0.0 else f"{row[n]:+.2f}" for n in LEVEL_NAMES]
+        click.echo(f"{row['camera']:<12} {row['log']:<16} {str(row['start_utc']):<24} {str(row['verdict']):<13} "
+                   + " ".join(f"{v:>9}" for v in levels)
+                   + ("" if pd.isna(row["changed_after_utc"]) else f"  changed after {row['changed_after_utc']}"))
 
 
 @main.command()

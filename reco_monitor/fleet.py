@@ -54,12 +54,16 @@ from reco_monitor.outputs import atomic_write, has_results
 from reco_monitor.replay import DISPLAY_NAMES
 
 __all__ = ["FleetError", "FleetConfig", "FleetJob", "JobResult", "FAULT_KILL_WORKER_ENV",
-           "ENGINES", "TABLE_COLUMNS", "SUMMARY_PARQUET", "SUMMARY_CSV",
+           "ENGINES", "TABLE_COLUMNS", "SUMMARY_PARQUET", "SUMMARY_CSV", "HISTORY_CSV", "HISTORY_PARQUET",
+           "REGISTRY_FILE", "plan_history",
            "RECORDING_FILE", "expand_inputs", "plan_jobs", "run_job", "run_fleet", "fleet_table"]
 
 ENGINES: tuple[str, ...] = ("local", "ray")
 SUMMARY_PARQUET = "fleet_summary.parquet"
 SUMMARY_CSV = "fleet_summary.csv"
+HISTORY_CSV = "history.csv"
+HISTORY_PARQUET = "history.parquet"
+REGISTRY_FILE = "registry.sqlite"  # the fleet's registry when none is given
 RAY_INSTALL_HINT = 'the ray engine needs Ray, which is not installed: pip install -e ".[fleet]"'
 #: Fault injection for the tests (never set in normal use): the path of a marker file. The first job of a
 #: local-pool worker to report progress while the marker does not exist creates it and SIGKILLs its own
@@ -107,6 +111,11 @@ class FleetJob:
     out_dir: Path
     recording_id: str
     error: str | None = None
+    baseline: Path | None = None  # a baseline folder to measure against (reco_monitor.baseline)
+    make_baseline: Path | None = None  # take the camera's baseline from this log into this folder first
+    epoch: int | None = None  # the planned baseline epoch of make_baseline (a registry's epoch wins)
+    registry: Path | None = None  # append the job's rows to this registry (reco_monitor.registry)
+    start_ns: int | None = None  # the log's first message time (for ordering)
 
     @property
     def label(self) -> str:
@@ -255,15 +264,91 @@ def run_job(model, job: FleetJob, options: MonitorOptions, rerun: bool = True,
         return JobResult(job, [_error_row(job, job.error, 0.0)], job.error, 0.0)
     rrd = job.out_dir / RECORDING_FILE if rerun else None
     try:
+        job_options = _job_options(options, job)
+        if job.make_baseline is not None:
+            job_options = dataclasses.replace(job_options, baseline=_make_baseline(model, job, job_options))
+        elif job.baseline is not None:
+            from reco_monitor.baseline import load_baseline
+
+            job_options = dataclasses.replace(job_options, baseline=load_baseline(job.baseline))
         sink = RerunSink("rrd", path=rrd) if rrd is not None else None
-        summary = replay_to_dir(job.log, job.out_dir, model, _job_options(options, job), sink, job.recording_id,
-                                on_progress)
+        summary = replay_to_dir(job.log, job.out_dir, model, job_options, sink, job.recording_id, on_progress)
+        if job.registry is not None:
+            from reco_monitor.registry import record_summary
+
+            record_summary(job.registry, summary, job.name, str(job.log), str(job.out_dir))
         seconds = time.perf_counter() - start
         return JobResult(job, _rows(job, summary, seconds, rrd), None, seconds)
     except Exception as exc:  # one bad log must not stop the fleet
         seconds = time.perf_counter() - start
         error = _error_text(exc)
         return JobResult(job, [_error_row(job, error, seconds)], error, seconds)
+
+
+def _make_baseline(model, job: FleetJob, options: MonitorOptions):
+    """Take ``job.camera``'s baseline from ``job.log`` into ``job.make_baseline``; its epoch is the
+    registry's when there is one (a calibration it knows keeps its epoch), else the planned one."""
+    from reco_monitor.baseline import BaselineError, create_baseline, save_baseline
+
+    baseline, _ = create_baseline([job.log], model, options)
+    cb = baseline.cameras.get(job.camera)
+    if cb is None:
+        raise BaselineError(f"{job.log}: no baseline could be taken for camera {job.camera!r} (no frame with "
+                            "static texture the homography could measure)")
+    cb.epoch = job.epoch or 1
+    if job.registry is not None:
+        from reco_monitor.registry import record_baseline
+
+        cb.epoch = record_baseline(job.registry, cb.camera, cb.fingerprint, str(job.log), cb.source_start_utc,
+                                   cb.source_end_utc, str(job.make_baseline))
+    save_baseline(baseline, job.make_baseline)
+    return baseline
+
+
+def plan_history(jobs: Sequence[FleetJob], out_dir: Path, baseline: Path | None = None,
+                 registry: Path | None = None) -> list[list[FleetJob]]:
+    """The jobs as phases for a history across logs: with ``baseline`` one phase, every job measured against
+    it; without, per camera (frame id) in log start order, the camera's earliest log - and the first log after
+    each change of its calibration fingerprint (a recalibration: a new baseline epoch) - takes the baseline
+    (phase 1, into ``out_dir/baselines/<camera>-e<epoch>``) and is measured against it, and the camera's other
+    logs are measured against the latest baseline before them (phase 2). Jobs of a whole log (no camera) or
+    that failed to plan are phase 1, as they are. Every job appends to ``registry``."""
+    from reco_monitor.logs import open_log
+    from reco_monitor.baseline import calibration_fingerprint
+
+    with_registry = [dataclasses.replace(j, registry=registry) for j in jobs]
+    if baseline is not None:
+        return [[dataclasses.replace(j, baseline=baseline) for j in with_registry]]
+    info: dict[Path, tuple[int, dict[str, str | None]]] = {}
+    for j in with_registry:
+        if j.error is None and j.camera is not None and j.log not in info:
+            reader = open_log(j.log)
+            fps = {c.name: (calibration_fingerprint(c.K, c.T_nominal, c.calibration_size)
+                            if c.K is not None and c.T_nominal is not None and c.calibration_size else None)
+                   for c in reader.cameras}
+            info[j.log] = (reader.start_ns, fps)
+    first, rest = [], []
+    by_camera: dict[str, list[FleetJob]] = {}
+    for j in with_registry:
+        if j.log in info and j.camera is not None:
+            by_camera.setdefault(j.camera, []).append(dataclasses.replace(j, start_ns=info[j.log][0]))
+        else:
+            first.append(j)
+    folders: set[str] = set()
+    for camera, cjobs in by_camera.items():
+        cjobs.sort(key=lambda j: (j.start_ns, j.name))
+        current, current_fp, epoch = None, None, 0
+        safe = unique_file_name(camera, folders)
+        for j in cjobs:
+            fp = info[j.log][1].get(camera)
+            if current is None or fp != current_fp:
+                epoch += 1
+                current = out_dir / "baselines" / f"{safe}-e{epoch}"
+                current_fp = fp
+                first.append(dataclasses.replace(j, make_baseline=current, epoch=epoch))
+            else:
+                rest.append(dataclasses.replace(j, baseline=current))
+    return [phase for phase in (first, rest) if phase]
 
 
 class _Worker:
@@ -454,6 +539,8 @@ def run_fleet(
     threads: int = 1,
     overwrite: bool = False,
     config: FleetConfig | None = None,
+    baseline: Path | None = None,
+    registry: Path | None = None,
 ) -> pd.DataFrame:
     """Replay every log of ``inputs`` (files and folders of ``*.mcap``) into ``out_dir``; the fleet table.
 
@@ -468,6 +555,10 @@ def run_fleet(
         threads: torch threads per worker.
         overwrite: replace results already in the jobs' folders (else :class:`FleetError`).
         config: retries of jobs whose worker died (:class:`FleetConfig`; None: its defaults).
+        baseline: a baseline folder (``reco-monitor baseline create``) every job is measured against; None:
+            per camera, its earliest log is its baseline (:func:`plan_history`; per-camera jobs only).
+        registry: the registry every job appends to (None: ``out_dir/registry.sqlite``); ``history.csv`` and
+            ``history.parquet`` in ``out_dir`` are its history of this fleet's cameras.
 
     A job that fails (a log that cannot be read) is a row with ``status`` "error" and its ``error``; the other
     jobs run on. Raises :class:`FleetError` when nothing can run (no logs, results in the way, Ray missing, the
@@ -493,9 +584,26 @@ def run_fleet(
     out_dir = Path(out_dir).absolute()
     checkpoint = Path(checkpoint).absolute() if checkpoint is not None else None
     jobs = plan_jobs([p.absolute() for p in expand_inputs(inputs)], out_dir, per_camera)
+    registry = Path(registry).absolute() if registry is not None else out_dir / REGISTRY_FILE
+    if baseline is not None:
+        from reco_monitor.baseline import BaselineError, load_baseline
+
+        try:
+            load_baseline(baseline)  # a bad folder fails before any work
+        except BaselineError as exc:
+            raise FleetError(str(exc)) from None
+        baseline = Path(baseline).absolute()
+    try:
+        from reco_monitor.registry import RegistryError, connect
+
+        connect(registry).close()  # created and migrated once, before the workers append
+    except RegistryError as exc:
+        raise FleetError(str(exc)) from None
+    phases = plan_history(jobs, out_dir, baseline, registry)
     if not overwrite:
         in_the_way = [str(j.out_dir) for j in jobs if has_results(j.out_dir)]
-        in_the_way += [str(out_dir / f) for f in (SUMMARY_PARQUET, SUMMARY_CSV) if (out_dir / f).exists()]
+        in_the_way += [str(out_dir / f) for f in (SUMMARY_PARQUET, SUMMARY_CSV, HISTORY_CSV, HISTORY_PARQUET)
+                       if (out_dir / f).exists()]
         if in_the_way:
             more = f" and {len(in_the_way) - 1} more" if len(in_the_way) > 1 else ""
             raise FleetError(f"{in_the_way[0]}{more}: already hold results; overwrite them or use another folder")
@@ -503,16 +611,33 @@ def run_fleet(
     config = config if config is not None else FleetConfig()
     try:
         with folder_lock(out_dir):
-            return _run_jobs(jobs, out_dir, checkpoint, engine, address, workers, threads, rerun, options,
-                             on_job_done, config)
+            table = _run_jobs(jobs, phases, out_dir, checkpoint, engine, address, workers, threads, rerun, options,
+                              on_job_done, config)
+            _export_history(registry, out_dir, [j for phase in phases for j in phase])
+            return table
     except FolderLockedError as exc:
         raise FleetError(str(exc)) from None
 
 
-def _run_jobs(jobs: list[FleetJob], out_dir: Path, checkpoint, engine: str, address, workers: int, threads: int,
-              rerun: bool, options: MonitorOptions, on_job_done, config: FleetConfig) -> pd.DataFrame:
-    """:func:`run_fleet` once planned and its folder locked."""
+def _export_history(registry: Path, out_dir: Path, jobs: Sequence[FleetJob]) -> None:
+    """history.csv / history.parquet: the registry's history of the fleet's cameras."""
+    from reco_monitor.registry import export_history, history_frame
+
+    history = history_frame(registry)
+    cameras = {j.camera for j in jobs if j.camera is not None}
+    if cameras:
+        history = history[history["camera"].isin(cameras)].reset_index(drop=True)
+    export_history(history, out_dir / HISTORY_CSV)
+    export_history(history, out_dir / HISTORY_PARQUET)
+
+
+def _run_jobs(planned: list[FleetJob], phases: list[list[FleetJob]], out_dir: Path, checkpoint, engine: str, address,
+              workers: int, threads: int, rerun: bool, options: MonitorOptions, on_job_done,
+              config: FleetConfig) -> pd.DataFrame:
+    """:func:`run_fleet` once planned and its folder locked: the phases one after the other."""
     results: dict[FleetJob, JobResult] = {}
+    jobs = [j for phase in phases for j in phase]
+    order = {j.out_dir: i for i, j in enumerate(planned)}  # the table keeps the planned order (log, camera)
     total = len(jobs)
 
     def done(result: JobResult) -> None:
@@ -525,8 +650,10 @@ def _run_jobs(jobs: list[FleetJob], out_dir: Path, checkpoint, engine: str, addr
     for job in jobs:
         if job.error is not None:
             done(run_job(None, job, options, rerun))
-    runnable = [j for j in jobs if j.error is None]
-    if runnable:
+    for phase in phases:  # a phase's jobs need the baselines the phases before took
+        runnable = [j for j in phase if j.error is None]
+        if not runnable:
+            continue
         n = min(workers, len(runnable))
         variant = options.replay.variant
         if engine == "local":
@@ -538,7 +665,7 @@ def _run_jobs(jobs: list[FleetJob], out_dir: Path, checkpoint, engine: str, addr
                 done(result)
         finally:
             stream.close()  # stops the pool / Ray now, also when a callback or a fatal error interrupts
-    table = fleet_table([results[j] for j in jobs])
+    table = fleet_table([results[j] for j in sorted(jobs, key=lambda j: order[j.out_dir])])
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(out_dir / SUMMARY_PARQUET, lambda p: table.to_parquet(p, index=False))
     atomic_write(out_dir / SUMMARY_CSV, lambda p: table.to_csv(p, index=False))

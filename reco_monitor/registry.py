@@ -67,7 +67,7 @@ from reco.geometry import AXES, AXIS_UNITS
 
 __all__ = ["SCHEMA_VERSION", "MIGRATIONS", "BUSY_TIMEOUT_S", "RegistryError", "RunRecord", "EpisodeRecord",
            "connect", "record_runs", "record_baseline", "baselines", "history_frame", "HISTORY_COLUMNS",
-           "LEVEL_NAMES", "runs_from_summary", "export_history"]
+           "LEVEL_NAMES", "runs_from_summary", "record_summary", "export_history"]
 
 #: Per-axis level columns, in the project's axis order and display units.
 LEVEL_NAMES: tuple[str, ...] = tuple(f"{a}_{AXIS_UNITS[a]}" for a in AXES)
@@ -458,3 +458,17 @@ def runs_from_summary(summary: Mapping[str, Any], log: str, log_path: str, out_d
             onset_s=cam.get("onset_s"), estimator=summary.get("estimator"), out_dir=out_dir,
             episodes=episodes.get(camera, [])))
     return out
+
+
+def record_summary(path: str | Path, summary: Mapping[str, Any], log: str, log_path: str,
+                   out_dir: str | None = None) -> list[int]:
+    """Append one replay's rows (:func:`runs_from_summary`); a camera that fell back because its calibration
+    changed (it was recalibrated) gets its new baseline epoch recorded first (without a baseline folder) and
+    its run carries that epoch. Returns the run ids."""
+    runs = runs_from_summary(summary, log, log_path, out_dir)
+    for run in runs:
+        if run.reference_source != "baseline" and run.fallback_reason and \
+                run.fallback_reason.startswith("recalibrated") and run.fingerprint:
+            run.baseline_epoch = record_baseline(path, run.camera, run.fingerprint, log_path, run.start_utc,
+                                                 run.end_utc)
+    return record_runs(path, runs)
