@@ -43,7 +43,7 @@ from reco.geometry import AXES
 from reco_monitor.names import safe_file_name
 
 __all__ = ["SCHEMA_VERSION", "BASELINE_FILE", "KEYFRAME_DIR", "BaselineError", "Keyframe", "CameraBaseline",
-           "Baseline", "calibration_fingerprint", "create_baseline", "save_baseline", "load_baseline",
+           "Baseline", "BaselineMatch", "match_baseline", "calibration_fingerprint", "create_baseline", "save_baseline", "load_baseline",
            "utc_from_ns", "BaselineConfig"]
 
 SCHEMA_VERSION = 1
@@ -57,11 +57,12 @@ class BaselineError(ValueError):
 
 
 def utc_from_ns(t_ns: int | None) -> str | None:
-    """An MCAP log time (ns since the epoch) as ISO 8601 UTC with milliseconds, None for None."""
+    """An MCAP log time (ns since the epoch) as ISO 8601 UTC to the microsecond (``2026-12-14T07:30:00Z``, as
+    summary.json writes it), None for None."""
     if t_ns is None:
         return None
-    t = datetime.datetime.fromtimestamp(int(t_ns) // 1_000_000 / 1000.0, tz=datetime.timezone.utc)
-    return t.isoformat(timespec="milliseconds")
+    when = datetime.datetime(1970, 1, 1, tzinfo=datetime.timezone.utc) + datetime.timedelta(microseconds=int(t_ns) // 1000)
+    return when.isoformat().replace("+00:00", "Z")
 
 
 def calibration_fingerprint(K: np.ndarray, T: np.ndarray, image_size: Sequence[int]) -> str:
@@ -134,6 +135,138 @@ class Baseline:
             return None, (f"recalibrated: the nominal calibration differs from the baseline's (epoch {cb.epoch}); "
                           f"a new baseline epoch starts, measured against the log's own first window")
         return cb, None
+
+
+@dataclass
+class BaselineMatch:
+    """How one camera of a log relates to its baseline (:func:`match_baseline`).
+
+    ``baseline`` the camera's baseline when it applies, else None and ``reason`` says why (the summary's
+    ``baseline_fallback``). ``hom_level`` (6,) display units: what this log's homography, against its own first
+    usable frame, reads at the baseline's level pose (NaN on an axis no match measured; None for RECO alone);
+    ``matched`` of ``tried`` (frame, keyframe) pairs gave it.
+    """
+
+    camera: str
+    baseline: CameraBaseline | None
+    reason: str | None = None
+    hom_level: np.ndarray | None = None
+    hom_level_sigma: np.ndarray | None = None  # (6,) its 1-sigma (the pairs' spread over their number)
+    matched: int = 0
+    tried: int = 0
+
+    def reference_sigma(self) -> dict | None:
+        """``hom_level_sigma`` as a tracker reference's "sigma" entry (None for RECO alone)."""
+        if self.hom_level_sigma is None:
+            return None
+        s = {a: float(v) if math.isfinite(v) else 0.0 for a, v in zip(AXES, self.hom_level_sigma)}
+        return {r: dict(s) for r in _REGIONS}
+
+    def applies(self, K, T, image_size) -> CameraBaseline | None:
+        """The baseline when it applies to a frame of calibration ``K``, ``T``, ``image_size`` (a calibration
+        that changed mid-log does not), else None."""
+        if self.baseline is None or K is None or T is None or image_size is None:
+            return None
+        return self.baseline if self.baseline.matches(K, T, image_size) else None
+
+    def info(self) -> dict:
+        out = {} if self.baseline is None else self.baseline.info()
+        out.update({"matched_pairs": self.matched, "tried_pairs": self.tried})
+        if self.hom_level is not None:
+            def shown(values):
+                return dict(zip(_display_names(), [None if not math.isfinite(v) else float(v) for v in values]))
+
+            out["homography_level"] = shown(self.hom_level)
+            out["homography_level_sigma"] = shown(self.hom_level_sigma)
+        return out
+
+
+def match_baseline(reader, baseline: Baseline, target: tuple[int, int], estimator: str = "fused",
+                   homography=None, samples: int = 12, min_pairs: int = 3) -> dict[str, BaselineMatch]:
+    """Per camera of an open log, whether and how its baseline applies (before the replay, which then measures
+    against it from the first frame).
+
+    A camera applies when its first usable frame's calibration has the baseline's fingerprint. For the
+    classical estimators the log's images must also be tied to the baseline's keyframes: ``samples`` frames
+    spread over the log are each estimated against every keyframe and against the log's own first usable frame
+    (the reference the replay's homography keeps), and per axis the median over the (frame, keyframe) pairs
+    that both succeeded of ``against keyframe - keyframe level - against first frame`` is how far the first
+    frame sat from the baseline's level pose. The frame-to-frame estimate within the log stays as precise as
+    without a baseline; only this one offset comes from matching across logs (another day, other light, other
+    traffic), which fails far more often, so many pairs are pooled. Fewer than ``min_pairs`` pairs: the camera
+    falls back to the in-log reference, and says so.
+    """
+    import dataclasses
+
+    from reco_monitor.estimators import HomographyConfig, HomographyEstimator
+    from reco_monitor.pipeline import PipelineConfig, _prepare
+
+    hcfg = dataclasses.replace(homography or HomographyConfig(), track_from_previous=False)  # frames far apart
+    out: dict[str, BaselineMatch] = {}
+    state: dict[str, dict] = {}
+    counts = {c.name: c.image_count for c in reader.cameras}
+    for frame in reader.iter_frames():
+        cam = frame.camera
+        if cam in out and cam not in state:
+            continue  # decided
+        if cam not in out:
+            if not frame.usable:
+                continue
+            cb, reason = baseline.for_camera(cam, frame.K, frame.T_nominal, frame.image_size)
+            out[cam] = BaselineMatch(cam, cb, reason)
+            if cb is None or estimator == "reco":
+                continue
+            refs = []
+            for kf in cb.keyframes:
+                est = HomographyEstimator(hcfg)
+                try:
+                    est.set_reference(kf.image, kf.K, kf.T, kf.boxes_2d)
+                except ValueError:
+                    continue
+                refs.append((est, kf.level))
+            stride = max(1, int(counts.get(cam) or samples) // samples)
+            state[cam] = {"first": None, "refs": refs, "stride": stride, "pairs": [], "tried": 0}
+        st = state[cam]
+        if st["first"] is not None and frame.index % st["stride"] != 0:
+            continue
+        p = _prepare(frame, target, frozenset(), PipelineConfig.reduced_decode_slack)
+        if p.status != "ok":
+            continue
+        if st["first"] is None:
+            est = HomographyEstimator(hcfg)
+            try:
+                est.set_reference(p.image, p.K, frame.T_nominal, None)
+            except ValueError:
+                continue  # as the replay's estimator: the next usable frame is tried
+            st["first"] = est
+            own = np.zeros(6)
+        else:
+            r = st["first"].estimate(p.image, p.K, frame.T_nominal, None)
+            if not r.ok:
+                continue
+            own = r.offset
+        for est, level in st["refs"]:
+            st["tried"] += 1
+            r = est.estimate(p.image, p.K, frame.T_nominal, None)
+            if r.ok:
+                st["pairs"].append(r.offset - level - own)
+    for cam, st in state.items():
+        m = out[cam]
+        m.matched, m.tried = len(st["pairs"]), st["tried"]
+        if m.matched < min_pairs:
+            m.reason = (f"the baseline's keyframes (epoch {m.baseline.epoch}) do not match this log's images "
+                        f"({m.matched} of {m.tried} frame-keyframe pairs, {min_pairs} needed): measured "
+                        "against the log's own first window")
+            m.baseline = None
+            continue
+        from reco_monitor.estimators.fused import finite_medians
+
+        pairs = np.stack(st["pairs"])
+        m.hom_level = -finite_medians(pairs)
+        n = np.isfinite(pairs).sum(axis=0)
+        spread = 1.4826 * finite_medians(np.abs(pairs + m.hom_level))
+        m.hom_level_sigma = np.where(n > 0, 1.2533 * spread / np.sqrt(np.maximum(n, 1)), np.nan)  # of a median
+    return out
 
 
 @dataclass(frozen=True)

@@ -68,7 +68,7 @@ class CameraSegment:
     tracker: DriftTracker
     end_s: float | None = None
     reference_source: str = "in-log"  # "baseline": measured against MonitorOptions.baseline
-    baseline: object | None = None  # the CameraBaseline used ("baseline"), else None
+    baseline: object | None = None  # the reco_monitor.baseline.BaselineMatch used ("baseline"), else None
     baseline_fallback: str | None = None  # a baseline was given but does not apply: why
 
     def corrected_extrinsic(self, absolute_display: np.ndarray | None = None) -> np.ndarray:
@@ -95,8 +95,6 @@ class MonitorResult:
     damage: dict = field(default_factory=dict)  # what the reader lost to a damaged log (bytes, frames)
     calibration: dict[str, CalibrationCheck] = field(default_factory=dict)  # camera -> the absolute check
     min_frames: int = AbsoluteCheckConfig.min_frames  # processed frames a verdict needs
-    start_ns: int | None = None  # the log's first and last message times (MCAP log time, ns since the epoch)
-    end_ns: int | None = None
     baseline_given: bool = False  # MonitorOptions.baseline was set
 
     @property
@@ -213,8 +211,10 @@ def _truth_episode_rows(camera: str, frame: LogFrame, seen: set) -> list[dict]:
 class _Monitor:
     """The per-frame callback of a run: trackers, truth episodes and Rerun."""
 
-    def __init__(self, model: RECO, options: MonitorOptions, reader: LogReader, rerun, reference_s: float):
+    def __init__(self, model: RECO, options: MonitorOptions, reader: LogReader, rerun, reference_s: float,
+                 baseline_matches: dict | None = None):
         self.model = model
+        self.baseline_matches = baseline_matches  # camera -> reco_monitor.baseline.BaselineMatch
         self.options = options
         self.rerun = rerun
         self.reference_s = reference_s
@@ -248,19 +248,27 @@ class _Monitor:
         if not segs and self.options.reference:  # an earlier run's reference applies to the first calibration
             reference = self.options.reference.get(result.camera)
         cb, fallback = None, None
-        if self.options.baseline is not None:
-            cb, fallback = self.options.baseline.for_camera(result.camera, frame.K, frame.T_nominal,
-                                                            frame.image_size)
+        if self.baseline_matches is not None:
+            match = self.baseline_matches.get(result.camera)
+            cb = None if match is None else match.applies(frame.K, frame.T_nominal, frame.image_size)
+            if cb is None:
+                fallback = (match.reason if match is not None and match.reason else
+                            self.options.baseline.for_camera(result.camera, frame.K, frame.T_nominal,
+                                                             frame.image_size)[1])
         if cb is not None:
             # the classical estimators measure from the baseline already (reco_monitor.replay); RECO alone is
             # measured from the calibration, so its reference is the baseline's model level
-            reference = (cb.model_level if self.options.replay.estimator == "reco"
+            reference = (dict(cb.model_level) if self.options.replay.estimator == "reco"
                          else {r: {a: 0.0 for a in AXES} for r in ("near", "far", "both")})
+            sigma = self.baseline_matches[result.camera].reference_sigma()
+            if sigma is not None:  # how well this log was tied to the baseline's keyframes
+                reference["sigma"] = sigma
         cfg = dataclasses.replace(cfg, reference_s=self.reference_s)
         tracker = DriftTracker(cfg, tolerances, reference)
         seg = CameraSegment(result.camera, result.t_s, frame.K.copy(), frame.T_nominal.copy(), frame.image_size,
                             tolerances, tracker, reference_source="in-log" if cb is None else "baseline",
-                            baseline=cb, baseline_fallback=fallback)
+                            baseline=None if cb is None else self.baseline_matches[result.camera],
+                            baseline_fallback=fallback)
         segs.append(seg)
         if self.rerun is not None:
             self.rerun.log_camera(result.camera, frame.K, frame.T_nominal, frame.image_size)
@@ -361,11 +369,17 @@ def monitor_log(
     ``precomputed`` and ``rows``: see :func:`reco_monitor.replay.replay_frames` (resuming interrupted runs).
     """
     reference_s = options.tracker.reference_window(reader.duration_s)  # once per run: trackers and replay
-    monitor = _Monitor(model, options, reader, rerun, reference_s)
+    matches = None
+    if options.baseline is not None:  # which cameras it applies to, tied to this log's images, before the replay
+        from reco_monitor.baseline import match_baseline
+
+        matches = match_baseline(reader, options.baseline, tuple(model.cfg.image_size), options.replay.estimator,
+                                 options.replay.homography)
+    monitor = _Monitor(model, options, reader, rerun, reference_s, matches)
     if rerun is not None:
         rerun.send_blueprint([c.name for c in reader.cameras])
     run = replay_frames(reader, model, options.replay, monitor, on_progress, precomputed, rows,
-                        reference_s=reference_s, baseline=options.baseline)
+                        reference_s=reference_s, baseline=matches)
     monitor.finish(max(run.duration_s, run.latest_t_s()))
     truth = pd.DataFrame.from_records(monitor.truth_rows, columns=["camera", "kind", "axis", "start_s", "end_s",
                                                                    "source", "amplitude"])
@@ -382,7 +396,6 @@ def monitor_log(
                             "ERROR" if check.status == "off" else "INFO", f"calibration check: {check.status}: {text}")
     return MonitorResult(Path(reader.path), run, monitor.segments, truth, int(model.cfg.regions), reference_s,
                          list(getattr(rerun, "warnings", []) or []), damage, checks, options.calibration.min_frames,
-                         getattr(reader, "start_ns", None), getattr(reader, "end_ns", None),
                          options.baseline is not None)
 
 
@@ -452,7 +465,7 @@ def summary_dict(result: MonitorResult) -> dict:
                 "reference": seg.tracker.reference_level(),
             })
             if seg.baseline is not None:
-                entry["baseline"] = {**seg.baseline.info(), "keyframe": cam.keyframe}
+                entry["baseline"] = seg.baseline.info()
             elif result.baseline_given:
                 entry["baseline_fallback"] = seg.baseline_fallback
             if run.estimator != "reco":  # what a later --reference run (on the model alone) must start from
@@ -465,8 +478,8 @@ def summary_dict(result: MonitorResult) -> dict:
         cameras[name] = entry
     return {
         "log": str(result.log),
-        "start_utc": utc_from_ns(result.start_ns),
-        "end_utc": utc_from_ns(result.end_ns),
+        "start_utc": utc_from_ns(run.start_ns),  # the log's wall clock (write_outputs writes the same)
+        "end_utc": utc_from_ns(run.end_ns),
         "duration_s": run.duration_s,
         "seconds": run.seconds,
         "frames_per_s": (sum(c.frames_total for c in run.cameras.values()) / run.seconds) if run.seconds else None,

@@ -98,7 +98,6 @@ class CameraRun:
     skipped: dict[str, int] = field(default_factory=dict)
     calibration_changes: list[float] = field(default_factory=list)
     sampled_out: int = 0  # left out by a sampled replay (ReplayOptions.sample_hz): neither processed nor skipped
-    keyframe: int | None = None  # with a baseline: the stored keyframe the homography measures against
 
     @property
     def frames_processed(self) -> int:
@@ -178,6 +177,9 @@ def replay_frames(
     ``rows`` (appended to as the run goes) lets a caller save partial results if the run is interrupted.
     ``reference_s``: the tracker's reference window, over which the fused estimator measures RECO's reference
     level and noise (None: :func:`reco_monitor.tracking.reference_seconds` of the log's duration).
+    ``baseline``: camera -> :class:`reco_monitor.baseline.BaselineMatch` (:func:`~reco_monitor.baseline.match_baseline`);
+    a camera whose match applies to its calibration is measured against its baseline (the estimators' levels
+    fixed at the baseline's; see :class:`~reco_monitor.estimators.FusedEstimator`), the others as usual.
     """
     precomputed = precomputed or {}
     classical = options.estimator != "reco"
@@ -251,7 +253,6 @@ def replay_frames(
                                 homography_only=options.estimator == "homography",
                                 **_stored_reference(baseline, f))
                         near, far, est_status = state.step(f.t_s, p.image, p.K, f.T_nominal, off[0], off[-1], det)
-                        cam.keyframe = state.keyframe
                         estimator_seconds += time.perf_counter() - t0
                         result = FrameResult(f.camera, f.index, f.t_s, "ok", near, far, bnd, det, truth, est_status,
                                              off[0], off[-1])
@@ -272,17 +273,13 @@ def replay_frames(
 
 
 def _stored_reference(baseline, frame: LogFrame) -> dict:
-    """FusedEstimator's baseline arguments for ``frame``'s camera and calibration (none without a baseline
-    that applies)."""
-    if baseline is None:
-        return {}
-    cb, _ = baseline.for_camera(frame.camera, frame.K, frame.T_nominal, frame.image_size)
+    """FusedEstimator's baseline levels for ``frame``'s camera and calibration (none without a baseline match
+    that applies: :func:`reco_monitor.baseline.match_baseline`)."""
+    match = None if baseline is None else baseline.get(frame.camera)
+    cb = None if match is None else match.applies(frame.K, frame.T_nominal, frame.image_size)
     if cb is None:
         return {}
-    from reco_monitor.estimators import StoredReference
-
-    stored = [StoredReference(kf.image, kf.K, kf.T, kf.boxes_2d, kf.level) for kf in cb.keyframes]
-    return {"stored": stored, "reco_level": cb.model_level_array()}
+    return {"hom_level": match.hom_level, "reco_level": cb.model_level_array()}
 
 
 def load_replay_model(checkpoint: Path | None = None, variant: str | None = None,

@@ -1,6 +1,6 @@
 """Classical (non-learned) pose-offset estimators and their fusion with RECO's offsets."""
 
-from reco_monitor.estimators.fused import FusedEstimator, FusionConfig, StoredReference, fuse
+from reco_monitor.estimators.fused import FusedEstimator, FusionConfig, fuse
 from reco_monitor.estimators.homography import (
     STATUSES,
     HomographyConfig,
@@ -17,7 +17,6 @@ __all__ = [
     "HomographyConfig",
     "HomographyEstimate",
     "HomographyEstimator",
-    "StoredReference",
     "available_features",
     "detection_boxes_2d",
     "fuse",

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Iterable
 
 import numpy as np
 
@@ -37,7 +37,7 @@ from reco_monitor.estimators.homography import HomographyConfig, HomographyEstim
 from reco_monitor.estimators.masks import detection_boxes_2d
 from reco_monitor.tracking import nanmedian_columns
 
-__all__ = ["FusionConfig", "FusedEstimator", "StoredReference", "fuse", "finite_medians"]
+__all__ = ["FusionConfig", "FusedEstimator", "fuse", "finite_medians"]
 
 
 def fuse(estimates: Iterable[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -154,19 +154,6 @@ class _ReferenceStats:
         self.sigma = usable(np.fmax(spread, noise))
 
 
-@dataclass(frozen=True)
-class StoredReference:
-    """A reference image of the scene kept from an earlier log (a baseline keyframe): ``image`` (H, W, 3) uint8
-    at the network size with its intrinsics ``K``, extrinsic ``T`` and the moving objects' 2D ``boxes_2d``;
-    ``level`` (6,) display units: what the homography against it reads at the baseline's level pose."""
-
-    image: np.ndarray
-    K: np.ndarray
-    T: np.ndarray
-    boxes_2d: np.ndarray
-    level: np.ndarray
-
-
 class FusedEstimator:
     """One camera's reference-frame homography and RECO, fused per axis and region (see the module docstring).
 
@@ -175,20 +162,17 @@ class FusedEstimator:
     from this calibration's first frame) over which RECO's and the homography's levels are taken. With
     ``homography_only`` the frame's offset is the homography's alone (``near == far``).
 
-    A baseline (an earlier log's reference): ``stored`` keyframes and ``reco_level`` (12,) RECO's near and far
-    level there. The homography's reference is then the stored keyframe that matches the first frame best
-    (most inliers; tried again every ``_RETRY_STORED_EVERY`` frames while none matches, the homography NaN
-    meanwhile), its level that keyframe's ``level``, and RECO's level ``reco_level``, so every offset is
-    measured from the baseline: a change between the two logs is there from the first frame
-    (``reference_source`` "baseline"; ``keyframe``: the index used, None while none matched). Noise and
-    spreads are still measured over this log's reference window.
+    A baseline (an earlier log's reference): ``hom_level`` (6,) what this log's homography (against its own
+    first usable frame) reads at the baseline's level pose (:func:`reco_monitor.baseline.match_baseline`
+    measures it by matching frames of the log to the baseline's keyframes) and ``reco_level`` (12,) RECO's near
+    and far level in the baseline's log. Both levels are then fixed, so every offset is measured from the
+    baseline and a change between the two logs is there from the first frame; the noise and the spreads are
+    still measured over this log's reference window.
     """
-
-    _RETRY_STORED_EVERY = 10
 
     def __init__(self, K: np.ndarray, T: np.ndarray, reference_s: float, homography: HomographyConfig | None = None,
                  config: FusionConfig | None = None, homography_only: bool = False,
-                 stored: Sequence[StoredReference] = (), reco_level: np.ndarray | None = None):
+                 hom_level: np.ndarray | None = None, reco_level: np.ndarray | None = None):
         self.config = config or FusionConfig()
         self.homography_only = homography_only
         self.homography = HomographyEstimator(homography or HomographyConfig())
@@ -197,12 +181,8 @@ class FusedEstimator:
         cfg = self.config
         self.reco = _ReferenceStats(12, reference_s, cfg.min_noise_samples)
         self.hom = _ReferenceStats(6, reference_s, cfg.min_noise_samples)
-        self.stored = list(stored)
-        self.reference_source = "baseline" if self.stored else "in-log"
-        self.keyframe: int | None = None
-        self._stored_tries = 0
         self._reco_level = None if reco_level is None else np.asarray(reco_level, np.float64).reshape(12)
-        self._hom_level: np.ndarray | None = None
+        self._hom_level = None if hom_level is None else np.asarray(hom_level, np.float64).reshape(6)
         self.disagreement: deque = deque(maxlen=cfg.disagreement_frames)  # (t_s, (12,) RECO - homography, relative)
         self.first_t: float | None = None  # this calibration's first frame
         self.last_informed_t = np.full(12, np.nan)  # when the homography last measured each channel
@@ -222,11 +202,7 @@ class FusedEstimator:
         hcfg = self.homography.config
         boxes = detection_boxes_2d(detections, K, T, (image.shape[1], image.shape[0]), self.config.max_mask_fraction,
                                    hcfg.box_padding_px, hcfg.box_padding_frac)
-        if not self.has_reference and self.stored:
-            if self._stored_tries % self._RETRY_STORED_EVERY == 0:
-                self._match_stored(image, K, T, boxes)
-            self._stored_tries += 1
-        elif not self.has_reference:
+        if not self.has_reference:
             try:
                 self.homography.set_reference(image, K, T, boxes)
                 self.has_reference = True
@@ -238,27 +214,6 @@ class FusedEstimator:
             return offset, offset.copy(), est.status
         near, far = self.combine(t_s, reco_near, reco_far, est.offset, est.sigma if est.ok else None)
         return near, far, est.status
-
-    def _match_stored(self, image: np.ndarray, K: np.ndarray, T: np.ndarray, boxes: np.ndarray) -> None:
-        """Take as the homography's reference the stored keyframe whose estimate of this frame is ok with the
-        most inliers (none: the homography stays without a reference until the next try)."""
-        best = None
-        for k, ref in enumerate(self.stored):
-            est = HomographyEstimator(self.homography.config)
-            try:
-                est.set_reference(ref.image, ref.K, ref.T, ref.boxes_2d)
-            except ValueError:
-                continue
-            result = est.estimate(image, K, T, boxes)
-            if result.ok and (best is None or result.inliers > best[0]):
-                best = (result.inliers, k, est)
-        if best is not None:
-            _, k, est = best
-            est = HomographyEstimator(self.homography.config)  # fresh: no track state from the trial
-            ref = self.stored[k]
-            est.set_reference(ref.image, ref.K, ref.T, ref.boxes_2d)
-            self.homography, self.keyframe, self.has_reference = est, k, True
-            self._hom_level = np.asarray(ref.level, np.float64).reshape(6)
 
     def combine(self, t: float, reco_near: np.ndarray, reco_far: np.ndarray, hom_offset: np.ndarray,
                 hom_sigma_reported: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:

@@ -216,7 +216,8 @@ class DriftTracker:
         tolerances: axis -> tolerance in display units (e.g. :func:`tolerances_from_geometry`);
             ``config.tolerance_overrides`` take precedence.
         reference: an earlier run's :meth:`reference_level` (``{"near": {axis: v}, "far": {...}}``, optionally
-            "both" and "noise"); None: measured over the first ``config.reference_window()`` seconds.
+            "both", "noise" and "sigma", the reference level's own 1-sigma, which widens the persistent band and
+            enters the levels' sigma); None: measured over the first ``config.reference_window()`` seconds.
     """
 
     def __init__(
@@ -252,6 +253,9 @@ class DriftTracker:
             if "noise" in reference:
                 self._sigma = self._parse_reference(reference["noise"], "noise")
                 self._noise_fixed = True
+            if "sigma" in reference:  # the 1-sigma of the reference level itself (e.g. a baseline's)
+                ref_sigma = self._parse_reference(reference["sigma"], "sigma")
+                self._ref_sigma = np.where(np.isfinite(ref_sigma) & (ref_sigma > 0), ref_sigma, 0.0)
 
         c = config
         self._reference_s = c.reference_window()
