@@ -43,7 +43,7 @@ from reco.geometry import AXES
 from reco_monitor.names import safe_file_name
 
 __all__ = ["SCHEMA_VERSION", "BASELINE_FILE", "KEYFRAME_DIR", "BaselineError", "Keyframe", "CameraBaseline",
-           "Baseline", "BaselineMatch", "match_baseline", "calibration_fingerprint", "create_baseline", "save_baseline", "load_baseline",
+           "Baseline", "BaselineMatch", "match_baseline", "next_epoch", "calibration_fingerprint", "create_baseline", "save_baseline", "load_baseline",
            "utc_from_ns", "BaselineConfig"]
 
 SCHEMA_VERSION = 1
@@ -320,18 +320,24 @@ def create_baseline(logs: Sequence[str | Path], model, options=None, config: Bas
             cb = _camera_baseline(log, camera, result, summary, model, options, config)
             if cb is None:
                 continue
-            old = baseline.cameras.get(camera)
-            if old is not None:
-                if old.fingerprint == cb.fingerprint:
-                    cb.epoch, cb.previous_epochs = old.epoch, list(old.previous_epochs)
-                else:
-                    cb.epoch = old.epoch + 1
-                    cb.previous_epochs = [*old.previous_epochs, {
-                        "epoch": old.epoch, "fingerprint": old.fingerprint, "source_log": old.source_log,
-                        "source_start_utc": old.source_start_utc, "created_utc": old.created_utc}]
-            baseline.cameras[camera] = cb
+            baseline.cameras[camera] = next_epoch(baseline.cameras.get(camera), cb)
             taken.add(camera)
     return baseline, summaries
+
+
+def next_epoch(old: CameraBaseline | None, new: CameraBaseline) -> CameraBaseline:
+    """``new`` numbered after the camera's ``old`` baseline: the same fingerprint keeps its epoch (a retake),
+    another one (the camera was recalibrated) is the next epoch, the old one listed in ``previous_epochs``."""
+    if old is None:
+        return new
+    if old.fingerprint == new.fingerprint:
+        new.epoch, new.previous_epochs = old.epoch, list(old.previous_epochs)
+    else:
+        new.epoch = old.epoch + 1
+        new.previous_epochs = [*old.previous_epochs, {
+            "epoch": old.epoch, "fingerprint": old.fingerprint, "source_log": old.source_log,
+            "source_start_utc": old.source_start_utc, "created_utc": old.created_utc}]
+    return new
 
 
 def _camera_baseline(log: Path, camera: str, result, summary: dict, model, options, config: BaselineConfig

@@ -351,7 +351,8 @@ def _episode_text(rows: Iterable[sqlite3.Row]) -> str:
 
 def history_frame(path: str | Path, since: str | None = None, until: str | None = None,
                   camera: str | None = None) -> pd.DataFrame:
-    """The history table: one row per camera and log, in time order per camera (:data:`HISTORY_COLUMNS`).
+    """The history table: one row per camera and log, in time order (log start, then camera;
+    :data:`HISTORY_COLUMNS`).
 
     ``since`` / ``until``: ISO 8601 bounds on the log's start time; ``camera``: one camera's rows.
     ``episodes`` lists the run's episodes as text. ``changed_after_utc`` dates a change between logs: on a run
@@ -373,7 +374,7 @@ def history_frame(path: str | Path, since: str | None = None, until: str | None 
             where.append("camera = ?")
             args.append(camera)
         sql = "SELECT * FROM runs" + (" WHERE " + " AND ".join(where) if where else "") + \
-            " ORDER BY camera, start_utc, log"
+            " ORDER BY start_utc, camera, log"
         runs = conn.execute(sql, args).fetchall()
         records = []
         previous: dict[str, sqlite3.Row] = {}

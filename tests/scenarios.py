@@ -38,3 +38,43 @@ amplitude = 0.8
 name = "cam1"
 site = { name = "intersection-b", yaw_deg = -20.0 }
 """
+
+
+#: Light at different times of day (reco.data.synthetic.Appearance keys): the baseline's morning, and others.
+LIGHT = {
+    "morning": {"sun_elevation_deg": 25.0, "sun_azimuth_deg": 100.0, "brightness": 0.95, "color_temperature_k": 5200.0},
+    "early": {"sun_elevation_deg": 8.0, "sun_azimuth_deg": 80.0, "brightness": 0.7, "color_temperature_k": 3800.0},
+    "noon": {"sun_elevation_deg": 50.0, "sun_azimuth_deg": 200.0, "brightness": 1.15, "color_temperature_k": 6200.0},
+    "afternoon": {"sun_elevation_deg": 20.0, "sun_azimuth_deg": 250.0, "brightness": 0.85,
+                  "color_temperature_k": 4500.0},
+    "wet": {"sun_elevation_deg": 45.0, "sun_azimuth_deg": 170.0, "brightness": 1.1, "wet": True},
+    "dusk": {"sun_elevation_deg": 5.0, "sun_azimuth_deg": 260.0, "brightness": 0.6, "color_temperature_k": 3200.0,
+             "dusk": True},
+}
+
+
+def camera_log(start_utc: str, seed: int, light: str = "morning", camera: str = "cam0",
+               site: str = '"intersection-b"', steps: dict[str, float] | None = None, duration_s: float = 20,
+               fps: float = 5) -> str:
+    """One camera's log (480x272) starting at ``start_utc`` with traffic ``seed`` under :data:`LIGHT` ``light``;
+    ``steps``: axis -> amplitude of a step present from the first frame (a change since an earlier log)."""
+    look = "\n".join(f"{k} = {str(v).lower() if isinstance(v, bool) else v}" for k, v in LIGHT[light].items())
+    perturbations = "".join(f"""
+[[camera.perturbation]]
+kind = "step"
+axis = "{axis}"
+start_s = 0.0
+amplitude = {amplitude}
+""" for axis, amplitude in (steps or {}).items())
+    return f"""
+duration_s = {duration_s:g}
+fps = {fps:g}
+seed = {seed}
+image_size = [480, 272]
+start_utc = "{start_utc}"
+[appearance]
+{look}
+[[camera]]
+name = "{camera}"
+site = {site}
+{perturbations}"""
