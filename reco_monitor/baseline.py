@@ -250,6 +250,7 @@ def match_baseline(reader, baseline: Baseline, target: tuple[int, int], estimato
             r = est.estimate(p.image, p.K, frame.T_nominal, None)
             if r.ok:
                 st["pairs"].append(r.offset - level - own)
+                st.setdefault("frames", set()).add(frame.index)
     for cam, st in state.items():
         m = out[cam]
         m.matched, m.tried = len(st["pairs"]), st["tried"]
@@ -263,9 +264,11 @@ def match_baseline(reader, baseline: Baseline, target: tuple[int, int], estimato
 
         pairs = np.stack(st["pairs"])
         m.hom_level = -finite_medians(pairs)
-        n = np.isfinite(pairs).sum(axis=0)
+        # 1-sigma of the median: the pairs' robust spread over the number of distinct frames (the pairs of one
+        # frame share its noise, so they are not independent)
+        n = min(len(st.get("frames", ())), len(pairs))
         spread = 1.4826 * finite_medians(np.abs(pairs + m.hom_level))
-        m.hom_level_sigma = np.where(n > 0, 1.2533 * spread / np.sqrt(np.maximum(n, 1)), np.nan)  # of a median
+        m.hom_level_sigma = 1.2533 * spread / np.sqrt(max(n, 1))
     return out
 
 
