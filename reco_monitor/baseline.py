@@ -13,6 +13,7 @@ nominal K, T and image size, rounded) - a :class:`CameraBaseline` holds
   baseline **epoch**: 1 for a camera's first baseline, one more each time the camera's nominal calibration
   changed (it was recalibrated; the earlier epochs are listed in ``previous_epochs``).
 
+Taking a baseline from a log (which replays it) is :func:`reco_monitor.baseline_create.create_baseline`.
 ``replay --baseline DIR`` measures each frame against it (:mod:`reco_monitor.monitor`): the homography's
 reference is the stored keyframe that matches the first frames best, RECO's offsets are taken relative to the
 baseline's model level, and the tracker's reference is the baseline itself, so a change between the two logs
@@ -40,11 +41,10 @@ import cv2
 import numpy as np
 
 from reco.geometry import AXES
-from reco_monitor.names import safe_file_name
 
 __all__ = ["SCHEMA_VERSION", "BASELINE_FILE", "KEYFRAME_DIR", "BaselineError", "Keyframe", "CameraBaseline",
-           "Baseline", "BaselineMatch", "match_baseline", "next_epoch", "calibration_fingerprint", "create_baseline", "save_baseline", "load_baseline",
-           "utc_from_ns", "BaselineConfig"]
+           "Baseline", "BaselineMatch", "match_baseline", "calibration_fingerprint", "save_baseline",
+           "load_baseline", "utc_from_ns"]
 
 SCHEMA_VERSION = 1
 BASELINE_FILE = "baseline.json"
@@ -174,7 +174,7 @@ class BaselineMatch:
         out.update({"matched_pairs": self.matched, "tried_pairs": self.tried})
         if self.hom_level is not None:
             def shown(values):
-                return dict(zip(_display_names(), [None if not math.isfinite(v) else float(v) for v in values]))
+                return dict(zip(display_names(), [None if not math.isfinite(v) else float(v) for v in values]))
 
             out["homography_level"] = shown(self.hom_level)
             out["homography_level_sigma"] = shown(self.hom_level_sigma)
@@ -272,160 +272,6 @@ def match_baseline(reader, baseline: Baseline, target: tuple[int, int], estimato
     return out
 
 
-@dataclass(frozen=True)
-class BaselineConfig:
-    keyframes: int = 3  # one per equal slice of the log
-    candidates_per_slice: int = 4  # frames tried per slice (decoded and described)
-    episode_margin_s: float = 1.0  # candidates keep this far from any episode
-    level_window_s: float = 1.0  # a keyframe's pose: the homography's median within this of it
-
-
-# ----------------------------------------------------------------------------- creating
-
-
-def create_baseline(logs: Sequence[str | Path], model, options=None, config: BaselineConfig | None = None,
-                    existing: Baseline | None = None, on_progress=None) -> tuple[Baseline, dict[str, dict]]:
-    """Baselines of every camera in ``logs``: each camera from the earliest log (by start time) it is in.
-
-    Each log is replayed once with the homography estimator against its first frame (RECO's offsets beside
-    it), which gives the levels, the episodes to keep the keyframes away from, and the detections that mask
-    moving objects; the chosen keyframes are then decoded again. ``existing``: a baseline to extend; a camera
-    whose fingerprint differs from its entry there gets the next epoch (the old one listed in
-    ``previous_epochs``), one with the same fingerprint keeps its epoch and is retaken.
-    Returns ``(baseline, summaries)``: the log path -> the in-log replay's summary dictionary.
-    """
-    import dataclasses
-
-    from reco_monitor.logs import open_log
-    from reco_monitor.monitor import MonitorOptions, monitor_log, summary_dict
-
-    config = config or BaselineConfig()
-    options = options or MonitorOptions()
-    options = dataclasses.replace(options, replay=dataclasses.replace(options.replay, estimator="homography"),
-                                  reference=None, baseline=None, maps_every=0)
-    opened = []
-    for log in map(Path, logs):
-        reader = open_log(log, options.replay.camera, options.replay.topic, options.replay.start_s,
-                          options.replay.end_s, ego_frame=options.ego_frame)
-        opened.append((reader.start_ns, str(log), log))
-    baseline = Baseline(dict(existing.cameras) if existing is not None else {})
-    taken: set[str] = set()
-    summaries = {}
-    for _, _, log in sorted(opened):
-        reader = open_log(log, options.replay.camera, options.replay.topic, options.replay.start_s,
-                          options.replay.end_s, ego_frame=options.ego_frame)
-        result = monitor_log(reader, model, options, on_progress=on_progress)
-        summary = summary_dict(result)
-        summaries[str(log)] = summary
-        for camera in result.cameras:
-            if camera in taken or result.current(camera) is None:
-                continue
-            cb = _camera_baseline(log, camera, result, summary, model, options, config)
-            if cb is None:
-                continue
-            baseline.cameras[camera] = next_epoch(baseline.cameras.get(camera), cb)
-            taken.add(camera)
-    return baseline, summaries
-
-
-def next_epoch(old: CameraBaseline | None, new: CameraBaseline) -> CameraBaseline:
-    """``new`` numbered after the camera's ``old`` baseline: the same fingerprint keeps its epoch (a retake),
-    another one (the camera was recalibrated) is the next epoch, the old one listed in ``previous_epochs``."""
-    if old is None:
-        return new
-    if old.fingerprint == new.fingerprint:
-        new.epoch, new.previous_epochs = old.epoch, list(old.previous_epochs)
-    else:
-        new.epoch = old.epoch + 1
-        new.previous_epochs = [*old.previous_epochs, {
-            "epoch": old.epoch, "fingerprint": old.fingerprint, "source_log": old.source_log,
-            "source_start_utc": old.source_start_utc, "created_utc": old.created_utc}]
-    return new
-
-
-def _camera_baseline(log: Path, camera: str, result, summary: dict, model, options, config: BaselineConfig
-                     ) -> CameraBaseline | None:
-    from reco_monitor.estimators import FusionConfig, HomographyConfig, HomographyEstimator
-    from reco_monitor.estimators.fused import finite_medians
-    from reco_monitor.estimators.masks import detection_boxes_2d
-    from reco_monitor.logs import open_log
-    from reco_monitor.pipeline import PipelineConfig, _prepare
-
-    seg = result.current(camera)
-    rows = [r for r in result.run.rows if r.camera == camera and r.status == "ok"
-            and r.t_s >= seg.start_s and r.model_near is not None]  # the camera's current calibration
-    if not rows:
-        return None
-    model_near = np.stack([r.model_near for r in rows])
-    model_far = np.stack([r.model_far for r in rows])
-    levels = {"near": finite_medians(model_near), "far": finite_medians(model_far),
-              "both": finite_medians(0.5 * (model_near + model_far))}
-    t = np.array([r.t_s for r in rows])
-    hom = np.stack([r.near if r.estimator_status == "ok" else np.full(6, np.nan) for r in rows])
-    hom_level = finite_medians(hom)
-    busy = [(e.start_s, math.inf if e.end_s is None else e.end_s) for e in seg.tracker.episodes]
-    calm = [i for i, r in enumerate(rows) if r.estimator_status == "ok" and not any(
-        a - config.episode_margin_s <= r.t_s <= b + config.episode_margin_s for a, b in busy)]
-    if not calm:
-        calm = [i for i, r in enumerate(rows) if r.estimator_status == "ok"]
-    if not calm:  # the homography never measured this camera: no scene to keep
-        return None
-    # candidates: per equal time slice of the calm frames, a few evenly spaced ones
-    t0, t1 = t[calm[0]], t[calm[-1]]
-    edges = np.linspace(t0, t1 + 1e-9, config.keyframes + 1)
-    slices = []
-    for k in range(config.keyframes):
-        members = [i for i in calm if edges[k] <= t[i] < edges[k + 1]]
-        if members:
-            pick = np.unique(np.linspace(0, len(members) - 1, config.candidates_per_slice).round().astype(int))
-            slices.append([members[j] for j in pick])
-    wanted = {rows[i].frame: i for s in slices for i in s}
-    hcfg = options.replay.homography or HomographyConfig()
-    fcfg = options.replay.fusion or FusionConfig()
-    target = tuple(model.cfg.image_size)
-    images: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]] = {}
-    reader = open_log(log, camera, None, options.replay.start_s, options.replay.end_s, ego_frame=options.ego_frame)
-    for frame in reader.iter_frames():
-        if frame.camera != camera or frame.index not in wanted:
-            continue
-        p = _prepare(frame, target, frozenset(), PipelineConfig.reduced_decode_slack)
-        if p.status != "ok":
-            continue
-        row = rows[wanted[frame.index]]
-        size = (p.image.shape[1], p.image.shape[0])
-        boxes = detection_boxes_2d(row.detections, p.K, frame.T_nominal, size, fcfg.max_mask_fraction,
-                                   hcfg.box_padding_px, hcfg.box_padding_frac)
-        est = HomographyEstimator(hcfg)
-        try:
-            est.set_reference(p.image, p.K, frame.T_nominal, boxes)
-        except ValueError:  # too little static texture
-            continue
-        images[frame.index] = (p.image, p.K.copy(), frame.T_nominal.copy(), boxes, est.reference_features)
-    keyframes = []
-    safe = safe_file_name(camera)
-    for members in slices:
-        scored = [(images[rows[i].frame][4], -i, i) for i in members if rows[i].frame in images]
-        if not scored:
-            continue
-        _, _, i = max(scored)
-        image, K, T, boxes, features = images[rows[i].frame]
-        near_t = np.abs(t - t[i]) <= config.level_window_s
-        pose = finite_medians(hom[near_t])
-        level = np.where(np.isfinite(hom_level - pose), hom_level - pose, 0.0)
-        keyframes.append(Keyframe(f"{KEYFRAME_DIR}/{safe}-{len(keyframes)}.png", float(t[i]), K, T, boxes,
-                                  int(features), level, image))
-    if not keyframes:
-        return None
-    start_utc, end_utc = summary.get("start_utc"), summary.get("end_utc")
-    now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    return CameraBaseline(
-        camera=camera, fingerprint=calibration_fingerprint(seg.K, seg.T_nominal, seg.image_size), K=seg.K.copy(),
-        T_nominal=seg.T_nominal.copy(), image_size=tuple(int(s) for s in seg.image_size), source_log=str(log),
-        source_start_utc=start_utc, source_end_utc=end_utc, created_utc=now, source_verdict=result.verdict(camera),
-        model_level={r: {a: float(levels[r][k]) for k, a in enumerate(AXES)} for r in _REGIONS},
-        keyframes=keyframes)
-
-
 # ----------------------------------------------------------------------------- files
 
 
@@ -446,7 +292,7 @@ def save_baseline(baseline: Baseline, folder: str | Path) -> Path:
             atomic_write(folder / kf.file, lambda p, b=buf: p.write_bytes(b.tobytes()))
             frames.append({"file": kf.file, "t_s": kf.t_s, "K": kf.K.tolist(), "T": kf.T.tolist(),
                            "boxes_2d": np.asarray(kf.boxes_2d, np.float64).reshape(-1, 4).tolist(),
-                           "features": kf.features, "homography_level": dict(zip(_display_names(), kf.level.tolist()))})
+                           "features": kf.features, "homography_level": dict(zip(display_names(), kf.level.tolist()))})
         cameras[camera] = {
             "camera": camera, "fingerprint": cb.fingerprint, "epoch": cb.epoch, "previous_epochs": cb.previous_epochs,
             "K": cb.K.tolist(), "T_nominal": cb.T_nominal.tolist(), "image_size": list(cb.image_size),
@@ -459,7 +305,7 @@ def save_baseline(baseline: Baseline, folder: str | Path) -> Path:
     return folder
 
 
-def _display_names() -> list[str]:
+def display_names() -> list[str]:
     from reco.geometry import AXIS_UNITS
 
     return [f"{a}_{AXIS_UNITS[a]}" for a in AXES]
@@ -546,7 +392,7 @@ def load_baseline(folder: str | Path) -> Baseline:
                                        _matrix(f"{kwhere}: T", f.get("T"), (4, 4)), boxes,
                                        int(_number(f"{kwhere}: features", f.get("features"))),
                                        np.array([_number(f"{kwhere}: homography_level.{n}", hl.get(n))
-                                                 for n in _display_names()]),
+                                                 for n in display_names()]),
                                        cv2.cvtColor(image, cv2.COLOR_BGR2RGB)))
             cameras[camera] = CameraBaseline(
                 camera=str(camera), fingerprint=fingerprint, K=K, T_nominal=T, image_size=(size[0], size[1]),

@@ -816,8 +816,8 @@ def baseline_create(logs, out, checkpoint, camera, registry_path, threads, devic
     start time)."""
     from reco.device import DeviceError, resolve_device
     from reco.model.checkpoint import CheckpointError
-    from reco_monitor.baseline import (BASELINE_FILE, BaselineError, create_baseline, load_baseline,
-                                       save_baseline)
+    from reco_monitor.baseline import BASELINE_FILE, BaselineError, load_baseline, save_baseline
+    from reco_monitor.baseline_create import create_baseline
     from reco_monitor.logs import LogError
     from reco_monitor.registry import RegistryError, record_baseline
     from reco_monitor.replay import load_replay_model

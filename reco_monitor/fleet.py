@@ -288,7 +288,8 @@ def run_job(model, job: FleetJob, options: MonitorOptions, rerun: bool = True,
 def _make_baseline(model, job: FleetJob, options: MonitorOptions):
     """Take ``job.camera``'s baseline from ``job.log`` into ``job.make_baseline``; its epoch is the
     registry's when there is one (a calibration it knows keeps its epoch), else the planned one."""
-    from reco_monitor.baseline import BaselineError, create_baseline, save_baseline
+    from reco_monitor.baseline import BaselineError, save_baseline
+    from reco_monitor.baseline_create import create_baseline
 
     baseline, _ = create_baseline([job.log], model, options)
     cb = baseline.cameras.get(job.camera)

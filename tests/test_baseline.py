@@ -16,7 +16,8 @@ from click.testing import CliRunner
 
 from reco.geometry import AXES
 from reco_monitor.baseline import (BASELINE_FILE, Baseline, BaselineError, CameraBaseline, Keyframe,
-                                   calibration_fingerprint, create_baseline, load_baseline, next_epoch, save_baseline)
+                                   calibration_fingerprint, load_baseline, save_baseline)
+from reco_monitor.baseline_create import create_baseline, next_epoch
 from reco_monitor.cli import main
 from reco_monitor.monitor import MonitorOptions, monitor_log, summary_dict
 from reco_monitor.logs import open_log
