@@ -25,7 +25,13 @@ single-log replay's. ``fleet_summary.parquet`` and ``fleet_summary.csv`` hold th
 :data:`TABLE_COLUMNS`), written atomically once every job has finished.
 
 Results are the single-log replay's exactly: a worker runs the same code on the same frames in the same
-batches (bit-identical floats when the in-process replay uses as many torch threads as the workers).
+batches (bit-identical floats when the in-process replay uses as many torch threads as the workers); a log
+measured against a baseline equals ``replay --baseline`` of it.
+
+History across logs (:func:`plan_history`): per camera the logs run in log start order against a baseline,
+``--baseline`` or, by default, the camera's earliest log (taken in a first phase, see :func:`plan_history`);
+every job appends its rows to the registry (:mod:`reco_monitor.registry`, default ``out_dir/registry.sqlite``)
+in its worker, and ``history.csv`` / ``history.parquet`` are exported from it at the end.
 """
 
 from __future__ import annotations
@@ -264,19 +270,25 @@ def run_job(model, job: FleetJob, options: MonitorOptions, rerun: bool = True,
         return JobResult(job, [_error_row(job, job.error, 0.0)], job.error, 0.0)
     rrd = job.out_dir / RECORDING_FILE if rerun else None
     try:
-        job_options = _job_options(options, job)
-        if job.make_baseline is not None:
-            job_options = dataclasses.replace(job_options, baseline=_make_baseline(model, job, job_options))
-        elif job.baseline is not None:
-            from reco_monitor.baseline import load_baseline
+        from reco_monitor.baseline import BASELINE_FILE, Baseline, BaselineError, load_baseline
 
-            job_options = dataclasses.replace(job_options, baseline=load_baseline(job.baseline))
+        job_options = _job_options(options, job)
+        epoch, note = None, None
+        if job.make_baseline is not None:  # the baseline's own log: replayed as a single replay is
+            try:
+                epoch = _make_baseline(model, job, job_options)
+            except BaselineError as exc:
+                note = f"no baseline could be taken: {exc}"
+        elif job.baseline is not None:  # a baseline that could not be taken: every camera falls back, saying so
+            found = (job.baseline / BASELINE_FILE).exists()
+            job_options = dataclasses.replace(job_options, baseline=load_baseline(job.baseline) if found else Baseline())
         sink = RerunSink("rrd", path=rrd) if rrd is not None else None
         summary = replay_to_dir(job.log, job.out_dir, model, job_options, sink, job.recording_id, on_progress)
         if job.registry is not None:
             from reco_monitor.registry import record_summary
 
-            record_summary(job.registry, summary, job.name, str(job.log), str(job.out_dir))
+            record_summary(job.registry, summary, job.name, str(job.log), str(job.out_dir), baseline_log_epoch=epoch,
+                           note=note)
         seconds = time.perf_counter() - start
         return JobResult(job, _rows(job, summary, seconds, rrd), None, seconds)
     except Exception as exc:  # one bad log must not stop the fleet
@@ -285,8 +297,8 @@ def run_job(model, job: FleetJob, options: MonitorOptions, rerun: bool = True,
         return JobResult(job, [_error_row(job, error, seconds)], error, seconds)
 
 
-def _make_baseline(model, job: FleetJob, options: MonitorOptions):
-    """Take ``job.camera``'s baseline from ``job.log`` into ``job.make_baseline``; its epoch is the
+def _make_baseline(model, job: FleetJob, options: MonitorOptions) -> int:
+    """Take ``job.camera``'s baseline from ``job.log`` into ``job.make_baseline``; returns its epoch: the
     registry's when there is one (a calibration it knows keeps its epoch), else the planned one."""
     from reco_monitor.baseline import BaselineError, save_baseline
     from reco_monitor.baseline_create import create_baseline
@@ -303,7 +315,7 @@ def _make_baseline(model, job: FleetJob, options: MonitorOptions):
         cb.epoch = record_baseline(job.registry, cb.camera, cb.fingerprint, str(job.log), cb.source_start_utc,
                                    cb.source_end_utc, str(job.make_baseline))
     save_baseline(baseline, job.make_baseline)
-    return baseline
+    return cb.epoch
 
 
 def plan_history(jobs: Sequence[FleetJob], out_dir: Path, baseline: Path | None = None,
@@ -311,7 +323,8 @@ def plan_history(jobs: Sequence[FleetJob], out_dir: Path, baseline: Path | None 
     """The jobs as phases for a history across logs: with ``baseline`` one phase, every job measured against
     it; without, per camera (frame id) in log start order, the camera's earliest log - and the first log after
     each change of its calibration fingerprint (a recalibration: a new baseline epoch) - takes the baseline
-    (phase 1, into ``out_dir/baselines/<camera>-e<epoch>``) and is measured against it, and the camera's other
+    (phase 1, into ``out_dir/baselines/<camera>-e<epoch>``) and is replayed as a single replay is (against its
+    own first window: its registry row has ``reference_source`` "baseline-log"), and the camera's other
     logs are measured against the latest baseline before them (phase 2). Jobs of a whole log (no camera) or
     that failed to plan are phase 1, as they are. Every job appends to ``registry``."""
     from reco_monitor.logs import open_log

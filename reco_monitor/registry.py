@@ -27,8 +27,9 @@ created_utc           when it was recorded
 camera, fingerprint   as above; ``log`` the log's name, ``log_path`` its path
 start_utc, end_utc    the log's first and last message times (ISO 8601, UTC)
 verdict               healthy | jitter | drift | miscalibrated | unknown
-reference_source      ``baseline`` (measured against ``baseline_epoch``) or ``in-log`` (the log's own first
-                      window; ``fallback_reason`` says why when a baseline was asked for)
+reference_source      ``baseline`` (measured against ``baseline_epoch``), ``baseline-log`` (the log that
+                      epoch was taken from, measured against its own first window) or ``in-log`` (the log's
+                      own first window; ``fallback_reason`` says why when a baseline was asked for)
 <axis>, <axis>_sigma  per axis (``roll_deg`` ... ``tz_m``) the persistent level against the reference and its
                       1-sigma (0 where no persistent episode is open at the log's end)
 onset_s               the earliest persistent onset (seconds from the log start), NULL without one
@@ -385,7 +386,7 @@ def history_frame(path: str | Path, since: str | None = None, until: str | None 
             starts_with_log = any(e["kind"] == "persistent" and e["start_s"] is not None
                                   and e["start_s"] <= _FROM_START_S for e in eps)
             if (prev is not None and starts_with_log and r["reference_source"] == "baseline"
-                    and prev["baseline_epoch"] == r["baseline_epoch"]):
+                    and prev["baseline_epoch"] == r["baseline_epoch"] and prev["reference_source"] != "in-log"):
                 changed = prev["end_utc"]
             previous[r["camera"]] = r
             rec = {c: r[c] for c in HISTORY_COLUMNS if c in r.keys()}
@@ -462,12 +463,19 @@ def runs_from_summary(summary: Mapping[str, Any], log: str, log_path: str, out_d
 
 
 def record_summary(path: str | Path, summary: Mapping[str, Any], log: str, log_path: str,
-                   out_dir: str | None = None) -> list[int]:
+                   out_dir: str | None = None, baseline_log_epoch: int | None = None,
+                   note: str | None = None) -> list[int]:
     """Append one replay's rows (:func:`runs_from_summary`); a camera that fell back because its calibration
     changed (it was recalibrated) gets its new baseline epoch recorded first (without a baseline folder) and
-    its run carries that epoch. Returns the run ids."""
+    its run carries that epoch. ``baseline_log_epoch``: the log is the source of that baseline epoch (its rows
+    get ``reference_source`` "baseline-log"); ``note``: a fallback reason for rows without one (e.g. why no
+    baseline could be taken). Returns the run ids."""
     runs = runs_from_summary(summary, log, log_path, out_dir)
     for run in runs:
+        if baseline_log_epoch is not None and run.reference_source == "in-log":
+            run.reference_source, run.baseline_epoch = "baseline-log", baseline_log_epoch
+        if note is not None and run.fallback_reason is None:
+            run.fallback_reason = note
         if run.reference_source != "baseline" and run.fallback_reason and \
                 run.fallback_reason.startswith("recalibrated") and run.fingerprint:
             run.baseline_epoch = record_baseline(path, run.camera, run.fingerprint, log_path, run.start_utc,

@@ -67,7 +67,8 @@ def test_fleet_writes_the_history_with_the_change_on_the_right_camera_and_log(fl
     assert history["start_utc"].is_monotonic_increasing
     print("\n" + history[["camera", "log", "start_utc", "verdict", "yaw_deg", "yaw_deg_sigma", "tz_m",
                           "tz_m_sigma", "changed_after_utc"]].to_string())
-    assert (history["reference_source"] == "baseline").all()
+    # each camera's earliest log is its baseline (replayed as a single replay is), the others against it
+    assert history["reference_source"].tolist() == ["baseline-log", "baseline-log", "baseline", "baseline", "baseline"]
     assert history["baseline_epoch"].tolist() == [1, 1, 1, 1, 1]
     changed = history[history["verdict"] == "drift"]
     assert changed["log"].tolist() == ["c"] and changed["camera"].tolist() == ["north"]
