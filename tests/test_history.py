@@ -96,3 +96,16 @@ def test_fleet_writes_the_history_with_the_change_on_the_right_camera_and_log(fl
                                     "--camera", "north"])
     assert res.exit_code == 0, res.output
     assert "changed after" in res.output and res.output.count("north") == 2
+
+
+def test_a_recalibrated_camera_starts_a_new_baseline_epoch_in_the_plan(tmp_path):
+    short = {"n1": ("2026-12-14T09:00:00Z", '"intersection-b"'), "n2": ("2026-12-15T09:00:00Z", '"intersection-b"'),
+             "n3": ("2026-12-16T09:00:00Z", '{ name = "intersection-b", height_m = 6.5 }'),  # recalibrated
+             "n4": ("2026-12-17T09:00:00Z", '{ name = "intersection-b", height_m = 6.5 }')}
+    for name, (start, site) in short.items():
+        text = camera_log(start, 3, camera="north", site=site, duration_s=0.4)
+        simulate(parse_scenario(text, f"{name}.toml"), tmp_path / f"{name}.mcap")
+    jobs = plan_jobs(sorted(tmp_path.glob("*.mcap")), tmp_path / "out")
+    first, rest = plan_history(jobs, tmp_path / "out")
+    assert sorted((j.name, j.epoch) for j in first) == [("n1", 1), ("n3", 2)]
+    assert {j.name: j.baseline.name for j in rest} == {"n2": "north-e1", "n4": "north-e2"}
