@@ -508,6 +508,11 @@ def replay(logs, checkpoint, camera, topic, start_s, end_s, out, overwrite, resu
                         "first frame, not from the calibration")
     if reference_path and baseline_dir:
         raise UserError("give --reference or --baseline, not both")
+    if baseline_dir and estimator == "reco":
+        click.echo("warning: --baseline with --estimator reco compares the model's levels across logs, which "
+                   "carry its bias under each log's light and weather (on simulated logs up to 0.6 deg of pitch "
+                   "and 0.85 m of height on a healthy camera); the fused default ties the logs by the scenery",
+                   err=True)
     try:
         plans = plan_runs(paths, Path(out) if out is not None else None, resume=resume, overwrite=overwrite)
         reference = reference_from_summary(Path(reference_path)) if reference_path else None
