@@ -174,8 +174,9 @@ class Appearance:
     """Light and weather of a render (a scenario's ``[appearance]``). The default renders exactly today's images.
 
     Attributes:
-        sun_elevation_deg: sun above the horizon, 0-90 deg.  sun_azimuth_deg: counter-clockwise from the camera's
-            heading (ego x) seen from above: 0 the sun faces the camera, 180 it is behind it. Either one set: the
+        sun_elevation_deg: sun above the horizon, 0-90 deg.  sun_azimuth_deg: counter-clockwise from the site's ego
+            x seen from above (the camera's heading when the site's ``yaw_deg`` is 0, else the road axis): 0 the sun
+            faces such a camera, 180 it is behind it, 90 on its left. Either one set: the
             faces are shaded by that sun (the other angle from the site) and buildings, poles and traffic cast
             shadows on the ground (their boxes projected along the sun onto z = 0; the ambient light stays).
             Both None: the site's sun shades the faces and nothing casts a shadow (today's images).
@@ -847,10 +848,11 @@ class SyntheticWorld:
             self._wet_ground(img, cam, rays, objects, time_s, cuboids)
         light = _DUSK_LIGHT if a.dusk else 1.0
         if a.dusk:
-            img[rays.sky] = self._dusk_sky(rays)[rays.sky] / light  # the gain below brings it to the dusk colour
+            img[rays.sky] = self._dusk_sky(rays) / light  # the gain below brings it to the dusk colour
             self._headlight_beams(img, cam, objects)
         self._draw_cuboids(img, id_buffer, cam, objects, time_s, cuboids)
-        img *= (a.brightness * light) * a.white_balance()
+        gain = (a.brightness * light) * a.white_balance()
+        cv2.multiply(img, (float(gain[0]), float(gain[1]), float(gain[2]), 0.0), dst=img)
         if a.dusk:
             self._draw_lamps(img, id_buffer, cam, objects)
         noise = self._noise_at(time_s)
@@ -894,31 +896,44 @@ class SyntheticWorld:
         H = cam.K @ np.stack([cam.R[:, 0], cam.R[:, 1], cam.t], axis=1) @ tex.ground_from_texture()
         road = cv2.warpPerspective(tex.road, H, (width, height), flags=cv2.INTER_LINEAR,
                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32) / 255.0
-        wetness = 0.35 + 0.65 * road  # asphalt holds a film of water; sidewalks and verges less
-        ground = ~rays.sky
-        grey = img.mean(axis=-1, keepdims=True)
-        wet = grey + (img - grey) * np.float32(1.35)
-        wet *= (1.0 - 0.45 * wetness)[..., None]
-        # The mirrored world: sky along the reflected ray (same gradient and haze as the sky), then the cuboids.
+        wetness = (0.35 + 0.65 * road) * (~rays.sky)  # asphalt holds a film of water; sidewalks, verges less
+        # The mirrored world: sky along the reflected ray (same gradient and haze as the sky), then the cuboids; at
+        # half the size from 960 pixels wide (it is smeared anyway), then scaled up.
+        scale = 2 if width >= 960 else 1
+        K_m = cam.K.copy()
+        K_m[:2] /= scale
+        size_m = (width // scale, height // scale)
+        rays_m = rays if scale == 1 else _RayGeometry(_Camera(K_m, cam.T), size_m)
         haze = np.array([178, 186, 196], np.float32) * self.site.brightness
         zenith = np.array([95, 140, 205], np.float32) * self.site.brightness
-        elevation = np.clip(-rays.dz / rays.ray_norm * 4.0, 0, 1)[..., None]
+        elevation = np.clip(-rays_m.dz / rays_m.ray_norm * 4.0, 0, 1)[..., None]
         mirror = haze + (zenith - haze) * elevation
         flip = np.diag([1.0, 1.0, -1.0])
         T_mirror = cam.T.copy()
         T_mirror[:3, :3] = cam.R @ flip  # X_cam = R (M X) + t: the image of the mirrored world
-        self._draw_cuboids(mirror, np.zeros((height, width), np.int32), _Camera(cam.K, T_mirror), objects, time_s,
-                           cuboids)
-        mirror += rays.fog[..., None] * (haze - mirror)
-        mirror = cv2.blur(mirror, (3, max(3, height // 30)))
-        cos_i = np.clip(-rays.dz / rays.length, 0.0, 1.0)
-        fresnel = _WATER_F0 + (1.0 - _WATER_F0) * (1.0 - cos_i) ** 5
-        k = (fresnel * wetness)[..., None]
-        out = wet + k * (mirror - wet)
-        img[ground] = out[ground]
+        self._draw_cuboids(mirror, np.zeros((size_m[1], size_m[0]), np.int32), _Camera(K_m, T_mirror), objects,
+                           time_s, cuboids)
+        mirror += rays_m.fog[..., None] * (haze - mirror)
+        mirror = cv2.blur(mirror, (3, max(3, size_m[1] // 30)))
+        if scale != 1:
+            mirror = cv2.resize(mirror, (width, height), interpolation=cv2.INTER_LINEAR)
+        t = 1.0 - np.clip(-rays.dz / rays.length, 0.0, 1.0)
+        fresnel = t * t
+        fresnel *= fresnel
+        fresnel *= t
+        k = (_WATER_F0 + (1.0 - _WATER_F0) * fresnel) * wetness  # reflectance (0 on the sky: nothing changes)
+        # wet = (grey + (img - grey) * sat) * dark, sat = 1 + 0.35 w, dark = 1 - 0.45 w (darker, more saturated);
+        # out = wet (1 - k) + k mirror, as per-pixel gains on img, an offset and the mirror.
+        grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+        sat = 1.0 + 0.35 * wetness
+        keep = (1.0 - 0.45 * wetness) * (1.0 - k)
+        img *= (sat * keep)[..., None]
+        img += ((1.0 - sat) * keep * grey)[..., None]
+        img += mirror * k[..., None]
 
     def _dusk_sky(self, rays: "_RayGeometry") -> np.ndarray:
-        elevation = np.clip(rays.dz / rays.ray_norm * 4.0, 0, 1)[..., None]
+        """(n, 3) dusk colours of the sky pixels (in ``rays.sky`` order)."""
+        elevation = np.clip(rays.dz[rays.sky] / rays.ray_norm * 4.0, 0, 1)[:, None]
         return _DUSK_SKY_HORIZON + (_DUSK_SKY_ZENITH - _DUSK_SKY_HORIZON) * elevation
 
     def _vehicle_lamps(self, objects):
