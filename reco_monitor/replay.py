@@ -167,6 +167,7 @@ def replay_frames(
     precomputed: dict[tuple[str, int], FrameResult] | None = None,
     rows: list[FrameResult] | None = None,
     reference_s: float | None = None,
+    baseline=None,
 ) -> LogRun:
     """Run the model over every frame of an open log, in log-time order.
 
@@ -176,6 +177,9 @@ def replay_frames(
     ``rows`` (appended to as the run goes) lets a caller save partial results if the run is interrupted.
     ``reference_s``: the tracker's reference window, over which the fused estimator measures RECO's reference
     level and noise (None: :func:`reco_monitor.tracking.reference_seconds` of the log's duration).
+    ``baseline``: camera -> :class:`reco_monitor.baseline.BaselineMatch` (:func:`~reco_monitor.baseline.match_baseline`);
+    a camera whose match applies to its calibration is measured against its baseline (the estimators' levels
+    fixed at the baseline's; see :class:`~reco_monitor.estimators.FusedEstimator`), the others as usual.
     """
     precomputed = precomputed or {}
     classical = options.estimator != "reco"
@@ -246,7 +250,8 @@ def replay_frames(
                         if state is None or not state.matches(f.K, f.T_nominal):
                             state = states[f.camera] = FusedEstimator(
                                 f.K, f.T_nominal, reference_s, options.homography, options.fusion,
-                                homography_only=options.estimator == "homography")
+                                homography_only=options.estimator == "homography",
+                                **_stored_reference(baseline, f))
                         near, far, est_status = state.step(f.t_s, p.image, p.K, f.T_nominal, off[0], off[-1], det)
                         estimator_seconds += time.perf_counter() - t0
                         result = FrameResult(f.camera, f.index, f.t_s, "ok", near, far, bnd, det, truth, est_status,
@@ -265,6 +270,16 @@ def replay_frames(
                   reader.has_ground_truth, time.perf_counter() - start,
                   model_frames / model_seconds if model_seconds else float("nan"), options.estimator,
                   estimator_seconds, options.sample_hz, reader.start_ns, reader.end_ns)
+
+
+def _stored_reference(baseline, frame: LogFrame) -> dict:
+    """FusedEstimator's baseline levels for ``frame``'s camera and calibration (none without a baseline match
+    that applies: :func:`reco_monitor.baseline.match_baseline`)."""
+    match = None if baseline is None else baseline.get(frame.camera)
+    cb = None if match is None else match.applies(frame.K, frame.T_nominal, frame.image_size)
+    if cb is None:
+        return {}
+    return {"hom_level": match.hom_level, "reco_level": cb.model_level_array()}
 
 
 def load_replay_model(checkpoint: Path | None = None, variant: str | None = None,

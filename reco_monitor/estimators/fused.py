@@ -161,10 +161,18 @@ class FusedEstimator:
     state belongs to (a caller starts a new estimator when they change). ``reference_s``: the window (seconds
     from this calibration's first frame) over which RECO's and the homography's levels are taken. With
     ``homography_only`` the frame's offset is the homography's alone (``near == far``).
+
+    A baseline (an earlier log's reference): ``hom_level`` (6,) what this log's homography (against its own
+    first usable frame) reads at the baseline's level pose (:func:`reco_monitor.baseline.match_baseline`
+    measures it by matching frames of the log to the baseline's keyframes) and ``reco_level`` (12,) RECO's near
+    and far level in the baseline's log. Both levels are then fixed, so every offset is measured from the
+    baseline and a change between the two logs is there from the first frame; the noise and the spreads are
+    still measured over this log's reference window.
     """
 
     def __init__(self, K: np.ndarray, T: np.ndarray, reference_s: float, homography: HomographyConfig | None = None,
-                 config: FusionConfig | None = None, homography_only: bool = False):
+                 config: FusionConfig | None = None, homography_only: bool = False,
+                 hom_level: np.ndarray | None = None, reco_level: np.ndarray | None = None):
         self.config = config or FusionConfig()
         self.homography_only = homography_only
         self.homography = HomographyEstimator(homography or HomographyConfig())
@@ -173,6 +181,8 @@ class FusedEstimator:
         cfg = self.config
         self.reco = _ReferenceStats(12, reference_s, cfg.min_noise_samples)
         self.hom = _ReferenceStats(6, reference_s, cfg.min_noise_samples)
+        self._reco_level = None if reco_level is None else np.asarray(reco_level, np.float64).reshape(12)
+        self._hom_level = None if hom_level is None else np.asarray(hom_level, np.float64).reshape(6)
         self.disagreement: deque = deque(maxlen=cfg.disagreement_frames)  # (t_s, (12,) RECO - homography, relative)
         self.first_t: float | None = None  # this calibration's first frame
         self.last_informed_t = np.full(12, np.nan)  # when the homography last measured each channel
@@ -200,7 +210,8 @@ class FusedEstimator:
                 pass
         est = self.homography.estimate(image, K, T, boxes)
         if self.homography_only:
-            return est.offset.copy(), est.offset.copy(), est.status
+            offset = est.offset.copy() if self._hom_level is None else est.offset - self._hom_level
+            return offset, offset.copy(), est.status
         near, far = self.combine(t_s, reco_near, reco_far, est.offset, est.sigma if est.ok else None)
         return near, far, est.status
 
@@ -217,8 +228,10 @@ class FusedEstimator:
             self.hom.push(t, hom_offset)
         else:
             hom_offset, hom_sigma_reported = np.full(6, np.nan), np.full(6, np.inf)
-        reco_rel = reco - self.reco.level
-        hom_rel = np.tile(np.asarray(hom_offset, np.float64) - self.hom.level, 2)
+        reco_level = self.reco.level if self._reco_level is None else self._reco_level
+        hom_level = self.hom.level if self._hom_level is None else self._hom_level
+        reco_rel = reco - reco_level
+        hom_rel = np.tile(np.asarray(hom_offset, np.float64) - hom_level, 2)
         hom_sigma = np.tile(np.asarray(cfg.homography_sigma_scale) * np.asarray(hom_sigma_reported, np.float64), 2)
         reco_sigma = self.reco.sigma
         informed = np.isfinite(hom_rel) & np.isfinite(hom_sigma)
