@@ -478,7 +478,7 @@ def summary_dict(result: MonitorResult) -> dict:
         cameras[name] = entry
     return {
         "log": str(result.log),
-        "start_utc": utc_from_ns(run.start_ns),  # the log's wall clock (write_outputs writes the same)
+        "start_utc": utc_from_ns(run.start_ns),  # the log's wall clock
         "end_utc": utc_from_ns(run.end_ns),
         "duration_s": run.duration_s,
         "seconds": run.seconds,

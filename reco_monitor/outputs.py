@@ -240,16 +240,6 @@ def _write_corrected_mcap(path: Path, camera: str, K: np.ndarray, size: tuple[in
         writer.write_transform(t_ns, camera)
 
 
-def _utc(t_ns: int | None) -> str | None:
-    """ISO 8601 UTC of a log time (ns since the epoch), to the microsecond: ``2026-12-14T07:30:00Z``."""
-    import datetime
-
-    if t_ns is None:
-        return None
-    when = datetime.datetime(1970, 1, 1, tzinfo=datetime.timezone.utc) + datetime.timedelta(microseconds=t_ns // 1000)
-    return when.isoformat().replace("+00:00", "Z")
-
-
 def write_outputs(result: MonitorResult, out_dir: Path) -> dict:
     """Write every result file of ``result`` into ``out_dir``; returns the summary dictionary."""
     out_dir = Path(out_dir)
@@ -281,7 +271,6 @@ def write_outputs(result: MonitorResult, out_dir: Path) -> dict:
         corrected[camera] = {"json": str(json_path.relative_to(out_dir)), "mcap": str(mcap_path.relative_to(out_dir))}
     summary["corrected_calibrations"] = corrected
     summary["alerts"] = len(alerts)
-    summary["start_utc"], summary["end_utc"] = (_utc(run.start_ns), _utc(run.end_ns))  # the log's wall clock
     atomic_write(out_dir / SUMMARY_FILE, _text(json.dumps(summary, indent=2)))
     return summary
 
