@@ -11,7 +11,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -186,6 +186,47 @@ class AbsoluteErrorConfig:
     frame_spacing_s: float = 3.0
 
 
+def _held_out_cameras(config: AbsoluteErrorConfig, size: tuple[int, int]) -> Iterator[tuple]:
+    """The card's held-out cameras in order: (domain, world, truth (6,) deg / m, frames), frames rendered at the
+    drawn offset; one seeded draw, so the error and the appearance of a card come from the same images."""
+    from reco.data.synthetic import SITES, SyntheticWorld, random_site
+
+    rng = np.random.default_rng(config.seed)
+    sigma = np.asarray(config.offset_sigma, np.float64)
+    bundled = list(SITES.values())
+    for domain in ("training_sites", "other_sites"):
+        for i in range(config.cameras):
+            site = bundled[i % len(bundled)] if domain == "training_sites" else random_site(rng, f"held-out-{i}")
+            world = SyntheticWorld(site, image_size=size, seed=int(rng.integers(10_000, 1_000_000)))
+            truth = rng.normal(0.0, 1.0, 6) * sigma
+            offset = np.r_[np.radians(truth[:3]), truth[3:]]
+            frames = [world.render(config.frame_spacing_s * j + float(rng.uniform(0.0, 1.0)), offset)
+                      for j in range(config.frames_per_camera)]
+            yield domain, world, truth, frames
+
+
+def _appearance_ranges(appearances: list) -> dict[str, list[float]]:
+    """``{"luma": [lo, hi], ...}`` over cameras' :class:`reco.model.card.ImageAppearance`."""
+    from reco.model.card import ImageAppearance
+
+    return {n: [min(getattr(a, n) for a in appearances), max(getattr(a, n) for a in appearances)]
+            for n in ImageAppearance.NAMES}
+
+
+def measure_card_appearance(config: AbsoluteErrorConfig, image_size: tuple[int, int],
+                            progress: Callable[[int, int], None] | None = None) -> dict[str, dict]:
+    """Per card domain, the range of image appearance its held-out cameras spanned (what
+    :func:`measure_absolute_error` records as each domain's ``appearance``), from the renders alone."""
+    from reco.model.card import ImageAppearance
+
+    found: dict[str, list] = {}
+    for done, (domain, _, _, frames) in enumerate(_held_out_cameras(config, tuple(image_size)), start=1):
+        found.setdefault(domain, []).append(ImageAppearance.of(np.stack([f.image for f in frames])))
+        if progress is not None:
+            progress(done, 2 * config.cameras)
+    return {domain: _appearance_ranges(appearances) for domain, appearances in found.items()}
+
+
 def measure_absolute_error(model: RECO, config: AbsoluteErrorConfig = AbsoluteErrorConfig(),
                            progress: Callable[[int, int], None] | None = None) -> dict:
     """The model's log-level absolute offset error per axis on held-out cameras (a card's ``domains``).
@@ -194,52 +235,50 @@ def measure_absolute_error(model: RECO, config: AbsoluteErrorConfig = AbsoluteEr
     nominal pose by a drawn offset; the model is handed the nominal extrinsic for every frame, as a monitor
     hands it a camera's calibration. The camera's reading is the median over its frames of the mean of the
     near and far offsets; its error is reading - truth. Per domain and axis: ``bias`` (median error over
-    cameras) and ``sigma`` (RMS of error - bias), degrees / metres.
+    cameras) and ``sigma`` (RMS of error - bias), degrees / metres; and the range of the cameras' image
+    appearance (:class:`reco.model.card.ImageAppearance`), outside which the error was not measured.
     """
-    from reco.data.synthetic import SITES, SyntheticWorld, random_site
+    from reco.data.synthetic import SITES, SyntheticWorld
+    from reco.model.card import ImageAppearance
 
-    rng = np.random.default_rng(config.seed)
     size = tuple(model.cfg.image_size)
-    sigma = np.asarray(config.offset_sigma, np.float64)
     names = [f"{a}_{AXIS_UNITS[a]}" for a in AXES]
-    bundled = list(SITES.values())
-    total, done = 2 * config.cameras, 0
+    total = 2 * config.cameras
+    errors: dict[str, list] = {}
+    fingerprints: dict[str, list] = {}
+    appearances: dict[str, list] = {}
+    for done, (domain, world, truth, frames) in enumerate(_held_out_cameras(config, size), start=1):
+        fingerprints.setdefault(domain, []).append(CameraFingerprint.of(world.K, world.T_nominal, size))
+        images = np.stack([f.image for f in frames])
+        appearances.setdefault(domain, []).append(ImageAppearance.of(images))
+        with torch.inference_mode():
+            out = model(model.preprocess(torch.from_numpy(images)),
+                        torch.from_numpy(np.stack([f.K for f in frames])).float(),
+                        torch.from_numpy(np.stack([f.T_nominal for f in frames])).float())
+        est = out.offsets.double().numpy()
+        both = 0.5 * (est[:, 0] + est[:, -1])
+        both[:, :3] *= _DEG
+        errors.setdefault(domain, []).append(np.median(both, axis=0) - truth)
+        if progress is not None:
+            progress(done, total)
     domains = {}
     for domain in ("training_sites", "other_sites"):
-        errors, fingerprints = [], []
-        for i in range(config.cameras):
-            site = bundled[i % len(bundled)] if domain == "training_sites" else random_site(rng, f"held-out-{i}")
-            world = SyntheticWorld(site, image_size=size, seed=int(rng.integers(10_000, 1_000_000)))
-            fingerprints.append(CameraFingerprint.of(world.K, world.T_nominal, size))
-            truth = rng.normal(0.0, 1.0, 6) * sigma
-            offset = np.r_[np.radians(truth[:3]), truth[3:]]
-            frames = [world.render(config.frame_spacing_s * j + float(rng.uniform(0.0, 1.0)), offset)
-                      for j in range(config.frames_per_camera)]
-            with torch.inference_mode():
-                out = model(model.preprocess(torch.from_numpy(np.stack([f.image for f in frames]))),
-                            torch.from_numpy(np.stack([f.K for f in frames])).float(),
-                            torch.from_numpy(np.stack([f.T_nominal for f in frames])).float())
-            est = out.offsets.double().numpy()
-            both = 0.5 * (est[:, 0] + est[:, -1])
-            both[:, :3] *= _DEG
-            errors.append(np.median(both, axis=0) - truth)
-            done += 1
-            if progress is not None:
-                progress(done, total)
-        errors = np.stack(errors)
-        bias = np.median(errors, axis=0)
-        spread = np.sqrt(np.mean((errors - bias) ** 2, axis=0))
+        errs = np.stack(errors[domain])
+        bias = np.median(errs, axis=0)
+        spread = np.sqrt(np.mean((errs - bias) ** 2, axis=0))
         domains[domain] = {
             "cameras": config.cameras, "frames_per_camera": config.frames_per_camera,
             "axes": {n: {"bias": float(b), "sigma": float(s)} for n, b, s in zip(names, bias, spread)},
+            "appearance": _appearance_ranges(appearances[domain]),
         }
         if domain == "training_sites":
-            views = [SyntheticWorld(site, image_size=size) for site in bundled]
+            views = [SyntheticWorld(site, image_size=size) for site in SITES.values()]
             domains[domain]["sites"] = [
                 {"name": view.site.name, **dataclasses.asdict(CameraFingerprint.of(view.K, view.T_nominal, size))}
                 for view in views]
         else:  # the ranges these cameras spanned: a camera outside them is not judged with this error
             domains[domain]["covers"] = {
-                name: [min(getattr(f, name) for f in fingerprints), max(getattr(f, name) for f in fingerprints)]
+                name: [min(getattr(f, name) for f in fingerprints[domain]),
+                       max(getattr(f, name) for f in fingerprints[domain])]
                 for name in ("height_m", "depression_deg", "focal_px", "heading_deg")}
     return domains

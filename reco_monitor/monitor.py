@@ -29,7 +29,7 @@ import torch
 
 from reco.geometry import AXES, AXIS_UNITS, apply_offset, offset_from_display
 from reco.model.reco import RECO
-from reco.model.card import domain_for
+from reco.model.card import ImageAppearance, domain_for
 from reco_monitor.baseline import calibration_fingerprint, utc_from_ns
 from reco_monitor.calibration_check import AbsoluteCheckConfig, CalibrationCheck, check_calibration
 from reco_monitor.displacement import DisplacementGrid, displacement_maps, gate_profile
@@ -404,8 +404,12 @@ def _absolute_check(run: LogRun, seg: CameraSegment, reference_s: float, card: d
     """The absolute check of one camera's current calibration over its reference window: RECO's own offsets
     (the mean of near and far), as the model read them from the calibration."""
     near, far = run.model_offsets(seg.camera, seg.start_s, seg.start_s + reference_s)
+    cam = run.cameras.get(seg.camera)
+    colours = [s[1:] for s in (cam.appearance if cam is not None else [])
+               if seg.start_s <= s[0] < seg.start_s + reference_s]
+    appearance = ImageAppearance.median_of(np.array(colours)) if colours else None
     return check_calibration(0.5 * (near + far), seg.tolerances,
-                             domain_for(card, seg.K, seg.T_nominal, seg.image_size), config)
+                             domain_for(card, seg.K, seg.T_nominal, seg.image_size, appearance), config)
 
 
 def _model_reference(run: LogRun, camera: str, start_s: float, reference_s: float) -> dict | None:

@@ -98,6 +98,11 @@ class CameraRun:
     skipped: dict[str, int] = field(default_factory=dict)
     calibration_changes: list[float] = field(default_factory=list)
     sampled_out: int = 0  # left out by a sampled replay (ReplayOptions.sample_hz): neither processed nor skipped
+    #: (t_s, mean R, G, B) of the processed frames in the first ``appearance_window_s`` of each calibration (the
+    #: absolute check's window): what the images looked like where the model's offsets are judged.
+    appearance: list[tuple[float, float, float, float]] = field(default_factory=list)
+    appearance_window_s: float = 0.0
+    segment_start_s: float | None = None  # the first processed frame under the current calibration
 
     @property
     def frames_processed(self) -> int:
@@ -107,7 +112,17 @@ class CameraRun:
         """Record the calibration of a processed frame, and when it differs from the previous one."""
         if self.T_nominal is not None and not np.allclose(self.T_nominal, frame.T_nominal, atol=1e-9):
             self.calibration_changes.append(frame.t_s)
+            self.segment_start_s = frame.t_s
+        if self.segment_start_s is None:
+            self.segment_start_s = frame.t_s
         self.K, self.T_nominal, self.image_size = frame.K.copy(), frame.T_nominal.copy(), frame.image_size
+
+    def note_appearance(self, t_s: float, image: np.ndarray, stride: int = 4) -> None:
+        """Record the mean colour of a processed frame's (H, W, 3) RGB image (every ``stride``-th pixel) when it
+        lies in its calibration's first ``appearance_window_s``."""
+        if self.segment_start_s is not None and t_s < self.segment_start_s + self.appearance_window_s:
+            r, g, b = np.asarray(image)[::stride, ::stride].reshape(-1, 3).mean(axis=0, dtype=np.float64)
+            self.appearance.append((float(t_s), float(r), float(g), float(b)))
 
 
 @dataclass
@@ -187,9 +202,10 @@ def replay_frames(
         precomputed = {}
     states: dict[str, FusedEstimator] = {}
     pipe = options.pipeline
-    reference_s = reference_seconds(reader.duration_s, reference_s) if classical else 0.0
+    appearance_window_s = reference_seconds(reader.duration_s, reference_s)  # the absolute check's window
+    reference_s = appearance_window_s if classical else 0.0
     estimator_seconds = 0.0
-    cameras = {c.name: CameraRun(c.name) for c in reader.cameras}
+    cameras = {c.name: CameraRun(c.name, appearance_window_s=appearance_window_s) for c in reader.cameras}
     expected = sum((c.image_count or 0) for c in reader.cameras) or None
     target = tuple(model.cfg.image_size)
     variant = options.variant or model.cfg.variant
@@ -224,7 +240,7 @@ def replay_frames(
                     outputs[id(p)] = (item.offsets[j].copy(), item.boundaries[j].copy(), detections[j])
             for p in batch:
                 f = p.frame
-                cam = cameras.setdefault(f.camera, CameraRun(f.camera))
+                cam = cameras.setdefault(f.camera, CameraRun(f.camera, appearance_window_s=appearance_window_s))
                 cam.frames_total += 1
                 if p.status == SAMPLED_OUT:
                     cam.sampled_out += 1
@@ -240,6 +256,7 @@ def replay_frames(
                     result = FrameResult(f.camera, f.index, f.t_s, p.status)
                 else:
                     cam.note_calibration(f)
+                    cam.note_appearance(f.t_s, p.image)
                     off, bnd, det = outputs[id(p)]
                     truth = None
                     if f.offset_true is not None:

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from reco.data.synthetic import SITES, SyntheticWorld, random_site
-from reco.model.card import CameraFingerprint, DomainMatch, card_path, domain_for, load_card, save_card
+from reco.model.card import (CameraFingerprint, DomainMatch, ImageAppearance, card_path, domain_for, load_card,
+                             save_card)
 from reco_monitor.calibration_check import AbsoluteCheckConfig, check_calibration
 
 TOLERANCES = {"roll": 0.3, "pitch": 0.1, "yaw": 0.35, "tx": 0.3, "ty": 0.3, "tz": 0.15}
@@ -123,6 +124,60 @@ def test_the_bundled_checkpoint_has_a_card_with_both_domains():
         assert all(e["sigma"] > 0 for e in domain["axes"].values())
 
 
+def test_image_appearance_is_luma_and_white_balance():
+    grey = np.full((40, 60, 3), 128, np.uint8)
+    a = ImageAppearance.of(grey)
+    assert a.luma == pytest.approx(128 / 255) and a.red_over_green == pytest.approx(1.0)
+    warm = grey.copy()
+    warm[..., 0], warm[..., 2] = 160, 96
+    w = ImageAppearance.of(np.stack([warm, warm, grey]))  # the median image of three
+    assert w.red_over_green == pytest.approx(160 / 128) and w.blue_over_green == pytest.approx(96 / 128)
+    with pytest.raises(ValueError, match="RGB"):
+        ImageAppearance.of(np.zeros((4, 4)))
+
+
+def test_images_unlike_those_the_card_measured_are_not_judged():
+    world = SyntheticWorld(SITES["intersection-a"], image_size=(480, 272))
+    ranges = {"luma": [0.35, 0.49], "red_over_green": [0.92, 0.99], "blue_over_green": [0.91, 1.02]}
+    card = {"domains": {"training_sites": {"axes": {}, "appearance": ranges, "sites": [
+        {"name": "a", **dataclasses.asdict(CameraFingerprint.of(world.K, world.T_nominal, world.image_size))}]}}}
+    day = ImageAppearance(0.42, 0.95, 0.97)
+    sunset = ImageAppearance(0.40, 1.32, 0.65)
+    assert domain_for(card, world.K, world.T_nominal, world.image_size, day).name == "training_sites"
+    refused = domain_for(card, world.K, world.T_nominal, world.image_size, sunset)
+    assert refused.domain is None and "appearance" in refused.reason and "R/G 1.32" in refused.reason
+    check = check_calibration(_readings([0, 0, 3.0, 0, 0, 0]), TOLERANCES, refused)
+    assert check.status == "uncertain" and check.reason == refused.reason
+    # a card that did not record appearance judges any image, as before
+    del card["domains"]["training_sites"]["appearance"]
+    assert domain_for(card, world.K, world.T_nominal, world.image_size, sunset).name == "training_sites"
+
+
+def test_the_bundled_card_records_the_appearance_its_cameras_spanned():
+    from reco.model.checkpoint import default_checkpoint_path
+
+    card = load_card(card_path(default_checkpoint_path()))
+    for domain in card["domains"].values():
+        assert set(domain["appearance"]) == set(ImageAppearance.NAMES)
+        assert all(lo < hi for lo, hi in domain["appearance"].values())
+
+
+def test_the_card_appearance_is_measured_on_the_same_images_as_its_error():
+    """``measure_card_appearance`` (renders only) gives what ``measure_absolute_error`` records."""
+    import torch
+
+    from reco.evaluate import AbsoluteErrorConfig, measure_absolute_error, measure_card_appearance
+    from reco.model.config import load_config
+    from reco.model.reco import RECO
+
+    torch.manual_seed(0)
+    model = RECO(load_config("tiny").model).eval()
+    config = AbsoluteErrorConfig(cameras=2, frames_per_camera=2, seed=5)
+    domains = measure_absolute_error(model, config)
+    ranges = measure_card_appearance(config, tuple(model.cfg.image_size))
+    assert {d: v["appearance"] for d, v in domains.items()} == ranges
+
+
 # --------------------------------------------------------------------- end to end, the bundled model
 
 OFF_FROM_THE_START = """
@@ -191,3 +246,24 @@ def test_a_calibrated_camera_is_never_off_on_any_axis(tmp_path, site):
     check = result.calibration["cam0"]
     assert all(a.status in ("ok", "uncertain") for a in check.axes.values()), check.to_dict()
     assert result.verdict("cam0") in ("healthy", "jitter")
+
+
+@pytest.mark.slow
+def test_a_calibrated_camera_under_light_the_card_never_measured_is_uncertain_not_miscalibrated(tmp_path):
+    """A warm evening light (3200 K under a 6500 K white balance) made the bundled model read pitch +1.8 deg,
+    yaw -1.4 deg and height -2.6 m off a calibrated camera; the card measured the model under one light only."""
+    from reco_monitor.logs import open_log
+    from reco_monitor.monitor import MonitorOptions, monitor_log
+    from reco_monitor.replay import ReplayOptions
+    from reco_monitor.scenario import parse_scenario
+    from reco_monitor.simulate import simulate
+
+    text = OFF_FROM_THE_START.format(seed=77, site="intersection-a", perturbations="") + \
+        "\n[appearance]\ncolor_temperature_k = 3200\n"
+    log = tmp_path / "warm.mcap"
+    simulate(parse_scenario(text, "warm.toml"), log, jpeg_quality=85)
+    result = monitor_log(open_log(log), _bundled_model(), MonitorOptions(ReplayOptions(estimator="reco"),
+                                                                         maps_every=0))
+    check = result.calibration["cam0"]
+    assert check.status == "uncertain" and "appearance" in check.reason
+    assert result.verdict("cam0") != "miscalibrated"

@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CARD_FORMAT", "CameraFingerprint", "DomainMatch", "card_path", "load_card", "save_card", "domain_for"]
+__all__ = ["CARD_FORMAT", "CameraFingerprint", "ImageAppearance", "DomainMatch", "card_path", "load_card", "save_card",
+           "domain_for"]
 
 CARD_FORMAT = "reco-error-card"
 #: How close a camera's geometry must be to a training site's to be judged with that site's error.
@@ -30,6 +31,9 @@ MATCH_FOCAL_FRACTION = 0.03
 MATCH_HEADING_DEG = 1.5
 #: Focal lengths are compared at this image width (the synthetic world's full size).
 REFERENCE_WIDTH_PX = 1920
+#: How far (a fraction of the value) a log's image statistics may lie outside the range a card's domain
+#: measured and still be judged with that domain's error: traffic alone moves them by a few per cent.
+MATCH_APPEARANCE_FRACTION = 0.05
 
 
 @dataclass(frozen=True)
@@ -76,6 +80,58 @@ class CameraFingerprint:
 
 
 @dataclass(frozen=True)
+class ImageAppearance:
+    """What a camera's images look like, in the statistics the model's error depends on: mean luma (0-1, Rec.
+    601 weights) and the white balance as mean red / mean green and mean blue / mean green. The bundled model
+    was trained at one lighting; its absolute error under other light (a warm sunset, a wet road, dusk) was not
+    measured, so a card records the range of these its held-out cameras spanned."""
+
+    luma: float
+    red_over_green: float
+    blue_over_green: float
+
+    #: The statistics' names, in the card's ``appearance`` ranges.
+    NAMES = ("luma", "red_over_green", "blue_over_green")
+
+    @classmethod
+    def of(cls, images: np.ndarray, stride: int = 4) -> "ImageAppearance":
+        """From RGB uint8 images (H, W, 3) or (N, H, W, 3), every ``stride``-th pixel per side (speed); over N
+        images, the median of each image's statistics."""
+        images = np.asarray(images)
+        if images.ndim == 3:
+            images = images[None]
+        if images.ndim != 4 or images.shape[-1] != 3:
+            raise ValueError(f"images must be (H, W, 3) or (N, H, W, 3) RGB, got shape {images.shape}")
+        means = images[:, ::stride, ::stride].reshape(len(images), -1, 3).mean(axis=1, dtype=np.float64)  # (N, 3)
+        return cls.median_of(means)
+
+    @classmethod
+    def median_of(cls, rgb_means: np.ndarray) -> "ImageAppearance":
+        """From per-image mean R, G, B (N, 3) on a 0-255 scale: the median of each image's statistics."""
+        rgb = np.asarray(rgb_means, np.float64).reshape(-1, 3)
+        green = np.maximum(rgb[:, 1], 1e-6)
+        luma = (0.299 * rgb[:, 0] + 0.587 * rgb[:, 1] + 0.114 * rgb[:, 2]) / 255.0
+        return cls(float(np.median(luma)), float(np.median(rgb[:, 0] / green)), float(np.median(rgb[:, 2] / green)))
+
+    def describe(self) -> str:
+        return f"luma {self.luma:.2f}, R/G {self.red_over_green:.2f}, B/G {self.blue_over_green:.2f}"
+
+    def outside(self, ranges: dict[str, list[float]]) -> list[str]:
+        """The statistics outside ``ranges`` (``{"luma": [lo, hi], ...}``) by more than
+        :data:`MATCH_APPEARANCE_FRACTION` of their value."""
+        out = []
+        for name in self.NAMES:
+            if name not in ranges:
+                continue
+            lo, hi = ranges[name]
+            value = getattr(self, name)
+            margin = MATCH_APPEARANCE_FRACTION * abs(value)
+            if not lo - margin <= value <= hi + margin:
+                out.append(name)
+        return out
+
+
+@dataclass(frozen=True)
 class DomainMatch:
     """The card's domain that judges a camera (``name`` and ``domain``), or None with the ``reason``."""
 
@@ -108,20 +164,34 @@ def load_card(path: Path) -> dict[str, Any] | None:
 
 
 def domain_for(card: dict[str, Any] | None, K: np.ndarray, T: np.ndarray,
-               image_size: tuple[int, int]) -> DomainMatch:
+               image_size: tuple[int, int], appearance: ImageAppearance | None = None) -> DomainMatch:
     """The card's domain that applies to this camera: a training site it matches, else ``other_sites`` when
-    the camera is inside the ranges that domain measured; none (with the reason) otherwise or without a card."""
+    the camera is inside the ranges that domain measured; none (with the reason) otherwise or without a card.
+    With the camera's ``appearance``, a domain that recorded the appearance of its held-out images applies only
+    to images that look like them (a card without that record judges any image, as before)."""
     if card is None:
         return DomainMatch(None, None, "no error card for this checkpoint (reco card makes one)")
     fingerprint = CameraFingerprint.of(K, T, image_size)
     domains = card["domains"]
+    match = None
     for name, domain in domains.items():
         for site in domain.get("sites", []):
             if fingerprint.matches(CameraFingerprint(site["height_m"], site["depression_deg"], site["focal_px"],
                                                      site.get("heading_deg", 0.0))):
-                return DomainMatch(name, domain)
+                match = DomainMatch(name, domain)
+                break
+        if match is not None:
+            break
     other = domains.get("other_sites")
-    if other is not None and fingerprint.within(other.get("covers", {})):
-        return DomainMatch("other_sites", other)
-    return DomainMatch(None, None, f"the camera's geometry ({fingerprint.describe()}) is outside what the "
-                                   "model's error card measured")
+    if match is None and other is not None and fingerprint.within(other.get("covers", {})):
+        match = DomainMatch("other_sites", other)
+    if match is None:
+        return DomainMatch(None, None, f"the camera's geometry ({fingerprint.describe()}) is outside what the "
+                                       "model's error card measured")
+    ranges = match.domain.get("appearance")
+    if appearance is not None and isinstance(ranges, dict) and appearance.outside(ranges):
+        measured = ", ".join(f"{n} {lo:.2f}-{hi:.2f}" for n, (lo, hi) in ranges.items())
+        return DomainMatch(None, None, f"the images' appearance ({appearance.describe()}) is outside what the "
+                                       f"model's error card measured ({measured}): its error under this light "
+                                       "is unknown")
+    return match
