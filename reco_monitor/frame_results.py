@@ -10,7 +10,7 @@ packed and holds none in memory, so what a replay holds does not grow with the l
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -224,7 +224,9 @@ class FrameResultStore(Sequence):
     remove. A block whose rows do not share one layout (never in a replay) stays in memory.
     """
 
-    def __init__(self, rows: Iterable[FrameResult] = (), spill_dir: Path | None = None):
+    def __init__(self, rows: Iterable[FrameResult] = (), spill_dir: Path | None = None,
+                 on_block: Callable[[_Block], None] | None = None):
+        self._on_block = on_block  # sees every block as it is packed (streamed outputs, reco_monitor.streaming)
         self._blocks: list[_Block | Path] = []  # every block holds BLOCK_ROWS rows (a Path: spilled to that file)
         self._tail: list[FrameResult] = []
         self._len = 0
@@ -238,6 +240,8 @@ class FrameResultStore(Sequence):
         self._len += 1
         if len(self._tail) >= BLOCK_ROWS:
             block = _Block(self._tail[:BLOCK_ROWS])
+            if self._on_block is not None:
+                self._on_block(block)
             if self._spill_dir is not None and block.spillable():
                 path = self._spill_dir / f"block-{len(self._blocks):06d}.npz"
                 block.save(path)
@@ -276,6 +280,10 @@ class FrameResultStore(Sequence):
         if i >= packed:
             return self._tail[i - packed]
         return self._block(i // BLOCK_ROWS).row(i % BLOCK_ROWS)
+
+    def tail_block(self) -> _Block | None:
+        """The rows not yet packed, as one block (None when there are none): what ``on_block`` has not seen."""
+        return _Block(self._tail) if self._tail else None
 
     def blocks(self) -> Iterator[_Block]:
         """The rows as column blocks, in order (the unpacked tail packed for the occasion)."""

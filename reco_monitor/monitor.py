@@ -18,6 +18,7 @@ reference window (the fused estimator measures RECO's reference level and noise 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,6 +63,7 @@ class CameraSegment:
     tolerances: dict[str, float]
     tracker: DriftTracker
     end_s: float | None = None
+    track_spool: object | None = None  # reco_monitor.streaming.TrackSpool: the tracker's rows on disk (streamed)
 
     def corrected_extrinsic(self, absolute_display: np.ndarray | None = None) -> np.ndarray:
         """The ego -> camera extrinsic that the evidence supports: the nominal one moved by the persistent
@@ -144,14 +146,20 @@ class MonitorResult:
         frame = pd.DataFrame.from_records(rows, columns=columns)
         return frame.sort_values(["camera", "start_s", "axis"], kind="stable").reset_index(drop=True)
 
-    def tracks_frame(self) -> pd.DataFrame:
-        parts = []
+    def tracks_parts(self):
+        """The tracks table in parts, in its order (camera by camera, segment by segment): the rows a segment's
+        tracker handed to its spool (a block of 1024 frames at a time), then those it still holds."""
         for camera, segs in self.segments.items():
             for seg in segs:
-                t = seg.tracker.tracks()
-                if len(t):
-                    t.insert(0, "camera", camera)
-                    parts.append(t)
+                spooled = seg.track_spool.blocks() if seg.track_spool is not None else ()
+                parts = itertools.chain((seg.tracker.tracks(rows) for rows in spooled), (seg.tracker.tracks(),))
+                for t in parts:  # one at a time: a spooled log of hours is never in memory whole
+                    if len(t):
+                        t.insert(0, "camera", camera)
+                        yield t
+
+    def tracks_frame(self) -> pd.DataFrame:
+        parts = list(self.tracks_parts())
         if not parts:
             return pd.DataFrame(columns=["camera", "t_s", "axis", "region", "value", "level", "transient",
                                          "reference"])
@@ -202,8 +210,10 @@ def _truth_episode_rows(camera: str, frame: LogFrame, seen: set) -> list[dict]:
 class _Monitor:
     """The per-frame callback of a run: trackers, truth episodes and Rerun."""
 
-    def __init__(self, model: RECO, options: MonitorOptions, reader: LogReader, rerun, reference_s: float):
+    def __init__(self, model: RECO, options: MonitorOptions, reader: LogReader, rerun, reference_s: float,
+                 track_spool_dir: Path | None = None):
         self.model = model
+        self.track_spool_dir = track_spool_dir
         self.options = options
         self.rerun = rerun
         self.reference_s = reference_s
@@ -240,6 +250,11 @@ class _Monitor:
         tracker = DriftTracker(cfg, tolerances, reference)
         seg = CameraSegment(result.camera, result.t_s, frame.K.copy(), frame.T_nominal.copy(), frame.image_size,
                             tolerances, tracker)
+        if self.track_spool_dir is not None:
+            from reco_monitor.streaming import TrackSpool
+
+            n = sum(len(v) for v in self.segments.values())
+            seg.track_spool = TrackSpool(Path(self.track_spool_dir) / f"tracks-{n:05d}.f64")
         segs.append(seg)
         if self.rerun is not None:
             self.rerun.log_camera(result.camera, frame.K, frame.T_nominal, frame.image_size)
@@ -256,6 +271,8 @@ class _Monitor:
         seg = self._segment(result, frame)
         tracker = seg.tracker
         tracker.update(result.t_s, result.near, result.far)
+        if seg.track_spool is not None:
+            seg.track_spool.take(tracker)
         if self.rerun is None:
             return
         current = tracker.current_level()
@@ -334,13 +351,16 @@ def monitor_log(
     on_progress: Callable[[int, int | None], None] | None = None,
     precomputed: dict | None = None,
     rows: list | None = None,
+    track_spool_dir: Path | None = None,
 ) -> MonitorResult:
     """Replay one opened log through ``model`` and the drift trackers; ``rerun`` is an optional RerunLogger.
 
     ``precomputed`` and ``rows``: see :func:`reco_monitor.replay.replay_frames` (resuming interrupted runs).
+    ``track_spool_dir``: the trackers' per-frame rows go to files there as they fill (``CameraSegment.
+    track_spool``, :mod:`reco_monitor.streaming`) instead of staying in memory; None keeps them in memory.
     """
     reference_s = options.tracker.reference_window(reader.duration_s)  # once per run: trackers and replay
-    monitor = _Monitor(model, options, reader, rerun, reference_s)
+    monitor = _Monitor(model, options, reader, rerun, reference_s, track_spool_dir)
     if rerun is not None:
         rerun.send_blueprint([c.name for c in reader.cameras])
     run = replay_frames(reader, model, options.replay, monitor, on_progress, precomputed, rows,

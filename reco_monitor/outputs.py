@@ -240,15 +240,20 @@ def _write_corrected_mcap(path: Path, camera: str, K: np.ndarray, size: tuple[in
         writer.write_transform(t_ns, camera)
 
 
-def write_outputs(result: MonitorResult, out_dir: Path) -> dict:
-    """Write every result file of ``result`` into ``out_dir``; returns the summary dictionary."""
+def write_outputs(result: MonitorResult, out_dir: Path, streams=None) -> dict:
+    """Write every result file of ``result`` into ``out_dir``; returns the summary dictionary. ``streams``
+    (:class:`reco_monitor.streaming.OutputStreams`): the estimates, detections and tracks written while the
+    run went, finished and renamed into place here, instead of built whole."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     run = result.run
-    atomic_write(out_dir / "estimates.parquet",
-                 lambda p: run.estimates_frame(result.regions).to_parquet(p, index=False))
-    atomic_write(out_dir / "detections.parquet", lambda p: run.detections_frame().to_parquet(p, index=False))
-    atomic_write(out_dir / "tracks.parquet", lambda p: result.tracks_frame().to_parquet(p, index=False))
+    if streams is not None:
+        streams.commit(result, run.rows.tail_block() if isinstance(run.rows, FrameResultStore) else None)
+    else:
+        atomic_write(out_dir / "estimates.parquet",
+                     lambda p: run.estimates_frame(result.regions).to_parquet(p, index=False))
+        atomic_write(out_dir / "detections.parquet", lambda p: run.detections_frame().to_parquet(p, index=False))
+        atomic_write(out_dir / "tracks.parquet", lambda p: result.tracks_frame().to_parquet(p, index=False))
     atomic_write(out_dir / "episodes.csv", lambda p: result.episodes_frame().to_csv(p, index=False))
     alerts = result.alerts()
     atomic_write(out_dir / "alerts.jsonl", _text("".join(json.dumps(a) + "\n" for a in alerts)))
@@ -317,7 +322,12 @@ def _replay_locked(reader, log: Path, out_dir: Path, model, options, rerun_sink,
     rows_dir = out_dir / ROWS_DIR
     shutil.rmtree(rows_dir, ignore_errors=True)  # a killed run's
     rows_dir.mkdir()
-    rows = FrameResultStore(spill_dir=rows_dir)
+    from reco_monitor.streaming import OutputStreams
+
+    # estimates, detections and tracks are written as they are made, under temporary names (reco_monitor.streaming)
+    streams = OutputStreams(out_dir, int(model.cfg.regions), options.replay.estimator != "reco",
+                            reader.has_ground_truth, rows_dir)
+    rows = FrameResultStore(spill_dir=rows_dir, on_block=streams.add_block)
     saved = [0]
 
     def progress(done: int, total: int | None) -> None:
@@ -331,7 +341,7 @@ def _replay_locked(reader, log: Path, out_dir: Path, model, options, rerun_sink,
         logger = RerunLogger(rerun_sink, recording_id=recording_id or Path(log).stem, outputs_dir=out_dir)
     try:
         try:
-            result = monitor_log(reader, model, options, logger, progress, precomputed, rows)
+            result = monitor_log(reader, model, options, logger, progress, precomputed, rows, track_spool_dir=rows_dir)
         except BaseException:
             save_partial(out_dir, rows, saved[0])
             marker.update(frames_done=len(rows), interrupted=True)
@@ -342,8 +352,9 @@ def _replay_locked(reader, log: Path, out_dir: Path, model, options, rerun_sink,
                 logger.close()
         if logger is not None:
             result.rerun_warnings = list(logger.warnings)
-        summary = write_outputs(result, out_dir)
+        summary = write_outputs(result, out_dir, streams)
     finally:
+        streams.abort()  # the temporary files of a run that did not finish (after a commit: nothing left)
         shutil.rmtree(rows_dir, ignore_errors=True)
     (out_dir / INCOMPLETE_FILE).unlink(missing_ok=True)
     remove_partial(out_dir)

@@ -43,7 +43,8 @@ Near and far episodes of the same kind on the same axis that overlap in time are
 region "both". Tolerances come from :func:`tolerances_from_geometry` (metres of ground displacement at a
 working range, turned into display units per axis), overridable per axis in :class:`TrackerConfig`.
 
-Memory: per-frame output rows are kept (for :meth:`DriftTracker.tracks`, in blocks of 1024 rows); every window
+Memory: per-frame output rows are kept (for :meth:`DriftTracker.tracks`, in blocks of 1024 rows; a caller that
+streams them takes the full blocks, :meth:`DriftTracker.take_track_rows`); every window
 is a bounded deque, and the reference buffer is bounded by the reference window. Cost per update is a few small sorts.
 """
 
@@ -196,6 +197,14 @@ class _OutputRows:
 
     def __len__(self) -> int:
         return (len(self._blocks) - 1) * _OUTPUT_BLOCK_ROWS + self._n if self._blocks else 0
+
+    def take_full(self) -> np.ndarray | None:
+        """(n, width) the rows of every block before the last, handed over and no longer kept (None when there
+        is only the last block): the last row stays, and :meth:`array` then holds the rows after them."""
+        if len(self._blocks) < 2:
+            return None
+        full, self._blocks = self._blocks[:-1], self._blocks[-1:]
+        return np.concatenate(full)
 
     def last(self) -> np.ndarray:
         """The last row (a view: copy what you keep)."""
@@ -558,20 +567,37 @@ class DriftTracker:
         level = self._out_level.last()
         return {r: level[i * _NA:(i + 1) * _NA].copy() for i, r in enumerate(REGIONS)}
 
-    def tracks(self) -> pd.DataFrame:
-        """Per frame, axis and region: t_s, axis, region, value (input), filtered, level, transient, reference."""
-        n = len(self._out_t)
-        if n == 0:
-            return pd.DataFrame({k: pd.Series(dtype=float) for k in ("t_s", "value", "filtered", "level", "transient",
-                                                                        "reference")}).assign(axis=[], region=[])
-        raw = self._out_raw.array()
-        clean = self._out_clean.array()
-        level = self._out_level.array()
+    def take_track_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """The per-frame output rows in full blocks of 1024, oldest first, handed over and no longer kept: (t (n,),
+        value, filtered, level (n, 18)), or None while there is no full block. :meth:`tracks` then holds only the
+        rows after them, and ``tracks(rows)`` turns taken rows into the same table (for a caller that keeps
+        them on disk: reco_monitor.streaming; the numbers are not changed)."""
+        t = self._out_t.take_full()
+        if t is None:
+            return None
+        return t[:, 0], self._out_raw.take_full(), self._out_clean.take_full(), self._out_level.take_full()
+
+    def tracks(self, rows: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> pd.DataFrame:
+        """Per frame, axis and region: t_s, axis, region, value (input), filtered, level, transient, reference.
+
+        The rows the tracker still holds (all of them unless :meth:`take_track_rows` took some), or ``rows``
+        as it returned them; the reference column is the current reference either way."""
+        if rows is None:
+            n = len(self._out_t)
+            if n == 0:
+                return pd.DataFrame({k: pd.Series(dtype=float) for k in ("t_s", "value", "filtered", "level",
+                                                                            "transient", "reference")}
+                                    ).assign(axis=[], region=[])
+            t_s, raw, clean, level = self._out_t.array()[:, 0], self._out_raw.array(), self._out_clean.array(), \
+                self._out_level.array()
+        else:
+            t_s, raw, clean, level = rows
+            n = len(t_s)
         ref = self._provisional_reference()
         axes = np.array(AXES * len(REGIONS))
         regions = np.repeat(np.array(REGIONS), _NA)
         return pd.DataFrame({
-            "t_s": np.repeat(self._out_t.array()[:, 0], _NCH),
+            "t_s": np.repeat(t_s, _NCH),
             "axis": np.tile(axes, n),
             "region": np.tile(regions, n),
             "value": raw.reshape(-1),
