@@ -281,8 +281,155 @@ def peak_memory_mb(log, checkpoint=None, extra_args=()) -> dict:
     if proc.returncode != 0 or not peak:
         raise RuntimeError(f"replay of {log} failed: {proc.stderr.strip().splitlines()[-1:]}")
     summary = json.loads((__import__("pathlib").Path(out) / "summary.json").read_text())
-    accounted = all(c["frames_processed"] + c["frames_skipped"] == c["frames_total"]
+    accounted = all(c["frames_processed"] + c["frames_skipped"] + c.get("frames_sampled_out", 0) == c["frames_total"]
                     for c in summary["cameras"].values())
     frames = sum(c["frames_total"] for c in summary["cameras"].values())
     return {"log": str(log), "peak_mb": int(peak[-1].split()[1]) / 1024, "seconds": seconds, "frames": frames,
             "frames_accounted": accounted}
+
+
+# ----------------------------------------------------------------------------- long logs: memory and camera-days
+
+
+def bench_long_log(folder, duration_s: float, fps: float = 10.0, image_size: tuple[int, int] = (480, 272),
+                   cycle: int = 47, seed: int = 21, progress=None):
+    """A cached long log written without rendering every frame (made once, reused).
+
+    ``cycle`` frames (a prime, so that a sampled replay does not see one image over and over) of the bench
+    scenario's site are rendered and JPEG-encoded once, at the log's frame spacing, and repeated in that order
+    for ``duration_s`` at ``fps``; calibration and transform are published every 10 s, as ``simulate`` does; no
+    ground truth and no drift in the images. For what grows with the log's length (rows, tables, trackers,
+    the reader), not for verdicts: every processed frame yields its rows, detections and tracker update as a
+    rendered one would. A 6-hour log at 10 fps and 480x272 is 216,000 messages, about 5 GB.
+    """
+    from pathlib import Path
+
+    import cv2
+    import numpy as np
+
+    from reco_monitor.logs.writer import LogWriter
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"long-{int(duration_s)}s-{fps:g}fps-{image_size[0]}x{image_size[1]}.mcap"
+    if path.exists():
+        return path
+    world = SyntheticWorld("intersection-a", image_size=image_size, seed=seed)
+    jpegs = []
+    for i in range(cycle):
+        image = world.render(i / fps).image
+        jpegs.append(cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 80])[1]
+                     .tobytes())
+    n = int(round(duration_s * fps))
+    base_ns = 1_700_000_000 * 10**9
+    republish = max(1, int(round(10.0 * fps)))
+    tmp = path.with_suffix(".tmp.mcap")
+    with LogWriter(tmp, "protobuf", "zstd") as writer:
+        writer.add_camera("cam0", image_size[0], image_size[1], np.asarray(world.K), np.asarray(world.T_nominal))
+        for i in range(n):
+            t_ns = base_ns + int(round(i * 1e9 / fps))
+            if i % republish == 0:
+                writer.write_calibration(t_ns, "cam0")
+                writer.write_transform(t_ns, ["cam0"])
+            writer.write_image("cam0", t_ns, jpegs[i % cycle], "jpeg")
+            if progress is not None and (i % 1000 == 0 or i == n - 1):
+                progress(i + 1, n)
+    tmp.replace(path)
+    return path
+
+
+def bench_memory(folder, durations_s=(600.0, 21600.0), fps: float = 10.0, image_size: tuple[int, int] = (480, 272),
+                 sample_hz: float | None = 0.2, rerun: bool = False, checkpoint=None, progress=None) -> dict:
+    """Peak resident memory (the replay process's own VmHWM, :func:`peak_memory_mb`) of whole ``reco-monitor
+    replay`` runs of :func:`bench_long_log` logs of each of ``durations_s`` (default 10 minutes and 6 hours),
+    at ``sample_hz`` (None: every frame), without Rerun unless ``rerun``; the ratio of the longest to the
+    shortest is what the 10 % goal is about."""
+    extra = [] if rerun else ["--no-rerun"]
+    if sample_hz is not None:
+        extra += ["--sample-hz", f"{sample_hz:g}"]
+    runs = []
+    for duration in durations_s:
+        log = bench_long_log(folder, duration, fps, image_size, progress=progress)
+        figures = peak_memory_mb(log, checkpoint, extra)
+        figures.update(duration_s=duration, sample_hz=sample_hz, log_mb=log.stat().st_size / 1e6)
+        runs.append(figures)
+    return {"machine": machine_description(), "fps": fps, "image_size": list(image_size), "runs": runs,
+            "ratio": runs[-1]["peak_mb"] / runs[0]["peak_mb"]}
+
+
+def _cameras_compared(full: dict, sampled: dict, onset_s: float) -> dict:
+    """Per camera: the two summaries' verdicts, drift axes, persistent levels (and whether each axis agrees
+    within its tolerance) and onsets (within ``onset_s``)."""
+    out = {}
+    for name, a in full["cameras"].items():
+        b = sampled["cameras"].get(name, {})
+        tolerances = a.get("tolerances", {})
+        levels = {axis: {"full": a.get("persistent_offset", {}).get(axis), "sampled": b.get("persistent_offset", {}).get(axis),
+                         "tolerance": tol} for axis, tol in tolerances.items()}
+        for v in levels.values():
+            v["within"] = v["full"] is not None and v["sampled"] is not None and abs(v["full"] - v["sampled"]) <= v["tolerance"]
+        onsets = (a.get("onset_s"), b.get("onset_s"))
+        out[name] = {
+            "verdict": (a.get("verdict"), b.get("verdict")), "drift_axes": (a.get("drift_axes"), b.get("drift_axes")),
+            "levels": levels, "onset_s": onsets,
+            "same_verdict": a.get("verdict") == b.get("verdict") and a.get("drift_axes") == b.get("drift_axes"),
+            "levels_within_tolerance": all(v["within"] for v in levels.values()),
+            "onset_within": (onsets[0] is None and onsets[1] is None) or (
+                None not in onsets and abs(onsets[0] - onsets[1]) <= onset_s),
+        }
+    return out
+
+
+def bench_day(log, checkpoint=None, sample_hz: float = 0.2, day_s: float = 86400.0, work_dir=None,
+              batch_size: int = 8, onset_s: float = 10.0) -> dict:
+    """A camera-day audit at ``sample_hz``, measured on a shorter log and scaled (README, "Benchmarks").
+
+    Three whole replays of ``log`` (default estimator, no Rerun, in this process after the model is loaded,
+    wall and process CPU time each): every frame; at ``sample_hz``; and at one frame per log (``1 /
+    duration`` Hz). With F the fixed cost of a replay, p the cost of a processed frame and s that of a
+    message left out, they give ``F + N p``, ``F + n p + (N - n) s`` and ``F + m p + (N - m) s``, solved for
+    F, p and s. A day at the log's frame rate is ``day_s * fps`` messages, of which a sampled audit processes
+    ``day_s * sample_hz``: ``day = F + P p + S s``. ``day_upper`` is the sampled replay scaled as a whole
+    (``day_s / duration`` times it, fixed cost included: an upper bound). Wall times on a shared machine are
+    pessimistic; CPU time over the cores is the floor. The verdicts of the full and the sampled replay are
+    compared camera by camera (:func:`_cameras_compared`).
+    """
+    import tempfile
+    from pathlib import Path
+
+    import numpy as np
+
+    from reco_monitor.monitor import MonitorOptions
+    from reco_monitor.outputs import replay_to_dir
+    from reco_monitor.replay import ReplayOptions, load_replay_model
+
+    model = load_replay_model(checkpoint)
+    work = Path(work_dir or tempfile.mkdtemp(prefix="reco-bench-day-"))
+    from reco_monitor.logs import open_log
+
+    duration = open_log(log).duration_s
+    runs = {}
+    for name, hz in (("full", None), ("sampled", sample_hz), ("one_frame", 1.0 / max(duration, 1.0))):
+        options = MonitorOptions(ReplayOptions(batch_size=batch_size, sample_hz=hz), maps_every=0)
+        start, cpu_start = time.perf_counter(), time.process_time()
+        summary = replay_to_dir(Path(log), work / name, model, options)
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
+        cams = summary["cameras"].values()
+        runs[name] = {"sample_hz": hz, "wall_s": wall, "cpu_s": cpu, "summary": summary,
+                      "messages": sum(c["frames_total"] for c in cams),
+                      "processed": sum(c["frames_processed"] for c in cams)}
+    fps = runs["full"]["messages"] / max(duration, 1e-9)
+    day_messages = day_s * fps
+    day_processed = day_s * sample_hz * len(runs["full"]["summary"]["cameras"])
+    rows = [(1.0, r["processed"], r["messages"] - r["processed"]) for r in runs.values()]
+    figures = {}
+    for clock in ("wall_s", "cpu_s"):
+        F, p, s = np.linalg.solve(np.array(rows, float), np.array([r[clock] for r in runs.values()], float))
+        figures[clock] = {"fixed_s": float(F), "per_processed_ms": 1000 * float(p), "per_skipped_ms": 1000 * float(s),
+                          "day_s": float(F + day_processed * p + (day_messages - day_processed) * s),
+                          "day_upper_s": runs["sampled"][clock] * day_s / duration}
+    return {"log": str(log), "machine": machine_description(), "cores": available_cores(), "duration_s": duration,
+            "fps": fps, "sample_hz": sample_hz, "day_messages": day_messages, "day_processed": day_processed,
+            "runs": {k: {kk: vv for kk, vv in v.items() if kk != "summary"} for k, v in runs.items()},
+            "costs": figures,
+            "cameras": _cameras_compared(runs["full"]["summary"], runs["sampled"]["summary"], onset_s)}

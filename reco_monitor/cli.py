@@ -243,6 +243,71 @@ def bench_soak_cmd(checkpoint, minutes, cache_dir) -> None:
     click.echo(f"  peak memory ratio {long['peak_mb'] / short['peak_mb']:.3f} (goal <= 1.10)")
 
 
+@bench.command("memory")
+@click.option("--checkpoint", type=click.Path(dir_okay=False), default=None, help="Default: the bundled model.")
+@click.option("--hours", default=6.0, show_default=True, help="Length of the long log (the short one: 10 min).")
+@click.option("--fps", default=10.0, show_default=True, help="Frame rate of both logs.")
+@click.option("--size", default="480x272", show_default=True, help="Image size of both logs.")
+@click.option("--sample-hz", "sample_hz", type=float, default=0.2, show_default=True,
+              help="Replay both at this rate (0: every frame).")
+@click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None)
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Also write the figures here.")
+def bench_memory_cmd(checkpoint, hours, fps, size, sample_hz, cache_dir, json_path) -> None:
+    """Peak memory of a replay of a long log against a 10-minute one (goal: within 10 %).
+
+    Both logs repeat a few rendered frames (reco_monitor.bench.bench_long_log: what grows with the log's
+    length is measured, not the verdicts); each replay runs in a fresh process without Rerun and reports its
+    own peak resident size (VmHWM)."""
+    import json
+
+    from reco_monitor.bench import bench_memory
+
+    folder = Path(cache_dir or Path.home() / ".cache" / "reco-monitor" / "bench")
+    figures = bench_memory(folder, (600.0, hours * 3600.0), fps, parse_size(size), sample_hz or None, False, checkpoint)
+    for run in figures["runs"]:
+        click.echo(f"  {run['duration_s'] / 60:g}-min log ({run['frames']} messages, {run['log_mb']:.0f} MB): peak "
+                   f"{run['peak_mb']:.0f} MB in {run['seconds']:.0f} s, accounted {run['frames_accounted']}")
+    click.echo(f"  peak memory ratio {figures['ratio']:.3f} (goal <= 1.10)")
+    if json_path:
+        Path(json_path).write_text(json.dumps(figures, indent=2))
+
+
+@bench.command("day")
+@click.option("--checkpoint", type=click.Path(dir_okay=False), default=None, help="Default: the bundled model.")
+@click.option("--minutes", default=10.0, show_default=True, help="Length of the measured log (10 fps, a yaw ramp).")
+@click.option("--size", default="480x272", show_default=True, help="Image size of the measured log.")
+@click.option("--sample-hz", "sample_hz", type=float, default=0.2, show_default=True, help="The audit's rate.")
+@click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None)
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Also write the figures here.")
+def bench_day_cmd(checkpoint, minutes, size, sample_hz, cache_dir, json_path) -> None:
+    """One camera-day at 10 fps audited at --sample-hz, measured on a shorter log and scaled (goal: < 20 min).
+
+    Replays the log at every frame, at --sample-hz and at one frame per log, solves for the fixed cost, the
+    cost per processed frame and per message left out, scales them to 864,000 messages, and compares the
+    sampled replay's verdicts, levels and onsets with the full-rate one's (reco_monitor.bench.bench_day)."""
+    import json
+
+    from reco_monitor.bench import bench_day, bench_log
+
+    folder = Path(cache_dir or Path.home() / ".cache" / "reco-monitor" / "bench")
+    figures = bench_day(bench_log(folder, minutes * 60.0, parse_size(size)), checkpoint, sample_hz)
+    click.echo(f"camera-day benchmark on {Path(figures['log']).name}, {figures['machine']}, {figures['cores']} cores")
+    for name, run in figures["runs"].items():
+        click.echo(f"  {name:<10} {run['messages']:>7} messages, {run['processed']:>6} processed: wall "
+                   f"{run['wall_s']:7.1f} s, CPU {run['cpu_s']:7.1f} s")
+    for clock, c in figures["costs"].items():
+        click.echo(f"  {clock[:-2]:<5} fixed {c['fixed_s']:.1f} s, {c['per_processed_ms']:.1f} ms per processed frame, "
+                   f"{c['per_skipped_ms']:.3f} ms per message left out -> a day ({figures['day_messages']:.0f} "
+                   f"messages, {figures['day_processed']:.0f} processed): {c['day_s'] / 60:.1f} min "
+                   f"(the sampled replay scaled whole: {c['day_upper_s'] / 60:.1f} min)")
+    for camera, c in figures["cameras"].items():
+        click.echo(f"  {camera}: verdict {c['verdict'][0]} / {c['verdict'][1]} (axes {c['drift_axes'][0]} / "
+                   f"{c['drift_axes'][1]}), levels within tolerance {c['levels_within_tolerance']}, onset "
+                   f"{c['onset_s'][0]} / {c['onset_s'][1]} s (within 10 s: {c['onset_within']})")
+    if json_path:
+        Path(json_path).write_text(json.dumps(figures, indent=2, default=str))
+
+
 def _preset_names() -> list[str]:
     from reco_monitor.scenario import list_presets
 
