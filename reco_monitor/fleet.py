@@ -71,11 +71,12 @@ FAULT_KILL_WORKER_ENV = "RECO_MONITOR_FAULT_KILL_WORKER"
 class FleetConfig:
     """How the fleet copes with lost workers."""
 
-    #: Times a job of the local engine is run again, in a fresh process pool, when its worker process died
-    #: under it (a SIGKILL, the OOM killer: ``BrokenProcessPool``). A dead worker breaks the whole pool, so
-    #: the jobs running or waiting beside it are run again too; a job's folder is emptied before its retry,
-    #: so its outputs are the retry's alone. A job that kills its worker every time fails after the retries,
-    #: with the jobs of the last pool it broke.
+    #: Times a job is run again when its worker process died under it (a SIGKILL, the OOM killer). Local
+    #: engine: in a fresh process pool (``BrokenProcessPool``); a dead worker breaks the whole pool, so the
+    #: jobs running or waiting beside it are run again too. Ray: on a fresh actor that replaces the dead one
+    #: (``RayActorError``), the other actors' jobs going on. Either way a job's folder is emptied before its
+    #: retry, so its outputs are the retry's alone. A job that kills its worker every time fails after the
+    #: retries (local: with the jobs of the last pool it broke).
     worker_retries: int = 1
 
 #: Columns of the fleet table, in order. One row per camera of each log (one row per failed job);
@@ -368,7 +369,11 @@ def _import_ray():
 
 
 def _run_ray(jobs: list[FleetJob], checkpoint, variant, workers: int, threads: int, options: MonitorOptions,
-             rerun: bool, address: str | None) -> Iterator[JobResult]:
+             rerun: bool, address: str | None, retries: int = FleetConfig.worker_retries) -> Iterator[JobResult]:
+    """The jobs on ``workers`` Ray actors. An actor that dies under a job (its process SIGKILLed, the OOM
+    killer, its node lost) is replaced by a fresh actor, and the job runs again there, at most ``retries``
+    times, its folder emptied first (so its outputs are the retry's alone, as with the local engine); the jobs
+    on the other actors go on."""
     ray = _import_ray()
     started = False
     if not ray.is_initialized():
@@ -385,11 +390,18 @@ def _run_ray(jobs: list[FleetJob], checkpoint, variant, workers: int, threads: i
         started = True
     actors = []
     try:
-        actor_class = ray.remote(_Worker).options(num_cpus=threads, max_restarts=1)
-        actors = [actor_class.remote(checkpoint, variant, threads, options.replay.device) for _ in range(workers)]
+        # no restart by Ray: a dead actor's job is rerun here, on a replacement, after its folder is emptied
+        actor_class = ray.remote(_Worker).options(num_cpus=threads, max_restarts=0)
+
+        def new_actor():
+            actor = actor_class.remote(checkpoint, variant, threads, options.replay.device)
+            actors.append(actor)
+            return actor
+
+        idle = [new_actor() for _ in range(workers)]
         options_ref = ray.put(options)
-        idle = list(actors)
         pending = list(reversed(jobs))
+        lost_times = {job: 0 for job in jobs}
         running: dict = {}  # object ref -> (job, actor)
         while pending or running:
             while idle and pending:
@@ -405,10 +417,17 @@ def _run_ray(jobs: list[FleetJob], checkpoint, variant, workers: int, threads: i
             try:
                 result = ray.get(ref)
                 idle.append(actor)
-            except ray.exceptions.ActorDiedError as exc:  # gone for good: no more jobs for it
-                result = JobResult(job, [_error_row(job, f"worker failed: {_error_text(exc)}")],
-                                   f"worker failed: {_error_text(exc)}")
-            except ray.exceptions.RayError as exc:  # e.g. the actor restarts: it takes jobs again
+            except ray.exceptions.RayActorError as exc:  # its worker died mid-job: a fresh one, maybe a retry
+                if pending or lost_times[job] < retries:
+                    idle.append(new_actor())
+                if lost_times[job] < retries:
+                    lost_times[job] += 1
+                    shutil.rmtree(job.out_dir, ignore_errors=True)  # a half-written run: the retry's replace it
+                    pending.append(job)
+                    continue
+                error = f"worker failed: its Ray worker died {lost_times[job] + 1} time(s) ({_error_text(exc)})"
+                result = JobResult(job, [_error_row(job, error)], error)
+            except ray.exceptions.RayError as exc:  # e.g. the result did not come back
                 result = JobResult(job, [_error_row(job, f"worker failed: {_error_text(exc)}")],
                                    f"worker failed: {_error_text(exc)}")
                 idle.append(actor)
@@ -532,7 +551,8 @@ def _run_jobs(jobs: list[FleetJob], out_dir: Path, checkpoint, engine: str, addr
         if engine == "local":
             stream = _run_local(runnable, checkpoint, variant, n, threads, options, rerun, config.worker_retries)
         else:
-            stream = _run_ray(runnable, checkpoint, variant, n, threads, options, rerun, address)
+            stream = _run_ray(runnable, checkpoint, variant, n, threads, options, rerun, address,
+                              config.worker_retries)
         try:
             for result in stream:
                 done(result)

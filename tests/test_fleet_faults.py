@@ -1,6 +1,6 @@
-"""A fleet worker killed mid-log (SIGKILL, as the OOM killer does) on the local engine.
+"""A fleet worker killed mid-log (SIGKILL, as the OOM killer does), on the local engine and on Ray.
 
-What is protected: the jobs its death took down are run again in a fresh pool, and their folders then hold
+What is protected: the jobs its death took down are run again (local: in a fresh pool; Ray: on a fresh actor), and their folders then hold
 exactly the outputs of a single replay (nothing duplicated, nothing half-written, no leftovers of the killed
 run); without retries they are error rows, not a failed fleet. The kill is the fleet's fault injection
 (``FAULT_KILL_WORKER_ENV``): the first job to report progress SIGKILLs its own worker process, once.
@@ -77,3 +77,26 @@ def test_without_retries_the_lost_jobs_are_error_rows(tiny_checkpoint, log, tmp_
                       config=FleetConfig(worker_retries=0))
     assert (table["status"] == "error").any()
     assert table.loc[table["status"] == "error", "error"].str.contains("worker process died").all()
+
+
+@pytest.mark.slow
+def test_a_killed_ray_worker_s_job_is_retried_and_equals_a_single_replay(tiny_checkpoint, log, single_replays,
+                                                                         tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray")
+    if ray.is_initialized():
+        pytest.skip("a Ray started elsewhere would not see the fault injection's environment")
+    marker = tmp_path / "killed-once"
+    monkeypatch.setenv(FAULT_KILL_WORKER_ENV, str(marker))  # the local Ray's workers inherit it
+    out = tmp_path / "fleet"
+    table = run_fleet([log], out, tiny_checkpoint, engine="ray", workers=2, rerun=False, options=OPTIONS)
+    assert marker.exists()  # an actor's process did die mid-log
+    assert list(table["status"]) == ["ok", "ok"] and table["error"].isna().all()
+    assert list(table["frames_total"]) == [20, 20] and list(table["frames_processed"]) == [20, 20]
+    for camera, single in single_replays.items():
+        job = out / "alpha" / camera
+        assert sorted(p.name for p in job.iterdir()) == sorted(p.name for p in single.iterdir())
+        for name in ("estimates.parquet", "detections.parquet", "tracks.parquet"):
+            pd.testing.assert_frame_equal(pd.read_parquet(job / name), pd.read_parquet(single / name))
+        for name in ("episodes.csv", "alerts.jsonl"):
+            assert (job / name).read_bytes() == (single / name).read_bytes()
+        assert summary_without_timing(job) == summary_without_timing(single)
