@@ -54,6 +54,10 @@ class PipelineConfig:
     heap_trim_every_frames: int = 50
     #: Nice value of the decode thread (Linux; see :func:`_yield_to_model`); 0 leaves its priority alone.
     decode_thread_nice: int = 19
+    #: ... and in a sampled replay (``--sample-hz``), where the reader mostly reads past messages it does not
+    #: decode and the network is mostly idle: at nice 19 on a machine shared with other work the reader
+    #: starves (a 10-minute log at 0.2 Hz: 4.6-12.5 s against 2.3-2.9 s at 0 on the loaded 2-core machine).
+    sampled_decode_thread_nice: int = 0
     #: A reduced JPEG decode may be this much smaller than the network input (the resize then stretches it a
     #: little): 1920x1080 decodes at 1/4 to 480x270 for a 480x272 input, much faster than at 1/2 and resized.
     reduced_decode_slack: float = 0.02

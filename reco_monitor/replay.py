@@ -28,6 +28,7 @@ resumed run has not decoded.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import sys
 import time
 from dataclasses import dataclass, field
@@ -181,6 +182,8 @@ def replay_frames(
         precomputed = {}
     states: dict[str, FusedEstimator] = {}
     pipe = options.pipeline
+    if options.sample_hz is not None:  # the reader's priority in a sampled replay (PipelineConfig)
+        pipe = dataclasses.replace(pipe, decode_thread_nice=pipe.sampled_decode_thread_nice)
     reference_s = reference_seconds(reader.duration_s, reference_s) if classical else 0.0
     estimator_seconds = 0.0
     cameras = {c.name: CameraRun(c.name) for c in reader.cameras}
