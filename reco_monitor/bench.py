@@ -364,10 +364,12 @@ def _cameras_compared(full: dict, sampled: dict, onset_s: float) -> dict:
     for name, a in full["cameras"].items():
         b = sampled["cameras"].get(name, {})
         tolerances = a.get("tolerances", {})
-        levels = {axis: {"full": a.get("persistent_offset", {}).get(axis), "sampled": b.get("persistent_offset", {}).get(axis),
-                         "tolerance": tol} for axis, tol in tolerances.items()}
+        levels = {axis: {"full": a.get("persistent_offset", {}).get(axis),
+                         "sampled": b.get("persistent_offset", {}).get(axis), "tolerance": tol}
+                  for axis, tol in tolerances.items()}
         for v in levels.values():
-            v["within"] = v["full"] is not None and v["sampled"] is not None and abs(v["full"] - v["sampled"]) <= v["tolerance"]
+            v["within"] = v["full"] is not None and v["sampled"] is not None and \
+                abs(v["full"] - v["sampled"]) <= v["tolerance"]
         onsets = (a.get("onset_s"), b.get("onset_s"))
         out[name] = {
             "verdict": (a.get("verdict"), b.get("verdict")), "drift_axes": (a.get("drift_axes"), b.get("drift_axes")),
@@ -384,10 +386,10 @@ def bench_day(log, checkpoint=None, sample_hz: float = 0.2, day_s: float = 86400
               batch_size: int = 8, onset_s: float = 10.0) -> dict:
     """A camera-day audit at ``sample_hz``, measured on a shorter log and scaled (README, "Benchmarks").
 
-    Three whole replays of ``log`` (default estimator, no Rerun, in this process after the model is loaded,
-    wall and process CPU time each): every frame; at ``sample_hz``; and at one frame per log (``1 /
-    duration`` Hz). With F the fixed cost of a replay, p the cost of a processed frame and s that of a
-    message left out, they give ``F + N p``, ``F + n p + (N - n) s`` and ``F + m p + (N - m) s``, solved for
+    Three replays of ``log`` (default estimator, no Rerun, in this process after the model is loaded, wall
+    and process CPU time each): every frame; at ``sample_hz``; and at ``sample_hz`` over the first half of
+    the log (``end_s``). With F the fixed cost of a replay, p the cost of a processed frame and s that of a
+    message left out, they give ``F + N p``, ``F + n p + (N - n) s`` and ``F + m p + (M - m) s``, solved for
     F, p and s. A day at the log's frame rate is ``day_s * fps`` messages, of which a sampled audit processes
     ``day_s * sample_hz``: ``day = F + P p + S s``. ``day_upper`` is the sampled replay scaled as a whole
     (``day_s / duration`` times it, fixed cost included: an upper bound). Wall times on a shared machine are
@@ -409,13 +411,14 @@ def bench_day(log, checkpoint=None, sample_hz: float = 0.2, day_s: float = 86400
 
     duration = open_log(log).duration_s
     runs = {}
-    for name, hz in (("full", None), ("sampled", sample_hz), ("one_frame", 1.0 / max(duration, 1.0))):
-        options = MonitorOptions(ReplayOptions(batch_size=batch_size, sample_hz=hz), maps_every=0)
+    plan = (("full", None, None), ("sampled", sample_hz, None), ("sampled_half", sample_hz, duration / 2))
+    for name, hz, end_s in plan:
+        options = MonitorOptions(ReplayOptions(batch_size=batch_size, sample_hz=hz, end_s=end_s), maps_every=0)
         start, cpu_start = time.perf_counter(), time.process_time()
         summary = replay_to_dir(Path(log), work / name, model, options)
         wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
         cams = summary["cameras"].values()
-        runs[name] = {"sample_hz": hz, "wall_s": wall, "cpu_s": cpu, "summary": summary,
+        runs[name] = {"sample_hz": hz, "end_s": end_s, "wall_s": wall, "cpu_s": cpu, "summary": summary,
                       "messages": sum(c["frames_total"] for c in cams),
                       "processed": sum(c["frames_processed"] for c in cams)}
     fps = runs["full"]["messages"] / max(duration, 1e-9)

@@ -282,9 +282,9 @@ def bench_memory_cmd(checkpoint, hours, fps, size, sample_hz, cache_dir, json_pa
 def bench_day_cmd(checkpoint, minutes, size, sample_hz, cache_dir, json_path) -> None:
     """One camera-day at 10 fps audited at --sample-hz, measured on a shorter log and scaled (goal: < 20 min).
 
-    Replays the log at every frame, at --sample-hz and at one frame per log, solves for the fixed cost, the
-    cost per processed frame and per message left out, scales them to 864,000 messages, and compares the
-    sampled replay's verdicts, levels and onsets with the full-rate one's (reco_monitor.bench.bench_day)."""
+    Replays the log at every frame, at --sample-hz and at --sample-hz over its first half, solves for the fixed
+    cost, the cost per processed frame and per message left out, scales them to 864,000 messages, and compares
+    the sampled replay's verdicts, levels and onsets with the full-rate one's (reco_monitor.bench.bench_day)."""
     import json
 
     from reco_monitor.bench import bench_day, bench_log

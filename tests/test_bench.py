@@ -34,3 +34,44 @@ def test_replay_benchmark_reports_ratios_and_cpu_accounting(tiny_checkpoint, tmp
         assert spare["forward_fps"] > 0 and spare["replay_fps"] > 0 and spare["replay_over_forward"] > 0
     else:
         assert figures["spare_core"] is None
+
+
+def test_long_logs_repeat_a_few_rendered_frames_at_the_log_rate(tmp_path):
+    from reco_monitor.bench import bench_long_log
+    from reco_monitor.logs import open_log
+
+    log = bench_long_log(tmp_path, 30.0, fps=2.0, image_size=(160, 96), cycle=7)
+    assert bench_long_log(tmp_path, 30.0, fps=2.0, image_size=(160, 96), cycle=7) == log  # written once
+    frames = list(open_log(log).iter_frames())
+    assert len(frames) == 60 and all(f.usable for f in frames)
+    assert [round(f.t_s, 3) for f in frames[:3]] == [0.0, 0.5, 1.0]
+    assert frames[0].data == frames[7].data and frames[0].data != frames[1].data
+
+
+def test_memory_benchmark_replays_each_log_in_its_own_process(tiny_checkpoint, tmp_path):
+    from reco_monitor.bench import bench_memory
+
+    figures = bench_memory(tmp_path, (10.0, 40.0), fps=2.0, image_size=(160, 96), sample_hz=1.0,
+                           checkpoint=tiny_checkpoint)
+    assert [r["frames"] for r in figures["runs"]] == [20, 80] and all(r["frames_accounted"] for r in figures["runs"])
+    assert figures["ratio"] == figures["runs"][1]["peak_mb"] / figures["runs"][0]["peak_mb"] > 0
+
+
+def test_day_benchmark_solves_for_the_costs_and_compares_verdicts(tiny_checkpoint, tmp_path):
+    from reco_monitor.bench import bench_day
+
+    log = bench_log(tmp_path / "logs", 20.0, (160, 96))
+    figures = bench_day(log, tiny_checkpoint, sample_hz=1.0, work_dir=tmp_path / "work", batch_size=4)
+    runs = figures["runs"]
+    assert (runs["full"]["messages"], runs["full"]["processed"]) == (200, 200)
+    assert runs["sampled"]["processed"] == 20 and runs["sampled_half"]["processed"] == 10
+    assert runs["sampled_half"]["messages"] in (100, 101)
+    assert figures["day_messages"] == pytest.approx(864_000, rel=0.01) and figures["day_processed"] == 86_400
+    for clock, costs in figures["costs"].items():  # the three replays are what the solved costs give back
+        for run in runs.values():
+            skipped = run["messages"] - run["processed"]
+            modelled = costs["fixed_s"] + (run["processed"] * costs["per_processed_ms"]
+                                           + skipped * costs["per_skipped_ms"]) / 1000
+            assert modelled == pytest.approx(run[clock], rel=1e-6, abs=1e-6)
+    camera = figures["cameras"]["cam0"]
+    assert len(camera["verdict"]) == 2 and set(camera) >= {"same_verdict", "levels_within_tolerance", "onset_within"}
