@@ -247,14 +247,15 @@ def bench_replay(log, checkpoint=None, batch_size: int = 8, repeats: int = 3, wo
     }
 
 
-def peak_memory_mb(log, checkpoint=None, extra_args=()) -> dict:
-    """Peak resident memory of a whole ``reco-monitor replay`` of ``log`` in a fresh process (MB)."""
+def peak_memory_mb(log, checkpoint=None, extra_args=(), work_dir=None) -> dict:
+    """Peak resident memory of a whole ``reco-monitor replay`` of ``log`` in a fresh process (MB); its outputs
+    go to a new folder in ``work_dir`` (default: the system's temporary folder)."""
     import json
     import subprocess
     import sys
     import tempfile
 
-    out = tempfile.mkdtemp(prefix="reco-bench-mem-")
+    out = tempfile.mkdtemp(prefix="reco-bench-mem-", dir=work_dir)
     args = ["replay", str(log), "--out", out, "-q", *extra_args]
     if checkpoint:
         args += ["--checkpoint", str(checkpoint)]
@@ -339,7 +340,8 @@ def bench_long_log(folder, duration_s: float, fps: float = 10.0, image_size: tup
 
 
 def bench_memory(folder, durations_s=(600.0, 21600.0), fps: float = 10.0, image_size: tuple[int, int] = (480, 272),
-                 sample_hz: float | None = 0.2, rerun: bool = False, checkpoint=None, progress=None) -> dict:
+                 sample_hz: float | None = 0.2, rerun: bool = False, checkpoint=None, progress=None,
+                 work_dir=None) -> dict:
     """Peak resident memory (the replay process's own VmHWM, :func:`peak_memory_mb`) of whole ``reco-monitor
     replay`` runs of :func:`bench_long_log` logs of each of ``durations_s`` (default 10 minutes and 6 hours),
     at ``sample_hz`` (None: every frame), without Rerun unless ``rerun``; the ratio of the longest to the
@@ -350,7 +352,7 @@ def bench_memory(folder, durations_s=(600.0, 21600.0), fps: float = 10.0, image_
     runs = []
     for duration in durations_s:
         log = bench_long_log(folder, duration, fps, image_size, progress=progress)
-        figures = peak_memory_mb(log, checkpoint, extra)
+        figures = peak_memory_mb(log, checkpoint, extra, work_dir)
         figures.update(duration_s=duration, sample_hz=sample_hz, log_mb=log.stat().st_size / 1e6)
         runs.append(figures)
     return {"machine": machine_description(), "fps": fps, "image_size": list(image_size), "runs": runs,

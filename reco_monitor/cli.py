@@ -251,8 +251,10 @@ def bench_soak_cmd(checkpoint, minutes, cache_dir) -> None:
 @click.option("--sample-hz", "sample_hz", type=float, default=0.2, show_default=True,
               help="Replay both at this rate (0: every frame).")
 @click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None)
+@click.option("--work", "work_dir", type=click.Path(file_okay=False), default=None,
+              help="Where the replays write their outputs (default: the system's temporary folder).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Also write the figures here.")
-def bench_memory_cmd(checkpoint, hours, fps, size, sample_hz, cache_dir, json_path) -> None:
+def bench_memory_cmd(checkpoint, hours, fps, size, sample_hz, cache_dir, work_dir, json_path) -> None:
     """Peak memory of a replay of a long log against a 10-minute one (goal: within 10 %).
 
     Both logs repeat a few rendered frames (reco_monitor.bench.bench_long_log: what grows with the log's
@@ -263,7 +265,8 @@ def bench_memory_cmd(checkpoint, hours, fps, size, sample_hz, cache_dir, json_pa
     from reco_monitor.bench import bench_memory
 
     folder = Path(cache_dir or Path.home() / ".cache" / "reco-monitor" / "bench")
-    figures = bench_memory(folder, (600.0, hours * 3600.0), fps, parse_size(size), sample_hz or None, False, checkpoint)
+    figures = bench_memory(folder, (600.0, hours * 3600.0), fps, parse_size(size), sample_hz or None, False, checkpoint,
+                           work_dir=work_dir)
     for run in figures["runs"]:
         click.echo(f"  {run['duration_s'] / 60:g}-min log ({run['frames']} messages, {run['log_mb']:.0f} MB): peak "
                    f"{run['peak_mb']:.0f} MB in {run['seconds']:.0f} s, accounted {run['frames_accounted']}")
@@ -278,8 +281,10 @@ def bench_memory_cmd(checkpoint, hours, fps, size, sample_hz, cache_dir, json_pa
 @click.option("--size", default="480x272", show_default=True, help="Image size of the measured log.")
 @click.option("--sample-hz", "sample_hz", type=float, default=0.2, show_default=True, help="The audit's rate.")
 @click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None)
+@click.option("--work", "work_dir", type=click.Path(file_okay=False), default=None,
+              help="Where the replays write their outputs (default: a new temporary folder).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Also write the figures here.")
-def bench_day_cmd(checkpoint, minutes, size, sample_hz, cache_dir, json_path) -> None:
+def bench_day_cmd(checkpoint, minutes, size, sample_hz, cache_dir, work_dir, json_path) -> None:
     """One camera-day at 10 fps audited at --sample-hz, measured on a shorter log and scaled (goal: < 20 min).
 
     Replays the log at every frame, at --sample-hz and at --sample-hz over its first half, solves for the fixed
@@ -290,7 +295,7 @@ def bench_day_cmd(checkpoint, minutes, size, sample_hz, cache_dir, json_path) ->
     from reco_monitor.bench import bench_day, bench_log
 
     folder = Path(cache_dir or Path.home() / ".cache" / "reco-monitor" / "bench")
-    figures = bench_day(bench_log(folder, minutes * 60.0, parse_size(size)), checkpoint, sample_hz)
+    figures = bench_day(bench_log(folder, minutes * 60.0, parse_size(size)), checkpoint, sample_hz, work_dir=work_dir)
     click.echo(f"camera-day benchmark on {Path(figures['log']).name}, {figures['machine']}, {figures['cores']} cores")
     for name, run in figures["runs"].items():
         click.echo(f"  {name:<10} {run['messages']:>7} messages, {run['processed']:>6} processed: wall "
