@@ -15,7 +15,8 @@ import itertools
 import json
 import math
 import struct
-from typing import Any, Callable, Mapping
+from collections.abc import Mapping
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -84,7 +85,8 @@ class Decoders:
 
 def field_of(obj: Any, name: str, default: Any = None) -> Any:
     """A field of a decoded message: a key of a JSON dict, an attribute of a protobuf or CDR object."""
-    if isinstance(obj, Mapping):
+    if isinstance(obj, Mapping):  # collections.abc's, not typing's: its isinstance is slower (a quarter of
+        # the ground-truth boxes' parse, which runs for every frame of a simulated log, sampled out or not)
         return obj.get(name, default)
     return getattr(obj, name, default)
 
