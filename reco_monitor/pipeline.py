@@ -50,7 +50,8 @@ class PipelineConfig:
     #: than on one. Restored when the replay ends.
     opencv_threads: int | None = 1
     #: Every this many frames the replay gives the heap's free pages back to the OS (see reco_monitor.heap;
-    #: 0: never): about 2 s of replay; a call takes about 5 ms.
+    #: 0: never): about 2 s of replay; a call takes about 5 ms. Frames a sampled replay leaves out do not
+    #: count (at 0.2 Hz of 10 fps the trims cost 0.1 ms per message, 16 % of what a message left out costs).
     heap_trim_every_frames: int = 50
     #: Nice value of the decode thread (Linux; see :func:`_yield_to_model`); 0 leaves its priority alone.
     decode_thread_nice: int = 19

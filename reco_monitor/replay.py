@@ -192,6 +192,7 @@ def replay_frames(
     variant = options.variant or model.cfg.variant
     rows = FrameResultStore() if rows is None else rows
     done = 0
+    worked = trimmed = 0  # frames not sampled out; the count at the last heap trim
     model_seconds = 0.0
     model_frames = 0
     start = time.perf_counter()
@@ -258,7 +259,9 @@ def replay_frames(
                 if on_frame is not None:
                     on_frame(result, f)
                 done += 1
-                if pipe.heap_trim_every_frames and done % pipe.heap_trim_every_frames == 0:
+                worked += p.status != SAMPLED_OUT  # a frame left out allocates next to nothing
+                if pipe.heap_trim_every_frames and worked % pipe.heap_trim_every_frames == 0 and worked != trimmed:
+                    trimmed = worked
                     release_free_heap()
             if on_progress is not None:
                 on_progress(done, expected)
