@@ -324,9 +324,17 @@ def _replay_locked(reader, log: Path, out_dir: Path, model, options, rerun_sink,
     rows_dir.mkdir()
     from reco_monitor.streaming import OutputStreams
 
-    # estimates, detections and tracks are written as they are made, under temporary names (reco_monitor.streaming)
-    streams = OutputStreams(out_dir, int(model.cfg.regions), options.replay.estimator != "reco",
-                            reader.has_ground_truth, rows_dir)
+    logger = None
+    if rerun_sink is not None:
+        logger = RerunLogger(rerun_sink, recording_id=recording_id or Path(log).stem, outputs_dir=out_dir)
+    try:  # estimates, detections and tracks are written as they are made, under temporary names (streaming)
+        streams = OutputStreams(out_dir, int(model.cfg.regions), options.replay.estimator != "reco",
+                                reader.has_ground_truth)
+    except BaseException:
+        if logger is not None:
+            logger.close()
+        shutil.rmtree(rows_dir, ignore_errors=True)
+        raise
     rows = FrameResultStore(spill_dir=rows_dir, on_block=streams.add_block)
     saved = [0]
 
@@ -336,9 +344,6 @@ def _replay_locked(reader, log: Path, out_dir: Path, model, options, rerun_sink,
         if on_progress is not None:
             on_progress(done, total)
 
-    logger = None
-    if rerun_sink is not None:
-        logger = RerunLogger(rerun_sink, recording_id=recording_id or Path(log).stem, outputs_dir=out_dir)
     try:
         try:
             result = monitor_log(reader, model, options, logger, progress, precomputed, rows, track_spool_dir=rows_dir)

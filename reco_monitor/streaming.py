@@ -207,20 +207,20 @@ class TrackSpool:
 class OutputStreams:
     """The streamed tables of one replay into ``out_dir`` (see the module docstring).
 
-    ``add_block`` is the row store's ``on_block``; ``spool_dir`` (the run's rows folder) holds the trackers'
-    spools, which ``reco_monitor.monitor`` fills (``monitor_log(track_spool_dir=...)``). ``commit`` writes what
-    is left and renames the three files into place, in the order the whole tables were written.
+    ``add_block`` is the row store's ``on_block``; the trackers' spools are ``reco_monitor.monitor``'s
+    (``monitor_log(track_spool_dir=...)``, the run's rows folder), read back through the result's
+    ``tracks_parts``. ``commit`` writes what is left and renames the three files into place, in the order the
+    whole tables were written.
     """
 
     #: The streamed files and their rows per row group (estimates: about 70 columns; detections and tracks: 12
     #: and 9, many rows per frame).
     FILES = (("estimates.parquet", 16384), ("detections.parquet", 65536), ("tracks.parquet", 65536))
 
-    def __init__(self, out_dir: Path, regions: int, classical: bool, has_ground_truth: bool, spool_dir: Path):
+    def __init__(self, out_dir: Path, regions: int, classical: bool, has_ground_truth: bool):
         from reco_monitor.tables import detections_table, estimates_table
 
         self.out_dir = Path(out_dir)
-        self.spool_dir = Path(spool_dir)
         self._estimates_table = lambda blocks: estimates_table(blocks, regions, classical, has_ground_truth)
         self._detections_table = detections_table
         streams = []
