@@ -28,6 +28,7 @@ resumed run has not decoded.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import sys
 import time
 from dataclasses import dataclass, field
@@ -202,6 +203,8 @@ def replay_frames(
         precomputed = {}
     states: dict[str, FusedEstimator] = {}
     pipe = options.pipeline
+    if options.sample_hz is not None:  # the reader's priority in a sampled replay (PipelineConfig)
+        pipe = dataclasses.replace(pipe, decode_thread_nice=pipe.sampled_decode_thread_nice)
     appearance_window_s = reference_seconds(reader.duration_s, reference_s)  # the absolute check's window
     reference_s = appearance_window_s if classical else 0.0
     estimator_seconds = 0.0
@@ -211,6 +214,7 @@ def replay_frames(
     variant = options.variant or model.cfg.variant
     rows = FrameResultStore() if rows is None else rows
     done = 0
+    worked = trimmed = 0  # frames not sampled out; the count at the last heap trim
     model_seconds = 0.0
     model_frames = 0
     start = time.perf_counter()
@@ -279,7 +283,9 @@ def replay_frames(
                 if on_frame is not None:
                     on_frame(result, f)
                 done += 1
-                if pipe.heap_trim_every_frames and done % pipe.heap_trim_every_frames == 0:
+                worked += p.status != SAMPLED_OUT  # a frame left out allocates next to nothing
+                if pipe.heap_trim_every_frames and worked % pipe.heap_trim_every_frames == 0 and worked != trimmed:
+                    trimmed = worked
                     release_free_heap()
             if on_progress is not None:
                 on_progress(done, expected)
