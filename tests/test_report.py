@@ -151,19 +151,17 @@ def test_fleet_report_table_worst_first_and_a_history_per_camera(fleet_dir):
     assert text.count('<section class="history"') == table["camera"].nunique()
     assert text.count('<section class="camera"') == len(table) - 1  # not the failed job's
     assert "broken.mcap" in text
-    assert "no history.csv in the fleet folder" in text
-    # with the fleet's history table, the histories come from it
-    history = pd.DataFrame([
-        {"camera": c, "log": f"day{d}", "start_utc": f"2026-12-0{d}T08:00:00Z", "end_utc": f"2026-12-0{d}T09:00:00Z",
-         "verdict": "healthy", **{n: 0.01 * d for n in ("roll_deg", "pitch_deg", "yaw_deg", "tx_m", "ty_m", "tz_m")},
-         **{f"{n}_sigma": 0.005 for n in ("roll_deg", "pitch_deg", "yaw_deg", "tx_m", "ty_m", "tz_m")}}
-        for c in table["camera"].unique() for d in (1, 2, 3)])
-    history.to_csv(fleet_dir / HISTORY_FILE, index=False)
-    try:
-        with_history = build_report(fleet_dir)
+    # the fleet keeps its history table (an export of its registry), and the histories come from it
+    assert (fleet_dir / HISTORY_FILE).is_file()
+    assert f"from {HISTORY_FILE}" in text and "no history.csv" not in text
+    saved = (fleet_dir / HISTORY_FILE).read_bytes()
+    (fleet_dir / HISTORY_FILE).unlink()
+    try:  # a fleet folder without one (an older fleet): the levels the runs settled on
+        without_history = build_report(fleet_dir)
     finally:
-        (fleet_dir / HISTORY_FILE).unlink()
-    assert f"from {HISTORY_FILE}" in with_history and "no history.csv" not in with_history
+        (fleet_dir / HISTORY_FILE).write_bytes(saved)
+    assert "no history.csv in the fleet folder" in without_history
+    assert without_history.count('<section class="history"') == table["camera"].nunique()
 
 
 @pytest.mark.slow
