@@ -11,6 +11,7 @@ import time
 
 from reco_monitor.cli import main
 
+
 def status():
     out = {}
     for line in open("/proc/self/status"):
@@ -19,11 +20,16 @@ def status():
             out[k] = int(line.split()[1]) // 1024
     return out
 
+
 stop = threading.Event()
 t0 = time.perf_counter()
+
+
 def sample():
     while not stop.wait(10):
         print(f"t {time.perf_counter() - t0:7.0f} s", status(), flush=True)
+
+
 threading.Thread(target=sample, daemon=True).start()
 try:
     main(["replay", sys.argv[1], "--out", sys.argv[2], "-q", "--no-rerun", *sys.argv[3:]], standalone_mode=False)
