@@ -50,10 +50,15 @@ class PipelineConfig:
     #: than on one. Restored when the replay ends.
     opencv_threads: int | None = 1
     #: Every this many frames the replay gives the heap's free pages back to the OS (see reco_monitor.heap;
-    #: 0: never): about 2 s of replay; a call takes about 5 ms.
+    #: 0: never): about 2 s of replay; a call takes about 5 ms. Frames a sampled replay leaves out do not
+    #: count (at 0.2 Hz of 10 fps the trims cost 0.1 ms per message, 16 % of what a message left out costs).
     heap_trim_every_frames: int = 50
     #: Nice value of the decode thread (Linux; see :func:`_yield_to_model`); 0 leaves its priority alone.
     decode_thread_nice: int = 19
+    #: ... and in a sampled replay (``--sample-hz``), where the reader mostly reads past messages it does not
+    #: decode and the network is mostly idle: at nice 19 on a machine shared with other work the reader
+    #: starves (a 10-minute log at 0.2 Hz: 4.6-12.5 s against 2.3-2.9 s at 0 on the loaded 2-core machine).
+    sampled_decode_thread_nice: int = 0
     #: A reduced JPEG decode may be this much smaller than the network input (the resize then stretches it a
     #: little): 1920x1080 decodes at 1/4 to 480x270 for a 480x272 input, much faster than at 1/2 and resized.
     reduced_decode_slack: float = 0.02

@@ -28,6 +28,7 @@ resumed run has not decoded.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import sys
 import time
 from dataclasses import dataclass, field
@@ -98,6 +99,11 @@ class CameraRun:
     skipped: dict[str, int] = field(default_factory=dict)
     calibration_changes: list[float] = field(default_factory=list)
     sampled_out: int = 0  # left out by a sampled replay (ReplayOptions.sample_hz): neither processed nor skipped
+    #: (t_s, mean R, G, B) of the processed frames in the first ``appearance_window_s`` of each calibration (the
+    #: absolute check's window): what the images looked like where the model's offsets are judged.
+    appearance: list[tuple[float, float, float, float]] = field(default_factory=list)
+    appearance_window_s: float = 0.0
+    segment_start_s: float | None = None  # the first processed frame under the current calibration
 
     @property
     def frames_processed(self) -> int:
@@ -107,7 +113,17 @@ class CameraRun:
         """Record the calibration of a processed frame, and when it differs from the previous one."""
         if self.T_nominal is not None and not np.allclose(self.T_nominal, frame.T_nominal, atol=1e-9):
             self.calibration_changes.append(frame.t_s)
+            self.segment_start_s = frame.t_s
+        if self.segment_start_s is None:
+            self.segment_start_s = frame.t_s
         self.K, self.T_nominal, self.image_size = frame.K.copy(), frame.T_nominal.copy(), frame.image_size
+
+    def note_appearance(self, t_s: float, image: np.ndarray, stride: int = 4) -> None:
+        """Record the mean colour of a processed frame's (H, W, 3) RGB image (every ``stride``-th pixel) when it
+        lies in its calibration's first ``appearance_window_s``."""
+        if self.segment_start_s is not None and t_s < self.segment_start_s + self.appearance_window_s:
+            r, g, b = np.asarray(image)[::stride, ::stride].reshape(-1, 3).mean(axis=0, dtype=np.float64)
+            self.appearance.append((float(t_s), float(r), float(g), float(b)))
 
 
 @dataclass
@@ -123,6 +139,8 @@ class LogRun:
     estimator: str = "reco"
     estimator_seconds: float = 0.0  # time spent in the classical estimator and the fusion (0 for "reco")
     sample_hz: float | None = None  # ReplayOptions.sample_hz of the run (None: every frame)
+    start_ns: int | None = None  # the log's first and last message log time (ns since the epoch), whole log
+    end_ns: int | None = None
 
     def _blocks(self) -> Iterator:
         """The rows as column blocks, one at a time (a spilled store reads each from its file)."""
@@ -165,6 +183,7 @@ def replay_frames(
     precomputed: dict[tuple[str, int], FrameResult] | None = None,
     rows: list[FrameResult] | None = None,
     reference_s: float | None = None,
+    baseline=None,
 ) -> LogRun:
     """Run the model over every frame of an open log, in log-time order.
 
@@ -174,6 +193,9 @@ def replay_frames(
     ``rows`` (appended to as the run goes) lets a caller save partial results if the run is interrupted.
     ``reference_s``: the tracker's reference window, over which the fused estimator measures RECO's reference
     level and noise (None: :func:`reco_monitor.tracking.reference_seconds` of the log's duration).
+    ``baseline``: camera -> :class:`reco_monitor.baseline.BaselineMatch` (:func:`~reco_monitor.baseline.match_baseline`);
+    a camera whose match applies to its calibration is measured against its baseline (the estimators' levels
+    fixed at the baseline's; see :class:`~reco_monitor.estimators.FusedEstimator`), the others as usual.
     """
     precomputed = precomputed or {}
     classical = options.estimator != "reco"
@@ -181,14 +203,18 @@ def replay_frames(
         precomputed = {}
     states: dict[str, FusedEstimator] = {}
     pipe = options.pipeline
-    reference_s = reference_seconds(reader.duration_s, reference_s) if classical else 0.0
+    if options.sample_hz is not None:  # the reader's priority in a sampled replay (PipelineConfig)
+        pipe = dataclasses.replace(pipe, decode_thread_nice=pipe.sampled_decode_thread_nice)
+    appearance_window_s = reference_seconds(reader.duration_s, reference_s)  # the absolute check's window
+    reference_s = appearance_window_s if classical else 0.0
     estimator_seconds = 0.0
-    cameras = {c.name: CameraRun(c.name) for c in reader.cameras}
+    cameras = {c.name: CameraRun(c.name, appearance_window_s=appearance_window_s) for c in reader.cameras}
     expected = sum((c.image_count or 0) for c in reader.cameras) or None
     target = tuple(model.cfg.image_size)
     variant = options.variant or model.cfg.variant
     rows = FrameResultStore() if rows is None else rows
     done = 0
+    worked = trimmed = 0  # frames not sampled out; the count at the last heap trim
     model_seconds = 0.0
     model_frames = 0
     start = time.perf_counter()
@@ -218,7 +244,7 @@ def replay_frames(
                     outputs[id(p)] = (item.offsets[j].copy(), item.boundaries[j].copy(), detections[j])
             for p in batch:
                 f = p.frame
-                cam = cameras.setdefault(f.camera, CameraRun(f.camera))
+                cam = cameras.setdefault(f.camera, CameraRun(f.camera, appearance_window_s=appearance_window_s))
                 cam.frames_total += 1
                 if p.status == SAMPLED_OUT:
                     cam.sampled_out += 1
@@ -234,6 +260,7 @@ def replay_frames(
                     result = FrameResult(f.camera, f.index, f.t_s, p.status)
                 else:
                     cam.note_calibration(f)
+                    cam.note_appearance(f.t_s, p.image)
                     off, bnd, det = outputs[id(p)]
                     truth = None
                     if f.offset_true is not None:
@@ -244,7 +271,8 @@ def replay_frames(
                         if state is None or not state.matches(f.K, f.T_nominal):
                             state = states[f.camera] = FusedEstimator(
                                 f.K, f.T_nominal, reference_s, options.homography, options.fusion,
-                                homography_only=options.estimator == "homography")
+                                homography_only=options.estimator == "homography",
+                                **_stored_reference(baseline, f))
                         near, far, est_status = state.step(f.t_s, p.image, p.K, f.T_nominal, off[0], off[-1], det)
                         estimator_seconds += time.perf_counter() - t0
                         result = FrameResult(f.camera, f.index, f.t_s, "ok", near, far, bnd, det, truth, est_status,
@@ -255,14 +283,26 @@ def replay_frames(
                 if on_frame is not None:
                     on_frame(result, f)
                 done += 1
-                if pipe.heap_trim_every_frames and done % pipe.heap_trim_every_frames == 0:
+                worked += p.status != SAMPLED_OUT  # a frame left out allocates next to nothing
+                if pipe.heap_trim_every_frames and worked % pipe.heap_trim_every_frames == 0 and worked != trimmed:
+                    trimmed = worked
                     release_free_heap()
             if on_progress is not None:
                 on_progress(done, expected)
     return LogRun(Path(reader.path), cameras, rows, list(reader.warnings), reader.duration_s,
                   reader.has_ground_truth, time.perf_counter() - start,
                   model_frames / model_seconds if model_seconds else float("nan"), options.estimator,
-                  estimator_seconds, options.sample_hz)
+                  estimator_seconds, options.sample_hz, reader.start_ns, reader.end_ns)
+
+
+def _stored_reference(baseline, frame: LogFrame) -> dict:
+    """FusedEstimator's baseline levels for ``frame``'s camera and calibration (none without a baseline match
+    that applies: :func:`reco_monitor.baseline.match_baseline`)."""
+    match = None if baseline is None else baseline.get(frame.camera)
+    cb = None if match is None else match.applies(frame.K, frame.T_nominal, frame.image_size)
+    if cb is None:
+        return {}
+    return {"hom_level": match.hom_level, "reco_level": cb.model_level_array()}
 
 
 def load_replay_model(checkpoint: Path | None = None, variant: str | None = None,
