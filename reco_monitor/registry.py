@@ -53,11 +53,12 @@ reader never sees half a run. The library never prints.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import math
 import sqlite3
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -256,10 +257,29 @@ def _finite(v: Any) -> float | None:
     return v if math.isfinite(v) else None
 
 
+@contextlib.contextmanager
+def _writing(path: str | Path, what: str) -> Iterator[sqlite3.Connection]:
+    """A connection inside one ``BEGIN IMMEDIATE`` transaction (concurrent writers wait for each other):
+    committed when the block ends, rolled back when it raises; an SQLite error is a :class:`RegistryError`
+    naming the file and ``what`` failed."""
+    conn = connect(path)
+    try:
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield conn
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+    except sqlite3.Error as exc:
+        raise RegistryError(f"{path}: {what}: {exc}") from None
+    finally:
+        conn.close()
+
+
 def record_runs(path: str | Path, runs: Sequence[RunRecord]) -> list[int]:
     """Append ``runs`` (and their episodes) in one transaction; a run of the same camera, log path and start
     time as one already there replaces it. Returns the new run ids."""
-    conn = connect(path)
     now = _now()
     from reco_monitor import __version__
 
@@ -269,33 +289,23 @@ def record_runs(path: str | Path, runs: Sequence[RunRecord]) -> list[int]:
                "tool_version"]
     sql = f"INSERT INTO runs ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))})"
     ids = []
-    try:
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            for r in runs:
-                levels = [x for n in LEVEL_NAMES for x in (_finite(r.levels.get(n)), _finite(r.sigmas.get(n)))]
-                start, end = (None if t is None else _normal_utc(t) for t in (r.start_utc, r.end_utc))
-                conn.execute("DELETE FROM runs WHERE camera = ? AND log_path = ? AND start_utc IS ?",
-                             (r.camera, r.log_path, start))
-                cur = conn.execute(sql, (r.camera, r.fingerprint, r.log, r.log_path, start, end,
-                                         r.verdict, r.reference_source, r.baseline_epoch, r.fallback_reason,
-                                         *levels, _finite(r.onset_s), r.estimator, r.out_dir, now, __version__))
-                run_id = cur.lastrowid
-                ids.append(run_id)
-                conn.executemany(
-                    "INSERT INTO episodes (run_id, kind, axis, region, start_s, end_s, start_utc, level, peak, "
-                    "confidence, unit) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    [(run_id, e.kind, e.axis, e.region, _finite(e.start_s), _finite(e.end_s),
-                      _utc_plus(start, _finite(e.start_s)), _finite(e.level), _finite(e.peak),
-                      _finite(e.confidence), e.unit) for e in r.episodes])
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
-    except sqlite3.Error as exc:
-        raise RegistryError(f"{path}: cannot record runs: {exc}") from None
-    finally:
-        conn.close()
+    with _writing(path, "cannot record runs") as conn:
+        for r in runs:
+            levels = [x for n in LEVEL_NAMES for x in (_finite(r.levels.get(n)), _finite(r.sigmas.get(n)))]
+            start, end = (None if t is None else _normal_utc(t) for t in (r.start_utc, r.end_utc))
+            conn.execute("DELETE FROM runs WHERE camera = ? AND log_path = ? AND start_utc IS ?",
+                         (r.camera, r.log_path, start))
+            cur = conn.execute(sql, (r.camera, r.fingerprint, r.log, r.log_path, start, end,
+                                     r.verdict, r.reference_source, r.baseline_epoch, r.fallback_reason,
+                                     *levels, _finite(r.onset_s), r.estimator, r.out_dir, now, __version__))
+            run_id = cur.lastrowid
+            ids.append(run_id)
+            conn.executemany(
+                "INSERT INTO episodes (run_id, kind, axis, region, start_s, end_s, start_utc, level, peak, "
+                "confidence, unit) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [(run_id, e.kind, e.axis, e.region, _finite(e.start_s), _finite(e.end_s),
+                  _utc_plus(start, _finite(e.start_s)), _finite(e.level), _finite(e.peak),
+                  _finite(e.confidence), e.unit) for e in r.episodes])
     return ids
 
 
@@ -303,30 +313,19 @@ def record_baseline(path: str | Path, camera: str, fingerprint: str, source_log:
                     source_start_utc: str | None, source_end_utc: str | None, folder: str | None = None) -> int:
     """The epoch of ``camera``'s baseline with calibration ``fingerprint``: the recorded one when that
     fingerprint is known, else a new epoch (one more than the camera's last), recorded now."""
-    conn = connect(path)
-    try:
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            row = conn.execute("SELECT epoch FROM baselines WHERE camera = ? AND fingerprint = ?",
-                               (camera, fingerprint)).fetchone()
-            if row is not None:
-                epoch = int(row[0])
-                if folder is not None:
-                    conn.execute("UPDATE baselines SET path = ? WHERE camera = ? AND epoch = ?", (folder, camera, epoch))
-            else:
-                last = conn.execute("SELECT MAX(epoch) FROM baselines WHERE camera = ?", (camera,)).fetchone()[0]
-                epoch = int(last or 0) + 1
-                conn.execute("INSERT INTO baselines (camera, epoch, fingerprint, source_log, source_start_utc, "
-                             "source_end_utc, path, created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                             (camera, epoch, fingerprint, source_log, source_start_utc, source_end_utc, folder, _now()))
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
-    except sqlite3.Error as exc:
-        raise RegistryError(f"{path}: cannot record a baseline: {exc}") from None
-    finally:
-        conn.close()
+    with _writing(path, "cannot record a baseline") as conn:
+        row = conn.execute("SELECT epoch FROM baselines WHERE camera = ? AND fingerprint = ?",
+                           (camera, fingerprint)).fetchone()
+        if row is not None:
+            epoch = int(row[0])
+            if folder is not None:
+                conn.execute("UPDATE baselines SET path = ? WHERE camera = ? AND epoch = ?", (folder, camera, epoch))
+        else:
+            last = conn.execute("SELECT MAX(epoch) FROM baselines WHERE camera = ?", (camera,)).fetchone()[0]
+            epoch = int(last or 0) + 1
+            conn.execute("INSERT INTO baselines (camera, epoch, fingerprint, source_log, source_start_utc, "
+                         "source_end_utc, path, created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                         (camera, epoch, fingerprint, source_log, source_start_utc, source_end_utc, folder, _now()))
     return epoch
 
 
