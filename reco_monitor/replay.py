@@ -41,7 +41,7 @@ import pandas as pd
 import torch
 
 from reco.geometry import offset_to_display
-from reco.model.card import card_path, load_card
+from reco.model.card import ImageAppearance, card_path, load_card
 from reco.model.checkpoint import default_checkpoint_path, load_model
 from reco.model.reco import RECO
 from reco_monitor.estimators import FusedEstimator, FusionConfig, HomographyConfig
@@ -122,7 +122,7 @@ class CameraRun:
         """Record the mean colour of a processed frame's (H, W, 3) RGB image (every ``stride``-th pixel) when it
         lies in its calibration's first ``appearance_window_s``."""
         if self.segment_start_s is not None and t_s < self.segment_start_s + self.appearance_window_s:
-            r, g, b = np.asarray(image)[::stride, ::stride].reshape(-1, 3).mean(axis=0, dtype=np.float64)
+            r, g, b = ImageAppearance.mean_rgb(image, stride)
             self.appearance.append((float(t_s), float(r), float(g), float(b)))
 
 

@@ -102,8 +102,12 @@ class ImageAppearance:
             images = images[None]
         if images.ndim != 4 or images.shape[-1] != 3:
             raise ValueError(f"images must be (H, W, 3) or (N, H, W, 3) RGB, got shape {images.shape}")
-        means = images[:, ::stride, ::stride].reshape(len(images), -1, 3).mean(axis=1, dtype=np.float64)  # (N, 3)
-        return cls.median_of(means)
+        return cls.median_of(np.stack([cls.mean_rgb(image, stride) for image in images]))
+
+    @staticmethod
+    def mean_rgb(image: np.ndarray, stride: int = 4) -> np.ndarray:
+        """(3,) mean R, G, B (0-255) of one (H, W, 3) image over every ``stride``-th pixel per side."""
+        return np.asarray(image)[::stride, ::stride].reshape(-1, 3).mean(axis=0, dtype=np.float64)
 
     @classmethod
     def median_of(cls, rgb_means: np.ndarray) -> "ImageAppearance":
