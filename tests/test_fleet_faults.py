@@ -50,14 +50,8 @@ def summary_without_timing(folder):
     return {k: v for k, v in summary.items() if k not in TIMING_KEYS}
 
 
-@pytest.mark.slow
-def test_a_killed_worker_s_jobs_are_retried_and_equal_a_single_replay(tiny_checkpoint, log, single_replays,
-                                                                       tmp_path, monkeypatch):
-    marker = tmp_path / "killed-once"
-    monkeypatch.setenv(FAULT_KILL_WORKER_ENV, str(marker))
-    out = tmp_path / "fleet"
-    table = run_fleet([log], out, tiny_checkpoint, workers=2, rerun=False, options=OPTIONS)
-    assert marker.exists()  # a worker did die mid-log
+def _assert_complete_and_equal_to_single_replays(table, out, single_replays) -> None:
+    """Both jobs ended ok with every frame, and each camera's folder holds what a single replay writes."""
     assert list(table["status"]) == ["ok", "ok"] and table["error"].isna().all()
     assert list(table["frames_total"]) == [20, 20] and list(table["frames_processed"]) == [20, 20]
     for camera, single in single_replays.items():
@@ -68,6 +62,17 @@ def test_a_killed_worker_s_jobs_are_retried_and_equal_a_single_replay(tiny_check
         for name in ("episodes.csv", "alerts.jsonl"):
             assert (job / name).read_bytes() == (single / name).read_bytes()
         assert summary_without_timing(job) == summary_without_timing(single)
+
+
+@pytest.mark.slow
+def test_a_killed_worker_s_jobs_are_retried_and_equal_a_single_replay(tiny_checkpoint, log, single_replays,
+                                                                       tmp_path, monkeypatch):
+    marker = tmp_path / "killed-once"
+    monkeypatch.setenv(FAULT_KILL_WORKER_ENV, str(marker))
+    out = tmp_path / "fleet"
+    table = run_fleet([log], out, tiny_checkpoint, workers=2, rerun=False, options=OPTIONS)
+    assert marker.exists()  # a worker did die mid-log
+    _assert_complete_and_equal_to_single_replays(table, out, single_replays)
 
 
 @pytest.mark.slow
@@ -90,13 +95,4 @@ def test_a_killed_ray_worker_s_job_is_retried_and_equals_a_single_replay(tiny_ch
     out = tmp_path / "fleet"
     table = run_fleet([log], out, tiny_checkpoint, engine="ray", workers=2, rerun=False, options=OPTIONS)
     assert marker.exists()  # an actor's process did die mid-log
-    assert list(table["status"]) == ["ok", "ok"] and table["error"].isna().all()
-    assert list(table["frames_total"]) == [20, 20] and list(table["frames_processed"]) == [20, 20]
-    for camera, single in single_replays.items():
-        job = out / "alpha" / camera
-        assert sorted(p.name for p in job.iterdir()) == sorted(p.name for p in single.iterdir())
-        for name in ("estimates.parquet", "detections.parquet", "tracks.parquet"):
-            pd.testing.assert_frame_equal(pd.read_parquet(job / name), pd.read_parquet(single / name))
-        for name in ("episodes.csv", "alerts.jsonl"):
-            assert (job / name).read_bytes() == (single / name).read_bytes()
-        assert summary_without_timing(job) == summary_without_timing(single)
+    _assert_complete_and_equal_to_single_replays(table, out, single_replays)
