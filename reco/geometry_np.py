@@ -47,7 +47,19 @@ def offset_to_rotation(offset) -> np.ndarray:
     d = np.asarray(offset, np.float64)
     if d.shape[-1:] not in ((6,), (3,)):
         raise ValueError(f"offset must have shape (..., 6) or (..., 3), got {d.shape}")
+    if d.ndim == 1:  # one offset: the same matrices without the batched stacking (an estimator's inner loop)
+        return _one_axis_rotation(float(d[2]), 2) @ _one_axis_rotation(float(d[1]), 1) @ _one_axis_rotation(float(d[0]), 0)
     return _axis_rotation(d[..., 2], 2) @ _axis_rotation(d[..., 1], 1) @ _axis_rotation(d[..., 0], 0)
+
+
+def _one_axis_rotation(angle: float, axis: int) -> np.ndarray:
+    """(3, 3) :func:`_axis_rotation` of one angle (radians)."""
+    c, s = math.cos(angle), math.sin(angle)
+    if axis == 0:
+        return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    if axis == 1:
+        return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def rotation_to_euler(rotation) -> np.ndarray:

@@ -207,3 +207,57 @@ def test_a_sequence_is_tracked_from_the_previous_frame_without_descriptors_and_g
         want = offset(yaw=0.01 * i, tz=-0.005 * i)[0]
         np.testing.assert_allclose(a.offset, want, atol=ROT_TOL_DEG)
     assert abs(tracked[-1].offset[2] - 1.5) < ROT_TOL_DEG
+
+
+def _scene_for_batched_search():
+    """Reference features of a rendered junction, their pixels seen after a height + pitch change (with noise),
+    and the estimator: the inputs of the support and pair searches."""
+    _, est, ref = world_and_estimator("junction-d")
+    rays, inv_depth = est.ground_rays(est.reference_points, ref.K, ref.T_nominal)
+    true_d = np.r_[np.radians([0.0, 0.15, 0.0]), 0.0, 0.0, -0.3]
+    rng = np.random.default_rng(3)
+    p_cur = est.predict_pixels(true_d, rays, inv_depth, ref.K, ref.T_nominal) + rng.normal(0, 0.3, (len(rays), 2))
+    return est, ref, rays, inv_depth, p_cur
+
+
+def test_supports_and_free_depths_of_many_offsets_equal_one_at_a_time():
+    est, ref, rays, w0, p_cur = _scene_for_batched_search()
+    offsets = np.random.default_rng(4).normal(0, 0.01, (7, 6))
+    together = est._supports(offsets, rays, w0, p_cur, ref.K, ref.T_nominal, 1.0)
+    alone = [est._support(d, rays, w0, p_cur, ref.K, ref.T_nominal, 1.0) for d in offsets]
+    np.testing.assert_allclose(together, alone, rtol=1e-12)
+    depths = est._free_depths(offsets, rays, w0, p_cur, ref.K, ref.T_nominal, 0.3)
+    for d, row in zip(offsets, depths):
+        np.testing.assert_allclose(row, est._free_depth(d, rays, w0, p_cur, ref.K, ref.T_nominal, 0.3), rtol=1e-12)
+
+
+def test_pair_search_evaluated_in_sweeps_is_the_one_move_at_a_time_search():
+    est, ref, rays, w0, p_cur = _scene_for_batched_search()
+    K, T = ref.K, ref.T_nominal
+    start = np.zeros(6)  # a rotation-only reading of the height change: the search must move it
+    score = est._support(start, rays, w0, p_cur, K, T, 1.0)
+
+    def one_at_a_time():
+        best, best_s = start.copy(), score
+        for scale_m in (0.4, 0.2, 0.1, 0.05, 0.025):
+            improved = True
+            while improved:
+                improved = False
+                for ri, ti in est._CONFUSED_PAIRS:
+                    for dt in (scale_m, -scale_m):
+                        for keep in (None, "far", "near"):
+                            x = best.copy()
+                            x[ti] += dt
+                            if keep:
+                                x[ri] += est._compensating_rotations(best, x[None], np.array([ri]), rays, w0, K, T,
+                                                                     keep)[0]
+                            sc = est._support(x, rays, w0, p_cur, K, T, 1.0)
+                            if sc > best_s + 1e-6:
+                                best, best_s, improved = x, sc, True
+        return best if best_s > score else None
+
+    want = one_at_a_time()
+    got = est._pair_search(start, rays, w0, p_cur, K, T, 1.0, score)
+    assert want is not None and got is not None
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    assert got[5] < -0.1  # it found the height change

@@ -225,6 +225,69 @@ def _rot_xyz_derivatives(roll: float, pitch: float, yaw: float) -> np.ndarray:
     return np.stack([rz @ ry @ drx, rz @ dry @ rx, drz @ ry @ rx])
 
 
+def _rot_xyz_derivatives_batch(angles: np.ndarray) -> np.ndarray:
+    """(M, 3, 3, 3): :func:`_rot_xyz_derivatives` of each row of ``angles`` (M, 3) ``[roll, pitch, yaw]`` radians."""
+    cr, sr = np.cos(angles[:, 0]), np.sin(angles[:, 0])
+    cp, sp = np.cos(angles[:, 1]), np.sin(angles[:, 1])
+    cy, sy = np.cos(angles[:, 2]), np.sin(angles[:, 2])
+    one, zero = np.ones_like(cr), np.zeros_like(cr)
+
+    def mat(*entries):
+        return np.stack(entries, axis=-1).reshape(-1, 3, 3)
+
+    rx = mat(one, zero, zero, zero, cr, -sr, zero, sr, cr)
+    ry = mat(cp, zero, sp, zero, one, zero, -sp, zero, cp)
+    rz = mat(cy, -sy, zero, sy, cy, zero, zero, zero, one)
+    drx = mat(zero, zero, zero, zero, -sr, -cr, zero, cr, -sr)
+    dry = mat(-sp, zero, cp, zero, zero, zero, -cp, zero, -sp)
+    drz = mat(-sy, -cy, zero, cy, -sy, zero, zero, zero, zero)
+    return np.stack([rz @ ry @ drx, rz @ dry @ rx, drz @ ry @ rx], axis=1)
+
+
+def _camera_rotations(d: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) ``R_d C_R^T`` (rows: ego -> moved camera, applied to row vectors) of offsets ``d`` (M, 6)."""
+    if len(d) == 1:
+        return (offset_to_rotation(d[0]) @ T_ref[:3, :3].T)[None]
+    return offset_to_rotation(d) @ T_ref[:3, :3].T
+
+
+def _project(rot: np.ndarray, t: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (M, N, 2) of reference features (``rays`` (N, 3) unit ego rays, ``inv_depth`` (N,) or (M, N)
+    1/m) seen by M moved cameras (``rot`` (M, 3, 3) from :func:`_camera_rotations`, ``t`` (M, 3) m); NaN
+    behind the camera. See :meth:`HomographyEstimator.predict_pixels`."""
+    w = inv_depth if inv_depth.ndim == 2 else inv_depth[None, :]
+    cam = (rays[None, :, :] - w[:, :, None] * t[:, None, :]) @ rot
+    uvw = cam @ K.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pix = uvw[..., :2] / uvw[..., 2:3]
+    pix[uvw[..., 2] <= 1e-9] = np.nan
+    return pix
+
+
+def _project_with_jacobian(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, K: np.ndarray,
+                           T_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_project` of offsets ``d`` (M, 6) as pixels (M, N, 2), and the Jacobian (M, N, 2, 6) by the
+    offset (per radian, per metre); NaN behind the camera."""
+    a = _camera_rotations(d, T_ref) @ K.T  # (M, 3, 3)
+    w = inv_depth if inv_depth.ndim == 2 else np.broadcast_to(inv_depth[None, :], (len(d), len(rays)))
+    v = rays[None, :, :] - w[:, :, None] * d[:, None, 3:]
+    uvw = v @ a
+    # d uvw / d angle_k = v dR_k C K^T; d uvw / d t_j = -w (row j of R_d C K^T)
+    m, n = v.shape[:2]
+    d_uvw = np.empty((m, n, 6, 3))
+    derivatives = (_rot_xyz_derivatives(*d[0, :3])[None] if m == 1 else _rot_xyz_derivatives_batch(d[:, :3]))
+    d_uvw[:, :, :3] = np.einsum("mni,mkij->mnkj", v, derivatives @ (T_ref[:3, :3].T @ K.T))
+    d_uvw[:, :, 3:] = -w[:, :, None, None] * a[:, None, :, :]
+    z = uvw[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pix = uvw[..., :2] / z[..., None]
+        jac = (d_uvw[..., :2] - pix[:, :, None, :] * d_uvw[..., 2:3]) / z[..., None, None]  # (M, N, 6, 2)
+    behind = z <= 1e-9
+    pix[behind] = np.nan
+    jac[behind] = np.nan
+    return pix, jac.transpose(0, 1, 3, 2)
+
+
 def _euler(r: np.ndarray) -> np.ndarray:
     """Inverse of ``offset_to_rotation``: ``[roll, pitch, yaw]`` radians (``math.hypot``, one frame at a time)."""
     yaw = math.atan2(r[1, 0], r[0, 0])
@@ -517,9 +580,9 @@ class HomographyEstimator:
             d1, d2 = ranked[0][1][0], ranked[1][1][0]
             if np.abs(d1 - d2).max() > 1e-6:
                 line = [d1 + a * (d2 - d1) for a in cfg.line_search]
-                scores = [self._support(x, rays, inv_depth, p_cur, K, ref.T, inl_thr) for x in line]
+                scores = self._supports(np.stack(line), rays, inv_depth, p_cur, K, ref.T, inl_thr)
                 x = line[int(np.argmax(scores))]
-                if max(scores) > ranked[0][1][3]:
+                if scores.max() > ranked[0][1][3]:
                     fit = self._refine(x, rays, inv_depth, p_cur, np.ones(len(p_cur), bool) & np.isfinite(p_cur[:, 0]),
                                        K, ref.T, huber, inl_thr, cfg.free_depth_gain_px / frame.scale)
                     if not isinstance(fit, str):
@@ -602,28 +665,49 @@ class HomographyEstimator:
             use = new_use
         return d, use, inv_depth, self._support(d, rays, inv_depth_ground, p_cur, K, T_ref, inl_thr)
 
+    #: The pairs :meth:`_pair_search` moves together: (rotation index, translation index).
+    _CONFUSED_PAIRS = ((1, 5), (2, 4), (0, 3))
+
     def _pair_search(self, d, rays, inv_depth_ground, p_cur, K, T_ref, thr, score):
         """Coordinate search of :meth:`_support` over the pairs the images confuse (pitch with height, yaw with
         sideways, roll with forward: a rotation and the translation whose near-ground parallax it mimics),
-        from ``d``; the best supported offset, or None when nothing beats ``score``."""
+        from ``d``; the best supported offset, or None when nothing beats ``score``.
+
+        The moves of a sweep are tried in order and the first that improves the support is taken, the rest
+        then starting from it; the candidates of a sweep are evaluated together (:meth:`_supports`), from the
+        first move not yet tried to the end, which gives the same search as trying them one by one."""
         best, best_s = d.copy(), score
-        steps = [(1, 5, 0.02), (2, 4, 0.02), (0, 3, 0.02)]  # (rotation index, translation index, rad per m)
+        moves = [(ri, ti, sign, keep) for ri, ti in self._CONFUSED_PAIRS for sign in (1.0, -1.0)
+                 for keep in (None, "far", "near")]
         for scale_m in (0.4, 0.2, 0.1, 0.05, 0.025):
             improved = True
             while improved:
                 improved = False
-                for ri, ti, _ in steps:
-                    for dt in (scale_m, -scale_m):
-                        for keep in (None, "far", "near"):
-                            x = best.copy()
-                            x[ti] += dt
-                            if keep:  # and the rotation that keeps the far structure / the near ground in place
-                                x[ri] += self._compensating_rotation(best, x, ri, rays, inv_depth_ground, K, T_ref,
-                                                                     keep)
-                            sc = self._support(x, rays, inv_depth_ground, p_cur, K, T_ref, thr)
-                            if sc > best_s + 1e-6:
-                                best, best_s, improved = x, sc, True
+                k = 0
+                while k < len(moves):
+                    cands = self._pair_candidates(best, moves[k:], scale_m, rays, inv_depth_ground, K, T_ref)
+                    sc = self._supports(cands, rays, inv_depth_ground, p_cur, K, T_ref, thr)
+                    better = np.nonzero(sc > best_s + 1e-6)[0]
+                    if len(better) == 0:
+                        break
+                    j = int(better[0])
+                    best, best_s, improved = cands[j].copy(), float(sc[j]), True
+                    k += j + 1
         return best if best_s > score else None
+
+    def _pair_candidates(self, d, moves, step_m, rays, w0, K, T_ref) -> np.ndarray:
+        """(M, 6) the offsets of ``moves`` ((rotation index, translation index, sign, keep)) from ``d``: the
+        translation moved by ``sign * step_m`` and, with ``keep``, the rotation that keeps the far structure
+        (``"far"``) or the near ground (``"near"``) in place (:meth:`_compensating_rotations`)."""
+        x = np.repeat(d[None, :], len(moves), axis=0)
+        for i, (_, ti, sign, _) in enumerate(moves):
+            x[i, ti] += sign * step_m
+        for keep in ("far", "near"):
+            rows = [i for i, m in enumerate(moves) if m[3] == keep]
+            if rows:
+                ri = np.array([moves[i][0] for i in rows])
+                x[rows, ri] += self._compensating_rotations(d, x[rows], ri, rays, w0, K, T_ref, keep)
+        return x
 
     def _polish(self, d, rays, w0, p_cur, K, T_ref, huber, thr):
         """One robust fit from ``d`` on the features it explains, each at the depth :meth:`_support` gives it
@@ -644,20 +728,22 @@ class HomographyEstimator:
             return "degenerate"
         return x, use, w, self._support(x, rays, w0, p_cur, K, T_ref, thr)
 
-    def _compensating_rotation(self, d_old, d_new, ri, rays, w0, K, T_ref, keep: str) -> float:
-        """The change of rotation ``ri`` that best restores, for the features at infinity or far away
-        (``keep="far"``) or on the near ground (``"near"``), the pixels they had under ``d_old`` after the
-        translation changed to ``d_new``'s (least squares)."""
+    def _compensating_rotations(self, d_old, d_new, ri, rays, w0, K, T_ref, keep: str) -> np.ndarray:
+        """(M,) the change of rotation ``ri[m]`` that best restores, for the features at infinity or far away
+        (``keep="far"``) or on the near ground (``"near"``), the pixels they had under ``d_old`` (6,) after the
+        translation changed to ``d_new[m]``'s (M, 6) (least squares)."""
         far = (w0 < 1.0 / 80.0) if keep == "far" else (w0 >= 1.0 / self.config.near_ground_m)
         if far.sum() < 6:
-            return 0.0
+            return np.zeros(len(d_new))
         p_old = self.predict_pixels(d_old, rays[far], w0[far], K, T_ref)
-        pred, jac = self.predict_pixels_with_jacobian(d_new, rays[far], w0[far], K, T_ref)
-        r = (pred - p_old).ravel()
-        j = jac[:, :, ri].ravel()
+        pred, jac = _project_with_jacobian(d_new, rays[far], w0[far], K, T_ref)
+        r = pred - p_old[None]  # (M, N, 2)
+        j = jac[np.arange(len(d_new)), :, :, ri]  # (M, N, 2)
         ok = np.isfinite(r) & np.isfinite(j)
-        den = float((j[ok] ** 2).sum())
-        return float(-(j[ok] * r[ok]).sum() / den) if den > 0 else 0.0
+        r, j = np.where(ok, r, 0.0), np.where(ok, j, 0.0)
+        den = (j * j).sum(axis=(1, 2))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(den > 0, -(j * r).sum(axis=(1, 2)) / den, 0.0)
 
     def _support(self, d, rays, inv_depth_ground, p_cur, K, T_ref, thr) -> float:
         """How well the offset ``d`` explains the features: per feature the truncated quadratic score
@@ -668,17 +754,24 @@ class HomographyEstimator:
         ground, and an explanation that needs them lifted off it is weaker: without that, a translation with
         freed depths explains any rotation (and the reverse with a rotation seed, the off-ground structure at
         infinity explains a height change as pitch)."""
+        return float(self._supports(np.asarray(d, np.float64)[None, :], rays, inv_depth_ground, p_cur, K, T_ref,
+                                    thr)[0])
+
+    def _supports(self, d, rays, inv_depth_ground, p_cur, K, T_ref, thr) -> np.ndarray:
+        """(M,) :meth:`_support` of each offset of ``d`` (M, 6), evaluated together."""
+        rot, t = _camera_rotations(d, T_ref), d[:, 3:]
+
         def score(w):
-            r = np.linalg.norm(self.predict_pixels(d, rays, w, K, T_ref) - p_cur, axis=1)
+            r = np.linalg.norm(_project(rot, t, rays, w, K) - p_cur[None], axis=-1)
             r = np.where(np.isfinite(r), np.minimum(r, thr), thr)
             return 1.0 - (r / thr) ** 2
 
         s0 = score(inv_depth_ground)
         if not self.config.free_depth:
-            return float(s0.sum())
-        s1 = score(self._free_depth(d, rays, inv_depth_ground, p_cur, K, T_ref, 0.0))
+            return s0.sum(axis=-1)
+        s1 = score(self._free_depths(d, rays, inv_depth_ground, p_cur, K, T_ref, 0.0))
         s1 = np.where(inv_depth_ground > 0, self.config.freed_support * s1, s1)
-        return float(np.maximum(s0, s1).sum())
+        return np.maximum(s0, s1).sum(axis=-1)
 
     def _descriptor_fit_is_weak(self, ref: _Reference, frame: _Frame, thr: float) -> bool:
         """Whether the descriptors alone fail this frame (too few features, matches or RANSAC inliers)."""
@@ -888,34 +981,15 @@ class HomographyEstimator:
         A feature is ``X = c + ray / w`` (``w`` its inverse depth, 0 at infinity); the moved camera sees
         ``C'_R^T (X - c - t) = C'_R^T (ray - w t) / w``, whose projection does not depend on the scale ``1 / w``.
         """
-        r_d = offset_to_rotation(d)
-        rot_cam_to_ego = r_d @ T_ref[:3, :3].T
-        cam = (rays - inv_depth[:, None] * d[3:][None, :]) @ rot_cam_to_ego  # rows: (C'_R^T v)^T = v^T C'_R
-        uvw = cam @ K.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            pix = uvw[:, :2] / uvw[:, 2:3]
-        pix[uvw[:, 2] <= 1e-9] = np.nan
-        return pix
+        d = np.asarray(d, np.float64)[None, :]
+        return _project(_camera_rotations(d, T_ref), d[:, 3:], rays, inv_depth, K)[0]
 
     @staticmethod
     def predict_pixels_with_jacobian(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, K: np.ndarray,
-                               T_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                                     T_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`predict_pixels` (N, 2) and its Jacobian (N, 2, 6) by the offset ``d`` (per radian, per metre)."""
-        rot_cam_to_ego = offset_to_rotation(d) @ T_ref[:3, :3].T
-        v = rays - inv_depth[:, None] * d[3:][None, :]
-        uvw = v @ (rot_cam_to_ego @ K.T)
-        # d uvw / d angle_k = v dR_k C K^T; d uvw / d t_j = -w (row j of R_d C K^T)
-        d_uvw = np.empty((len(rays), 6, 3))
-        d_uvw[:, :3] = np.einsum("ni,kij->nkj", v, _rot_xyz_derivatives(d[0], d[1], d[2]) @ (T_ref[:3, :3].T @ K.T))
-        d_uvw[:, 3:] = -inv_depth[:, None, None] * (rot_cam_to_ego @ K.T)[None]
-        z = uvw[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            pix = uvw[:, :2] / z[:, None]
-            jac = (d_uvw[:, :, :2] - pix[:, None, :] * d_uvw[:, :, 2:3]) / z[:, None, None]  # (N, 6, 2)
-        behind = z <= 1e-9
-        pix[behind] = np.nan
-        jac[behind] = np.nan
-        return pix, jac.transpose(0, 2, 1)
+        pix, jac = _project_with_jacobian(np.asarray(d, np.float64)[None, :], rays, inv_depth, K, T_ref)
+        return pix[0], jac[0]
 
     def _free_depth(self, d: np.ndarray, rays: np.ndarray, ground_inv_depth: np.ndarray, p_cur: np.ndarray,
                     K: np.ndarray, T_ref: np.ndarray, gain: float) -> np.ndarray:
@@ -926,25 +1000,36 @@ class HomographyEstimator:
         direction; it is taken only where it lowers the residual by ``gain`` pixels (off-ground structure),
         so ground features keep the ground depth and carry the translation.
         """
+        return self._free_depths(np.asarray(d, np.float64)[None, :], rays, ground_inv_depth, p_cur, K, T_ref, gain)[0]
+
+    def _free_depths(self, d: np.ndarray, rays: np.ndarray, ground_inv_depth: np.ndarray, p_cur: np.ndarray,
+                     K: np.ndarray, T_ref: np.ndarray, gain: float) -> np.ndarray:
+        """(M, N) :meth:`_free_depth` under each offset of ``d`` (M, 6), evaluated together."""
+        rot, t = _camera_rotations(d, T_ref), d[:, 3:]
+
+        def residual(w):
+            return _project(rot, t, rays, w, K) - p_cur[None]
+
         w0 = ground_inv_depth
-        r0 = self.predict_pixels(d, rays, w0, K, T_ref) - p_cur
+        r0 = residual(w0)
         step = 1e-4
-        g = (self.predict_pixels(d, rays, w0 + step, K, T_ref) - p_cur - r0) / step
-        gg = (g * g).sum(axis=1)
+        g = (residual(w0 + step) - r0) / step
+        gg = (g * g).sum(axis=-1)
         w_max = 1.0 / self.config.min_depth_m
         with np.errstate(divide="ignore", invalid="ignore"):
-            w = w0 - (g * r0).sum(axis=1) / gg
+            w = w0 - (g * r0).sum(axis=-1) / gg
         w = np.where(np.isfinite(w) & (gg > 1e-6), w, w0)
         for _ in range(2):  # the projection is not linear in w: two more steps from the first guess
-            r = self.predict_pixels(d, rays, np.clip(w, w0, w_max), K, T_ref) - p_cur
-            gw = (self.predict_pixels(d, rays, np.clip(w, w0, w_max) + step, K, T_ref) - p_cur - r) / step
-            ggw = (gw * gw).sum(axis=1)
+            wc = np.clip(w, w0, w_max)
+            r = residual(wc)
+            gw = (residual(wc + step) - r) / step
+            ggw = (gw * gw).sum(axis=-1)
             with np.errstate(divide="ignore", invalid="ignore"):
-                w_next = np.clip(w, w0, w_max) - (gw * r).sum(axis=1) / ggw
+                w_next = wc - (gw * r).sum(axis=-1) / ggw
             w = np.where(np.isfinite(w_next) & (ggw > 1e-6), w_next, w)
         w = np.clip(w, w0, w_max)
-        e0 = np.linalg.norm(r0, axis=1)
-        e1 = np.linalg.norm(self.predict_pixels(d, rays, w, K, T_ref) - p_cur, axis=1)
+        e0 = np.linalg.norm(r0, axis=-1)
+        e1 = np.linalg.norm(residual(w), axis=-1)
         better = np.isfinite(e1) & np.isfinite(e0) & (e1 < e0 - gain)
         return np.where(better, w, w0)
 

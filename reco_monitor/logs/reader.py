@@ -45,6 +45,7 @@ Bounds on hostile logs (:class:`~reco_monitor.logs.types.ReaderLimits`, ``open_l
 
 from __future__ import annotations
 
+import functools
 import io
 import math
 import os
@@ -967,15 +968,17 @@ class LogReader:
         elif status == STATUS_OK and self.limits.image_too_large(image_header_size(data)):
             status = STATUS_IMAGE_TOO_LARGE
         truth = None
+        boxes_of = None
+        if boxes is not None and boxes[0] == t_ns:
+            boxes_of = functools.partial(self._boxes_or_warn, cam.name, boxes[1])
         if offset is not None and offset[0] == t_ns:
             try:
                 off, episodes, frame_index = offset_truth(offset[1])
-                box_arrays = boxes_from_scene(boxes[1]) if boxes is not None and boxes[0] == t_ns else None
-                truth = GroundTruth(off, episodes, frame_index, box_arrays)
+                truth = GroundTruth(off, episodes, frame_index, boxes_of)
             except (KeyError, TypeError, ValueError) as exc:
                 self._warn(f"{self.name}: ground truth of {cam.name!r} is malformed ({short_error(exc)}); ignored")
-        elif boxes is not None and boxes[0] == t_ns:
-            truth = GroundTruth(None, (), None, boxes_from_scene(boxes[1]))
+        elif boxes_of is not None:
+            truth = GroundTruth(None, (), None, boxes_of)
         return LogFrame(
             camera=cam.name, index=index, t_s=(t_ns - self._origin_ns) / 1e9, log_time_ns=t_ns, topic=topic, data=data,
             format=fmt, K=None if cal is None else cal.K.copy(), image_size=None if cal is None else cal.size,
@@ -986,6 +989,13 @@ class LogReader:
             lens=None if cal is None else cal.lens,
             lens_K=None if cal is None or cal.lens_K is None else cal.lens_K.copy(),
         )
+
+    def _boxes_or_warn(self, camera: str, scene: Any) -> dict[str, np.ndarray] | None:
+        try:
+            return boxes_from_scene(scene)
+        except (KeyError, TypeError, ValueError) as exc:
+            self._warn(f"{self.name}: ground-truth boxes of {camera!r} are malformed ({short_error(exc)}); ignored")
+            return None
 
 
 def _pixels_of(schema_name: str, msg: Any) -> tuple[str, str, bytes, RawLayout | None]:

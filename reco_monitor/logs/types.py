@@ -14,10 +14,11 @@ Limits on what a hostile log may make the reader allocate (:class:`ReaderLimits`
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import cv2
 import numpy as np
@@ -202,14 +203,22 @@ class GroundTruth:
         offset_true: (6,) true offset from the calibration in force, radians / metres.
         episodes: scenario episodes in progress at this frame.
         frame_index: the frame's index in the scenario (None when not written).
-        boxes: ``Sample``-style arrays (``boxes_3d`` (N, 7) ego frame, ``classes``, ``boxes_2d`` pixels at the
-            full image size, ``truncation``, ``occlusion``), or None without a boxes topic.
+        boxes_of: makes the frame's boxes when they are first asked for (None without a boxes topic): turning a
+            SceneUpdate into arrays costs about as much as reading the rest of the message, and a sampled
+            replay never asks for the boxes of the frames it leaves out.
     """
 
     offset_true: np.ndarray | None
     episodes: tuple[Episode, ...] = ()
     frame_index: int | None = None
-    boxes: dict[str, np.ndarray] | None = None
+    boxes_of: Callable[[], dict[str, np.ndarray] | None] | None = field(default=None, repr=False, compare=False)
+
+    @functools.cached_property
+    def boxes(self) -> dict[str, np.ndarray] | None:
+        """``Sample``-style arrays (``boxes_3d`` (N, 7) ego frame, ``classes``, ``boxes_2d`` pixels at the full
+        image size, ``truncation``, ``occlusion``), or None without a boxes topic (or with malformed boxes,
+        which the reader then warns of)."""
+        return None if self.boxes_of is None else self.boxes_of()
 
 
 @dataclass
