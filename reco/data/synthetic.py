@@ -28,11 +28,21 @@ import torch
 
 from reco import geometry
 from reco.boxes import box_corners
+from reco.data.ground import GroundCast, GroundProfile, cast_rays_to_ground, ground_height_m, hides_ground, \
+    random_ground_profile
 from reco.sample import Sample
 
 __all__ = [
     "Site",
     "SITES",
+    "SLOPED_SITES",
+    "SLOPED_SUFFIX",
+    "GroundProfile",
+    "GroundCast",
+    "bundled_site",
+    "sloped_variant",
+    "flat_variant",
+    "site_ground_height_m",
     "site_with_overrides",
     "random_site",
     "SyntheticWorld",
@@ -56,6 +66,12 @@ class Site:
 
     Angles in degrees, lengths in metres, focal length in pixels at 1920x1080. The ego frame is the
     project's: origin on the ground below the camera, x along the camera's heading, y left, z up.
+
+    ``ground``: None (the default) is the plane z = 0 everywhere, rendered by the plane's homography exactly as
+    before sloped ground existed; a :class:`GroundProfile` bends the ground beyond a flat zone at the camera's
+    foot (``reco.data.ground``). It is left out of the repr, which seeds the site's texture, buildings and
+    traffic: a site's sloped variant (:func:`sloped_variant`, named ``<name>-sloped``) has its flat sibling's
+    world on a different ground.
     """
 
     name: str
@@ -78,8 +94,14 @@ class Site:
     sun_azimuth_deg: float = 135.0
     sun_elevation_deg: float = 40.0
     brightness: float = 1.0
+    ground: GroundProfile | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
+        if isinstance(self.ground, dict):  # a scenario file's [site.ground] table
+            object.__setattr__(self, "ground", GroundProfile(**{k: tuple(v) if isinstance(v, list) else v
+                                                                  for k, v in self.ground.items()}))
+        if self.ground is not None and not isinstance(self.ground, GroundProfile):
+            raise ValueError(f"site {self.name!r}: ground must be a GroundProfile or None, got {self.ground!r}")
         if not 1.0 <= self.height_m <= 40.0:
             raise ValueError(f"site {self.name!r}: height_m {self.height_m} outside [1, 40] m")
         if not -10.0 <= self.depression_deg <= 60.0:
@@ -92,6 +114,49 @@ class Site:
     @property
     def road_half_width_m(self) -> float:
         return self.lanes_per_direction * _LANE_WIDTH_M + self.median_m / 2
+
+    @property
+    def sloped(self) -> bool:
+        """Whether the ground is a height field (``ground`` set) rather than the plane z = 0."""
+        return self.ground is not None
+
+    @property
+    def grade_break_m(self) -> float | None:
+        """The true grade break: metres along the camera's nominal viewing direction (on the ground) from its foot
+        to where the grade starts to change (the flat zone's end); None on a flat site. The profile runs along
+        ego x, which is the heading unless ``yaw_deg`` is set (then the heading meets x = break further on)."""
+        if self.ground is None:
+            return None
+        cos_yaw = math.cos(math.radians(self.yaw_deg))
+        return self.ground.break_m / cos_yaw if cos_yaw > 1e-6 else math.inf
+
+
+def site_ground_height_m(site: Site, x_m, y_m) -> np.ndarray:
+    """Ground height (metres, ego z) of ``site`` at ego (``x_m``, ``y_m``) (broadcast arrays, metres); zeros on a
+    flat site, else :func:`reco.data.ground.ground_height_m` with the crown on the site's road centre line."""
+    if site.ground is None:
+        x, y = np.broadcast_arrays(np.asarray(x_m), np.asarray(y_m))
+        return np.zeros(x.shape, np.result_type(x.dtype, y.dtype, np.float32))
+    return ground_height_m(site.ground, x_m, y_m, site.road_offset_m, site.road_half_width_m)
+
+
+#: Name suffix of a site's sloped variant: ``<name>-sloped`` shares ``<name>``'s texture, buildings and traffic.
+SLOPED_SUFFIX = "-sloped"
+
+
+def sloped_variant(site: Site, profile: GroundProfile) -> Site:
+    """``site`` on the ground ``profile``, named ``<name>-sloped`` (same camera, layout and world)."""
+    if not isinstance(profile, GroundProfile):
+        raise TypeError(f"profile must be a GroundProfile, got {type(profile).__name__}")
+    base = flat_variant(site)
+    return replace(base, name=base.name + SLOPED_SUFFIX, ground=profile)
+
+
+def flat_variant(site: Site) -> Site:
+    """The flat sibling of a sloped site (its ``-sloped`` suffix dropped, ground None); a flat site itself."""
+    if site.ground is None:
+        return site
+    return replace(site, name=site.name.removesuffix(SLOPED_SUFFIX), ground=None)
 
 
 SITES: dict[str, Site] = {
@@ -115,22 +180,56 @@ SITES: dict[str, Site] = {
 }
 
 
+#: Sloped siblings of the bundled sites (``<name>-sloped``): the same cameras, layouts and worlds on hand-made
+#: profiles, crests and sags, none of which hides ground from its camera.
+SLOPED_SITES: dict[str, Site] = {
+    s.name: s
+    for s in (
+        sloped_variant(SITES["intersection-a"], GroundProfile(breaks_m=(35.0, 100.0), grades_pct=(5.0, 1.0),
+                                                              curve_m=(30.0, 40.0), cross_slope_pct=1.0,
+                                                              camber_pct=2.0)),
+        sloped_variant(SITES["intersection-b"], GroundProfile(breaks_m=(30.0,), grades_pct=(-3.0,), curve_m=(40.0,),
+                                                              cross_slope_pct=-1.0, camber_pct=2.0)),
+        sloped_variant(SITES["highway-c"], GroundProfile(breaks_m=(60.0, 130.0), grades_pct=(3.0, -2.0),
+                                                         curve_m=(40.0, 50.0), camber_pct=2.5)),
+        sloped_variant(SITES["junction-d"], GroundProfile(breaks_m=(45.0, 100.0), grades_pct=(-2.0, 2.0),
+                                                          curve_m=(30.0, 40.0), cross_slope_pct=1.5,
+                                                          camber_pct=1.5)),
+        sloped_variant(SITES["boulevard-e"], GroundProfile(breaks_m=(80.0,), grades_pct=(7.0,), curve_m=(50.0,),
+                                                           cross_slope_pct=-1.5, camber_pct=2.0)),
+    )
+}
+
+
+def bundled_site(name: str) -> Site:
+    """A bundled site by name: one of ``SITES`` (flat) or of ``SLOPED_SITES`` (``<name>-sloped``)."""
+    if name in SITES:
+        return SITES[name]
+    if name in SLOPED_SITES:
+        return SLOPED_SITES[name]
+    raise ValueError(f"unknown site {name!r}; bundled sites: {', '.join(SITES)} (and their {SLOPED_SUFFIX} variants)")
+
+
 def site_with_overrides(name: str, overrides: dict) -> Site:
     """A bundled site with some fields replaced (the scenario file's ``[site]`` table)."""
-    if name not in SITES:
-        raise ValueError(f"unknown site {name!r}; bundled sites: {', '.join(SITES)}")
+    base = bundled_site(name)
     known = set(Site.__dataclass_fields__) - {"name"}
     unknown = set(overrides) - known
     if unknown:
         raise ValueError(f"unknown site key(s) {sorted(unknown)}; known: {sorted(known)}")
-    return replace(SITES[name], **overrides)
+    return replace(base, **overrides)
 
 
-def random_site(rng: np.random.Generator, name: str = "random") -> Site:
-    """A plausible random installation (training diversity): 4-8 m high, 6-20 deg down, varied layouts."""
+def random_site(rng: np.random.Generator, name: str = "random", sloped: bool = False) -> Site:
+    """A plausible random installation (training diversity): 4-8 m high, 6-20 deg down, varied layouts.
+
+    ``sloped``: also draw a ground profile (:func:`reco.data.ground.random_ground_profile`), *after* the site's own
+    draws, so the site is the one the same rng gives with ``sloped=False``, on sloped ground (same name, same
+    world); the flat draw is unchanged.
+    """
     layout = str(rng.choice(["intersection", "straight", "t-junction"], p=[0.5, 0.25, 0.25]))
     lanes = int(rng.integers(1, 4))
-    return Site(
+    site = Site(
         name=name,
         height_m=float(rng.uniform(4.0, 8.0)),
         depression_deg=float(rng.uniform(6.0, 20.0)),
@@ -149,6 +248,10 @@ def random_site(rng: np.random.Generator, name: str = "random") -> Site:
         sun_elevation_deg=float(rng.uniform(20.0, 65.0)),
         brightness=float(rng.uniform(0.75, 1.2)),
     )
+    if not sloped:
+        return site
+    profile = random_ground_profile(rng, site.height_m, site.road_offset_m, site.road_half_width_m)
+    return replace(site, ground=profile)
 
 
 # ----------------------------------------------------------------------------- appearance (light and weather)
@@ -249,7 +352,9 @@ def _nominal_T(site: Site) -> np.ndarray:
 
 
 def _site_rng(site: Site, salt: str) -> np.random.Generator:
-    return np.random.default_rng(zlib.crc32(f"{site!r}/{salt}".encode()))
+    """The site's seeded stream for ``salt``: keyed by its flat sibling's repr, so a sloped variant shares the
+    texture, buildings and traffic of the flat site (a flat site's key is its own repr, as always)."""
+    return np.random.default_rng(zlib.crc32(f"{flat_variant(site)!r}/{salt}".encode()))
 
 
 # ----------------------------------------------------------------------------- ground texture
@@ -269,8 +374,13 @@ class _Texture:
         return np.array([[0.0, -c, self.x_far_m - 0.5 * c], [-c, 0.0, self.y_left_m - 0.5 * c], [0.0, 0.0, 1.0]])
 
 
-@functools.lru_cache(maxsize=16)
 def _ground_texture(site: Site) -> _Texture:
+    """The site's painted ground (a sloped variant's is its flat sibling's: the texture is indexed by ego x, y)."""
+    return _painted_texture(flat_variant(site))
+
+
+@functools.lru_cache(maxsize=16)
+def _painted_texture(site: Site) -> _Texture:
     rng = _site_rng(site, "texture")
     x0, x1 = _TEXTURE_X_M
     y_half = 60.0
@@ -485,7 +595,27 @@ def _agents(site: Site, seed: int) -> tuple[_Agent, ...]:
 
 @functools.lru_cache(maxsize=16)
 def _structures(site: Site) -> tuple[_Cuboid, ...]:
-    """Static vertical structure: building faces behind the sidewalks and street-light poles."""
+    """Static vertical structure: building faces behind the sidewalks and street-light poles.
+
+    On sloped ground each stands on the surface: a pole (and its arm) raised by the height at its foot, a building
+    by the lowest height under its footprint's corners and centre (its base sinks into the rising side of the
+    slope rather than float over the falling one)."""
+    flat = _flat_structures(flat_variant(site))
+    if site.ground is None:
+        return flat
+    out, base = [], 0.0
+    for c in flat:
+        if c.windows:  # a building: the lowest ground under its footprint
+            foot = np.concatenate([c.corners[:4, :2], c.center[None, :2]])
+            base = float(site_ground_height_m(site, foot[:, 0], foot[:, 1]).min())
+        elif c.size_wlh[2] >= 1.0:  # a pole: the ground at its foot (its arm, next, hangs at the same height)
+            base = float(site_ground_height_m(site, c.center[:1], c.center[1:2])[0])
+        out.append(replace(c, center=c.center + np.array([0.0, 0.0, base])))
+    return tuple(out)
+
+
+@functools.lru_cache(maxsize=16)
+def _flat_structures(site: Site) -> tuple[_Cuboid, ...]:
     rng = _site_rng(site, "structures")
     out: list[_Cuboid] = []
     yc, half = site.road_offset_m, site.road_half_width_m
@@ -546,6 +676,10 @@ def _traffic(site: Site, seed: int, time_s: float) -> list[tuple[str, np.ndarray
                for a, c, _ in kept):
             continue
         kept.append((agent, centre, yaw))
+    if site.ground is not None and kept:  # stand on the surface: centre z = h(x, y) + half the height
+        xy = np.array([c[:2] for _, c, _ in kept])
+        base = site_ground_height_m(site, xy[:, 0], xy[:, 1])
+        kept = [(a, np.array([c[0], c[1], float(z) + a.size_wlh[2] / 2]), yaw) for (a, c, yaw), z in zip(kept, base)]
     return kept
 
 
@@ -638,6 +772,20 @@ class _RayGeometry:
         self.fog = 1.0 - np.exp(-distance / np.float32(450.0))
 
 
+@dataclass(frozen=True)
+class _SurfaceView:
+    """Per pixel (H, W) of a sloped site's frame: texture coordinates (column, row; float32, far outside the
+    texture where the ray meets no ground), whether the ray meets the ground, whether it is sky, the haze
+    fraction, and the ego z of the unit ray (``up``, for the sky's gradient)."""
+
+    map_col: np.ndarray
+    map_row: np.ndarray
+    hit: np.ndarray
+    sky: np.ndarray
+    fog: np.ndarray
+    up: np.ndarray
+
+
 # ----------------------------------------------------------------------------- the world
 
 
@@ -651,6 +799,8 @@ class SyntheticWorld:
         seed: traffic seed; frames are deterministic in (site, seed, time).
         camera: camera name written into the samples.
         appearance: light and weather (:class:`Appearance`); None or the default: today's images, byte for byte.
+        ground_cast: how a sloped site's pixels find the surface (:class:`reco.data.ground.GroundCast`); flat
+            sites never use it (the plane's homography, as always).
     """
 
     site: Site | str = "intersection-a"
@@ -658,13 +808,12 @@ class SyntheticWorld:
     seed: int = 0
     camera: str = "cam0"
     appearance: Appearance | None = None
+    ground_cast: GroundCast = field(default_factory=GroundCast)
     _noise: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if isinstance(self.site, str):
-            if self.site not in SITES:
-                raise ValueError(f"unknown site {self.site!r}; bundled sites: {', '.join(SITES)}")
-            self.site = SITES[self.site]
+            self.site = bundled_site(self.site)
         width, height = self.image_size
         if width < 16 or height < 16:
             raise ValueError(f"image_size {self.image_size} is too small (at least 16x16)")
@@ -685,12 +834,13 @@ class SyntheticWorld:
         cam = _Camera(self.K, T_true)
         objects = _traffic(self.site, self.seed, time_s)
         id_buffer = np.zeros((self.image_size[1], self.image_size[0]), np.int32)
+        view = None if self.site.ground is None else self._surface_view(cam)
         if self.appearance is None or self.appearance.is_default:
-            image = self._render_background(cam)
+            image = self._render_background(cam) if view is None else self._render_surface(cam, view)
             self._draw_cuboids(image, id_buffer, cam, objects, time_s)
             self._add_sensor_noise(image, time_s)
         else:
-            image = self._render_lit(cam, objects, id_buffer, time_s, self.appearance)
+            image = self._render_lit(cam, objects, id_buffer, time_s, self.appearance, view)
         annotations = self._annotate(cam, objects, id_buffer)
         return Sample(
             image=image,
@@ -737,6 +887,49 @@ class SyntheticWorld:
             img = np.where(sky[..., None], haze + (zenith - haze) * elevation, img)
         return np.clip(img, 0, 255).astype(np.uint8)
 
+    def _surface_view(self, cam: _Camera) -> "_SurfaceView":
+        """Where every pixel's ray meets the site's sloped ground (:func:`reco.data.ground.cast_rays_to_ground`).
+
+        Rays through pixel coordinates (u, v) as ``cv2.warpPerspective`` samples them (the plane's renderer), so
+        that a ground point projects through ``K @ T`` onto the pixel that shows it.
+        """
+        width, height = self.image_size
+        u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+        pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
+        rays = pix @ (cam.R.T @ np.linalg.inv(cam.K)).T  # (N, 3) ego directions, camera z = 1
+        site = self.site
+        t, hit = cast_rays_to_ground(cam.center, rays, lambda x, y: site_ground_height_m(site, x, y),
+                                     site.ground.break_m, self.ground_cast)
+        points = cam.center + np.where(hit, t, 0.0)[:, None] * rays
+        tex = _ground_texture(site)
+        c = tex.cell_m
+        far = -1.0e4  # outside the texture: its border colour, as the plane's warp gives beyond it
+        map_col = np.where(hit, (tex.y_left_m - 0.5 * c - points[:, 1]) / c, far).astype(np.float32)
+        map_row = np.where(hit, (tex.x_far_m - 0.5 * c - points[:, 0]) / c, far).astype(np.float32)
+        ray_length = np.linalg.norm(rays, axis=1)
+        down = rays[:, 2] < -1e-4 * ray_length
+        distance = np.where(hit, np.where(hit, t, 0.0) * ray_length, self.ground_cast.max_range_m)
+        fog = (1.0 - np.exp(-distance / 450.0)).astype(np.float32)
+        shape = (height, width)
+        return _SurfaceView(map_col.reshape(shape), map_row.reshape(shape), hit.reshape(shape),
+                            (~hit & ~down).reshape(shape), fog.reshape(shape),
+                            (rays[:, 2] / ray_length).astype(np.float32).reshape(shape))
+
+    def _render_surface(self, cam: _Camera, view: "_SurfaceView") -> np.ndarray:
+        """The sloped counterpart of :meth:`_render_background`: the texture at each pixel's surface point, the
+        distance haze, and the sky where a ray meets no ground (above the horizon, unless rising ground is there)."""
+        tex = _ground_texture(self.site)
+        haze = np.array([178, 186, 196], np.float32) * self.site.brightness
+        ground = cv2.remap(tex.image, view.map_col, view.map_row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                           borderValue=tuple(float(v) for v in haze * 0.8))
+        img = ground.astype(np.float32)
+        img += view.fog[..., None] * (haze - img)
+        if view.sky.any():
+            elevation = np.clip(view.up * 4.0, 0, 1)[..., None]
+            zenith = np.array([95, 140, 205], np.float32) * self.site.brightness
+            img = np.where(view.sky[..., None], haze + (zenith - haze) * elevation, img)
+        return np.clip(img, 0, 255).astype(np.uint8)
+
     # ------------------------------------------------------------------ cuboids
 
     def _sun(self) -> np.ndarray:
@@ -755,12 +948,13 @@ class SyntheticWorld:
             if agent.kind in ("car", "van"):
                 # Body and cabin: the silhouette a detector sees, inside the annotated box.
                 body_h = h * 0.55
-                cuboids.append(_Cuboid(np.array([centre[0], centre[1], body_h / 2]), (w, l, body_h), yaw,
+                base = 0.0 if self.site.ground is None else centre[2] - h / 2  # the ground under the centre
+                cuboids.append(_Cuboid(np.array([centre[0], centre[1], base + body_h / 2]), (w, l, body_h), yaw,
                                        agent.color, index))
                 cabin_l = l * (0.55 if agent.kind == "car" else 0.8)
                 shift = -0.08 * l
                 cab_centre = np.array([centre[0] + shift * math.cos(yaw), centre[1] + shift * math.sin(yaw),
-                                       body_h + (h - body_h) / 2])
+                                       base + body_h + (h - body_h) / 2])
                 glass = tuple(0.55 * c + 20 for c in agent.color)
                 cuboids.append(_Cuboid(cab_centre, (w * 0.92, cabin_l, h - body_h), yaw, glass, index))
             else:
@@ -835,17 +1029,20 @@ class SyntheticWorld:
 
     # ------------------------------------------------------------------ appearance
 
-    def _render_lit(self, cam: _Camera, objects, id_buffer: np.ndarray, time_s: float, a: Appearance) -> np.ndarray:
+    def _render_lit(self, cam: _Camera, objects, id_buffer: np.ndarray, time_s: float, a: Appearance,
+                    view: "_SurfaceView | None" = None) -> np.ndarray:
         """The frame under appearance ``a``: today's ground and sky as the day's radiance, then cast shadows, a wet
         road, dusk's sky and headlight beams on the ground, the cuboids, the exposure (brightness, white balance,
         dusk's low light), the lamps themselves, and the sensor's noise and clipping."""
-        img = self._render_background(cam).astype(np.float32)
+        img = (self._render_background(cam) if view is None else self._render_surface(cam, view)).astype(np.float32)
         rays = _RayGeometry(cam, self.image_size)
+        if view is not None:  # rising ground can stand above the horizon; haze by the distance to the surface
+            rays.sky, rays.fog = view.sky, view.fog
         cuboids = list(_structures(self.site)) + self._vehicle_cuboids(objects)
         if a.casts_shadows:
             self._cast_shadows(img, cam, cuboids, a)
         if a.wet:
-            self._wet_ground(img, cam, rays, objects, time_s, cuboids)
+            self._wet_ground(img, cam, rays, objects, time_s, cuboids, view)
         light = _DUSK_LIGHT if a.dusk else 1.0
         if a.dusk:
             img[rays.sky] = self._dusk_sky(rays) / light  # the gain below brings it to the dusk colour
@@ -868,12 +1065,18 @@ class SyntheticWorld:
         sun = self._sun()
         sun_z = max(float(sun[2]), math.sin(math.radians(2.0)))  # a sun on the horizon: long, not infinite, shadows
         corners = np.stack([c.corners for c in cuboids])  # (N, 8, 3)
-        ground = corners[..., :2] - (np.clip(corners[..., 2:3], 0.0, None) / sun_z) * sun[:2]
+        if self.site.ground is None:
+            ground = corners[..., :2] - (np.clip(corners[..., 2:3], 0.0, None) / sun_z) * sun[:2]
+        else:  # cast from each box's base (the ground under it) and laid on the surface at the hull's corners
+            base = corners[..., 2:3].min(axis=1, keepdims=True)
+            ground = corners[..., :2] - (np.clip(corners[..., 2:3] - base, 0.0, None) / sun_z) * sun[:2]
         height, width = img.shape[:2]
         mask = np.zeros((height, width), np.uint8)
         for hull_src in ground.astype(np.float32):
             hull = cv2.convexHull(hull_src)[:, 0, :].astype(np.float64)
-            poly = cam.to_cam(np.concatenate([hull, np.zeros((len(hull), 1))], axis=1))
+            hull_z = (np.zeros((len(hull), 1)) if self.site.ground is None
+                      else site_ground_height_m(self.site, hull[:, 0], hull[:, 1])[:, None])
+            poly = cam.to_cam(np.concatenate([hull, hull_z], axis=1))
             if (poly[:, 2] < 0.2).any():
                 poly = _clip_near(poly)
                 if len(poly) < 3:
@@ -888,14 +1091,20 @@ class SyntheticWorld:
         img *= factor[..., None]
 
     def _wet_ground(self, img: np.ndarray, cam: _Camera, rays: "_RayGeometry", objects, time_s: float,
-                    cuboids) -> None:
+                    cuboids, view: "_SurfaceView | None" = None) -> None:
         """A wet road: the ground darker and more saturated, mirroring (Fresnel) a render of the world seen from
-        the camera mirrored in z = 0, smeared vertically (a rippled film of water makes streaks)."""
+        the camera mirrored in z = 0, smeared vertically (a rippled film of water makes streaks). On sloped ground
+        the wetness follows the surface (``view``); the mirror and the Fresnel angle stay those of z = 0 (the
+        grades are a few percent: the reflection is smeared anyway)."""
         width, height = self.image_size
         tex = _ground_texture(self.site)
         H = cam.K @ np.stack([cam.R[:, 0], cam.R[:, 1], cam.t], axis=1) @ tex.ground_from_texture()
-        road = cv2.warpPerspective(tex.road, H, (width, height), flags=cv2.INTER_LINEAR,
-                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32) / 255.0
+        if view is None:
+            road = cv2.warpPerspective(tex.road, H, (width, height), flags=cv2.INTER_LINEAR,
+                                       borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32) / 255.0
+        else:  # the asphalt where each pixel's ray meets the surface
+            road = cv2.remap(tex.road, view.map_col, view.map_row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=0).astype(np.float32) / 255.0
         wetness = (0.35 + 0.65 * road) * (~rays.sky)  # asphalt holds a film of water; sidewalks, verges less
         # The mirrored world: sky along the reflected ray (same gradient and haze as the sky), then the cuboids; at
         # half the size from 960 pixels wide (it is smeared anyway), then scaled up.
@@ -954,7 +1163,9 @@ class SyntheticWorld:
             reach, spread = (8.0, 0.8) if kind == "cyclist" else (14.0, 1.6)
             quad = np.array([front + lat * w / 2, front - lat * w / 2,
                              front + fwd * reach - lat * (w / 2 + spread), front + fwd * reach + lat * (w / 2 + spread)])
-            poly = cam.to_cam(np.concatenate([quad, np.zeros((4, 1))], axis=1))
+            quad_z = (np.zeros((4, 1)) if self.site.ground is None
+                      else site_ground_height_m(self.site, quad[:, 0], quad[:, 1])[:, None])
+            poly = cam.to_cam(np.concatenate([quad, quad_z], axis=1))
             if (poly[:, 2] < 0.2).any():
                 poly = _clip_near(poly)
                 if len(poly) < 3:
@@ -964,6 +1175,10 @@ class SyntheticWorld:
             mask = cv2.blur(mask, (max(3, width // 120), max(3, width // 120)))
             img *= (1.0 + np.float32(2.5 / 255.0) * mask.astype(np.float32))[..., None]
 
+    @staticmethod
+    def _agent_half_height(index: int, objects) -> float:
+        return objects[index][0].size_wlh[2] / 2
+
     def _draw_lamps(self, img: np.ndarray, id_buffer: np.ndarray, cam: _Camera, objects) -> None:
         """Headlights (white) on visible front faces and taillights (red) on visible backs: a saturated core with
         a glow, where the vehicle itself is what the pixel shows (nothing nearer hides the lamp)."""
@@ -971,6 +1186,8 @@ class SyntheticWorld:
         f = float(cam.K[0, 0])
         for index, kind, centre, fwd, lat, w, l in self._vehicle_lamps(objects):
             z = 0.9 if kind == "cyclist" else (0.85 if kind in ("truck", "bus") else 0.65)
+            if self.site.ground is not None:
+                z += centre[2] - self._agent_half_height(index, objects)
             insets = (0.0,) if kind == "cyclist" else (w / 2 - 0.3, -(w / 2 - 0.3))
             for sign, color in ((1.0, (255.0, 248.0, 230.0)), (-1.0, (230.0, 25.0, 20.0))):
                 face = centre[:2] + sign * fwd * (l / 2 + 0.02)
