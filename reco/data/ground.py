@@ -139,22 +139,31 @@ class GroundCast:
             cover metres of ground; the surface's vertical curves are tens of metres long).
         max_range_m: horizontal distance after which a ray that has not met the ground is a miss.
         refine_iterations: regula falsi (Illinois) steps on the bracketing march step.
+        polish_iterations: secant steps from a guess (``t_guess``) before a ray is accepted without a march.
+        tolerance_m: a guessed ray is accepted when its height above the surface is within this (metres).
+        coarse_px: the renderer casts every ``coarse_px``-th pixel with the march and the others from the
+            interpolated inverse depth of those (exact on planar pieces), polished (1: march every pixel).
     """
 
-    step_m: float = 1.0
-    step_growth: float = 0.05
+    step_m: float = 2.0
+    step_growth: float = 0.1
     max_range_m: float = 400.0
-    refine_iterations: int = 8
+    refine_iterations: int = 10
+    polish_iterations: int = 3
+    tolerance_m: float = 1e-4
+    coarse_px: int = 4
 
     def __post_init__(self) -> None:
-        if not (self.step_m > 0 and self.step_growth >= 0 and self.max_range_m > 0 and self.refine_iterations >= 1):
-            raise ValueError(f"GroundCast needs positive step_m and max_range_m, step_growth >= 0 and "
-                             f"refine_iterations >= 1, got {self}")
+        if not (self.step_m > 0 and self.step_growth >= 0 and self.max_range_m > 0 and self.refine_iterations >= 1
+                and self.polish_iterations >= 1 and self.tolerance_m > 0 and self.coarse_px >= 1):
+            raise ValueError(f"GroundCast needs positive step_m, max_range_m and tolerance_m, step_growth >= 0 and "
+                             f"refine_iterations, polish_iterations and coarse_px >= 1, got {self}")
 
 
 def cast_rays_to_ground(origin_m: np.ndarray, directions: np.ndarray,
                         height_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], flat_until_x_m: float,
-                        cast: GroundCast = GroundCast()) -> tuple[np.ndarray, np.ndarray]:
+                        cast: GroundCast = GroundCast(), t_guess: np.ndarray | None = None
+                        ) -> tuple[np.ndarray, np.ndarray]:
     """The first intersection of rays with the surface z = ``height_fn(x, y)``.
 
     Args:
@@ -163,12 +172,16 @@ def cast_rays_to_ground(origin_m: np.ndarray, directions: np.ndarray,
         height_fn: batched h(x (M,), y (M,)) -> (M,) metres; must be exactly 0 for x <= ``flat_until_x_m``.
         flat_until_x_m: where the flat zone ends (metres, ego x).
         cast: march and refinement settings.
+        t_guess: optional (N,) starting guesses of t (NaN: none): a ray outside the flat zone with a guess is
+            polished by secant steps and accepted when it ends within ``cast.tolerance_m`` of the surface, inside
+            the march's range; the others march. The surface must then hide none of itself from the origin
+            (:func:`hides_ground`), or a polished ray may land on a farther crossing.
 
     Returns:
         t (N,) float64: the hit is ``origin_m + t * directions`` (NaN where the ray misses within
         ``cast.max_range_m``), and hit (N,) bool. Rays whose z = 0 crossing lies in the flat zone are solved in
-        closed form (exactly the plane's answer); the others march from the flat zone's edge and refine the
-        bracketing step to the crossing.
+        closed form (exactly the plane's answer); the others march from the flat zone's edge (horizontal steps
+        of ``max(step_m, step_growth * distance)``, up to ``max_range_m``) and refine the bracketing step.
     """
     origin = np.asarray(origin_m, np.float64).reshape(3)
     d = np.asarray(directions, np.float64)
@@ -190,11 +203,19 @@ def cast_rays_to_ground(origin_m: np.ndarray, directions: np.ndarray,
     # The others leave the flat zone (or start outside it) above the ground: march from there.
     leaves = ~in_flat & ((d[:, 0] > 0) | (ox > flat_until_x_m))
     idx = np.nonzero(leaves)[0]
+    if len(idx) and t_guess is not None:
+        guess = np.asarray(t_guess, np.float64).reshape(-1)
+        if guess.shape != (n,):
+            raise ValueError(f"t_guess must be ({n},), got {guess.shape}")
+        polished, ok = _polish(origin, d[idx], guess[idx], height_fn, cast,
+                               _flat_zone_exit(origin, d[idx], flat_until_x_m))
+        t[idx[ok]] = polished[ok]
+        idx = idx[~ok]
     if len(idx):
         dd = d[idx]
         speed = np.hypot(dd[:, 0], dd[:, 1])  # horizontal metres per unit t
         speed = np.maximum(speed, 1e-12)
-        t0 = np.where(ox < flat_until_x_m, (flat_until_x_m - ox) / np.where(dd[:, 0] > 0, dd[:, 0], 1.0), 0.0)
+        t0 = _flat_zone_exit(origin, dd, flat_until_x_m)
 
         def above(ts: np.ndarray, rows: np.ndarray) -> np.ndarray:  # ray height above the ground
             p = origin + ts[:, None] * dd[rows]
@@ -209,12 +230,12 @@ def cast_rays_to_ground(origin_m: np.ndarray, directions: np.ndarray,
         while len(active):
             s = a[active] * speed[active]
             step = np.maximum(cast.step_m, cast.step_growth * s)
-            t_next = a[active] + step / speed[active]
+            t_next = np.minimum(a[active] + step / speed[active], cast.max_range_m / speed[active])
             f_next = above(t_next, active)
             crossed = f_next <= 0
             hit_rows = active[crossed]
             b[hit_rows], fb[hit_rows] = t_next[crossed], f_next[crossed]
-            go = ~crossed & (t_next * speed[active] < cast.max_range_m)
+            go = ~crossed & (t_next * speed[active] < cast.max_range_m * (1.0 - 1e-12))
             a[active[go]], fa[active[go]] = t_next[go], f_next[go]
             active = active[go]
         found = np.nonzero(np.isfinite(b))[0]
@@ -234,6 +255,44 @@ def cast_rays_to_ground(origin_m: np.ndarray, directions: np.ndarray,
             denom = flo - fhi
             t[idx[found]] = np.where(denom > 0, hi + fhi * (hi - lo) / np.where(denom > 0, denom, 1.0), hi)
     return t, np.isfinite(t)
+
+
+def _flat_zone_exit(origin: np.ndarray, d: np.ndarray, flat_until_x_m: float) -> np.ndarray:
+    """(N,) t where rays (N, 3) from ``origin`` (3,) cross x = ``flat_until_x_m`` (0 when they start beyond it)."""
+    ox = origin[0]
+    if ox >= flat_until_x_m:
+        return np.zeros(len(d))
+    return (flat_until_x_m - ox) / np.where(d[:, 0] > 0, d[:, 0], 1.0)
+
+
+def _polish(origin: np.ndarray, d: np.ndarray, guess: np.ndarray, height_fn, cast: GroundCast,
+            t_min: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Secant steps on the ray's height above the surface from ``guess`` (N,); (t (N,), accepted (N,) bool)."""
+    speed = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
+    ok = np.isfinite(guess) & (guess > t_min) & (guess * speed < cast.max_range_m)
+    t = np.where(ok, guess, np.nan)
+    rows = np.nonzero(ok)[0]
+    if not len(rows):
+        return t, ok
+
+    dx, dy, dz = d[rows, 0], d[rows, 1], d[rows, 2]
+
+    def above(ts):
+        return origin[2] + ts * dz - np.asarray(height_fn(origin[0] + ts * dx, origin[1] + ts * dy), np.float64)
+
+    t1 = t[rows]
+    t0 = t1 * (1.0 - 1e-3)
+    f0, f1 = above(t0), above(t1)
+    for _ in range(cast.polish_iterations):
+        denom = f1 - f0
+        safe = np.abs(denom) > 1e-15
+        t2 = np.where(safe, t1 - f1 * (t1 - t0) / np.where(safe, denom, 1.0), t1)
+        t0, f0 = t1, f1
+        t1, f1 = t2, above(t2)
+    good = (np.abs(f1) <= cast.tolerance_m) & (t1 > t_min[rows]) & (t1 * speed[rows] <= cast.max_range_m)
+    t[rows] = np.where(good, t1, np.nan)
+    ok[rows] = good
+    return t, ok
 
 
 def hides_ground(profile: GroundProfile, camera_height_m: float, road_y_m: float = 0.0,

@@ -772,12 +772,24 @@ class _RayGeometry:
         self.fog = 1.0 - np.exp(-distance / np.float32(450.0))
 
 
+def _cells(coarse: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """For pixels 0..size-1: the index (size,) of the coarse interval holding each (into ``coarse``, increasing
+    pixel positions from 0 to size - 1) and the weight (size,) of its right end."""
+    pixels = np.arange(size, dtype=np.float64)
+    index = np.clip(np.searchsorted(coarse, pixels, side="right") - 1, 0, max(len(coarse) - 2, 0))
+    if len(coarse) < 2:
+        return index, np.zeros(size)
+    return index, (pixels - coarse[index]) / (coarse[index + 1] - coarse[index])
+
+
 @dataclass(frozen=True)
 class _SurfaceView:
-    """Per pixel (H, W) of a sloped site's frame: texture coordinates (column, row; float32, far outside the
+    """A sloped site's frame: the rows ``[0, band)`` that see beyond the flat zone (the rows below are the
+    plane's), and per pixel of them (band, W): texture coordinates (column, row; float32, far outside the
     texture where the ray meets no ground), whether the ray meets the ground, whether it is sky, the haze
     fraction, and the ego z of the unit ray (``up``, for the sky's gradient)."""
 
+    band: int
     map_col: np.ndarray
     map_row: np.ndarray
     hit: np.ndarray
@@ -888,47 +900,90 @@ class SyntheticWorld:
         return np.clip(img, 0, 255).astype(np.uint8)
 
     def _surface_view(self, cam: _Camera) -> "_SurfaceView":
-        """Where every pixel's ray meets the site's sloped ground (:func:`reco.data.ground.cast_rays_to_ground`).
+        """Where the pixels' rays meet the site's sloped ground (:func:`reco.data.ground.cast_rays_to_ground`).
 
-        Rays through pixel coordinates (u, v) as ``cv2.warpPerspective`` samples them (the plane's renderer), so
-        that a ground point projects through ``K @ T`` onto the pixel that shows it.
+        Image rows whose every pixel sees the flat zone (the rows below the image of the line x = break: along a
+        row the plane's hit is a monotone function of u, so the row's two ends decide) are the plane's, rendered
+        by its homography; the rows above them (the band) are cast. Rays go through pixel coordinates (u, v) as
+        ``cv2.warpPerspective`` samples them, so a ground point projects through ``K @ T`` onto the pixel that
+        shows it. In the band every ``coarse_px``-th pixel (and its last row and column) marches; the others
+        start from their coarse cell's bilinear inverse depth (affine in the pixel on a plane) and are polished,
+        marching where that fails; a pixel whose cell's four corners all miss the ground is a miss (sky, or
+        ground beyond the march's range).
         """
         width, height = self.image_size
-        u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-        pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
-        rays = pix @ (cam.R.T @ np.linalg.inv(cam.K)).T  # (N, 3) ego directions, camera z = 1
-        site = self.site
-        t, hit = cast_rays_to_ground(cam.center, rays, lambda x, y: site_ground_height_m(site, x, y),
-                                     site.ground.break_m, self.ground_cast)
-        points = cam.center + np.where(hit, t, 0.0)[:, None] * rays
+        site, cast = self.site, self.ground_cast
+        to_ego = cam.R.T @ np.linalg.inv(cam.K)
+        flat_x = site.ground.break_m
+
+        def height_fn(x, y):
+            return site_ground_height_m(site, x, y)
+
+        def rays_of(us: np.ndarray, vs: np.ndarray) -> np.ndarray:  # (len(vs) * len(us), 3), row-major
+            uu, vv = np.meshgrid(us, vs)
+            return np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=1) @ to_ego.T
+
+        ends = rays_of(np.array([0.0, width - 1.0]), np.arange(height, dtype=np.float64)).reshape(height, 2, 3)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x_flat = cam.center[0] - cam.center[2] / ends[..., 2] * ends[..., 0]
+        row_flat = ((ends[..., 2] < 0) & (x_flat <= flat_x)).all(axis=1) & (cam.center[0] <= flat_x)
+        not_flat = np.nonzero(~row_flat)[0]
+        band = int(not_flat[-1]) + 1 if len(not_flat) else 0
+        if band == 0:
+            empty = np.zeros((0, width), np.float32)
+            return _SurfaceView(0, empty, empty, empty.astype(bool), empty.astype(bool), empty, empty)
+        step = cast.coarse_px
+        uc = np.unique(np.r_[np.arange(0, width, step), width - 1]).astype(np.float64)
+        vc = np.unique(np.r_[np.arange(0, band, step), band - 1]).astype(np.float64)
+        t_c, hit_c = cast_rays_to_ground(cam.center, rays_of(uc, vc), height_fn, flat_x, cast)
+        inv_c = np.where(hit_c, 1.0 / np.where(hit_c, t_c, 1.0), np.nan).reshape(len(vc), len(uc))
+        iu, wu = _cells(uc, width)
+        iv, wv = _cells(vc, band)
+        corners = [inv_c[np.ix_(iv + dv, iu + du)] for dv in (0, 1) for du in (0, 1)]
+        inv = ((1 - wv)[:, None] * ((1 - wu) * corners[0] + wu * corners[1])
+               + wv[:, None] * ((1 - wu) * corners[2] + wu * corners[3]))
+        all_miss = np.logical_and.reduce([np.isnan(c) for c in corners]).ravel()
+        rays = rays_of(np.arange(width, dtype=np.float64), np.arange(band, dtype=np.float64))
+        t = np.full(len(rays), np.nan)
+        cast_rows = np.nonzero(~all_miss)[0]
+        with np.errstate(divide="ignore"):
+            guess = 1.0 / inv.ravel()[cast_rows]
+        t[cast_rows], _ = cast_rays_to_ground(cam.center, rays[cast_rows], height_fn, flat_x, cast, t_guess=guess)
+        hit = np.isfinite(t)
+        t_hit = np.where(hit, t, 0.0)
         tex = _ground_texture(site)
         c = tex.cell_m
         far = -1.0e4  # outside the texture: its border colour, as the plane's warp gives beyond it
-        map_col = np.where(hit, (tex.y_left_m - 0.5 * c - points[:, 1]) / c, far).astype(np.float32)
-        map_row = np.where(hit, (tex.x_far_m - 0.5 * c - points[:, 0]) / c, far).astype(np.float32)
-        ray_length = np.linalg.norm(rays, axis=1)
+        map_col = np.where(hit, (tex.y_left_m - 0.5 * c - (cam.center[1] + t_hit * rays[:, 1])) / c, far)
+        map_row = np.where(hit, (tex.x_far_m - 0.5 * c - (cam.center[0] + t_hit * rays[:, 0])) / c, far)
+        ray_length = np.sqrt(np.einsum("ij,ij->i", rays, rays))
         down = rays[:, 2] < -1e-4 * ray_length
-        distance = np.where(hit, np.where(hit, t, 0.0) * ray_length, self.ground_cast.max_range_m)
-        fog = (1.0 - np.exp(-distance / 450.0)).astype(np.float32)
-        shape = (height, width)
-        return _SurfaceView(map_col.reshape(shape), map_row.reshape(shape), hit.reshape(shape),
-                            (~hit & ~down).reshape(shape), fog.reshape(shape),
+        distance = np.where(hit, t_hit * ray_length, cast.max_range_m)
+        fog = 1.0 - np.exp(-distance / 450.0)
+        shape = (band, width)
+        return _SurfaceView(band, map_col.astype(np.float32).reshape(shape), map_row.astype(np.float32).reshape(shape),
+                            hit.reshape(shape), (~hit & ~down).reshape(shape), fog.astype(np.float32).reshape(shape),
                             (rays[:, 2] / ray_length).astype(np.float32).reshape(shape))
 
     def _render_surface(self, cam: _Camera, view: "_SurfaceView") -> np.ndarray:
-        """The sloped counterpart of :meth:`_render_background`: the texture at each pixel's surface point, the
-        distance haze, and the sky where a ray meets no ground (above the horizon, unless rising ground is there)."""
+        """The sloped counterpart of :meth:`_render_background`: below the band, the plane's render; in it, the
+        texture at each pixel's surface point, the distance haze, and the sky where a ray meets no ground (above
+        the horizon, unless rising ground stands there)."""
+        img = self._render_background(cam)
+        if view.band == 0:
+            return img
         tex = _ground_texture(self.site)
         haze = np.array([178, 186, 196], np.float32) * self.site.brightness
         ground = cv2.remap(tex.image, view.map_col, view.map_row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                            borderValue=tuple(float(v) for v in haze * 0.8))
-        img = ground.astype(np.float32)
-        img += view.fog[..., None] * (haze - img)
+        top = ground.astype(np.float32)
+        top += view.fog[..., None] * (haze - top)
         if view.sky.any():
             elevation = np.clip(view.up * 4.0, 0, 1)[..., None]
             zenith = np.array([95, 140, 205], np.float32) * self.site.brightness
-            img = np.where(view.sky[..., None], haze + (zenith - haze) * elevation, img)
-        return np.clip(img, 0, 255).astype(np.uint8)
+            top = np.where(view.sky[..., None], haze + (zenith - haze) * elevation, top)
+        img[:view.band] = np.clip(top, 0, 255).astype(np.uint8)
+        return img
 
     # ------------------------------------------------------------------ cuboids
 
@@ -1036,8 +1091,9 @@ class SyntheticWorld:
         dusk's low light), the lamps themselves, and the sensor's noise and clipping."""
         img = (self._render_background(cam) if view is None else self._render_surface(cam, view)).astype(np.float32)
         rays = _RayGeometry(cam, self.image_size)
-        if view is not None:  # rising ground can stand above the horizon; haze by the distance to the surface
-            rays.sky, rays.fog = view.sky, view.fog
+        if view is not None and view.band:  # rising ground can stand above the horizon; haze by the surface's distance
+            rays.sky, rays.fog = rays.sky.copy(), rays.fog.copy()
+            rays.sky[:view.band], rays.fog[:view.band] = view.sky, view.fog
         cuboids = list(_structures(self.site)) + self._vehicle_cuboids(objects)
         if a.casts_shadows:
             self._cast_shadows(img, cam, cuboids, a)
@@ -1099,12 +1155,11 @@ class SyntheticWorld:
         width, height = self.image_size
         tex = _ground_texture(self.site)
         H = cam.K @ np.stack([cam.R[:, 0], cam.R[:, 1], cam.t], axis=1) @ tex.ground_from_texture()
-        if view is None:
-            road = cv2.warpPerspective(tex.road, H, (width, height), flags=cv2.INTER_LINEAR,
-                                       borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32) / 255.0
-        else:  # the asphalt where each pixel's ray meets the surface
-            road = cv2.remap(tex.road, view.map_col, view.map_row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                             borderValue=0).astype(np.float32) / 255.0
+        road = cv2.warpPerspective(tex.road, H, (width, height), flags=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32) / 255.0
+        if view is not None and view.band:  # above the flat zone: the asphalt where each ray meets the surface
+            road[:view.band] = cv2.remap(tex.road, view.map_col, view.map_row, cv2.INTER_LINEAR,
+                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32) / 255.0
         wetness = (0.35 + 0.65 * road) * (~rays.sky)  # asphalt holds a film of water; sidewalks, verges less
         # The mirrored world: sky along the reflected ray (same gradient and haze as the sky), then the cuboids; at
         # half the size from 960 pixels wide (it is smeared anyway), then scaled up.
