@@ -134,6 +134,8 @@ def format_results(results: list[dict], markdown: bool = False) -> list[str]:
 @click.option("--data", "data_spec", default="synthetic:val", show_default=True,
               help="synthetic:val (the checkpoint's own validation split: its data seed + 1000), "
                    "synthetic:val:SEED (that split, e.g. to compare models trained on other seeds), "
+                   "synthetic:val-sloped[:SEED] (the same frames with every site on sloped ground, a grade profile "
+                   "drawn per site), "
                    "dair:/path/to/DAIR-V2X-I or rope3d:/path/to/Rope3D (their val split when the data set has a "
                    "split file, as `reco train --data` finds its train split; else every frame).")
 @click.option("--perturb", default="yaw", show_default=True,
@@ -177,10 +179,11 @@ def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch
         raise UserError(str(exc)) from None
     torch.set_num_threads(cfg.train.threads)
     interactive = sys.stderr.isatty()
-    if data_spec == "synthetic:val" or data_spec.startswith("synthetic:val:"):
-        val_seed = data_spec.removeprefix("synthetic:val").removeprefix(":") or None  # None: the checkpoint's own
+    split, _, val_seed = data_spec.partition(":")[2].partition(":")
+    if data_spec.startswith("synthetic:") and split in ("val", "val-sloped"):
+        val_seed = val_seed or None  # None: the checkpoint's own
         if val_seed is not None and not val_seed.isdigit():
-            raise UserError(f"--data {data_spec!r}: the seed after synthetic:val: must be a whole number")
+            raise UserError(f"--data {data_spec!r}: the seed after synthetic:{split}: must be a whole number")
         bar = tqdm(desc="render val", unit="frame", disable=not interactive)
 
         def on_render(done, total):
@@ -188,7 +191,8 @@ def evaluate(checkpoint, variant, data_spec, perturb, means, sigma, limit, batch
             bar.n = done
             bar.refresh()
 
-        frames = validation_frames(cfg, count=limit, progress=on_render, seed=val_seed)
+        frames = validation_frames(cfg, count=limit, progress=on_render, seed=val_seed,
+                                   sloped=split == "val-sloped")
         bar.close()
     else:
         try:

@@ -49,12 +49,20 @@ VAL_SEED_OFFSET = 1000  # the validation split of a config is rendered with data
 
 
 def validation_frames(cfg: Config, count: int | None = None, cache_dir: Path | None = None,
-                      progress: Callable[[int, int], None] | None = None, seed: int | None = None) -> FrameCache:
+                      progress: Callable[[int, int], None] | None = None, seed: int | None = None,
+                      sloped: bool = False) -> FrameCache:
     """The synthetic validation split: the training recipe with a disjoint seed (new traffic, new random sites).
 
     ``seed``: render with this seed instead of ``cfg.data.seed + VAL_SEED_OFFSET``, so that models trained
     on different seeds are compared on the same frames.
+    ``sloped``: the same split with every site on sloped ground (``data.sites`` + ``+sloped``, a profile drawn
+    per site; ``synthetic:val-sloped``): the same traffic, times and poses as the flat split, frame for frame.
     """
+    if sloped:
+        from reco.data.training import SLOPED_TAG, parse_sites
+
+        base, _ = parse_sites(cfg.data.sites)
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, sites=base + SLOPED_TAG))
     count = count or cfg.data.val_frames
     size = tuple(cfg.model.image_size)
     seed = cfg.data.seed + VAL_SEED_OFFSET if seed is None else int(seed)

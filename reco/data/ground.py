@@ -85,13 +85,6 @@ class GroundProfile:
         """Ego x (metres) where the flat zone ends and the first grade change starts."""
         return self.breaks_m[0]
 
-    @property
-    def max_slope(self) -> float:
-        """An upper bound of |grad h| (dimensionless rise per metre) anywhere."""
-        grade = max(abs(g) for g in self.grades_pct) / 100.0
-        lateral = (abs(self.cross_slope_pct) + abs(self.camber_pct)) / 100.0
-        return grade + lateral * (1.0 + 1.5 * 60.0 / self.lateral_run_m)  # the run-in's slope times the offset
-
 
 def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
@@ -296,7 +289,7 @@ def _polish(origin: np.ndarray, d: np.ndarray, guess: np.ndarray, height_fn, cas
 
 
 def hides_ground(profile: GroundProfile, camera_height_m: float, road_y_m: float = 0.0,
-                 road_half_width_m: float = 7.0, range_m: float = 200.0, half_fov_deg: float = 45.0) -> bool:
+                 road_half_width_m: float = 7.0, range_m: float = 200.0, half_fov_deg: float = 30.0) -> bool:
     """Whether ``profile`` seen from a camera ``camera_height_m`` over the foot hides part of the ground behind a
     crest (within ``range_m`` horizontally and +-``half_fov_deg`` of the heading): along every horizontal ray from
     the foot, the elevation angle of the ground must not fall with distance. The painter's renderer draws the
@@ -313,10 +306,10 @@ def hides_ground(profile: GroundProfile, camera_height_m: float, road_y_m: float
 
 def random_ground_profile(rng: np.random.Generator, camera_height_m: float, road_y_m: float = 0.0,
                           road_half_width_m: float = 7.0) -> GroundProfile:
-    """A plausible profile: a grade break at 30-90 m, a first grade of +-2-8 %, maybe a second change 40-90 m
-    further (a crest or a sag), a cross slope up to +-2 % and a camber of 0-2.5 %. A draw that would hide ground
-    from a camera ``camera_height_m`` high (:func:`hides_ground`) has all its grades
-    halved until it does not (no extra draws: the same rng state gives the same profile)."""
+    """A plausible profile: a grade break at 30-90 m, a first grade of +-2-8 %, maybe a second change 40-120 m
+    further (a crest or a sag), a cross slope up to +-2 % and a camber of 0-2.5 % growing in over 40-80 m. A draw
+    that would hide ground from a camera ``camera_height_m`` high (:func:`hides_ground`) has its grades, cross
+    slope and camber halved until it does not (no extra draws: the same rng state gives the same profile)."""
     break_m = float(rng.uniform(30.0, 90.0))
     first = float(rng.uniform(2.0, 8.0)) * float(rng.choice([-1.0, 1.0]))
     curve = float(rng.uniform(20.0, 60.0))
@@ -329,10 +322,11 @@ def random_ground_profile(rng: np.random.Generator, camera_height_m: float, road
         curves.append(float(rng.uniform(20.0, 60.0)))
     cross = float(rng.uniform(-2.0, 2.0))
     camber = float(rng.uniform(0.0, 2.5))
-    profile = GroundProfile(tuple(breaks), tuple(grades), tuple(curves), cross, camber)
-    for _ in range(8):
+    run = float(rng.uniform(40.0, 80.0))
+    profile = GroundProfile(tuple(breaks), tuple(grades), tuple(curves), cross, camber, run)
+    for _ in range(12):
         if not hides_ground(profile, camera_height_m, road_y_m, road_half_width_m):
             break
-        grades = [g * 0.5 for g in grades]
-        profile = GroundProfile(tuple(breaks), tuple(grades), tuple(curves), cross, camber)
+        grades, cross, camber = [g * 0.5 for g in grades], cross * 0.5, camber * 0.5
+        profile = GroundProfile(tuple(breaks), tuple(grades), tuple(curves), cross, camber, run)
     return profile

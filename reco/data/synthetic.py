@@ -956,14 +956,16 @@ class SyntheticWorld:
         far = -1.0e4  # outside the texture: its border colour, as the plane's warp gives beyond it
         map_col = np.where(hit, (tex.y_left_m - 0.5 * c - (cam.center[1] + t_hit * rays[:, 1])) / c, far)
         map_row = np.where(hit, (tex.x_far_m - 0.5 * c - (cam.center[0] + t_hit * rays[:, 0])) / c, far)
-        ray_length = np.sqrt(np.einsum("ij,ij->i", rays, rays))
-        down = rays[:, 2] < -1e-4 * ray_length
-        distance = np.where(hit, t_hit * ray_length, cast.max_range_m)
+        # Haze and sky as the plane's renderer computes them: rays scaled to camera z = 1, the distance t times
+        # the centre ray's length, the sky gradient by the ray's ego z over that length.
+        ray_norm = float(np.linalg.norm(np.linalg.inv(cam.K) @ np.array([width / 2, height / 2, 1.0])))
+        down = rays[:, 2] < -1e-4
+        distance = np.where(hit, t_hit * ray_norm, cast.max_range_m)
         fog = 1.0 - np.exp(-distance / 450.0)
         shape = (band, width)
         return _SurfaceView(band, map_col.astype(np.float32).reshape(shape), map_row.astype(np.float32).reshape(shape),
                             hit.reshape(shape), (~hit & ~down).reshape(shape), fog.astype(np.float32).reshape(shape),
-                            (rays[:, 2] / ray_length).astype(np.float32).reshape(shape))
+                            (rays[:, 2] / ray_norm).astype(np.float32).reshape(shape))
 
     def _render_surface(self, cam: _Camera, view: "_SurfaceView") -> np.ndarray:
         """The sloped counterpart of :meth:`_render_background`: below the band, the plane's render; in it, the

@@ -15,11 +15,18 @@ site's nominal ``T_site``. Two ways to hand the model a calibration (``make_batc
 
 Sites mix the bundled installations with random ones, so the network must read the pose from the image
 rather than memorise one site.
+
+``data.sites`` (:func:`site_for_frame`): ``random``, ``bundled``, ``mixed`` or a comma-separated list of site names
+(``<name>-sloped`` for a bundled site's sloped sibling), optionally followed by ``+sloped`` (every site on
+sloped ground: a profile drawn per site, ``reco.data.ground.random_ground_profile``) or ``+sloped:SHARE`` (that
+share of the sites, 0-1). A sloped site keeps its flat sibling's texture, buildings and traffic, and every other
+draw (times, poses) is the same: ``bundled+sloped`` renders the frames of ``bundled`` on sloped ground.
 """
 
 from __future__ import annotations
 
 import zipfile
+import zlib
 
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,16 +36,21 @@ import numpy as np
 import torch
 
 from reco import geometry
-from reco.data.synthetic import SITES, SyntheticWorld, random_site
+from reco.data.ground import random_ground_profile
+from reco.data.synthetic import SITES, Site, SyntheticWorld, bundled_site, random_site, sloped_variant
 from reco.model.config import DataConfig, PerturbConfig
 from reco.perturb import calibration_error, sample_offsets
 from reco.sample import Sample
 
 __all__ = ["FrameCache", "render_synthetic_frames", "load_or_render", "Frame", "FrameBatch", "collate_frames",
-           "frames_of", "Batch", "perturb_batch", "make_batch"]
+           "frames_of", "Batch", "perturb_batch", "make_batch", "site_for_frame", "parse_sites", "SLOPED_TAG"]
 
 _FRAMES_PER_RANDOM_SITE = 10
 _BUNDLED_SHARE = 0.3
+_PROFILE_STREAM = 0x5107E  # the sloped profiles' own rng stream (the site draws are untouched)
+
+#: ``data.sites`` suffix that puts the sites on sloped ground (``+sloped`` or ``+sloped:SHARE``).
+SLOPED_TAG = "+sloped"
 
 
 @dataclass
@@ -91,16 +103,56 @@ class FrameCache:
                    np.stack([s.T_nominal for s in samples]))
 
 
+def parse_sites(sites: str) -> tuple[str, float]:
+    """``data.sites`` -> (the site selection without its sloped suffix, the share of sites on sloped ground 0-1)."""
+    base, tag, share = sites.partition(SLOPED_TAG)
+    if not tag:
+        return sites, 0.0
+    if not base:
+        raise ValueError(f"data.sites {sites!r}: {SLOPED_TAG} follows a site selection, e.g. bundled{SLOPED_TAG}")
+    if not share:
+        return base, 1.0
+    try:
+        value = float(share.removeprefix(":")) if share.startswith(":") else float("nan")
+    except ValueError:
+        value = float("nan")
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"data.sites {sites!r}: after {SLOPED_TAG} give nothing or :SHARE with 0 <= SHARE <= 1")
+    return base, value
+
+
+def site_for_frame(index: int, seed: int, sites: str) -> Site:
+    """The site of frame ``index`` of a synthetic split rendered with ``seed`` and ``data.sites`` = ``sites``
+    (see the module doc). A sloped site's profile is drawn from its own stream keyed by (seed, site name): per
+    site, the same for every frame of it."""
+    base, share = parse_sites(sites)
+    site = _site_for(index, seed, base)
+    if share <= 0.0 or site.ground is not None:
+        return site
+    rng = np.random.default_rng((seed, zlib.crc32(site.name.encode()), _PROFILE_STREAM))
+    if share < 1.0 and rng.random() >= share:
+        return site
+    profile = random_ground_profile(rng, site.height_m, site.road_offset_m, site.road_half_width_m)
+    return sloped_variant(site, profile)
+
+
 def _site_for(index: int, seed: int, sites: str):
     if sites == "bundled":
         names = list(SITES)
         return SITES[names[index % len(names)]]
     if sites not in ("random", "mixed"):
         names = [n.strip() for n in sites.split(",")]
-        unknown = [n for n in names if n not in SITES]
+        found = []
+        for n in names:
+            try:
+                found.append(bundled_site(n))
+            except ValueError:
+                found.append(None)
+        unknown = [n for n, f in zip(names, found) if f is None]
         if unknown:
-            raise ValueError(f"data.sites: unknown site(s) {unknown}; bundled: {', '.join(SITES)}")
-        return SITES[names[index % len(names)]]
+            raise ValueError(f"data.sites: unknown site(s) {unknown}; bundled: {', '.join(SITES)} (and their "
+                             "-sloped variants)")
+        return found[index % len(found)]
     group = index // _FRAMES_PER_RANDOM_SITE
     if sites == "mixed" and (group * 0.618034) % 1.0 < _BUNDLED_SHARE:
         names = list(SITES)
@@ -118,8 +170,9 @@ def render_synthetic_frames(cfg: DataConfig, count: int, image_size: tuple[int, 
     rng = np.random.default_rng((seed, 1))
     samples, poses = [], []
     world = None
+    parse_sites(cfg.sites)  # a bad selection fails before anything renders
     for i in range(count):
-        site = _site_for(i, seed, cfg.sites)
+        site = site_for_frame(i, seed, cfg.sites)
         traffic_seed = int(seed * 100_003 + i // _FRAMES_PER_RANDOM_SITE)
         if world is None or world.site != site or world.seed != traffic_seed:
             world = SyntheticWorld(site, image_size=image_size, seed=traffic_seed)
