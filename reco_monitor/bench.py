@@ -7,7 +7,7 @@ import time
 
 import torch
 
-from reco.data.synthetic import SITES, SyntheticWorld
+from reco.data.synthetic import SITES, SLOPED_SITES, SyntheticWorld
 
 __all__ = ["machine_description", "bench_render", "bench_image_formats"]
 
@@ -16,10 +16,12 @@ def machine_description() -> str:
     return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, python {platform.python_version()}"
 
 
-def bench_render(image_size: tuple[int, int], frames: int = 100, seed: int = 0) -> list[dict]:
-    """Rendering speed of every bundled site at ``image_size`` (one core, steady state: the ground texture is warm)."""
+def bench_render(image_size: tuple[int, int], frames: int = 100, seed: int = 0, sloped: bool = False) -> list[dict]:
+    """Rendering speed of every bundled site at ``image_size`` (one core, steady state: the ground texture is warm);
+    ``sloped``: each flat site followed by its sloped sibling (``<name>-sloped``, the ground ray-cast)."""
     rows = []
-    for name in SITES:
+    names = [n for flat in SITES for n in (flat, flat + "-sloped") if n in SITES or n in SLOPED_SITES]
+    for name in names if sloped else SITES:
         world = SyntheticWorld(name, image_size=image_size, seed=seed)
         world.render(0.0)  # paints and caches the site's ground texture
         objects = 0

@@ -78,11 +78,11 @@ def render(site: str, seed: int, count: int, size: str, offset: str | None, out_
 
     import cv2
 
-    from reco.data.synthetic import SITES
+    from reco.data.synthetic import SITES, SLOPED_SITES
     from reco_monitor.preview import render_previews
 
-    if site not in SITES:
-        raise UserError(f"unknown site {site!r}; bundled sites: {', '.join(SITES)}")
+    if site not in SITES and site not in SLOPED_SITES:
+        raise UserError(f"unknown site {site!r}; bundled sites: {', '.join(SITES)} (and their -sloped variants)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for i, (sample, picture) in enumerate(render_previews(site, seed, count, parse_size(size), 2.0, parse_offset(offset))):
@@ -99,20 +99,23 @@ def bench() -> None:
 @bench.command("render")
 @click.option("--size", "size", default="480x272", show_default=True, help="Image size WIDTHxHEIGHT.")
 @click.option("--frames", default=100, show_default=True, help="Frames per site.")
-def bench_render_cmd(size: str, frames: int) -> None:
+@click.option("--sloped", is_flag=True, help="Also each site's sloped sibling (<name>-sloped: ground ray-cast).")
+def bench_render_cmd(size: str, frames: int, sloped: bool) -> None:
     """Synthetic rendering speed per bundled site (frames/s on one core)."""
     import torch
 
     from reco_monitor.bench import bench_render, machine_description
 
     torch.set_num_threads(1)
-    rows = bench_render(parse_size(size), frames)
+    rows = bench_render(parse_size(size), frames, sloped=sloped)
     click.echo(f"render benchmark at {size}, {frames} frames per site ({machine_description()})")
-    click.echo(f"{'site':<16} {'frames/s':>9} {'objects/frame':>14}")
+    click.echo(f"{'site':<22} {'frames/s':>9} {'objects/frame':>14}")
     for row in rows:
-        click.echo(f"{row['site']:<16} {row['fps']:>9.1f} {row['objects_per_frame']:>14.1f}")
-    mean = sum(r["fps"] for r in rows) / len(rows)
-    click.echo(f"{'mean':<16} {mean:>9.1f}")
+        click.echo(f"{row['site']:<22} {row['fps']:>9.1f} {row['objects_per_frame']:>14.1f}")
+    for label, group in (("mean", rows), ("mean flat", [r for r in rows if not r["site"].endswith("-sloped")]),
+                         ("mean sloped", [r for r in rows if r["site"].endswith("-sloped")])):
+        if group and (label == "mean" or sloped):
+            click.echo(f"{label:<22} {sum(r['fps'] for r in group) / len(group):>9.1f}")
 
 
 @bench.command("replay")

@@ -262,10 +262,10 @@ class CameraScenario:
 
     def make_site(self):
         """The ``reco.data.synthetic.Site`` of this camera."""
-        from reco.data.synthetic import SITES, site_with_overrides
+        from reco.data.synthetic import bundled_site, site_with_overrides
 
         if not self.site_overrides:
-            return SITES[self.site_name]
+            return bundled_site(self.site_name)
         return site_with_overrides(self.site_name, dict(self.site_overrides))
 
     def episodes(self) -> tuple[Episode, ...]:
@@ -548,9 +548,9 @@ def _type_name(value: Any) -> str:
 
 
 def _site_catalogue() -> tuple[Mapping[str, Any], set[str]]:
-    from reco.data.synthetic import SITES, Site
+    from reco.data.synthetic import SITES, SLOPED_SITES, Site
 
-    return SITES, set(Site.__dataclass_fields__) - {"name"}
+    return {**SITES, **SLOPED_SITES}, set(Site.__dataclass_fields__) - {"name"}
 
 
 def _parse_site(check: _Checker, key: str, value: Any) -> tuple[str, dict[str, Any]]:
