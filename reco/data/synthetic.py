@@ -2,7 +2,9 @@
 
 A site is a fixed pole-camera installation over a road layout. Its ground (asphalt, lane markings,
 stop lines, crosswalks, curbs, sidewalks, verges) is painted once as an orthographic texture, then every
-frame warps it into the camera with the exact ground-plane homography of the *true* pose. Vertical
+frame warps it into the camera with the exact ground-plane homography of the *true* pose (a sloped site,
+``Site.ground``, casts the rays of the pixels that see beyond its flat zone against its height field instead,
+and stands its objects on the surface; see ``reco.data.ground``). Vertical
 structures (building faces with windows, poles) and traffic (cars, vans, trucks, buses, pedestrians,
 cyclists) are shaded cuboids drawn far to near. The same painter pass writes an object-id buffer, from
 which occlusion is measured exactly; 2D boxes are the enclosing rectangles of the projected 3D corners
