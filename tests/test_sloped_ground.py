@@ -312,3 +312,16 @@ def test_val_sloped_renders_the_flat_split_on_sloped_ground(tiny_checkpoint, tmp
     bad = CliRunner().invoke(main, ["evaluate", "--checkpoint", str(tiny_checkpoint), "--data",
                                     "synthetic:val-sloped:abc", "--limit", "2"])
     assert bad.exit_code != 0 and "whole number" in bad.output
+
+
+def test_scenarios_take_sloped_sites_and_a_ground_table():
+    from reco_monitor.scenario import parse_scenario
+
+    base = 'duration_s = 1\nfps = 2\nseed = 1\nimage_size = [160, 90]\n'
+    named = parse_scenario(base + 'site = "junction-d-sloped"\n', "named.toml")
+    assert named.cameras[0].make_site() is SLOPED_SITES["junction-d-sloped"]
+    table = parse_scenario(base + '[site]\nname = "intersection-a"\n'
+                           'ground = { breaks_m = [40.0], grades_pct = [5.0], curve_m = [30.0] }\n', "table.toml")
+    site = table.cameras[0].make_site()
+    assert site.ground == GroundProfile(breaks_m=(40.0,), grades_pct=(5.0,), curve_m=(30.0,))
+    assert flat_variant(site) == SITES["intersection-a"]

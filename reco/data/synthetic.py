@@ -1234,10 +1234,6 @@ class SyntheticWorld:
             mask = cv2.blur(mask, (max(3, width // 120), max(3, width // 120)))
             img *= (1.0 + np.float32(2.5 / 255.0) * mask.astype(np.float32))[..., None]
 
-    @staticmethod
-    def _agent_half_height(index: int, objects) -> float:
-        return objects[index][0].size_wlh[2] / 2
-
     def _draw_lamps(self, img: np.ndarray, id_buffer: np.ndarray, cam: _Camera, objects) -> None:
         """Headlights (white) on visible front faces and taillights (red) on visible backs: a saturated core with
         a glow, where the vehicle itself is what the pixel shows (nothing nearer hides the lamp)."""
@@ -1246,7 +1242,7 @@ class SyntheticWorld:
         for index, kind, centre, fwd, lat, w, l in self._vehicle_lamps(objects):
             z = 0.9 if kind == "cyclist" else (0.85 if kind in ("truck", "bus") else 0.65)
             if self.site.ground is not None:
-                z += centre[2] - self._agent_half_height(index, objects)
+                z += centre[2] - objects[index][0].size_wlh[2] / 2  # the ground under the vehicle
             insets = (0.0,) if kind == "cyclist" else (w / 2 - 0.3, -(w / 2 - 0.3))
             for sign, color in ((1.0, (255.0, 248.0, 230.0)), (-1.0, (230.0, 25.0, 20.0))):
                 face = centre[:2] + sign * fwd * (l / 2 + 0.02)
