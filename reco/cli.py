@@ -298,7 +298,8 @@ def _image_size(value: str) -> tuple[int, int]:
 @click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Output folder.")
 @click.option("--seed", type=int, default=None, help="Render seed (default: the default config's data.seed).")
 @click.option("--sites", default=None,
-              help="mixed, bundled, random or comma-separated bundled site names (default: the default config's).")
+              help="mixed, bundled, random or comma-separated bundled site names (<name>-sloped too), optionally "
+                   "followed by +sloped or +sloped:SHARE (sites on sloped ground; default: the default config's).")
 @click.option("--image-size", "image_size", default="1920x1080", show_default=True,
               callback=lambda ctx, param, value: _image_size(value), help="WIDTHxHEIGHT of the written images (the data sets' own size by default).")
 @click.option("--lossless", is_flag=True, help="PNG images (pixels read back exactly) instead of JPEG quality 95.")

@@ -80,7 +80,9 @@ class DataConfig:
     source: str = "synthetic"  # synthetic | dair:/path | rope3d:/path
     train_frames: int = 4000
     val_frames: int = 400
-    sites: str = "random"  # random | bundled | a comma-separated list of site names
+    # random | bundled | mixed | a comma-separated list of site names (<name>-sloped too), optionally + "+sloped"
+    # (every site on sloped ground, a profile drawn per site) or "+sloped:SHARE" (see reco.data.training)
+    sites: str = "random"
     pose_jitter_deg: float = 1.0  # true pose spread of the rendered images around the site (rotations)
     pose_jitter_m: float = 0.2
     # "jitter": true poses N(0, pose_jitter_*) around the site; "perturb": drawn from train.perturb (wide), so
