@@ -150,7 +150,10 @@ def test_profiles_refuse_bad_values():
 
 
 def test_a_tall_crest_hides_ground_and_no_bundled_or_drawn_profile_does():
-    assert hides_ground(GroundProfile(breaks_m=(80.0,), grades_pct=(-8.0,), curve_m=(30.0,)), 4.5)
+    hiding = GroundProfile(breaks_m=(80.0,), grades_pct=(-8.0,), curve_m=(30.0,))
+    assert hides_ground(hiding, 4.5)
+    with pytest.raises(ValueError, match="hides ground"):
+        SyntheticWorld(sloped_variant(dataclasses.replace(SITES["junction-d"], height_m=4.5), hiding))
     assert not hides_ground(GroundProfile(breaks_m=(80.0,), grades_pct=(8.0,), curve_m=(30.0,)), 4.5)
     for site in SLOPED_SITES.values():
         assert not hides_ground(site.ground, site.height_m, site.road_offset_m, site.road_half_width_m)

@@ -129,7 +129,9 @@ class GroundCast:
     Attributes:
         step_m: horizontal march step near the grade break (metres).
         step_growth: the step grows to this fraction of the horizontal distance from the ray's origin (far pixels
-            cover metres of ground; the surface's vertical curves are tens of metres long).
+            cover metres of ground; the surface's vertical curves are tens of metres long). A step finds the
+            crossing it brackets; a ray that enters and leaves the ground within one step (a crest hiding ground,
+            which :func:`hides_ground` rules out for the drawn and bundled profiles) can be missed.
         max_range_m: horizontal distance after which a ray that has not met the ground is a miss.
         refine_iterations: regula falsi (Illinois) steps on the bracketing march step.
         polish_iterations: secant steps from a guess (``t_guess``) before a ray is accepted without a march.
@@ -139,7 +141,7 @@ class GroundCast:
     """
 
     step_m: float = 2.0
-    step_growth: float = 0.1
+    step_growth: float = 0.25
     max_range_m: float = 400.0
     refine_iterations: int = 10
     polish_iterations: int = 3

@@ -828,6 +828,12 @@ class SyntheticWorld:
     def __post_init__(self) -> None:
         if isinstance(self.site, str):
             self.site = bundled_site(self.site)
+        site = self.site
+        if site.ground is not None and hides_ground(site.ground, site.height_m, site.road_offset_m,
+                                                    site.road_half_width_m):
+            raise ValueError(f"site {site.name!r}: its ground profile hides ground behind a crest from the camera; "
+                             "the renderer draws the ground before the boxes and could not hide those behind it "
+                             "(use gentler grades, or a crest nearer the camera)")
         width, height = self.image_size
         if width < 16 or height < 16:
             raise ValueError(f"image_size {self.image_size} is too small (at least 16x16)")
