@@ -328,3 +328,16 @@ def test_scenarios_take_sloped_sites_and_a_ground_table():
     site = table.cameras[0].make_site()
     assert site.ground == GroundProfile(breaks_m=(40.0,), grades_pct=(5.0,), curve_m=(30.0,))
     assert flat_variant(site) == SITES["intersection-a"]
+
+
+def test_monitor_cli_renders_and_benches_sloped_sites(tmp_path):
+    from reco_monitor.bench import bench_render
+    from reco_monitor.cli import main as monitor
+
+    result = CliRunner().invoke(monitor, ["render", "--site", "junction-d-sloped", "--frames", "1", "--size", "160x90",
+                                          "-o", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    assert list(tmp_path.glob("junction-d-sloped_0_000.png"))
+    rows = bench_render((96, 54), frames=1, sloped=True)
+    assert [r["site"] for r in rows] == [n for flat in SITES for n in (flat, flat + "-sloped")]
+    assert all(r["fps"] > 0 for r in rows)
