@@ -307,11 +307,14 @@ def hides_ground(profile: GroundProfile, camera_height_m: float, road_y_m: float
 
 
 def random_ground_profile(rng: np.random.Generator, camera_height_m: float, road_y_m: float = 0.0,
-                          road_half_width_m: float = 7.0) -> GroundProfile:
+                          road_half_width_m: float = 7.0, height_margin_m: float = 0.5) -> GroundProfile:
     """A plausible profile: a grade break at 30-90 m, a first grade of +-2-8 %, maybe a second change 40-120 m
     further (a crest or a sag), a cross slope up to +-2 % and a camber of 0-2.5 % growing in over 40-80 m. A draw
-    that would hide ground from a camera ``camera_height_m`` high (:func:`hides_ground`) has its grades, cross
-    slope and camber halved until it does not (no extra draws: the same rng state gives the same profile)."""
+    that would hide ground from a camera ``camera_height_m - height_margin_m`` high (:func:`hides_ground`; the
+    margin for frames taken with the camera lowered) has its grades, cross slope and camber halved until it does
+    not (no extra draws: the same rng state gives the same profile)."""
+    if camera_height_m - height_margin_m <= 0:
+        raise ValueError(f"camera_height_m {camera_height_m} must exceed height_margin_m {height_margin_m}")
     break_m = float(rng.uniform(30.0, 90.0))
     first = float(rng.uniform(2.0, 8.0)) * float(rng.choice([-1.0, 1.0]))
     curve = float(rng.uniform(20.0, 60.0))
@@ -327,7 +330,7 @@ def random_ground_profile(rng: np.random.Generator, camera_height_m: float, road
     run = float(rng.uniform(40.0, 80.0))
     profile = GroundProfile(tuple(breaks), tuple(grades), tuple(curves), cross, camber, run)
     for _ in range(12):
-        if not hides_ground(profile, camera_height_m, road_y_m, road_half_width_m):
+        if not hides_ground(profile, camera_height_m - height_margin_m, road_y_m, road_half_width_m):
             break
         grades, cross, camber = [g * 0.5 for g in grades], cross * 0.5, camber * 0.5
         profile = GroundProfile(tuple(breaks), tuple(grades), tuple(curves), cross, camber, run)
