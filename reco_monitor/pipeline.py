@@ -11,6 +11,7 @@ held per frame beyond the batches in flight. :class:`PipelineConfig` holds the t
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import queue
@@ -35,7 +36,8 @@ __all__ = ["PipelineConfig", "Prepared", "Inferred", "PRECOMPUTED", "SAMPLED_OUT
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """Threads, priorities and decoding of a replay (none of them changes its results)."""
+    """Threads, priorities, decoding and batching of a replay (none of them changes its results, but for the
+    float rounding of a batch of another size: see ``sampled_batch_messages``)."""
 
     #: Run the network in its own thread, beside the per-frame work of the previous batch (False: one after
     #: the other, on the caller's thread). Where the network leaves a core free the two overlap; where it
@@ -62,6 +64,11 @@ class PipelineConfig:
     #: A reduced JPEG decode may be this much smaller than the network input (the resize then stretches it a
     #: little): 1920x1080 decodes at 1/4 to 480x270 for a 480x272 input, much faster than at 1/2 and resized.
     reduced_decode_slack: float = 0.02
+    #: A sampled replay's batch holds ``batch_size`` frames to infer and the frames left out between them, up
+    #: to this many messages: the network then runs on full batches (at 480x272 a batch of 8 costs about half
+    #: the CPU per frame of 8 batches of 1) instead of one frame per batch_size messages. The frames left out
+    #: hold no image data, so this bounds only the count of small records a batch holds.
+    sampled_batch_messages: int = 1024
 
 
 _REDUCTIONS = (8, 4, 2, 1)
@@ -98,7 +105,8 @@ def _sampled_out(frame: LogFrame, target: tuple[int, int], slack: float) -> Prep
             frame.decode(reduction_for(frame, target, slack))
         except LogError:
             pass
-    return Prepared(frame, None, None, SAMPLED_OUT)
+    # its compressed image is never read again: a sampled batch of many messages must not hold their pixels
+    return Prepared(dataclasses.replace(frame, data=b""), None, None, SAMPLED_OUT)
 
 
 @dataclass
@@ -203,23 +211,29 @@ def in_background(items: Iterator, maxsize: int, name: str, nice: int = 0) -> It
 
 
 def _decoded_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_size: int,
-                     skip: frozenset, slack: float, sample_hz: float | None = None) -> Iterator[list[Prepared]]:
+                     skip: frozenset, slack: float, sample_hz: float | None = None,
+                     sampled_batch_messages: int = PipelineConfig.sampled_batch_messages) -> Iterator[list[Prepared]]:
+    """Batches of ``batch_size`` frames; with ``sample_hz``, of ``batch_size`` frames kept by the sampler and
+    the frames left out between them (at most ``sampled_batch_messages`` in all)."""
     batch: list[Prepared] = []
+    kept = 0  # frames of this batch the sampler kept (every frame without sample_hz)
     last_t: dict[str, float] = {}
     sampler = FrameSampler(sample_hz) if sample_hz is not None else None
     for frame in frames:
         if frame.camera in last_t and frame.t_s <= last_t[frame.camera]:
             # a duplicated or out-of-order timestamp: time must increase per camera for the tracker
             batch.append(Prepared(frame, None, None, "duplicate_or_out_of_order_timestamp"))
+            kept += 1
         elif sampler is not None and not sampler.keep(frame):
             last_t[frame.camera] = frame.t_s
             batch.append(_sampled_out(frame, target, slack))
         else:
             last_t[frame.camera] = frame.t_s
             batch.append(_prepare(frame, target, skip, slack))
-        if len(batch) >= batch_size:
+            kept += 1
+        if kept >= batch_size or len(batch) >= sampled_batch_messages:
             yield batch
-            batch = []
+            batch, kept = [], 0
     if batch:
         yield batch
 
@@ -232,7 +246,8 @@ def frame_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_siz
     of ``prefetch`` batches. Frames ``(camera, index)`` in ``skip`` come back as :data:`PRECOMPUTED`; with
     ``sample_hz``, the frames :class:`FrameSampler` leaves out as :data:`SAMPLED_OUT`, undecoded."""
     config = config or PipelineConfig()
-    return in_background(_decoded_batches(frames, target, batch_size, skip, config.reduced_decode_slack, sample_hz),
+    return in_background(_decoded_batches(frames, target, batch_size, skip, config.reduced_decode_slack, sample_hz,
+                                          config.sampled_batch_messages),
                          prefetch, "reco-monitor-decode", nice=config.decode_thread_nice)
 
 
