@@ -390,13 +390,15 @@ def bench_day(log, checkpoint=None, sample_hz: float = 0.2, day_s: float = 86400
               batch_size: int = 8, onset_s: float = 10.0) -> dict:
     """A camera-day audit at ``sample_hz``, measured on a shorter log and scaled (README, "Benchmarks").
 
-    Three replays of ``log`` (default estimator, no Rerun, in this process after the model is loaded, wall
-    and process CPU time each): every frame; at ``sample_hz``; and at ``sample_hz`` over the first half of
-    the log (``end_s``). With F the fixed cost of a replay, p the cost of a processed frame and s that of a
-    message left out, they give ``F + N p``, ``F + n p + (N - n) s`` and ``F + m p + (M - m) s``, solved for
-    F, p and s. A day at the log's frame rate is ``day_s * fps`` messages, of which a sampled audit processes
-    ``day_s * sample_hz``: ``day = F + P p + S s``. ``day_upper`` is the sampled replay scaled as a whole
-    (``day_s / duration`` times it, fixed cost included: an upper bound). Wall times on a shared machine are
+    Four replays of ``log`` (default estimator, no Rerun, in this process after the model is loaded, wall
+    and process CPU time each): every frame (the verdicts to compare with); at ``sample_hz``; at ``sample_hz``
+    over the first half of the log (``end_s``); and at ``sample_hz / 4``. With F the fixed cost of a replay,
+    p the cost of a frame a sampled replay processes and s that of a message it leaves out, the three sampled
+    ones give ``F + n p + (N - n) s`` each, solved for F, p and s (a full-rate replay's frames cost another
+    p: other batches, other gaps between the estimator's frames, so it is not one of the equations). A day at
+    the log's frame rate is ``day_s * fps`` messages, of which a sampled audit processes ``day_s *
+    sample_hz``: ``day = F + P p + S s``. ``day_upper`` is the sampled replay scaled as a whole (``day_s /
+    duration`` times it, fixed cost included: an upper bound). Wall times on a shared machine are
     pessimistic; CPU time over the cores is the floor. The verdicts of the full and the sampled replay are
     compared camera by camera (:func:`_cameras_compared`).
     """
@@ -415,7 +417,8 @@ def bench_day(log, checkpoint=None, sample_hz: float = 0.2, day_s: float = 86400
 
     duration = open_log(log).duration_s
     runs = {}
-    plan = (("full", None, None), ("sampled", sample_hz, None), ("sampled_half", sample_hz, duration / 2))
+    plan = (("full", None, None), ("sampled", sample_hz, None), ("sampled_half", sample_hz, duration / 2),
+            ("sampled_sparse", sample_hz / 4, None))
     for name, hz, end_s in plan:
         options = MonitorOptions(ReplayOptions(batch_size=batch_size, sample_hz=hz, end_s=end_s), maps_every=0)
         start, cpu_start = time.perf_counter(), time.process_time()
@@ -428,10 +431,11 @@ def bench_day(log, checkpoint=None, sample_hz: float = 0.2, day_s: float = 86400
     fps = runs["full"]["messages"] / max(duration, 1e-9)
     day_messages = day_s * fps
     day_processed = day_s * sample_hz * len(runs["full"]["summary"]["cameras"])
-    rows = [(1.0, r["processed"], r["messages"] - r["processed"]) for r in runs.values()]
+    sampled = [r for name, r in runs.items() if name != "full"]
+    rows = [(1.0, r["processed"], r["messages"] - r["processed"]) for r in sampled]
     figures = {}
     for clock in ("wall_s", "cpu_s"):
-        F, p, s = np.linalg.solve(np.array(rows, float), np.array([r[clock] for r in runs.values()], float))
+        F, p, s = np.linalg.solve(np.array(rows, float), np.array([r[clock] for r in sampled], float))
         figures[clock] = {"fixed_s": float(F), "per_processed_ms": 1000 * float(p), "per_skipped_ms": 1000 * float(s),
                           "day_s": float(F + day_processed * p + (day_messages - day_processed) * s),
                           "day_upper_s": runs["sampled"][clock] * day_s / duration}

@@ -290,9 +290,10 @@ def bench_memory_cmd(checkpoint, hours, fps, size, sample_hz, cache_dir, work_di
 def bench_day_cmd(checkpoint, minutes, size, sample_hz, cache_dir, work_dir, json_path) -> None:
     """One camera-day at 10 fps audited at --sample-hz, measured on a shorter log and scaled (goal: < 20 min).
 
-    Replays the log at every frame, at --sample-hz and at --sample-hz over its first half, solves for the fixed
-    cost, the cost per processed frame and per message left out, scales them to 864,000 messages, and compares
-    the sampled replay's verdicts, levels and onsets with the full-rate one's (reco_monitor.bench.bench_day)."""
+    Replays the log at every frame, at --sample-hz, at --sample-hz over its first half and at a quarter of
+    --sample-hz; solves the three sampled replays for the fixed cost, the cost per processed frame and per
+    message left out, scales them to 864,000 messages, and compares the sampled replay's verdicts, levels and
+    onsets with the full-rate one's (reco_monitor.bench.bench_day)."""
     import json
 
     from reco_monitor.bench import bench_day, bench_log
@@ -301,7 +302,7 @@ def bench_day_cmd(checkpoint, minutes, size, sample_hz, cache_dir, work_dir, jso
     figures = bench_day(bench_log(folder, minutes * 60.0, parse_size(size)), checkpoint, sample_hz, work_dir=work_dir)
     click.echo(f"camera-day benchmark on {Path(figures['log']).name}, {figures['machine']}, {figures['cores']} cores")
     for name, run in figures["runs"].items():
-        click.echo(f"  {name:<10} {run['messages']:>7} messages, {run['processed']:>6} processed: wall "
+        click.echo(f"  {name:<14} {run['messages']:>7} messages, {run['processed']:>6} processed: wall "
                    f"{run['wall_s']:7.1f} s, CPU {run['cpu_s']:7.1f} s")
     for clock, c in figures["costs"].items():
         click.echo(f"  {clock[:-2]:<5} fixed {c['fixed_s']:.1f} s, {c['per_processed_ms']:.1f} ms per processed frame, "

@@ -65,10 +65,13 @@ def test_day_benchmark_solves_for_the_costs_and_compares_verdicts(tiny_checkpoin
     runs = figures["runs"]
     assert (runs["full"]["messages"], runs["full"]["processed"]) == (200, 200)
     assert runs["sampled"]["processed"] == 20 and runs["sampled_half"]["processed"] == 10
+    assert runs["sampled_sparse"]["processed"] == 5 and runs["sampled_sparse"]["messages"] == 200
     assert runs["sampled_half"]["messages"] in (100, 101)
     assert figures["day_messages"] == pytest.approx(864_000, rel=0.01) and figures["day_processed"] == 86_400
-    for clock, costs in figures["costs"].items():  # the three replays are what the solved costs give back
-        for run in runs.values():
+    for clock, costs in figures["costs"].items():  # the three sampled replays are what the solved costs give back
+        for name, run in runs.items():
+            if name == "full":  # its frames cost what a full-rate replay's do: not one of the equations
+                continue
             skipped = run["messages"] - run["processed"]
             modelled = costs["fixed_s"] + (run["processed"] * costs["per_processed_ms"]
                                            + skipped * costs["per_skipped_ms"]) / 1000
