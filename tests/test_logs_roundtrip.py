@@ -344,3 +344,30 @@ def test_memory_does_not_grow_with_log_length(tmp_path):
     # The only thing that grows is the MCAP index (one chunk index per second of log, well under 1 KB each).
     assert peaks[10] < peaks[1] + 1.5 * 2**20, peaks
     assert peaks[10] < 8 * 2**20, peaks
+
+
+def test_ground_truth_boxes_are_made_only_when_asked_for(tmp_path):
+    """A sampled replay never asks for the boxes of the frames it leaves out, so reading does not build them."""
+    path = tmp_path / "log.mcap"
+    _long_log(path, 3)
+    frames = list(open_log(path).iter_frames())
+    assert all("boxes" not in f.truth.__dict__ for f in frames)  # not made while reading
+    boxes = frames[1].truth.boxes
+    assert boxes["boxes_3d"].shape == (2, 7) and list(boxes["classes"]) == ["Car", "Car"]
+    assert "boxes" in frames[1].truth.__dict__ and "boxes" not in frames[0].truth.__dict__
+
+
+def test_malformed_ground_truth_boxes_warn_and_keep_the_offset_truth(tmp_path, monkeypatch):
+    import reco_monitor.logs.reader as reader_module
+
+    path = tmp_path / "log.mcap"
+    _long_log(path, 2)
+
+    def broken(scene):
+        raise ValueError("box_3d has 2 values, not 7")
+
+    monkeypatch.setattr(reader_module, "boxes_from_scene", broken)
+    log = open_log(path)
+    frame = next(iter(log.iter_frames()))
+    assert frame.truth.boxes is None and frame.truth.offset_true is not None
+    assert any("ground-truth boxes of 'cam0' are malformed (ValueError: box_3d has 2 values, not 7); ignored" in w for w in log.warnings)
