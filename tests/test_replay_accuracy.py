@@ -57,6 +57,7 @@ def persistent_on(episodes, axis):
 @pytest.mark.parametrize("site, seed, kind, start_s, amplitude", [
     ("intersection-a", 101, "ramp", 9.0, 1.0),
     ("junction-d", 102, "step", 12.0, -1.0),
+    ("highway-c-sloped", 106, "step", 11.0, 1.0),  # +3 % beyond 60 m, -2 % beyond 130 m: no camera motion
 ])
 def test_a_persistent_yaw_drift_is_found_dated_measured_and_alerted(model, tmp_path, site, seed, kind, start_s,
                                                                    amplitude):
@@ -122,8 +123,9 @@ frequency_hz = {frequency_hz}
     assert result.verdict("cam0") == "jitter"
 
 
-def test_a_calm_camera_raises_nothing(model, tmp_path):
-    result, episodes, alerts = replay(model, tmp_path, "calm", HEADER.format(seed=105, site="highway-c"))
+@pytest.mark.parametrize("site, seed", [("highway-c", 105), ("boulevard-e-sloped", 107)])
+def test_a_calm_camera_raises_nothing(model, tmp_path, site, seed):
+    result, episodes, alerts = replay(model, tmp_path, "calm", HEADER.format(seed=seed, site=site))
     assert episodes.empty, episodes.to_string()
     assert alerts.empty, alerts.to_string()
     assert result.verdict("cam0") == "healthy"
