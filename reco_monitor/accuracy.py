@@ -74,7 +74,8 @@ class MatrixConfig:
     Attributes:
         axes, kinds, multiples: the cells' product: axis x kind x magnitude (a multiple of the axis's tolerance).
         cells: an explicit list of ``(kind, axis, multiple)`` instead of the product (the quick subset).
-        sites: the bundled sites (``reco.data.synthetic.SITES`` names) in the matrix.
+        sites: the bundled sites (``reco.data.synthetic.SITES`` names, or their ``-sloped`` siblings in
+            ``SLOPED_SITES``: ground that is not a plane) in the matrix.
         random_sites: how many random sites to add; each is a bundled site's layout with a random pole height
             in ``height_range_m``, depression in ``depression_range_deg``, and buildings / traffic cycling
             through (with, light), (without, heavy), (without, light), (with, heavy) so both appear.
@@ -219,12 +220,12 @@ def tolerances_for_site(site, config: MatrixConfig) -> dict[str, float]:
 
 def _sites(config: MatrixConfig, rng: np.random.Generator) -> list[tuple[str, str, dict]]:
     """(label, bundled base name, overrides) per site of the matrix."""
-    from reco.data.synthetic import SITES
+    from reco.data.synthetic import SITES, SLOPED_SITES
 
     out = []
     for name in config.sites:
-        if name not in SITES:
-            raise ValueError(f"unknown site {name!r}; bundled sites: {', '.join(SITES)}")
+        if name not in SITES and name not in SLOPED_SITES:
+            raise ValueError(f"unknown site {name!r}; bundled sites: {', '.join(SITES)} and their -sloped siblings")
         out.append((name, name, {}))
     combos = [(True, config.light_traffic), (False, config.heavy_traffic), (False, config.light_traffic),
               (True, config.heavy_traffic)]
@@ -285,7 +286,8 @@ def generate_matrix(config: MatrixConfig | None = None, seed: int = 0) -> list[M
         site = site_with_overrides(base, overrides)
         tol = tolerances_for_site(site, config)
         info = {"base": base, "height_m": site.height_m, "depression_deg": site.depression_deg,
-                "buildings": site.buildings, "traffic_per_lane": site.traffic_per_lane}
+                "buildings": site.buildings, "traffic_per_lane": site.traffic_per_lane,
+                "grade_break_m": site.grade_break_m}
         site_toml = ("{ " + ", ".join([f'name = "{base}"'] + [f"{k} = {_toml_value(v)}" for k, v in overrides.items()])
                      + " }") if overrides else f'"{base}"'
         for rep in range(config.seeds):

@@ -1087,7 +1087,7 @@ def report(folder: str, out_path: str) -> None:
               help="RECO checkpoint (default: the bundled model, reco/checkpoints/default.pt).")
 @click.option("--random-sites", type=click.IntRange(0), default=None,
               help=f"Random sites beside the bundled ones (default {MatrixConfig.random_sites}; ignored with --quick).")
-@click.option("--sites", default=None, help="Comma-separated bundled sites (default: all five; ignored with --quick).")
+@click.option("--sites", default=None, help="Comma-separated bundled sites, flat or -sloped (intersection-a-sloped, ...; default: the five flat ones; ignored with --quick).")
 @click.option("--repeats", type=click.IntRange(1), default=None,
               help=f"Fresh draws (traffic, noise, sign, onset) of every cell (default {MatrixConfig.seeds}).")
 @click.option("--fps", type=click.FloatRange(min=1.0), default=None,

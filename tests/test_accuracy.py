@@ -240,3 +240,13 @@ def test_repeats_draw_every_cell_afresh():
                                          cells=(("ramp", "yaw", 3.0),)), seed=2)
     assert [c.cell for c in cases] == ["ramp yaw 3x", "calm", "ramp yaw 3x", "calm"]
     assert cases[0].scenario.seed != cases[2].scenario.seed
+
+
+def test_sloped_sites_join_the_matrix_with_their_grade_break():
+    cases = generate_matrix(MatrixConfig(sites=("intersection-a-sloped",), random_sites=0, calm=1, combined=(),
+                                         cells=(("step", "tz", 3.0),)), seed=5)
+    assert [c.cell for c in cases] == ["step tz 3x", "calm"]
+    assert all('site = "intersection-a-sloped"' in c.scenario.text for c in cases)
+    assert cases[0].site_info["grade_break_m"] == pytest.approx(35.0)
+    flat = generate_matrix(MatrixConfig(sites=("intersection-a",), random_sites=0, calm=1, combined=(), cells=()), seed=5)
+    assert flat[0].site_info["grade_break_m"] is None
