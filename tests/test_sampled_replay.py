@@ -125,3 +125,21 @@ def test_a_sampled_video_log_decodes_every_frame_and_keeps_the_same_results(tiny
     assert (full["status"] == "ok").all()  # no frame of the stream became undecodable
     columns = [c for c in full.columns if c.startswith(("near_", "far_"))]
     assert full.loc[kept, columns].equals(sampled.loc[kept, columns])
+
+
+def test_a_sampled_batch_holds_batch_size_kept_frames_and_no_pixels_of_the_frames_left_out(step_log):
+    """The network runs on full batches at a low rate (not one kept frame per batch_size messages), and the
+    frames left out between the kept ones hold no image bytes; a cap bounds the messages of one batch."""
+    from reco_monitor.pipeline import PipelineConfig, frame_batches
+
+    def batches(config):
+        return list(frame_batches(open_log(step_log).iter_frames(), (480, 272), 3, 1, config=config, sample_hz=1.0))
+
+    full = batches(PipelineConfig())
+    kept = [sum(p.status != SAMPLED_OUT for p in b) for b in full]
+    assert kept[:-1] and all(k == 3 for k in kept[:-1]) and 1 <= kept[-1] <= 3
+    assert any(len(b) > 3 for b in full)  # the frames left out ride along
+    assert all(p.frame.data == b"" for b in full for p in b if p.status == SAMPLED_OUT)
+    capped = batches(PipelineConfig(sampled_batch_messages=4))
+    assert max(len(b) for b in capped) <= 4
+    assert sum(len(b) for b in capped) == sum(len(b) for b in full)  # every message, once
