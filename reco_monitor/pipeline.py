@@ -66,8 +66,9 @@ class PipelineConfig:
     reduced_decode_slack: float = 0.02
     #: A sampled replay's batch holds ``batch_size`` frames to infer and the frames left out between them, up
     #: to this many messages: the network then runs on full batches (at 480x272 a batch of 8 costs about half
-    #: the CPU per frame of 8 batches of 1) instead of one frame per batch_size messages. The frames left out
-    #: hold no image data, so this bounds only the count of small records a batch holds.
+    #: the CPU per frame of 8 batches of 1) instead of one frame per batch_size messages, and holds a full
+    #: batch's activations as a full-rate replay does (a smaller ``batch_size`` lowers the peak). The frames
+    #: left out hold no image data, so this bounds only the count of small records a batch holds.
     sampled_batch_messages: int = 1024
 
 
