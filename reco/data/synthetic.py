@@ -1139,15 +1139,7 @@ class SyntheticWorld:
         height, width = img.shape[:2]
         mask = np.zeros((height, width), np.uint8)
         for hull_src in ground.astype(np.float32):
-            hull = cv2.convexHull(hull_src)[:, 0, :].astype(np.float64)
-            hull_z = (np.zeros((len(hull), 1)) if self.site.ground is None
-                      else site_ground_height_m(self.site, hull[:, 0], hull[:, 1])[:, None])
-            poly = cam.to_cam(np.concatenate([hull, hull_z], axis=1))
-            if (poly[:, 2] < 0.2).any():
-                poly = _clip_near(poly)
-                if len(poly) < 3:
-                    continue
-            _fill(mask, cam.pix(poly), 255)
+            self._fill_on_ground(mask, cam, cv2.convexHull(hull_src)[:, 0, :].astype(np.float64))
         if not mask.any():
             return
         elevation_deg = math.degrees(math.asin(min(1.0, max(0.0, float(sun[2])))))
@@ -1219,6 +1211,18 @@ class SyntheticWorld:
             fwd = np.array([math.cos(yaw), math.sin(yaw)])
             yield index, agent.kind, centre, fwd, np.array([-fwd[1], fwd[0]]), w, l
 
+    def _fill_on_ground(self, mask: np.ndarray, cam: _Camera, xy_m: np.ndarray) -> None:
+        """Fill ``mask`` with 255 inside the polygon ``xy_m`` (K, 2) ego metres laid on the site's ground (z = 0 on
+        a flat site), clipped at the near plane (nothing when less than a triangle is left in front)."""
+        z = (np.zeros((len(xy_m), 1)) if self.site.ground is None
+             else site_ground_height_m(self.site, xy_m[:, 0], xy_m[:, 1])[:, None])
+        poly = cam.to_cam(np.concatenate([xy_m, z], axis=1))
+        if (poly[:, 2] < 0.2).any():
+            poly = _clip_near(poly)
+            if len(poly) < 3:
+                return
+        _fill(mask, cam.pix(poly), 255)
+
     def _headlight_beams(self, img: np.ndarray, cam: _Camera, objects) -> None:
         """Headlight light on the road ahead of each vehicle: a trapezoid from the bumper to 14 m ahead."""
         height, width = img.shape[:2]
@@ -1228,14 +1232,7 @@ class SyntheticWorld:
             reach, spread = (8.0, 0.8) if kind == "cyclist" else (14.0, 1.6)
             quad = np.array([front + lat * w / 2, front - lat * w / 2,
                              front + fwd * reach - lat * (w / 2 + spread), front + fwd * reach + lat * (w / 2 + spread)])
-            quad_z = (np.zeros((4, 1)) if self.site.ground is None
-                      else site_ground_height_m(self.site, quad[:, 0], quad[:, 1])[:, None])
-            poly = cam.to_cam(np.concatenate([quad, quad_z], axis=1))
-            if (poly[:, 2] < 0.2).any():
-                poly = _clip_near(poly)
-                if len(poly) < 3:
-                    continue
-            _fill(mask, cam.pix(poly), 255)
+            self._fill_on_ground(mask, cam, quad)
         if mask.any():
             mask = cv2.blur(mask, (max(3, width // 120), max(3, width // 120)))
             img *= (1.0 + np.float32(2.5 / 255.0) * mask.astype(np.float32))[..., None]
