@@ -220,12 +220,11 @@ def tolerances_for_site(site, config: MatrixConfig) -> dict[str, float]:
 
 def _sites(config: MatrixConfig, rng: np.random.Generator) -> list[tuple[str, str, dict]]:
     """(label, bundled base name, overrides) per site of the matrix."""
-    from reco.data.synthetic import SITES, SLOPED_SITES
+    from reco.data.synthetic import SITES, bundled_site
 
     out = []
     for name in config.sites:
-        if name not in SITES and name not in SLOPED_SITES:
-            raise ValueError(f"unknown site {name!r}; bundled sites: {', '.join(SITES)} and their -sloped siblings")
+        bundled_site(name)  # a flat or -sloped bundled site, or ValueError naming them
         out.append((name, name, {}))
     combos = [(True, config.light_traffic), (False, config.heavy_traffic), (False, config.light_traffic),
               (True, config.heavy_traffic)]
