@@ -256,7 +256,10 @@ def peak_memory_mb(log, checkpoint=None, extra_args=(), work_dir=None) -> dict:
     import subprocess
     import sys
     import tempfile
+    from pathlib import Path
 
+    if work_dir is not None:
+        Path(work_dir).mkdir(parents=True, exist_ok=True)
     out = tempfile.mkdtemp(prefix="reco-bench-mem-", dir=work_dir)
     args = ["replay", str(log), "--out", out, "-q", *extra_args]
     if checkpoint:
