@@ -216,8 +216,8 @@ def test_the_quick_matrix_runs_end_to_end_and_meets_the_issue_s_goals(quick_run)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-16: one transient matched to no burst (tz, on the pitch "
-                   "step's log) in 100 s of quick logs, 6 per 10 min against the issue's 1 (README, limits)")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-23: one transient matched to no burst (pitch, on the "
+                   "height step's log) in 100 s of quick logs, 6 per 10 min against the issue's 1 (README, limits)")
 def test_the_quick_matrix_raises_at_most_one_false_transient_per_ten_minutes(quick_run):
     out, output = quick_run
     goals = pd.read_csv(out / "accuracy_goals.csv").set_index("goal")

@@ -261,3 +261,43 @@ def test_pair_search_evaluated_in_sweeps_is_the_one_move_at_a_time_search():
     assert want is not None and got is not None
     np.testing.assert_allclose(got, want, atol=1e-12)
     assert got[5] < -0.1  # it found the height change
+
+
+def _tracked_sequence(config: HomographyConfig, site: str, offsets: list[np.ndarray], time_step_s: float = 0.1):
+    """Estimates of ``offsets`` (library units) rendered one frame after another (traffic moving), against a
+    reference at t = 0, and the estimator."""
+    world = SyntheticWorld(site, image_size=SIZE, seed=0)
+    ref = world.render(0.0)
+    est = HomographyEstimator(config)
+    est.set_reference(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
+    results = []
+    for i, d in enumerate(offsets, start=1):
+        s = world.render(time_step_s * i, d)
+        results.append(est.estimate(s.image, s.K, s.T_nominal, s.boxes_2d))
+    return results, est
+
+
+def test_calm_tracked_frames_keep_the_held_explanation_without_the_full_search():
+    still = [offset(pitch=0.3)[1]] * 10  # the camera moved once, then stays
+    held, est = _tracked_sequence(HomographyConfig(), "intersection-b", still)
+    assert all(r.ok for r in held)
+    assert est.searched_frames <= 3  # the first frame and a re-seed or two; the rest kept the held explanation
+    every, est_every = _tracked_sequence(HomographyConfig(hold_on_tracks=False), "intersection-b", still)
+    assert est_every.searched_frames == len(still)
+    for r in held:
+        np.testing.assert_allclose(r.offset, offset(pitch=0.3)[0], atol=0.05)
+    # held frames do not hop between explanations: the estimates stay as steady as the full search's or steadier
+    spread_held = np.ptp(np.stack([r.offset for r in held]), axis=0)
+    spread_every = np.ptp(np.stack([r.offset for r in every]), axis=0)
+    assert np.all(spread_held <= spread_every + 0.01)
+
+
+def test_a_step_on_a_tracked_sequence_ends_the_hold_and_is_measured_as_height():
+    frames = [offset()[1]] * 5 + [offset(tz=-0.3)[1]] * 5
+    results, est = _tracked_sequence(HomographyConfig(), "intersection-b", frames)
+    assert all(r.ok for r in results)
+    assert est.searched_frames >= 2  # the step ended the hold
+    for r in results[6:]:
+        assert abs(r.offset[5] + 0.3) < 0.05, r.offset
+        assert abs(r.offset[1]) < 0.05, r.offset  # not read as pitch
+

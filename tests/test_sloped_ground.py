@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,57 +25,62 @@ from reco.model.config import DataConfig
 
 OFFSET = np.array([0.002, -0.001, 0.003, 0.05, 0.0, -0.02])
 
-#: sha256 of (image, boxes_3d, boxes_2d, truncation, occlusion, classes) of frames rendered on main at 86a803d,
-#: before sloped ground existed: 160x90, seed 3, t = 1.5 s, OFFSET. Flat sites must not move a byte.
-GOLDEN = {
-    ("intersection-a", "default"): "e9284b56ca16ba16e3acc7f5fe731d933557447c7eb30fb9d43c43f76d762c91",
-    ("intersection-b", "default"): "e0d6c6814eacb072771026ffebbff7c39a8f651935324e09d978bdf6e1814fdf",
-    ("highway-c", "default"): "da98ff3e5a74fa9b2888eabef424d196d03724a081f886d38719ce7ffe7540d8",
-    ("junction-d", "default"): "9c4a861aed0b57ca9b9cf7ffcba2984f56ff3957ffa7613bf3f5bde50b70ed35",
-    ("boulevard-e", "default"): "6e5e9776a76ed75de7b5df252f5247e688167eaacd0d923ff09b4cc509376ec7",
-    ("intersection-a", "sun-wet-dusk"): "da21c813ee38a0827d165ae4200b4812b8fa2927ca6843fae87ea9cd49ed6d1e",
-    ("random-5", "default"): "64a3bb2025fb89cf45952cf2170dd5319fb77158bcc29932029e07ccdd558ab3",
-}
+#: Frames rendered by the renderer of before sloped ground (main at 86a803d): 160x90, seed 3, t = 1.5 s, OFFSET,
+#: per bundled flat site, intersection-a under sun, wet and dusk, and random_site(default_rng(5), "r5"); and
+#: render_synthetic_frames(DataConfig(sites="bundled"), 12, (96, 54), seed=3). Made on one machine: another's
+#: floating point may round a few pixels the other way, so frames are compared within that, not by hash (a
+#: renderer change moves far more).
+REFERENCE = Path(__file__).parent / "data" / "flat_renders_86a803d.npz"
 #: sha256 of repr(random_site(default_rng(5), "r5")) on main at 86a803d (the repr seeds a site's world).
 GOLDEN_RANDOM_REPR = "4f13c5fda29dd99711763651c183ae3e82ac409c2a12337b12dba5e95fd0c365"
-#: sha256 of (images, T_true, boxes_3d) of render_synthetic_frames(DataConfig(sites="mixed"), 12, (96, 54), 3).
-GOLDEN_MIXED_FRAMES = "65a2ba15bf45f6092252cce9724d75a70c3b56fb2e72583e2210c35da75ccd67"
 
 
-def _sample_hash(sample) -> str:
-    m = hashlib.sha256(sample.image.tobytes())
-    for a in (sample.boxes_3d, sample.boxes_2d, sample.truncation, sample.occlusion):
-        m.update(np.ascontiguousarray(a).tobytes())
-    m.update(",".join(sample.classes).encode())
-    return m.hexdigest()
+@pytest.fixture(scope="module")
+def reference():
+    with np.load(REFERENCE) as data:
+        return {k: data[k] for k in data.files}
+
+
+def _assert_same_image(image: np.ndarray, want: np.ndarray) -> None:
+    """Equal up to floating-point rounding on another machine: at most 1 % of the values differ, by at most 2
+    grey levels on average there (measured: the same bytes on the machine that made the reference)."""
+    assert image.shape == want.shape and image.dtype == want.dtype
+    diff = np.abs(image.astype(np.int16) - want.astype(np.int16))
+    assert (diff > 0).mean() <= 0.01, f"{(diff > 0).mean():.2%} of the values differ"
+    assert diff[diff > 0].mean() <= 2.0 if (diff > 0).any() else True
+
+
+def _assert_same_render(sample, reference: dict, key: str) -> None:
+    _assert_same_image(sample.image, reference[key + "/image"])
+    assert list(sample.classes) == list(reference[key + "/classes"])
+    for name in ("boxes_3d", "boxes_2d", "truncation", "occlusion"):
+        np.testing.assert_allclose(np.asarray(getattr(sample, name), np.float64),
+                                   reference[key + "/" + name].astype(np.float64), atol=1e-4, err_msg=name)
 
 
 # ----------------------------------------------------------------------------- flat sites: unchanged
 
 
 @pytest.mark.parametrize("name", list(SITES))
-def test_flat_bundled_sites_render_the_bytes_of_before_sloped_ground(name):
-    sample = SyntheticWorld(name, image_size=(160, 90), seed=3).render(1.5, OFFSET)
-    assert _sample_hash(sample) == GOLDEN[(name, "default")]
+def test_flat_bundled_sites_render_what_they_rendered_before_sloped_ground(name, reference):
+    _assert_same_render(SyntheticWorld(name, image_size=(160, 90), seed=3).render(1.5, OFFSET), reference, name)
 
 
-def test_flat_site_under_an_appearance_and_a_random_site_render_the_bytes_of_before():
+def test_flat_site_under_an_appearance_and_a_random_site_render_what_they_rendered_before(reference):
     lit = Appearance(sun_elevation_deg=30.0, wet=True, dusk=True)
     sample = SyntheticWorld("intersection-a", image_size=(160, 90), seed=3, appearance=lit).render(1.5, OFFSET)
-    assert _sample_hash(sample) == GOLDEN[("intersection-a", "sun-wet-dusk")]
+    _assert_same_render(sample, reference, "intersection-a/sun-wet-dusk")
     site = random_site(np.random.default_rng(5), "r5")
     assert site.ground is None
     assert hashlib.sha256(repr(site).encode()).hexdigest() == GOLDEN_RANDOM_REPR
-    assert _sample_hash(SyntheticWorld(site, image_size=(160, 90), seed=3).render(1.5, OFFSET)) == \
-        GOLDEN[("random-5", "default")]
+    _assert_same_render(SyntheticWorld(site, image_size=(160, 90), seed=3).render(1.5, OFFSET), reference, "random-5")
 
 
-def test_training_frames_of_flat_sites_are_unchanged():
-    cache = render_synthetic_frames(DataConfig(sites="mixed"), 12, (96, 54), seed=3)
-    m = hashlib.sha256(cache.images.tobytes())
-    m.update(cache.T_true.tobytes())
-    m.update(np.concatenate(cache.boxes_3d).tobytes())
-    assert m.hexdigest() == GOLDEN_MIXED_FRAMES
+def test_training_frames_of_flat_sites_are_unchanged(reference):
+    cache = render_synthetic_frames(DataConfig(sites="bundled"), 12, (96, 54), seed=3)
+    _assert_same_image(cache.images, reference["training/images"])
+    np.testing.assert_allclose(cache.T_true, reference["training/T_true"], atol=1e-9)
+    np.testing.assert_allclose(np.concatenate(cache.boxes_3d), reference["training/boxes_3d"], atol=1e-6)
 
 
 def test_a_zero_height_field_renders_what_the_flat_path_renders():

@@ -8,7 +8,12 @@ sky above the horizon are masked - and for a new frame
 
 1. matches features (SIFT where this OpenCV build has it, ORB otherwise) with a ratio test;
 2. keeps the matches consistent with one homography (RANSAC); under a pure rotation that is every static
-   point, under a translation it is the ground plane;
+   point, under a translation it is the ground plane; reference corners are then tracked into the frame
+   (pyramidal Lucas-Kanade) from where that homography and, once there is one, the last frame's explanation
+   put them, each keeping the track with the smaller forward-backward error. The next frames are tracked
+   from the last explanation alone, at full resolution, without descriptors: each corner at its ground
+   depth, so that after a height or sideways step the near ground, which moves much more than the far
+   structure and alone tells a translation from a rotation, is still tracked (one homography seeds one plane);
 3. seeds the rotation from that homography projected to the nearest rotation (``K^-1 H K``);
 4. refines all six offsets jointly by robust (Huber) Gauss-Newton on the reprojection error of a
    point model: each reference feature is a ray from the reference optical centre with the inverse depth of
@@ -21,8 +26,17 @@ sky above the horizon are masked - and for a new frame
    points much more than far ones, a pitch change moves all by the same angle: the near ground carries the
    translation, and the off-ground structure, whose depth the reference cannot know, must not be read at
    infinity and turn a height step into pitch); and the **explanation held** on the last frame, which another
-   replaces only when it explains ``switch_margin`` more of the features (a re-seed does not flip it).
-   A line search between the two best supported refines along the direction the images confuse.
+   replaces only when it explains ``switch_margin`` more of the features (a re-seed does not flip it); it is
+   refined on the features it explains itself, not on the homography's inliers, on which it could only
+   converge to the seed's explanation. A line search between the two best supported refines along the
+   direction the images confuse, and a pair search moves rotation and translation together.
+   On a frame tracked from the previous one (``hold_on_tracks``) the held explanation is refined first,
+   alone, under a prior towards itself (the camera does not move between frames without evidence); it is
+   kept while it explains ``hold_keep_share`` of the share of tracks it explained when the full search chose
+   it, and the searches above run only when it does not (a step, a shake, a re-seed), judging it beside the
+   others and moving it by small pair-search steps only (the tracks agree with it, so the camera has not
+   jumped). Calm frames then cost one refinement, not five, and their estimates do not hop between
+   explanations the images barely tell apart.
 5. reports a 1-sigma per axis from the residual-scaled Gauss-Newton covariance, and NaN for an axis whose
    sigma is beyond what the data can tell (translation along the ground is weakly observable for a camera
    looking far down the road: a weak prior keeps the solve well posed and the axis is reported
@@ -100,8 +114,15 @@ class HomographyConfig:
     track_min_agreement: float = 0.95  # ... while the share of tracks within the RANSAC threshold of that
     # homography stays at least this fraction of what it was when the descriptors gave it (a height step moves
     # the near ground off it while far structure stays: gated by a stale homography the fit reads pitch)
+    track_with_model: bool = True  # ... seeded where the last ok frame's 6-DoF explanation puts each corner (its
+    # ground depth; infinity above the horizon) and gated by the share of tracks that stay within the RANSAC
+    # threshold of that prediction: one homography seeds only one plane, and after a sideways or height step
+    # it loses the near ground, which alone tells the translation from a rotation
     track_fallback: bool = True  # where the descriptors fail a frame, LK from the last ok homography is tried
     fallback_lk_levels: int = 2  # ... over this many pyramid levels (measured: 4 keeps fewer tracks than 2)
+    tracked_lk_levels: int = 0  # pyramid levels of the tracks seeded by the last explanation (track_with_model):
+    # none, the seeds are within a pixel or two on a tracked frame, and a coarse level only lets a track jump to
+    # another structure (a frame that moved more fails the gate and the descriptors re-seed)
     track_seed_deg: float = 0.2  # a frame found by the descriptors seeds tracking only if its offset is this close
     track_seed_m: float = 0.1  # ... (and this close in translation) to the previous ok frame's: one wrong
     # solution (a plane of unmasked traffic) then stays a lone outlier instead of being tracked for a second
@@ -124,7 +145,9 @@ class HomographyConfig:
     ransac_max_iters: int = 2000  # RANSAC iterations at most
     inlier_threshold_px: float = 1.0  # residual (processing pixels) under the 6-DoF model to count as an inlier
     huber_px: float = 0.75  # Huber scale of the Gauss-Newton loss, processing pixels
-    gn_iterations: int = 8  # Gauss-Newton (IRLS) iterations per round
+    gn_iterations: int = 8  # Gauss-Newton (IRLS) iterations per round, at most ...
+    gn_step_rad: float = 1e-6  # ... ending once a step moves every rotation less than this (5.7e-5 deg) ...
+    gn_step_m: float = 1e-4  # ... and every translation less than this (0.1 mm; both far below the noise)
     far_range_m: float = 250.0  # ground intersections farther than this are treated as points at infinity
     free_depth: bool = True  # features off the ground (building faces, poles) get their own depth when that fits
     free_depth_gain_px: float = 0.3  # ... only if it lowers their residual by this much (processing px)
@@ -136,10 +159,23 @@ class HomographyConfig:
     near_ground_m: float = 60.0  # ... the features whose reference ray meets the ground nearer than this
     hold_explanation: bool = True  # also refine from the last ok frame's offset, and keep it unless ...
     freed_support: float = 0.5  # a feature below the horizon explained only off the ground counts this much
+    depth_weights: bool = True  # ... in the Gauss-Newton fits too, not only in the support that judges them
     switch_margin: float = 0.02  # ... another hypothesis explains this fraction more features
+    hold_on_tracks: bool = True  # on a tracked frame, refine the held explanation alone (with the prior below)
+    # and keep it while it explains at least hold_keep_share of the share of tracks it explained when the full
+    # search chose it; the seed, ground, line and pair searches run only when it does not
+    hold_keep_share: float = 0.97
+    hold_prior_deg: float = 0.02  # 1-sigma of the held explanation's prior per frame: the camera does not move
+    hold_prior_m: float = 0.02  # ... between frames without evidence, so along the directions the images confuse
+    # (pitch with height) the estimate stays where it was instead of wandering on each frame's noise
     pair_search: bool = True  # where the hypotheses disagree: search the support over (pitch, tz), (yaw, ty), (roll, tx)
     pair_search_trigger_deg: float = 0.05  # ... when they differ by more than this in a rotation ...
     pair_search_trigger_m: float = 0.05  # ... or this in a translation
+    pair_search_steps_m: tuple[float, ...] = (0.4, 0.2, 0.1, 0.05, 0.025)  # its translation steps, coarse to fine
+    pair_search_tracked_m: float = 0.1  # on a frame tracked from the previous one (the tracks agree with where
+    # the last explanation put them, so the camera has not jumped), only steps up to this: on a frame the images
+    # barely tell apart (the near ground hidden by traffic) a coarse step finds another explanation as well
+    # supported by noise, and the held one would flip
     line_search: tuple[float, ...] = (-0.25, 0.0, 0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0, 1.25)
     # --- translation and observability
     translation_prior_m: tuple[float, float, float] = (3.0, 3.0, 3.0)  # weak zero-mean prior on (tx, ty, tz), m
@@ -354,12 +390,15 @@ class HomographyEstimator:
         self._reference: _Reference | None = None
         #: frames whose features were detected and described (the rest were tracked from the previous frame)
         self.described_frames = 0
+        #: frames whose explanation came from the full search (the rest kept the held one, ``hold_on_tracks``)
+        self.searched_frames = 0
         # (homography, share of tracks within the RANSAC threshold of it when the descriptors gave it) of the
         # last ok frame: seeds and gates the next frame's tracks
         self._previous_H: tuple[np.ndarray, float] | None = None
         self._last_offset: np.ndarray | None = None  # offset (display units) of the last ok frame
         self._last_d: np.ndarray | None = None  # ... and the model's offset (rad, m) from the reference pose
         self._last_H: np.ndarray | None = None  # ... and its homography (seeds the tracking fallback)
+        self._held_share: float | None = None  # share of the tracks the full search's choice explained
         #: the last frame's hypotheses: (name, support, offset rad/m) each (diagnostics)
         self.last_hypotheses: list = []
         self._sky_cache: tuple | None = None  # (image size, scale, K, T) -> sky mask of that calibration
@@ -417,6 +456,7 @@ class HomographyEstimator:
         self._last_offset = None
         self._last_d = None
         self._last_H = None
+        self._held_share = None
 
     def update_reference(self, image: np.ndarray, K: np.ndarray, T_nominal: np.ndarray,
                          boxes_2d: np.ndarray | None = None) -> HomographyEstimate:
@@ -482,6 +522,9 @@ class HomographyEstimator:
         # reference corners, without descriptors (SIFT detection and matching are most of the cost). Too few
         # tracks agreeing with it falls back to the descriptor path.
         tracks = None if previous_H is None else self._tracks_agreeing_with(ref, frame, *previous_H)
+        close_to_seed = None
+        if tracks is not None:
+            *tracks, close_to_seed = tracks
         from_tracks = tracks is not None
         if not from_tracks and cfg.track_fallback:
             # a fast shake: the descriptors may match too little of a moved frame (too few features survive
@@ -518,7 +561,10 @@ class HomographyEstimator:
             ransac_in = mask.ravel().astype(bool)
             if ransac_in.sum() < cfg.min_inliers:
                 return HomographyEstimate.failed("too_few_inliers", n_matches, int(ransac_in.sum())), None
-            tracks = self._track(ref, frame, H) if cfg.refine_lk else None
+            # a re-seed: the new homography seeds the tracks, and so does the last explanation (a homography
+            # brings one plane only; where the descriptors re-seed on noise the explanation still holds)
+            model = self._model_pixels(ref, self._last_d) if cfg.track_with_model and self._last_d is not None else None
+            tracks = self._track(ref, frame, H, model, both=True) if cfg.refine_lk else None
         seed = self._rotation_seed(H, ref.K, K, ref.T)
         if seed is None or np.degrees(np.abs(seed)).max() > cfg.max_rotation_deg:
             return HomographyEstimate.failed("degenerate", n_matches), None
@@ -533,8 +579,11 @@ class HomographyEstimator:
             ref_idx, p_cur = tracks
             rays, inv_depth = ref.corner_rays[ref_idx], ref.corner_inv_depth[ref_idx]
             p_ref_used = ref.corners[ref_idx]
-            p_h = cv2.perspectiveTransform(ref.corners[ref_idx][None], H)[0]
-            use = np.linalg.norm(p_h - p_cur, axis=1) < thr
+            if close_to_seed is not None:
+                use = close_to_seed
+            else:
+                p_h = cv2.perspectiveTransform(ref.corners[ref_idx][None], H)[0]
+                use = np.linalg.norm(p_h - p_cur, axis=1) < thr
             if not from_tracks:
                 agreement = float(use.mean())
             if use.sum() < cfg.min_inliers:
@@ -548,64 +597,24 @@ class HomographyEstimator:
         # the reference cannot know, then agrees with that); and the explanation held on the last frame (a
         # re-seed must not replace it unless the images support the new one better).
         self.last_hypotheses = []
-        starts = [("seed", np.concatenate([seed, np.zeros(3)]), use)]
-        if cfg.ground_hypothesis:
-            # the ground plane: the dominant plane among the features whose reference ray meets the ground
-            # near the camera (not only the first homography's inliers, which a height change moves off it)
-            near = np.nonzero(np.isfinite(p_cur[:, 0]) & (inv_depth >= 1.0 / cfg.near_ground_m))[0]
-            if len(near) >= max(cfg.min_inliers, 12):
-                Hg, mg = cv2.findHomography(p_ref_used[near], p_cur[near], cv2.RANSAC, thr,
-                                            maxIters=cfg.ransac_max_iters, confidence=cfg.ransac_confidence)
-                if Hg is not None and mg is not None and mg.sum() >= cfg.min_inliers:
-                    ground_use = np.zeros(len(p_cur), bool)
-                    ground_use[near[mg.ravel().astype(bool)]] = True
-                    held_rot = self._last_d[:3] if self._last_d is not None else np.zeros(3)
-                    starts.append(("ground", np.concatenate([held_rot, np.zeros(3)]), ground_use))
-        if cfg.hold_explanation and self._last_d is not None:
-            starts.append(("held", self._last_d.copy(), use))
-        best, failure = None, "degenerate"
-        fits = []
-        for name, d0, use0 in starts:
-            fit = self._refine(d0, rays, inv_depth, p_cur, use0, K, ref.T, huber, inl_thr,
-                               cfg.free_depth_gain_px / frame.scale, hold_rotation_first=name == "ground")
-            if isinstance(fit, str):
-                if name == "seed":
-                    failure = fit
-                continue
-            fits.append((name, fit))
-        if len(fits) > 1:
-            # The hypotheses differ along the direction the images confuse (rotation vs translation): search
-            # the line through the two best supported for the best supported point and refine from there.
-            ranked = sorted(fits, key=lambda f: -f[1][3])
-            d1, d2 = ranked[0][1][0], ranked[1][1][0]
-            if np.abs(d1 - d2).max() > 1e-6:
-                line = [d1 + a * (d2 - d1) for a in cfg.line_search]
-                scores = self._supports(np.stack(line), rays, inv_depth, p_cur, K, ref.T, inl_thr)
-                x = line[int(np.argmax(scores))]
-                if scores.max() > ranked[0][1][3]:
-                    fit = self._refine(x, rays, inv_depth, p_cur, np.ones(len(p_cur), bool) & np.isfinite(p_cur[:, 0]),
-                                       K, ref.T, huber, inl_thr, cfg.free_depth_gain_px / frame.scale)
-                    if not isinstance(fit, str):
-                        fits.append(("line", fit))
-        for name, fit in fits:
-            support = fit[3]
-            self.last_hypotheses.append((name, support, fit[0].copy()))
-            if best is None or support > best[3] * (1.0 + cfg.switch_margin):
-                best = fit
-            elif name == "held" and support >= best[3] * (1.0 - cfg.switch_margin):
-                best = fit  # the held explanation stays unless another is clearly better supported
-        if best is not None and cfg.pair_search and len(fits) > 1:
-            spread = np.ptp(np.stack([f[0] for _, f in fits]), axis=0)
-            if spread[:3].max() > math.radians(cfg.pair_search_trigger_deg) or spread[3:].max() > cfg.pair_search_trigger_m:
-                x = self._pair_search(best[0], rays, inv_depth, p_cur, K, ref.T, inl_thr, best[3])
-                if x is not None:
-                    fit = self._polish(x, rays, inv_depth, p_cur, K, ref.T, huber, inl_thr)
-                    if not isinstance(fit, str):
-                        self.last_hypotheses.append(("pairs", fit[3], fit[0].copy()))
-                        if fit[3] > best[3]:
-                            best = fit
+        gain = cfg.free_depth_gain_px / frame.scale
+        hold = None
+        if cfg.hold_on_tracks and from_tracks and kind == "lk" and self._last_d is not None:
+            hold = (self._last_d.copy(), np.array([math.radians(cfg.hold_prior_deg)] * 3 + [cfg.hold_prior_m] * 3))
+        held_fit, keep = self._held_on_tracks(hold, rays, inv_depth, p_cur, use, K, ref.T, huber, inl_thr, gain)
+        best = held_fit if keep else None
+        if best is None:
+            self.searched_frames += 1
+            best, failure = self._search(seed, use, rays, inv_depth, p_cur, p_ref_used, K, ref.T, huber, inl_thr,
+                                         gain, thr, held_fit)
+            if best is not None:
+                self._held_share = best[3] / len(p_cur)
+            if best is not held_fit:
+                hold = None
         if best is None:
             return HomographyEstimate.failed(failure, n_matches, int(use.sum())), None
+
+        weights = self._depth_weights(best[2], inv_depth)
         d, use, inv_depth = best[0], best[1], best[2]
         n_in = int(use.sum())
         if n_in < cfg.min_inliers or n_in < cfg.min_inlier_fraction * n_matches:
@@ -616,7 +625,8 @@ class HomographyEstimator:
             return HomographyEstimate.failed("degenerate", n_matches, n_in), None
 
         # Final fit on the final inlier set; report relative to the reference via reco.geometry (signs).
-        d, cov, ok = self._gauss_newton(d, rays[use], inv_depth[use], p_cur[use], K, ref.T, huber)
+        d, cov, ok = self._gauss_newton(d, rays[use], inv_depth[use], p_cur[use], K, ref.T, huber, hold=hold,
+                                        weights=None if weights is None else weights[use])
         if not ok or not np.all(np.isfinite(d)):
             return HomographyEstimate.failed("degenerate", n_matches, n_in), None
         T_ref = torch.from_numpy(ref.T)
@@ -634,24 +644,119 @@ class HomographyEstimator:
         if cfg.track_from_previous and kind == "lk" and (from_tracks or self._agrees_with_last(offset)):
             # The next frame is tracked and gated with this same homography (not one refitted to the final
             # inliers: the 6-DoF fit's weak axes, roll above all, depend on which tracks start in its inlier
-            # set); once fewer tracks agree with it (track_min_agreement) the descriptors seed again.
+            # set); once fewer tracks agree with it (track_min_agreement) the descriptors seed again. Tracked
+            # from the explanation instead (track_with_model), the share is that of the explanation's pixels.
+            if cfg.track_with_model and not from_tracks:
+                agreement = float(self._close_to_seed(ref, ref_idx, p_cur, H, self._model_pixels(ref, d), thr).mean())
             self._previous_H = (H, agreement)
         self._last_H = H
         self._last_offset = offset
         self._last_d = d.copy()
         return HomographyEstimate(offset, sigma, "ok", n_in, n_matches), (kind, ref_idx[use])
 
+    def _held_on_tracks(self, hold, rays, inv_depth, p_cur, use, K, T_ref, huber, inl_thr, gain):
+        """The held explanation refined alone under its prior ``hold`` (see :meth:`_gauss_newton`; None: not
+        tried): (the fit or None, whether to keep it without a search). It is kept while it explains
+        ``hold_keep_share`` of the share of the tracks it explained when the full search chose it: the camera
+        has not moved in a way the images show."""
+        if hold is None or self._held_share is None:
+            return None, False
+        fit = self._refine(hold[0].copy(), rays, inv_depth, p_cur, use, K, T_ref, huber, inl_thr, gain, hold=hold)
+        if isinstance(fit, str):
+            return None, False
+        self.last_hypotheses.append(("held on tracks", fit[3], fit[0].copy()))
+        return fit, fit[3] >= self.config.hold_keep_share * self._held_share * len(p_cur)
+
+    def _search(self, seed, use, rays, inv_depth, p_cur, p_ref_used, K, T_ref, huber, inl_thr, gain, thr,
+                held_fit=None):
+        """The full search of one frame's explanation: the hypotheses (rotation seed, near ground, held) refined
+        and judged by their support, the line search between the two best, the pair search where they
+        disagree; ``held_fit`` (:meth:`_held_on_tracks`'s) is judged among them as the held explanation.
+        (best fit or None, the failure status when None)."""
+        cfg = self.config
+        starts = [("seed", np.concatenate([seed, np.zeros(3)]), use)]
+        if cfg.ground_hypothesis:
+            # the ground plane: the dominant plane among the features whose reference ray meets the ground
+            # near the camera (not only the first homography's inliers, which a height change moves off it)
+            near = np.nonzero(np.isfinite(p_cur[:, 0]) & (inv_depth >= 1.0 / cfg.near_ground_m))[0]
+            if len(near) >= max(cfg.min_inliers, 12):
+                Hg, mg = cv2.findHomography(p_ref_used[near], p_cur[near], cv2.RANSAC, thr,
+                                            maxIters=cfg.ransac_max_iters, confidence=cfg.ransac_confidence)
+                if Hg is not None and mg is not None and mg.sum() >= cfg.min_inliers:
+                    ground_use = np.zeros(len(p_cur), bool)
+                    ground_use[near[mg.ravel().astype(bool)]] = True
+                    held_rot = self._last_d[:3] if self._last_d is not None else np.zeros(3)
+                    starts.append(("ground", np.concatenate([held_rot, np.zeros(3)]), ground_use))
+        if cfg.hold_explanation and self._last_d is not None:
+            # judged on the features it explains itself, not on the homography's inliers (on those it can only
+            # converge to the seed's explanation, and a re-seed would flip it)
+            with np.errstate(invalid="ignore"):
+                near_held = np.linalg.norm(self.predict_pixels(self._last_d, rays, inv_depth, K, T_ref) - p_cur,
+                                           axis=1) < thr
+            starts.append(("held", self._last_d.copy(), near_held if near_held.sum() >= cfg.min_inliers else use))
+        best, failure = None, "degenerate"
+        fits = []
+        for name, d0, use0 in starts:
+            fit = self._refine(d0, rays, inv_depth, p_cur, use0, K, T_ref, huber, inl_thr,
+                               gain, hold_rotation_first=name == "ground")
+            if isinstance(fit, str):
+                if name == "seed":
+                    failure = fit
+                continue
+            fits.append((name, fit))
+        if held_fit is not None:
+            fits.append(("held on tracks", held_fit))
+        if len(fits) > 1:
+            # The hypotheses differ along the direction the images confuse (rotation vs translation): search
+            # the line through the two best supported for the best supported point and refine from there.
+            ranked = sorted(fits, key=lambda f: -f[1][3])
+            d1, d2 = ranked[0][1][0], ranked[1][1][0]
+            if np.abs(d1 - d2).max() > 1e-6:
+                line = [d1 + a * (d2 - d1) for a in cfg.line_search]
+                scores = self._supports(np.stack(line), rays, inv_depth, p_cur, K, T_ref, inl_thr)
+                x = line[int(np.argmax(scores))]
+                if scores.max() > ranked[0][1][3]:
+                    fit = self._refine(x, rays, inv_depth, p_cur, np.ones(len(p_cur), bool) & np.isfinite(p_cur[:, 0]),
+                                       K, T_ref, huber, inl_thr, gain)
+                    if not isinstance(fit, str):
+                        fits.append(("line", fit))
+        for name, fit in fits:
+            support = fit[3]
+            if fit is not held_fit:  # already listed
+                self.last_hypotheses.append((name, support, fit[0].copy()))
+            if best is None or support > best[3] * (1.0 + cfg.switch_margin):
+                best = fit
+            elif name.startswith("held") and support >= best[3] * (1.0 - cfg.switch_margin):
+                best = fit  # the held explanation stays unless another is clearly better supported
+        if best is not None and cfg.pair_search and len(fits) > 1:
+            spread = np.ptp(np.stack([f[0] for _, f in fits]), axis=0)
+            if spread[:3].max() > math.radians(cfg.pair_search_trigger_deg) or spread[3:].max() > cfg.pair_search_trigger_m:
+                steps = cfg.pair_search_steps_m
+                if held_fit is not None:
+                    steps = tuple(m for m in steps if m <= cfg.pair_search_tracked_m)
+                x = self._pair_search(best[0], rays, inv_depth, p_cur, K, T_ref, inl_thr, best[3], steps)
+                if x is not None:
+                    fit = self._polish(x, rays, inv_depth, p_cur, K, T_ref, huber, inl_thr)
+                    if not isinstance(fit, str):
+                        self.last_hypotheses.append(("pairs", fit[3], fit[0].copy()))
+                        if fit[3] > best[3]:
+                            best = fit
+        return best, failure
+
     def _refine(self, d, rays, inv_depth_ground, p_cur, use, K, T_ref, huber, inl_thr, gain,
-                hold_rotation_first: bool = False):
+                hold_rotation_first: bool = False, hold: tuple[np.ndarray, np.ndarray] | None = None):
         """Rounds of (robust fit, free depths, inlier re-selection) from ``d`` on the features ``use``:
         (offset, inliers, inverse depths, support) or the failure status. ``support``: features (of all the
         candidates) that the offset explains within ``inl_thr`` with a physical depth (on the reference ray, no
-        farther than the ground): the count every hypothesis of one frame is judged by."""
+        farther than the ground): the count every hypothesis of one frame is judged by. ``hold``: the prior of
+        :meth:`_gauss_newton` on every round."""
         cfg = self.config
         inv_depth = inv_depth_ground
         for _round in range(cfg.rounds + int(hold_rotation_first)):
+            weights = self._depth_weights(inv_depth, inv_depth_ground)
             d, cov, ok = self._gauss_newton(d, rays[use], inv_depth[use], p_cur[use], K, T_ref, huber,
-                                            hold_rotation_first and _round == 0)
+                                            hold_rotation_first and _round == 0, hold,
+                                            None if weights is None else weights[use])
             if not ok:
                 return "degenerate"
             if cfg.free_depth:
@@ -665,10 +770,20 @@ class HomographyEstimator:
             use = new_use
         return d, use, inv_depth, self._support(d, rays, inv_depth_ground, p_cur, K, T_ref, inl_thr)
 
+    def _depth_weights(self, inv_depth: np.ndarray, inv_depth_ground: np.ndarray) -> np.ndarray | None:
+        """(N,) the fit's weight of each feature: ``freed_support`` for a feature below the horizon lifted off
+        the ground (its depth is not the ground's), 1 otherwise, as :meth:`_support` counts them: a fit that
+        counts them fully drifts to the explanation that frees the most ground (a sideways step read as yaw with
+        the near ground lifted), away from the best supported one. None when ``depth_weights`` is off."""
+        if not self.config.depth_weights:
+            return None
+        return np.where((inv_depth_ground > 0) & (inv_depth != inv_depth_ground), self.config.freed_support, 1.0)
+
     #: The pairs :meth:`_pair_search` moves together: (rotation index, translation index).
     _CONFUSED_PAIRS = ((1, 5), (2, 4), (0, 3))
 
-    def _pair_search(self, d, rays, inv_depth_ground, p_cur, K, T_ref, thr, score):
+    def _pair_search(self, d, rays, inv_depth_ground, p_cur, K, T_ref, thr, score,
+                     steps_m: tuple[float, ...] = (0.4, 0.2, 0.1, 0.05, 0.025)):
         """Coordinate search of :meth:`_support` over the pairs the images confuse (pitch with height, yaw with
         sideways, roll with forward: a rotation and the translation whose near-ground parallax it mimics),
         from ``d``; the best supported offset, or None when nothing beats ``score``.
@@ -679,7 +794,7 @@ class HomographyEstimator:
         best, best_s = d.copy(), score
         moves = [(ri, ti, sign, keep) for ri, ti in self._CONFUSED_PAIRS for sign in (1.0, -1.0)
                  for keep in (None, "far", "near")]
-        for scale_m in (0.4, 0.2, 0.1, 0.05, 0.025):
+        for scale_m in steps_m:
             improved = True
             while improved:
                 improved = False
@@ -791,12 +906,7 @@ class HomographyEstimator:
         of it, tracks) or None."""
         cfg = self.config
         seed_H = self._last_H if self._last_H is not None else np.eye(3)
-        saved = cfg.lk_levels
-        try:
-            cfg.lk_levels = max(saved, cfg.fallback_lk_levels)
-            tracks = self._track(ref, frame, seed_H)
-        finally:
-            cfg.lk_levels = saved
+        tracks = self._track(ref, frame, seed_H, levels=max(cfg.lk_levels, cfg.fallback_lk_levels))
         if tracks is None or len(tracks[0]) < 2 * cfg.min_inliers:
             return None
         idx, p_cur = tracks
@@ -816,20 +926,35 @@ class HomographyEstimator:
         return bool(np.all(np.where(np.isfinite(diff), diff <= tol, True)))
 
     def _tracks_agreeing_with(self, ref: _Reference, frame: _Frame, seed_H: np.ndarray, agreement: float
-                              ) -> tuple[np.ndarray, np.ndarray] | None:
-        """LK tracks seeded by ``seed_H`` (as :meth:`_track`), or None when fewer of them stay within the RANSAC
-        threshold of ``seed_H`` than ``track_min_agreement`` of the share ``agreement`` they had when the
-        descriptors gave it (the camera moved since: the descriptors must re-seed)."""
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """LK tracks seeded by ``seed_H`` (as :meth:`_track`), or by the last ok frame's explanation
+        (``track_with_model``), and which of them stay within the RANSAC threshold of that seed; None when fewer
+        do than ``track_min_agreement`` of the share ``agreement`` they had when it was made (the camera moved
+        since: the descriptors must re-seed)."""
         cfg = self.config
-        tracks = self._track(ref, frame, seed_H)
+        seeds = self._model_pixels(ref, self._last_d) if cfg.track_with_model and self._last_d is not None else None
+        tracks = self._track(ref, frame, seed_H, seeds, levels=cfg.tracked_lk_levels if seeds is not None else None)
         if tracks is None or len(tracks[0]) < 2 * cfg.min_inliers:
             return None
         idx, p_cur = tracks
-        p_h = cv2.perspectiveTransform(ref.corners[idx][None], seed_H)[0]
-        close = np.linalg.norm(p_h - p_cur, axis=1) < cfg.ransac_threshold_px / frame.scale
+        close = self._close_to_seed(ref, idx, p_cur, seed_H, seeds, cfg.ransac_threshold_px / frame.scale)
         if close.sum() < max(2 * cfg.min_inliers, cfg.track_min_agreement * agreement * len(idx)):
             return None
-        return tracks
+        return idx, p_cur, close
+
+    def _model_pixels(self, ref: _Reference, d: np.ndarray) -> np.ndarray:
+        """(M, 2) input pixels of every reference corner under the offset ``d`` (rad, m), each at its ground depth
+        (infinity above the horizon); NaN behind the camera."""
+        return self.predict_pixels(d, ref.corner_rays, ref.corner_inv_depth, ref.K, ref.T)
+
+    @staticmethod
+    def _close_to_seed(ref: _Reference, idx: np.ndarray, p_cur: np.ndarray, H: np.ndarray,
+                       seeds: np.ndarray | None, thr: float) -> np.ndarray:
+        """(N,) which tracks (reference corners ``idx`` at ``p_cur``) are within ``thr`` of where the seed put
+        them: ``seeds[idx]``, or the homography ``H``'s image of the corner without seeds."""
+        p_seed = seeds[idx] if seeds is not None else cv2.perspectiveTransform(ref.corners[idx][None], H)[0]
+        with np.errstate(invalid="ignore"):
+            return np.linalg.norm(p_seed - p_cur, axis=1) < thr
 
     # ------------------------------------------------------------------ features
 
@@ -919,32 +1044,58 @@ class HomographyEstimator:
             return np.zeros((0, 2))
         return (pts.reshape(-1, 2).astype(np.float64) + 0.5) / frame.scale - 0.5
 
-    def _track(self, ref: _Reference, frame: _Frame, H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """LK tracks of the reference corners into ``frame`` seeded by ``H``: (reference corner index, input pixels)."""
-        cfg = self.config
+    def _track(self, ref: _Reference, frame: _Frame, H: np.ndarray, seeds: np.ndarray | None = None,
+               both: bool = False, levels: int | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+        """LK tracks of the reference corners into ``frame`` seeded by ``H`` (or at ``seeds`` (M, 2), input pixels
+        of every corner, where finite; ``both``: from each, keeping per corner the track with the smaller
+        forward-backward error) over ``levels`` pyramid levels (default ``lk_levels``): (reference corner index,
+        input pixels)."""
         rf = ref.frame
         if len(ref.corners) == 0 or rf.gray is None or frame.gray is None or rf.gray.shape != frame.gray.shape:
             return None
         s = frame.scale
         p0 = ((ref.corners + 0.5) * s - 0.5).astype(np.float32)
-        seed = cv2.perspectiveTransform(ref.corners[None], H)[0]
-        p1 = ((seed + 0.5) * s - 0.5).astype(np.float32)
+        from_H = cv2.perspectiveTransform(ref.corners[None], H)[0]
+        starts = [from_H] if seeds is None else [np.where(np.isfinite(seeds), seeds, from_H)]
+        if both and seeds is not None:
+            starts.append(from_H)
+        best = None
+        for start in starts:
+            lk = self._lk(rf.gray, frame, p0, ((start + 0.5) * s - 0.5).astype(np.float32),
+                          self.config.lk_levels if levels is None else levels)
+            if lk is None:
+                continue
+            if best is None:
+                best = lk
+            else:  # per corner, the track whose forward-backward error is smaller
+                take = lk[0] & (~best[0] | (lk[2] < best[2]))
+                best = (best[0] | lk[0], np.where(take[:, None], lk[1], best[1]), np.where(take, lk[2], best[2]))
+        if best is None:
+            return None
+        idx = np.nonzero(best[0])[0]
+        return idx, (best[1][idx].astype(np.float64) + 0.5) / s - 0.5
+
+    def _lk(self, ref_gray: np.ndarray, frame: _Frame, p0: np.ndarray, p1: np.ndarray, levels: int):
+        """Pyramidal LK (``levels`` levels above the image) of the reference corners ``p0`` (M, 2) from the
+        starts ``p1``, processing pixels, with the forward-backward check: (valid (M,), tracked pixels (M, 2),
+        forward-backward error (M,)) or None."""
+        cfg = self.config
         win = (cfg.lk_window_px, cfg.lk_window_px)
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(rf.gray, frame.gray, p0, p1.copy(), winSize=win, maxLevel=cfg.lk_levels,
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(ref_gray, frame.gray, p0, p1.copy(), winSize=win, maxLevel=levels,
                                              criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         if p1 is None:
             return None
-        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(frame.gray, rf.gray, p1, p0.copy(), winSize=win, maxLevel=cfg.lk_levels,
+        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(frame.gray, ref_gray, p1, p0.copy(), winSize=win, maxLevel=levels,
                                                criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-        ok = (st.ravel() == 1) & (st_b.ravel() == 1) & (np.linalg.norm(pb - p0, axis=1) < cfg.lk_fb_max_px)
+        fb = np.linalg.norm(pb - p0, axis=1)
+        ok = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < cfg.lk_fb_max_px)
         hp, wp = frame.gray.shape
         xi = np.clip(np.round(p1[:, 0]).astype(int), 0, wp - 1)
         yi = np.clip(np.round(p1[:, 1]).astype(int), 0, hp - 1)
         inside = (p1[:, 0] >= 0) & (p1[:, 0] <= wp - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= hp - 1)
         ok &= inside & (frame.mask[yi, xi] > 0)  # not onto a moving object of this frame
-        idx = np.nonzero(ok)[0]
-        return idx, (p1[idx].astype(np.float64) + 0.5) / s - 0.5
+        return ok, p1, fb
 
     def _match(self, desc_ref: np.ndarray, desc_cur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if desc_ref is None or desc_cur is None or len(desc_ref) < 2 or len(desc_cur) < 2:
@@ -1055,10 +1206,14 @@ class HomographyEstimator:
         return angles if np.all(np.isfinite(angles)) else None
 
     def _gauss_newton(self, d0: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, p_cur: np.ndarray,
-                      K: np.ndarray, T_ref: np.ndarray, huber: float, hold_rotation: bool = False
+                      K: np.ndarray, T_ref: np.ndarray, huber: float, hold_rotation: bool = False,
+                      hold: tuple[np.ndarray, np.ndarray] | None = None, weights: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray, bool]:
         """Robust Gauss-Newton over the 6 offsets (IRLS, Huber); returns the offset, its covariance and success.
-        ``hold_rotation``: the rotation stays at ``d0``'s (only the translation is fitted)."""
+        ``hold_rotation``: the rotation stays at ``d0``'s (only the translation is fitted). ``hold``: (offset (6,),
+        1-sigma (6,), rad and m) a prior towards the held explanation; the covariance returned leaves it out (it
+        is what the images say, not what the prior adds). ``weights`` (N,): each feature's weight beside
+        Huber's (:meth:`_depth_weights`)."""
         n = len(rays)
         if n < 6:
             return d0, np.full((6, 6), np.inf), False
@@ -1068,6 +1223,10 @@ class HomographyEstimator:
         if hold_rotation:
             prior_info[:3, :3] = np.eye(3) * 1e12
             prior_mean[:3] = d0[:3]
+        hold_info = np.zeros((6, 6))
+        if hold is not None:
+            hold_info = np.diag(1.0 / np.square(np.asarray(hold[1], np.float64)))
+            prior_mean_hold = np.asarray(hold[0], np.float64)
         d = d0.astype(np.float64).copy()
         info = None
         for _ in range(self.config.gn_iterations):
@@ -1078,6 +1237,8 @@ class HomographyEstimator:
             J = jac.reshape(2 * n, 6)  # rows u0, v0, u1, ... as r
             e = np.hypot(r[0::2], r[1::2])
             w = np.where(e <= huber, 1.0, huber / np.maximum(e, 1e-12))
+            if weights is not None:
+                w = w * weights
             w2 = np.repeat(w, 2)
             jtw = J.T * w2
             # Noise scale from the robust residuals; the prior is in the same (pixel^2) units through s2.
@@ -1085,14 +1246,16 @@ class HomographyEstimator:
             s2 = max(float((w2 * r * r).sum()) / dof, 1e-8)
             info = jtw @ J / s2 + prior_info
             grad = jtw @ r / s2 + prior_info @ (d - prior_mean)
+            if hold is not None:
+                grad = grad + hold_info @ (d - prior_mean_hold)
             try:
-                delta = -np.linalg.solve(info, grad)
+                delta = -np.linalg.solve(info + hold_info, grad)
             except np.linalg.LinAlgError:
                 return d, np.full((6, 6), np.inf), False
             if not np.all(np.isfinite(delta)):
                 return d, np.full((6, 6), np.inf), False
             d = d + delta
-            if np.abs(delta[:3]).max() < 1e-8 and np.abs(delta[3:]).max() < 1e-5:
+            if np.abs(delta[:3]).max() < self.config.gn_step_rad and np.abs(delta[3:]).max() < self.config.gn_step_m:
                 break
         # Covariance at the solution (residual-scaled).
         pred = self.predict_pixels(d, rays, inv_depth, K, T_ref)

@@ -1,0 +1,41 @@
+"""The accuracy matrix's development subset (issue 19), for comparing two estimator versions; not a test.
+
+    python tests/accuracy_subset.py SEED OUT [SITES] [RANDOM_SITES]
+
+Replays, with the default estimator, the cells the verdicts depend on most, on intersection-a and one random
+site (default): steps of every axis at 3x the tolerance, pitch / ty / tz ramps and roll / pitch / tz bursts at
+3x, pitch / yaw / tz steps at 1x, a calm log and the three combined cases per site: 38 logs, 20 s at 480x272
+and 10 fps, cached in OUT/logs by scenario hash (as ``reco-monitor accuracy``, which runs the whole matrix).
+Prints and writes the same tables. The figures are in the README, "Tracked frames".
+"""
+import sys
+import time
+from pathlib import Path
+
+from reco_monitor.accuracy import MatrixConfig, format_matrix, generate_matrix, run_matrix, score_matrix, write_matrix
+
+CELLS = tuple([("step", axis, 3.0) for axis in ("roll", "pitch", "yaw", "tx", "ty", "tz")]
+              + [("ramp", axis, 3.0) for axis in ("pitch", "ty", "tz")]
+              + [("jitter", axis, 3.0) for axis in ("roll", "pitch", "tz")]
+              + [("step", axis, 1.0) for axis in ("pitch", "yaw", "tz")])
+
+
+def main(seed: int, out: Path, sites: tuple[str, ...], random_sites: int) -> None:
+    config = MatrixConfig(cells=CELLS, sites=sites, random_sites=random_sites)
+    cases = generate_matrix(config, seed)
+    start = time.perf_counter()
+    runs = run_matrix(cases, None, ["fused"], out,
+                      lambda stage, done, total: print(f"{stage} {done}/{total}", file=sys.stderr, flush=True))
+    score = score_matrix(runs, config)
+    print(format_matrix(score))
+    write_matrix(score, out, cases)
+    print(f"{len(cases)} logs in {(time.perf_counter() - start) / 60:.1f} min")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 3:
+        print(__doc__)
+        sys.exit(2)
+    main(int(sys.argv[1]), Path(sys.argv[2]),
+         tuple(sys.argv[3].split(",")) if len(sys.argv) > 3 else ("intersection-a",),
+         int(sys.argv[4]) if len(sys.argv) > 4 else 1)
