@@ -783,10 +783,11 @@ class HomographyEstimator:
     _CONFUSED_PAIRS = ((1, 5), (2, 4), (0, 3))
 
     def _pair_search(self, d, rays, inv_depth_ground, p_cur, K, T_ref, thr, score,
-                     steps_m: tuple[float, ...] = (0.4, 0.2, 0.1, 0.05, 0.025)):
+                     steps_m: tuple[float, ...] | None = None):
         """Coordinate search of :meth:`_support` over the pairs the images confuse (pitch with height, yaw with
         sideways, roll with forward: a rotation and the translation whose near-ground parallax it mimics),
-        from ``d``; the best supported offset, or None when nothing beats ``score``.
+        from ``d``, with the translation steps ``steps_m`` (default ``pair_search_steps_m``), coarse to fine; the
+        best supported offset, or None when nothing beats ``score``.
 
         The moves of a sweep are tried in order and the first that improves the support is taken, the rest
         then starting from it; the candidates of a sweep are evaluated together (:meth:`_supports`), from the
@@ -794,7 +795,7 @@ class HomographyEstimator:
         best, best_s = d.copy(), score
         moves = [(ri, ti, sign, keep) for ri, ti in self._CONFUSED_PAIRS for sign in (1.0, -1.0)
                  for keep in (None, "far", "near")]
-        for scale_m in steps_m:
+        for scale_m in self.config.pair_search_steps_m if steps_m is None else steps_m:
             improved = True
             while improved:
                 improved = False
