@@ -301,3 +301,22 @@ def test_a_step_on_a_tracked_sequence_ends_the_hold_and_is_measured_as_height():
         assert abs(r.offset[5] + 0.3) < 0.05, r.offset
         assert abs(r.offset[1]) < 0.05, r.offset  # not read as pitch
 
+
+
+def test_tracks_seeded_by_the_explanation_follow_a_move_a_stale_homography_loses():
+    """After a yaw and a sideways move, LK at full resolution from where the explanation puts each corner finds
+    them; from the last homography (here the identity) it does not. Seeded from both, it keeps most of them."""
+    world, est, ref = world_and_estimator("intersection-b")
+    moved = offset(yaw=1.0, ty=0.6)[1]
+    s = world.render(0.0, moved)
+    frame = est._prepare(s.image, s.K, s.T_nominal, s.boxes_2d)
+    reference = est._reference
+    truth = est._model_pixels(reference, moved)
+
+    def found(**kw):
+        idx, pixels = est._track(reference, frame, np.eye(3), levels=0, **kw)
+        return int((np.linalg.norm(pixels - truth[idx], axis=1) < 1.0).sum())
+
+    stale, seeded, both = found(), found(seeds=truth), found(seeds=truth, both=True)
+    assert seeded >= 5 * stale
+    assert both >= 0.8 * seeded
