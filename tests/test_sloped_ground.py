@@ -47,7 +47,8 @@ def _assert_same_image(image: np.ndarray, want: np.ndarray) -> None:
     assert image.shape == want.shape and image.dtype == want.dtype
     diff = np.abs(image.astype(np.int16) - want.astype(np.int16))
     assert (diff > 0).mean() <= 0.01, f"{(diff > 0).mean():.2%} of the values differ"
-    assert diff[diff > 0].mean() <= 2.0 if (diff > 0).any() else True
+    if (diff > 0).any():
+        assert diff[diff > 0].mean() <= 2.0
 
 
 def _assert_same_render(sample, reference: dict, key: str) -> None:

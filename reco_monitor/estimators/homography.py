@@ -563,8 +563,7 @@ class HomographyEstimator:
                 return HomographyEstimate.failed("too_few_inliers", n_matches, int(ransac_in.sum())), None
             # a re-seed: the new homography seeds the tracks, and so does the last explanation (a homography
             # brings one plane only; where the descriptors re-seed on noise the explanation still holds)
-            model = self._model_pixels(ref, self._last_d) if cfg.track_with_model and self._last_d is not None else None
-            tracks = self._track(ref, frame, H, model, both=True) if cfg.refine_lk else None
+            tracks = self._track(ref, frame, H, self._explanation_pixels(ref), both=True) if cfg.refine_lk else None
         seed = self._rotation_seed(H, ref.K, K, ref.T)
         if seed is None or np.degrees(np.abs(seed)).max() > cfg.max_rotation_deg:
             return HomographyEstimate.failed("degenerate", n_matches), None
@@ -579,11 +578,7 @@ class HomographyEstimator:
             ref_idx, p_cur = tracks
             rays, inv_depth = ref.corner_rays[ref_idx], ref.corner_inv_depth[ref_idx]
             p_ref_used = ref.corners[ref_idx]
-            if close_to_seed is not None:
-                use = close_to_seed
-            else:
-                p_h = cv2.perspectiveTransform(ref.corners[ref_idx][None], H)[0]
-                use = np.linalg.norm(p_h - p_cur, axis=1) < thr
+            use = close_to_seed if close_to_seed is not None else self._close_to_seed(ref, ref_idx, p_cur, H, None, thr)
             if not from_tracks:
                 agreement = float(use.mean())
             if use.sum() < cfg.min_inliers:
@@ -933,7 +928,7 @@ class HomographyEstimator:
         do than ``track_min_agreement`` of the share ``agreement`` they had when it was made (the camera moved
         since: the descriptors must re-seed)."""
         cfg = self.config
-        seeds = self._model_pixels(ref, self._last_d) if cfg.track_with_model and self._last_d is not None else None
+        seeds = self._explanation_pixels(ref)
         tracks = self._track(ref, frame, seed_H, seeds, levels=cfg.tracked_lk_levels if seeds is not None else None)
         if tracks is None or len(tracks[0]) < 2 * cfg.min_inliers:
             return None
@@ -947,6 +942,13 @@ class HomographyEstimator:
         """(M, 2) input pixels of every reference corner under the offset ``d`` (rad, m), each at its ground depth
         (infinity above the horizon); NaN behind the camera."""
         return self.predict_pixels(d, ref.corner_rays, ref.corner_inv_depth, ref.K, ref.T)
+
+    def _explanation_pixels(self, ref: _Reference) -> np.ndarray | None:
+        """:meth:`_model_pixels` under the last ok frame's explanation: where ``track_with_model`` seeds the
+        tracks; None when it is off or there is no explanation yet."""
+        if not self.config.track_with_model or self._last_d is None:
+            return None
+        return self._model_pixels(ref, self._last_d)
 
     @staticmethod
     def _close_to_seed(ref: _Reference, idx: np.ndarray, p_cur: np.ndarray, H: np.ndarray,
