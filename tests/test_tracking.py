@@ -23,6 +23,7 @@ from reco_monitor.tracking import (
     tolerances_from_geometry,
 )
 from reco_monitor.tracking.detectors import TransientConfig, TransientDetector
+from reco_monitor.tracking.robust import transition_residual
 
 FPS = 10.0
 NOISE_SD = np.array([0.2, 0.2, 0.2, 0.05, 0.05, 0.05])  # deg, deg, deg, m, m, m
@@ -52,6 +53,15 @@ def noisy_series(duration_s: float, seed: int, outlier_rate: float = 0.01):
         x[hit] += rng.choice([-1.0, 1.0], hit.sum()) * rng.uniform(3.0, 8.0, hit.sum()) * np.broadcast_to(NOISE_SD, x.shape)[hit]
         out.append(x)
     return t, out[0], out[1]
+
+
+def precise_series(duration_s: float, seed: int):
+    """The homography's kind of estimate: a small bias and noise of a hundredth of a unit, at 10 fps."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(duration_s * FPS)) / FPS
+    near = rng.normal(0.0, 0.01, 6) + rng.normal(0.0, 0.01, (len(t), 6))
+    far = near + rng.normal(0.0, 0.003, (len(t), 6))
+    return t, near, far
 
 
 def damped_jitter(t: np.ndarray, start_s: float, duration_s: float, peak: float, frequency_hz: float) -> np.ndarray:
@@ -231,6 +241,53 @@ def test_jitter_bursts_are_transient(tolerances, seed):
     assert tracker.verdict() == "jitter"
     assert tracker.jitter_rms()[YAW] > tracker.jitter_rms()[AXES.index("roll")]
     np.testing.assert_array_equal(tracker.persistent_offset()[0], np.zeros(6))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_step_too_small_to_confirm_is_not_reported_as_jitter(tolerances, seed):
+    # a yaw step just under the tolerance, seen by a precise estimator: the trailing level lags it for a second
+    # or two, which looks like a burst, but the camera never came back, so it is not a transient; nor a ramp
+    t, near, far = precise_series(60.0, seed)
+    add(near, far, YAW, np.where(t >= 30.0, 0.9 * tolerances["yaw"], 0.0))
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+    assert [e for e in only(tracker.episodes, "transient") if e.axis == "yaw"] == []
+    # ... while the same tracker without the review calls it jitter
+    unreviewed = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0, review_bursts=False),
+                                  tolerances)
+    assert [e.axis for e in only(unreviewed.episodes, "transient")] == ["yaw"]
+    t, near, far = precise_series(60.0, seed)
+    add(near, far, YAW, np.clip((t - 30.0) / 3.0, 0.0, 1.0) * 2.0)  # a 3 s ramp to 2 deg: a drift, not jitter
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+    assert [(e.kind, e.axis) for e in tracker.episodes] == [("persistent", "yaw")]
+
+
+def test_a_step_during_a_burst_is_both_a_transient_and_a_drift(tolerances):
+    t, near, far = precise_series(60.0, 4)
+    add(near, far, YAW, damped_jitter(t, 20.0, 3.0, 1.5, 1.5))
+    add(near, far, YAW, np.where(t >= 21.5, 1.0, 0.0))
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+    kinds = sorted((e.kind, e.axis) for e in tracker.episodes)
+    assert kinds == [("persistent", "yaw"), ("transient", "yaw")]
+    transient, = only(tracker.episodes, "transient")
+    assert abs(transient.start_s - 20.0) <= 1.0
+
+
+def test_transition_residual_takes_out_the_best_step_or_ramp():
+    t = np.arange(40) / FPS
+    step = np.where(t >= 1.0, 2.0, 0.0)
+    step[3] = np.nan
+    residual, (start_s, end_s) = transition_residual(t, step)
+    assert 0.9 - 1e-9 <= start_s <= end_s <= 1.0 + 1e-9  # between the last frame before and the first after
+    np.testing.assert_allclose(residual[np.isfinite(step)], 0.0, atol=1e-12)
+    assert np.isnan(residual[3])
+    ramp = np.clip((t - 1.0) / 1.5, 0.0, 1.0) * 0.8
+    residual, (start_s, end_s) = transition_residual(t, ramp)
+    assert (start_s, end_s) == (pytest.approx(1.0), pytest.approx(2.5))
+    np.testing.assert_allclose(residual, 0.0, atol=1e-12)
+    wave = np.sin(2 * math.pi * 1.5 * t)
+    assert np.std(transition_residual(t, wave)[0]) > 0.8 * np.std(wave)  # an oscillation is not a change of level
+    with pytest.raises(ValueError):
+        transition_residual(t, np.zeros(3))
 
 
 def test_a_burst_whose_samples_alternate_with_zeros_is_not_filtered_away(tolerances):

@@ -164,6 +164,8 @@ class PersistentConfig:
     band_k: float  # onset: the last time the level was within band_k sigmas of the reference ...
     onset_lag_s: float  # ... minus this (the trailing level's lag)
     merge_gap_s: float  # a transient ending this close before a persistent onset is that step's blip
+    detect_fraction: float = 1.0  # the threshold is this fraction of the tolerance (or the noise's, if larger)
+    keep_blips: bool = False  # ... unless the tracker reviewed it (a burst that is not the step): recorded too
 
 
 @dataclass(frozen=True)
@@ -222,8 +224,9 @@ class PersistentDetector:
         return self._state == _PERSISTENT
 
     def thresholds(self, tolerance: np.ndarray, sd: np.ndarray) -> np.ndarray:
-        """Threshold on |level - reference|: the tolerance, or ``level_noise_k`` sigmas ``sd`` if larger."""
-        return np.maximum(tolerance, self.config.level_noise_k * sd)
+        """Threshold on |level - reference|: ``detect_fraction`` of the tolerance, or ``level_noise_k`` sigmas
+        ``sd`` if larger."""
+        return np.maximum(self.config.detect_fraction * tolerance, self.config.level_noise_k * sd)
 
     def admit(self, episode: RegionEpisode) -> list[RegionEpisode]:
         """A finished transient on ``episode``'s channel: [episode] to record now, [] when it waits for the
@@ -233,7 +236,7 @@ class PersistentDetector:
             self._pending[ch].append(episode)  # decided when the excursion is confirmed or dropped
             return []
         op = self._open[ch]
-        if op is not None and episode.start_s <= (op.confirmed_s or op.start_s) and \
+        if op is not None and not self.config.keep_blips and episode.start_s <= (op.confirmed_s or op.start_s) and \
                 episode.end_s >= op.start_s - self.config.merge_gap_s:
             return []
         return [episode]
@@ -280,6 +283,9 @@ class PersistentDetector:
                                 self._exc_onset[ch] = max(float(dated), self._t0)
                         conf = self._confirm(ch, t, dv, thr[ch], settled)
                         record.append(conf.episode)
+                        if self.config.keep_blips:  # reviewed bursts: jitter around the step, not its blip
+                            record.extend(self._pending[ch])
+                        self._pending[ch] = []
                         confirmed.append(conf)
                 elif t - self._last_beyond[ch] >= c.clear_s:
                     self._state[ch] = _IDLE
@@ -300,14 +306,18 @@ class PersistentDetector:
                     self._last_in_band[ch] = t
         return record, confirmed
 
-    def finish(self, settled: Settled) -> None:
-        """End of the log: undecided excursions never came back (not transients: their blips are dropped);
-        the open episodes take their final settled level."""
+    def finish(self, settled: Settled) -> list[RegionEpisode]:
+        """End of the log: undecided excursions never came back (not transients: their blips are dropped, or
+        recorded when reviewed, ``keep_blips``: returned); the open episodes take their final settled level."""
+        record: list[RegionEpisode] = []
         for ch in range(self.n_channels):
+            if self.config.keep_blips:
+                record.extend(self._pending[ch])
             self._pending[ch] = []
             ep = self._open[ch]
             if ep is not None:
                 self._refresh_level(ep, ch, settled)
+        return record
 
     def _refresh_level(self, ep: RegionEpisode, ch: int, settled: Settled) -> None:
         ep.level, ep.level_sigma = settled(ch, ep.start_s)
@@ -325,7 +335,6 @@ class PersistentDetector:
         ep.confidence = confidence(abs(ep.level) / thr)
         self._open[ch] = ep
         self._state[ch] = _PERSISTENT
-        self._pending[ch] = []  # blips of the change itself
         return Confirmation(ch, ep, dev, self._state[other] != _PERSISTENT)
 
 

@@ -18,6 +18,7 @@ __all__ = [
     "nanmedian_columns",
     "keep_count",
     "oscillation_amplitude",
+    "transition_residual",
     "Window",
     "SettledLevel",
 ]
@@ -80,6 +81,54 @@ def oscillation_amplitude(a: np.ndarray, trim: float, sigma: np.ndarray) -> np.n
     idx = np.minimum(n, len(noise) - 1)
     amp = np.sqrt(np.maximum(tm - noise[idx] * sigma**2, 0.0) / sine[idx])
     return np.where(n > 0, amp, np.nan)
+
+
+def transition_residual(t: np.ndarray, y: np.ndarray, min_side: int = 3) -> tuple[np.ndarray, tuple[float, float]]:
+    """What is left of a series once its best single change of level is taken out (least squares).
+
+    The change is a *transition*: one level up to a start time, another from an end time on, a straight line
+    between them (a step when start = end, a ramp otherwise); both times are sample times, with at least
+    ``min_side`` finite samples before the start and from the end on. A series with too few samples for that
+    is returned minus its mean, with the transition at its first sample.
+
+    Args:
+        t: (n,) sample times in seconds, increasing. y: (n,) values (NaN ignored, and NaN in the result).
+
+    Returns:
+        residual (n,), and (start_s, end_s) of the transition found.
+    """
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if y.ndim != 1 or t.shape != y.shape:
+        raise ValueError(f"t and y must be (n,) of one length, got {t.shape} and {y.shape}")
+    ok = np.isfinite(y) & np.isfinite(t)
+    tv, v = t[ok], y[ok]
+    n = len(v)
+    out = np.full(len(y), np.nan)
+    if n == 0:
+        return out, (float("nan"), float("nan"))
+    if n < 2 * min_side:
+        out[ok] = v - v.mean()
+        return out, (float(tv[0]), float(tv[0]))
+    starts, ends = np.triu_indices(n)  # every start <= end
+    keep = (starts >= min_side) & (ends <= n - min_side)
+    starts, ends = starts[keep], ends[keep]
+    t0 = tv[starts][:, None]
+    span = np.maximum(tv[ends] - tv[starts], 1e-12)[:, None]
+    # the share of the change done by each sample: 0 before the start, 1 from the end on (a step: at the start)
+    done = np.where(tv[ends][:, None] > tv[starts][:, None], np.clip((tv[None, :] - t0) / span, 0.0, 1.0),
+                    (tv[None, :] >= t0).astype(float))
+    # level a before, b after: y ~ a (1 - done) + b done; the 2 x 2 normal equations per candidate
+    f0, f1 = 1.0 - done, done
+    s00, s01, s11 = (f0 * f0).sum(1), (f0 * f1).sum(1), (f1 * f1).sum(1)
+    r0, r1 = f0 @ v, f1 @ v
+    det = s00 * s11 - s01 * s01
+    a = (s11 * r0 - s01 * r1) / det
+    b = (s00 * r1 - s01 * r0) / det
+    cost = ((v[None, :] - a[:, None] * f0 - b[:, None] * f1) ** 2).sum(1)
+    best = int(np.argmin(cost))
+    out[ok] = v - a[best] * f0[best] - b[best] * f1[best]
+    return out, (float(tv[starts[best]]), float(tv[ends[best]]))
 
 
 class Window:

@@ -38,8 +38,14 @@ Detectors (:mod:`reco_monitor.tracking.detectors`, one object per job) run on th
   transient part over ``transient_window_s`` (a trimmed mean of squares, noise removed, so that an outlier
   the pre-filter missed does not count; ~|x| of a short offset) against
   ``max(tolerance, transient_noise_k * sigma)``; the episode closes once ``amp`` has stayed below for
-  ``transient_clear_s``. A transient that overlaps the start of a persistent excursion (the blip a step makes
-  before the trailing level catches up) is dropped when that excursion is confirmed.
+  ``transient_clear_s``. Jitter returns to where it was; a step or a ramp does not, though the trailing
+  level's lag makes its first seconds look like a burst. So a finished burst is **reviewed**
+  (``review_bursts``, :meth:`DriftTracker._is_level_change`): the filtered values from a level window before
+  it, less their best single step or ramp (:func:`~reco_monitor.tracking.robust.transition_residual`), must
+  still reach the threshold during the burst, or it is no transient (the change is the persistent
+  detector's to judge). A reviewed burst is jitter even where a persistent episode starts (a step during a
+  burst gives both); without the review, a transient that overlaps the start of a persistent excursion (the
+  blip a step makes) is dropped when that excursion is confirmed.
 
 Near and far episodes of the same kind on the same axis that overlap in time are merged into one with
 region "both". Tolerances come from :func:`tolerances_from_geometry` (metres of ground displacement at a
@@ -81,6 +87,7 @@ from reco_monitor.tracking.robust import (
     Window,
     nanmedian_columns,
     oscillation_amplitude,
+    transition_residual,
 )
 
 __all__ = [
@@ -118,6 +125,7 @@ class TrackerConfig:
     transient_clear_s: float = 0.5  # a transient ends when its amplitude stayed below threshold this long
     transient_noise_k: float = 2.5  # transient threshold >= this many noise sigmas (amplitude)
     level_noise_k: float = 5.0  # persistent threshold >= this many sigmas of (level - reference)
+    detect_fraction: float = 1.0  # persistent threshold >= this fraction of the tolerance
     band_k: float = 2.0  # provisional onset: last time the level was within band_k sigmas of the reference
     onset_fraction: float = 0.3  # dated onset: the per-frame values stay beyond this fraction of the change ...
     onset_stay: float = 0.9  # ... on at least this share of the frames from then to the confirmation ...
@@ -132,6 +140,8 @@ class TrackerConfig:
     noise_max_samples: int = 600  # noise sigma from up to this many first differences of calm frames per channel
     min_noise_samples: int = 10  # differences needed before the noise sigma (and detection) is used
     min_transient_s: float = 0.5  # shorter excursions of the transient amplitude are noise, not jitter
+    review_bursts: bool = True  # a finished burst must still stand out once its best step or ramp is taken out
+    review_window_s: float = 30.0  # filtered values kept for that review (a longer burst is not reviewed)
 
     def reference_window(self, duration_s: float | None = None) -> float:
         """The reference window in seconds: ``reference_s`` when set; else the first ``reference_max_s`` of a log
@@ -149,7 +159,8 @@ class TrackerConfig:
     def persistent(self) -> PersistentConfig:
         return PersistentConfig(hold_s=self.hold_s, clear_s=self.clear_s, level_noise_k=self.level_noise_k,
                                 band_k=self.band_k, onset_lag_s=0.5 * self.level_window_s,
-                                merge_gap_s=self.merge_gap_s)
+                                merge_gap_s=self.merge_gap_s, detect_fraction=self.detect_fraction,
+                                keep_blips=self.review_bursts)
 
     def alert(self) -> AlertConfig:
         return AlertConfig(warn_fraction=self.warn_fraction, warn_after_s=self.warn_after_s, clear_s=self.clear_s,
@@ -277,6 +288,7 @@ class DriftTracker:
         self._hampel = Window(c.hampel_window_s)
         self._levelw = Window(c.level_window_s)
         self._energy = Window(c.transient_window_s)
+        self._review = Window(c.review_window_s)
         self._t0: float | None = None
         self._t_last: float | None = None
         self._finished = False
@@ -420,6 +432,8 @@ class DriftTracker:
             self._tr_sq += np.where(ok, tr * tr, 0.0)
             self._tr_n += ok
 
+        if c.review_bursts:
+            self._review.push(t, clean)
         self._out_t.append(t)
         self._out_raw.append(x)
         self._out_clean.append(clean)
@@ -527,6 +541,8 @@ class DriftTracker:
         """A finished burst -> a transient episode, recorded unless the persistent detector holds or drops it."""
         ch = burst.channel
         region, axis = divmod(ch, _NA)
+        if self.config.review_bursts and self._is_level_change(burst):
+            return
         ref = self._provisional_reference()
         lvl = self._levelw.array()
         level = nanmedian_columns(lvl)[0] if len(lvl) else np.full(_NCH, np.nan)
@@ -537,6 +553,32 @@ class DriftTracker:
             confidence=confidence(burst.amp_max / burst.threshold),
         )
         self._raw_episodes.extend(self._persistent.admit(ep))
+
+    def _is_level_change(self, burst: Burst) -> bool:
+        """Whether a finished burst is one change of the level rather than jitter: a step or a ramp that does
+        not return is not a transient, though the trailing level's lag makes it look like one until the level
+        catches up. The filtered values from a level window before the burst to now, less their best single
+        transition (:func:`transition_residual`: a step or a ramp), must still reach the burst's threshold (the
+        same sliding amplitude) somewhere in the burst; a burst that began before the review window is not
+        judged (False)."""
+        c = self.config
+        times = np.asarray(self._review.t)
+        first = burst.start_s - c.level_window_s
+        if not len(times) or times[0] > first + 1e-9:
+            return False
+        keep = times >= first - 1e-9
+        times = times[keep]
+        values = self._review.array()[keep, burst.channel]
+        residual, _ = transition_residual(times, values)
+        sigma = self._sigma[burst.channel:burst.channel + 1]
+        sigma = np.where(np.isfinite(sigma), sigma, 0.0)
+        amp_max = 0.0
+        for j in np.nonzero((times >= burst.start_s - 1e-9) & (times <= burst.end_s + 1e-9))[0]:
+            window = residual[(times > times[j] - c.transient_window_s) & (times <= times[j])]
+            amp = oscillation_amplitude(window[:, None], c.transient_trim, sigma)[0]
+            if np.isfinite(amp):
+                amp_max = max(amp_max, float(amp))
+        return amp_max <= burst.threshold
 
     def _detect_persistent(self, t: float, level: np.ndarray, sigma_level: np.ndarray) -> None:
         dev = level - self._ref
@@ -558,7 +600,7 @@ class DriftTracker:
         thr = np.maximum(self._tol[:_DETECT], self.config.transient_noise_k * self._sigma[:_DETECT])
         for burst in self._transient.finish(t_end_s, thr):
             self._record_transient(burst)
-        self._persistent.finish(self._settled)
+        self._raw_episodes.extend(self._persistent.finish(self._settled))
         self._finished = True
 
     # ------------------------------------------------------------------ results
@@ -692,7 +734,7 @@ class DriftTracker:
         """(3, 6) effective thresholds per region and axis right now: persistent (level) and transient."""
         sigma_level = MEDIAN_EFFICIENCY * self._sigma / np.sqrt(np.maximum(self._n_level, 1))
         sd = np.sqrt(sigma_level**2 + self._ref_sigma**2)
-        persistent = np.maximum(self._tol, self.config.level_noise_k * sd)
+        persistent = self._persistent.thresholds(self._tol, sd)
         transient = np.maximum(self._tol, self.config.transient_noise_k * self._sigma)
         return {"persistent": persistent.reshape(3, _NA), "transient": transient.reshape(3, _NA)}
 
