@@ -288,6 +288,11 @@ def test_transition_residual_takes_out_the_best_step_or_ramp():
     assert np.std(transition_residual(t, wave)[0]) > 0.8 * np.std(wave)  # an oscillation is not a change of level
     with pytest.raises(ValueError):
         transition_residual(t, np.zeros(3))
+    # a long series (30 s at 30 fps) is searched coarsely, then finely: the step is still found to the sample
+    t = np.arange(900) / 30.0
+    residual, (start_s, end_s) = transition_residual(t, np.where(t >= 10.0, 1.0, 0.0))
+    assert end_s - start_s < 0.05 and abs(start_s - 10.0) < 0.05
+    assert np.abs(residual).max() < 1e-9
 
 
 def test_a_burst_whose_samples_alternate_with_zeros_is_not_filtered_away(tolerances):

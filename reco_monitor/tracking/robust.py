@@ -83,13 +83,16 @@ def oscillation_amplitude(a: np.ndarray, trim: float, sigma: np.ndarray) -> np.n
     return np.where(n > 0, amp, np.nan)
 
 
-def transition_residual(t: np.ndarray, y: np.ndarray, min_side: int = 3) -> tuple[np.ndarray, tuple[float, float]]:
+def transition_residual(t: np.ndarray, y: np.ndarray, min_side: int = 3, max_times: int = 64
+                        ) -> tuple[np.ndarray, tuple[float, float]]:
     """What is left of a series once its best single change of level is taken out (least squares).
 
     The change is a *transition*: one level up to a start time, another from an end time on, a straight line
     between them (a step when start = end, a ramp otherwise); both times are sample times, with at least
-    ``min_side`` finite samples before the start and from the end on. A series with too few samples for that
-    is returned minus its mean, with the transition at its first sample.
+    ``min_side`` finite samples before the start and from the end on. On a series longer than ``max_times``
+    samples the start and end are tried on every few samples only (at most ``max_times`` of them), which
+    bounds the cost at ``max_times**2 / 2`` candidates. A series with too few samples for two sides is
+    returned minus its mean, with the transition at its first sample.
 
     Args:
         t: (n,) sample times in seconds, increasing. y: (n,) values (NaN ignored, and NaN in the result).
@@ -110,9 +113,26 @@ def transition_residual(t: np.ndarray, y: np.ndarray, min_side: int = 3) -> tupl
     if n < 2 * min_side:
         out[ok] = v - v.mean()
         return out, (float(tv[0]), float(tv[0]))
-    starts, ends = np.triu_indices(n)  # every start <= end
-    keep = (starts >= min_side) & (ends <= n - min_side)
-    starts, ends = starts[keep], ends[keep]
+    # candidate start / end samples: every one, or every stride-th of a long series (the cost is candidates x n),
+    # then every one near the best of those
+    stride = max(1, int(math.ceil(n / max_times)))
+    times_i = np.arange(min_side, n - min_side + 1, stride)
+    si, ei = np.triu_indices(len(times_i))  # every start <= end
+    fit = _best_transition(tv, v, times_i[si], times_i[ei])
+    if stride > 1:
+        near = np.arange(-stride, stride + 1)
+        s0, e0 = fit[0] + near, fit[1] + near
+        starts, ends = (g.ravel() for g in np.meshgrid(s0, e0, indexing="ij"))
+        keep = (starts >= min_side) & (ends <= n - min_side) & (starts <= ends)
+        fit = _best_transition(tv, v, starts[keep], ends[keep])
+    start, end, level = fit
+    out[ok] = v - level
+    return out, (float(tv[start]), float(tv[end]))
+
+
+def _best_transition(tv: np.ndarray, v: np.ndarray, starts: np.ndarray, ends: np.ndarray
+                     ) -> tuple[int, int, np.ndarray]:
+    """Of the candidate (start, end) sample pairs, the least-squares transition: (start, end, fitted (n,))."""
     t0 = tv[starts][:, None]
     span = np.maximum(tv[ends] - tv[starts], 1e-12)[:, None]
     # the share of the change done by each sample: 0 before the start, 1 from the end on (a step: at the start)
@@ -125,10 +145,9 @@ def transition_residual(t: np.ndarray, y: np.ndarray, min_side: int = 3) -> tupl
     det = s00 * s11 - s01 * s01
     a = (s11 * r0 - s01 * r1) / det
     b = (s00 * r1 - s01 * r0) / det
-    cost = ((v[None, :] - a[:, None] * f0 - b[:, None] * f1) ** 2).sum(1)
-    best = int(np.argmin(cost))
-    out[ok] = v - a[best] * f0[best] - b[best] * f1[best]
-    return out, (float(tv[starts[best]]), float(tv[ends[best]]))
+    fitted = a[:, None] * f0 + b[:, None] * f1
+    best = int(np.argmin(((v[None, :] - fitted) ** 2).sum(1)))
+    return int(starts[best]), int(ends[best]), fitted[best]
 
 
 class Window:
