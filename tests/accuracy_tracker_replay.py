@@ -1,0 +1,133 @@
+"""The accuracy subset's tracker alone, for comparing tracker rules (issue 19); not a test.
+
+    python tests/accuracy_tracker_replay.py record SEED OUT          # replay the subset once (as accuracy_subset.py),
+                                                                     # keeping every tracker's inputs
+    python tests/accuracy_tracker_replay.py score SEED OUT [k=v ...] # re-run only the trackers, TrackerConfig
+                                                                     # fields overridden (review_bursts=0, ...)
+
+``record`` replays the cells of ``tests/accuracy_subset.py`` with the default estimator and keeps, per log, what
+each DriftTracker was given (its config, tolerances, reference and every update / set_tolerances / finish) in
+``OUT/tracker_inputs.pkl``; ``score`` feeds those inputs to trackers built with the overrides and prints the
+matrix's tables (seconds, not the replay's minutes). The pickle is this script's own output: load only your own.
+The figures are in the README, "A step is not jitter".
+"""
+import dataclasses
+import pickle
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import accuracy_subset as sub  # noqa: E402
+import reco_monitor.monitor as mon  # noqa: E402
+from reco.geometry import AXIS_UNITS  # noqa: E402
+from reco_monitor.accuracy import (MatrixConfig, MatrixRun, format_matrix, generate_matrix, run_matrix,  # noqa: E402
+                                   score_matrix)
+from reco_monitor.tracking import TrackerConfig, DriftTracker  # noqa: E402
+
+RECORDS = []  # every tracker's inputs, in the order the trackers were made
+
+
+class Recording(DriftTracker):
+    def __init__(self, config, tolerances, reference=None):
+        super().__init__(config, tolerances, reference)
+        self._rec = {"config": config, "tolerances": dict(tolerances), "reference": reference, "calls": []}
+        RECORDS.append(self._rec)
+
+    def update(self, t_s, near, far):
+        self._rec["calls"].append(("u", float(t_s), np.array(near, float), np.array(far, float)))
+        super().update(t_s, near, far)
+
+    def set_tolerances(self, tolerances):
+        self._rec["calls"].append(("tol", dict(tolerances)))
+        super().set_tolerances(tolerances)
+
+    def finish(self, t_end_s):
+        self._rec["calls"].append(("finish", float(t_end_s)))
+        super().finish(t_end_s)
+
+
+def cases_for(seed, sites=("intersection-a",), random_sites=1):
+    config = MatrixConfig(cells=sub.CELLS, sites=sites, random_sites=random_sites)
+    return config, generate_matrix(config, seed)
+
+
+def record(seed, out):
+    mon.DriftTracker = Recording
+    config, cases = cases_for(seed)
+    per_case = {}
+    marks = [0]
+
+    def progress(stage, done, total):
+        print(stage, done, total, file=sys.stderr, flush=True)
+        if stage == "replay":
+            per_case[cases[done - 1].name] = RECORDS[marks[0]:]
+            marks[0] = len(RECORDS)
+    t0 = time.time()
+    runs = run_matrix(cases, None, ["fused"], Path(out), progress)
+    score = score_matrix(runs, config)
+    print(format_matrix(score))
+    with open(Path(out) / "tracker_inputs.pkl", "wb") as f:
+        pickle.dump(per_case, f)
+    print(f"{(time.time() - t0) / 60:.1f} min")
+
+
+def replay(rec, overrides):
+    cfg = dataclasses.replace(rec["config"], **overrides)
+    tr = DriftTracker(cfg, rec["tolerances"], rec["reference"])
+    for c in rec["calls"]:
+        if c[0] == "u":
+            tr.update(c[1], c[2], c[3])
+        elif c[0] == "tol":
+            tr.set_tolerances(c[1])
+        else:
+            tr.finish(c[1])
+    if not tr._finished:
+        tr.finish(rec["calls"][-1][1])
+    return tr
+
+
+def score(seed, out, overrides, verbose=True):
+    config, cases = cases_for(seed)
+    with open(Path(out) / "tracker_inputs.pkl", "rb") as f:
+        per_case = pickle.load(f)
+    runs = []
+    for case in cases:
+        rows = []
+        tol = {}
+        for rec in per_case[case.name]:
+            tr = replay(rec, overrides)
+            tol = dict(tr.tolerances)
+            for ep in tr.episodes:
+                rows.append({"camera": "c", "kind": ep.kind, "axis": ep.axis, "region": ep.region,
+                             "start_s": ep.start_s, "end_s": ep.end_s, "peak": ep.peak, "level": ep.level,
+                             "confidence": ep.confidence, "confirmed_s": ep.confirmed_s, "unit": AXIS_UNITS[ep.axis]})
+        frame = pd.DataFrame.from_records(rows, columns=["camera", "kind", "axis", "region", "start_s", "end_s", "peak",
+                                                         "level", "confidence", "confirmed_s", "unit"])
+        runs.append(MatrixRun(case, "fused", frame, 0.0, tol))
+    sc = score_matrix(runs, config)
+    if verbose:
+        print(format_matrix(sc))
+    return sc
+
+
+def parse(kv):
+    out = {}
+    for s in kv:
+        k, v = s.split("=")
+        d = getattr(TrackerConfig(), k)
+        out[k] = (v in ("1", "True", "true")) if isinstance(d, bool) else (type(d)(v) if d is not None else float(v))
+    return out
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 4 or sys.argv[1] not in ("record", "score"):
+        print(__doc__)
+        sys.exit(2)
+    if sys.argv[1] == "record":
+        record(int(sys.argv[2]), sys.argv[3])
+    else:
+        score(int(sys.argv[2]), sys.argv[3], parse(sys.argv[4:]))
