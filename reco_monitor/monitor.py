@@ -22,7 +22,7 @@ import itertools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable
 
 import numpy as np
 import pandas as pd
@@ -146,18 +146,7 @@ class MonitorResult:
         return self.current(camera).corrected_extrinsic(absolute)
 
     def episodes_frame(self) -> pd.DataFrame:
-        rows = []
-        for camera, segs in self.segments.items():
-            for seg in segs:
-                for ep in seg.tracker.episodes:
-                    rows.append({"camera": camera, "kind": ep.kind, "axis": ep.axis, "region": ep.region,
-                                 "start_s": ep.start_s, "end_s": ep.end_s, "peak": ep.peak, "level": ep.level,
-                                 "confidence": ep.confidence, "confirmed_s": ep.confirmed_s,
-                                 "unit": AXIS_UNITS[ep.axis]})
-        columns = ["camera", "kind", "axis", "region", "start_s", "end_s", "peak", "level", "confidence",
-                   "confirmed_s", "unit"]
-        frame = pd.DataFrame.from_records(rows, columns=columns)
-        return frame.sort_values(["camera", "start_s", "axis"], kind="stable").reset_index(drop=True)
+        return episodes_table((camera, seg.tracker) for camera, segs in self.segments.items() for seg in segs)
 
     def tracks_parts(self):
         """The tracks table in parts, in its order (camera by camera, segment by segment): the rows a segment's
@@ -195,6 +184,20 @@ class MonitorResult:
                         item["corrected_extrinsic"] = corrected.tolist()
                     out.append(item)
         return sorted(out, key=lambda a: (a["t_s"], a["camera"]))
+
+
+def episodes_table(trackers: Iterable[tuple[str, DriftTracker]]) -> pd.DataFrame:
+    """The rows of episodes.csv: every episode of each (camera, tracker), by camera, start and axis."""
+    rows = []
+    for camera, tracker in trackers:
+        for ep in tracker.episodes:
+            rows.append({"camera": camera, "kind": ep.kind, "axis": ep.axis, "region": ep.region,
+                         "start_s": ep.start_s, "end_s": ep.end_s, "peak": ep.peak, "level": ep.level,
+                         "confidence": ep.confidence, "confirmed_s": ep.confirmed_s, "unit": AXIS_UNITS[ep.axis]})
+    columns = ["camera", "kind", "axis", "region", "start_s", "end_s", "peak", "level", "confidence",
+               "confirmed_s", "unit"]
+    frame = pd.DataFrame.from_records(rows, columns=columns)
+    return frame.sort_values(["camera", "start_s", "axis"], kind="stable").reset_index(drop=True)
 
 
 def _calibration_alert(camera: str, check: CalibrationCheck, t_s: float, corrected: np.ndarray) -> dict:

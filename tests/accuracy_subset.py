@@ -20,9 +20,14 @@ CELLS = tuple([("step", axis, 3.0) for axis in ("roll", "pitch", "yaw", "tx", "t
               + [("step", axis, 1.0) for axis in ("pitch", "yaw", "tz")])
 
 
-def main(seed: int, out: Path, sites: tuple[str, ...], random_sites: int) -> None:
+def subset(seed: int, sites: tuple[str, ...] = ("intersection-a",), random_sites: int = 1):
+    """(MatrixConfig, cases) of the subset for ``seed``."""
     config = MatrixConfig(cells=CELLS, sites=sites, random_sites=random_sites)
-    cases = generate_matrix(config, seed)
+    return config, generate_matrix(config, seed)
+
+
+def main(seed: int, out: Path, sites: tuple[str, ...], random_sites: int) -> None:
+    config, cases = subset(seed, sites, random_sites)
     start = time.perf_counter()
     runs = run_matrix(cases, None, ["fused"], out,
                       lambda stage, done, total: print(f"{stage} {done}/{total}", file=sys.stderr, flush=True))

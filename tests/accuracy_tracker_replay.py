@@ -18,14 +18,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import accuracy_subset as sub  # noqa: E402
 import reco_monitor.monitor as mon  # noqa: E402
-from reco.geometry import AXIS_UNITS  # noqa: E402
-from reco_monitor.accuracy import (MatrixConfig, MatrixRun, format_matrix, generate_matrix, run_matrix,  # noqa: E402
-                                   score_matrix)
+from reco_monitor.accuracy import MatrixRun, format_matrix, run_matrix, score_matrix  # noqa: E402
+from reco_monitor.monitor import episodes_table  # noqa: E402
 from reco_monitor.tracking import TrackerConfig, DriftTracker  # noqa: E402
 
 RECORDS = []  # every tracker's inputs, in the order the trackers were made
@@ -50,14 +48,9 @@ class Recording(DriftTracker):
         super().finish(t_end_s)
 
 
-def cases_for(seed, sites=("intersection-a",), random_sites=1):
-    config = MatrixConfig(cells=sub.CELLS, sites=sites, random_sites=random_sites)
-    return config, generate_matrix(config, seed)
-
-
 def record(seed, out):
     mon.DriftTracker = Recording
-    config, cases = cases_for(seed)
+    config, cases = sub.subset(seed)
     per_case = {}
     marks = [0]
 
@@ -78,36 +71,28 @@ def record(seed, out):
 def replay(rec, overrides):
     cfg = dataclasses.replace(rec["config"], **overrides)
     tr = DriftTracker(cfg, rec["tolerances"], rec["reference"])
+    t_last = 0.0
     for c in rec["calls"]:
         if c[0] == "u":
+            t_last = c[1]
             tr.update(c[1], c[2], c[3])
         elif c[0] == "tol":
             tr.set_tolerances(c[1])
         else:
             tr.finish(c[1])
-    if not tr._finished:
-        tr.finish(rec["calls"][-1][1])
+    tr.finish(t_last)  # a no-op after the recorded finish
     return tr
 
 
 def score(seed, out, overrides, verbose=True):
-    config, cases = cases_for(seed)
+    config, cases = sub.subset(seed)
     with open(Path(out) / "tracker_inputs.pkl", "rb") as f:
         per_case = pickle.load(f)
     runs = []
     for case in cases:
-        rows = []
-        tol = {}
-        for rec in per_case[case.name]:
-            tr = replay(rec, overrides)
-            tol = dict(tr.tolerances)
-            for ep in tr.episodes:
-                rows.append({"camera": "c", "kind": ep.kind, "axis": ep.axis, "region": ep.region,
-                             "start_s": ep.start_s, "end_s": ep.end_s, "peak": ep.peak, "level": ep.level,
-                             "confidence": ep.confidence, "confirmed_s": ep.confirmed_s, "unit": AXIS_UNITS[ep.axis]})
-        frame = pd.DataFrame.from_records(rows, columns=["camera", "kind", "axis", "region", "start_s", "end_s", "peak",
-                                                         "level", "confidence", "confirmed_s", "unit"])
-        runs.append(MatrixRun(case, "fused", frame, 0.0, tol))
+        trackers = [replay(rec, overrides) for rec in per_case[case.name]]
+        tol = dict(trackers[-1].tolerances) if trackers else {}
+        runs.append(MatrixRun(case, "fused", episodes_table(("c", tr) for tr in trackers), 0.0, tol))
     sc = score_matrix(runs, config)
     if verbose:
         print(format_matrix(sc))

@@ -246,7 +246,7 @@ def test_jitter_bursts_are_transient(tolerances, seed):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_a_step_too_small_to_confirm_is_not_reported_as_jitter(tolerances, seed):
     # a yaw step just under the tolerance, seen by a precise estimator: the trailing level lags it for a second
-    # or two, which looks like a burst, but the camera never came back, so it is not a transient; nor a ramp
+    # or two, which looks like a burst, but the camera never came back, so it is not a transient
     t, near, far = precise_series(60.0, seed)
     add(near, far, YAW, np.where(t >= 30.0, 0.9 * tolerances["yaw"], 0.0))
     tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
@@ -255,8 +255,12 @@ def test_a_step_too_small_to_confirm_is_not_reported_as_jitter(tolerances, seed)
     unreviewed = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0, review_bursts=False),
                                   tolerances)
     assert [e.axis for e in only(unreviewed.episodes, "transient")] == ["yaw"]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_ramp_is_a_drift_not_jitter(tolerances, seed):
     t, near, far = precise_series(60.0, seed)
-    add(near, far, YAW, np.clip((t - 30.0) / 3.0, 0.0, 1.0) * 2.0)  # a 3 s ramp to 2 deg: a drift, not jitter
+    add(near, far, YAW, np.clip((t - 30.0) / 3.0, 0.0, 1.0) * 2.0)  # a 3 s ramp to 2 deg
     tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
     assert [(e.kind, e.axis) for e in tracker.episodes] == [("persistent", "yaw")]
 
