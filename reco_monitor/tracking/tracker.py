@@ -533,9 +533,13 @@ class DriftTracker:
     # ------------------------------------------------------------------ detectors
 
     def _detect_transients(self, t: float, tr: np.ndarray, amp: np.ndarray) -> None:
-        thr = np.maximum(self._tol[:_DETECT], self.config.transient_noise_k * self._sigma[:_DETECT])
+        thr = self._transient_thresholds()[:_DETECT]
         for burst in self._transient.update(t, tr, amp, thr):
             self._record_transient(burst)
+
+    def _transient_thresholds(self) -> np.ndarray:
+        """(18,) the transient threshold per channel: the tolerance, or ``transient_noise_k`` noise sigmas."""
+        return np.maximum(self._tol, self.config.transient_noise_k * self._sigma)
 
     def _record_transient(self, burst: Burst) -> None:
         """A finished burst -> a transient episode, recorded unless the persistent detector holds or drops it."""
@@ -597,7 +601,7 @@ class DriftTracker:
             return
         if not self._ref_fixed and self._ref_rows:
             self._fix_reference()
-        thr = np.maximum(self._tol[:_DETECT], self.config.transient_noise_k * self._sigma[:_DETECT])
+        thr = self._transient_thresholds()[:_DETECT]
         for burst in self._transient.finish(t_end_s, thr):
             self._record_transient(burst)
         self._raw_episodes.extend(self._persistent.finish(self._settled))
@@ -735,7 +739,7 @@ class DriftTracker:
         sigma_level = MEDIAN_EFFICIENCY * self._sigma / np.sqrt(np.maximum(self._n_level, 1))
         sd = np.sqrt(sigma_level**2 + self._ref_sigma**2)
         persistent = self._persistent.thresholds(self._tol, sd)
-        transient = np.maximum(self._tol, self.config.transient_noise_k * self._sigma)
+        transient = self._transient_thresholds()
         return {"persistent": persistent.reshape(3, _NA), "transient": transient.reshape(3, _NA)}
 
     def reference_level(self) -> dict:
