@@ -155,10 +155,12 @@ def save_partial(out_dir: Path, rows: list, start: int = 0) -> int:
             "det_scores": None if det is None else np.asarray(det["scores"], np.float64).tolist(),
             "det_classes": None if det is None else [str(c) for c in det["classes"]],
             "det_dtype": None if det is None else str(np.asarray(det["boxes_3d"]).dtype),
+            "estimator_status": r.estimator_status, "model_near": opt(r.model_near), "model_far": opt(r.model_far),
         })
     frame = pd.DataFrame.from_records(records, columns=["camera", "frame", "t_s", "status", "near", "far",
                                                         "boundaries_m", "truth", "det_boxes", "det_scores",
-                                                        "det_classes", "det_dtype"])
+                                                        "det_classes", "det_dtype", "estimator_status",
+                                                        "model_near", "model_far"])
     # A resumed run emits the same rows in the same order, so its parts replace the interrupted run's.
     atomic_write(Path(out_dir) / PARTIAL_DIR / f"part-{start:09d}.parquet", lambda p: frame.to_parquet(p, index=False))
     return start + len(new_rows)
@@ -192,8 +194,10 @@ def load_partial(out_dir: Path) -> dict:
             det = {"boxes_3d": np.asarray(rec["det_boxes"], np.float64).astype(dtype).reshape(-1, 7),
                    "scores": np.asarray(rec["det_scores"], np.float64).astype(dtype),
                    "classes": np.array(list(rec["det_classes"]), dtype=object)}
+        # parts of earlier versions lack the image estimators' columns (a resumed run then recomputes them)
         result = FrameResult(rec["camera"], int(rec["frame"]), float(rec["t_s"]), rec["status"], arr(rec["near"]),
-                             arr(rec["far"]), arr(rec["boundaries_m"]), det, arr(rec["truth"]))
+                             arr(rec["far"]), arr(rec["boundaries_m"]), det, arr(rec["truth"]),
+                             rec.get("estimator_status"), arr(rec.get("model_near")), arr(rec.get("model_far")))
         out[(result.camera, result.frame)] = result
     return out
 

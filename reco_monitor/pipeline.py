@@ -119,6 +119,8 @@ class Prepared:
     image: np.ndarray | None  # (H, W, 3) uint8 at the network size, None when skipped
     K: np.ndarray | None
     status: str
+    #: decoded for the estimator, but the network's outputs come from an interrupted run (not inferred again)
+    reused: bool = False
 
 
 def reduction_for(frame: LogFrame, target: tuple[int, int], slack: float = PipelineConfig.reduced_decode_slack) -> int:
@@ -134,8 +136,10 @@ def reduction_for(frame: LogFrame, target: tuple[int, int], slack: float = Pipel
     return 1
 
 
-def _prepare(frame: LogFrame, target: tuple[int, int], skip: frozenset, slack: float) -> Prepared:
-    if (frame.camera, frame.index) in skip:  # a resumed run already has this frame's result
+def _prepare(frame: LogFrame, target: tuple[int, int], skip: frozenset, slack: float,
+             reuse: frozenset = frozenset()) -> Prepared:
+    key = (frame.camera, frame.index)
+    if key in skip:  # a resumed run already has this frame's result
         return Prepared(frame, None, None, PRECOMPUTED)
     if not frame.usable:
         return Prepared(frame, None, None, frame.status)
@@ -147,7 +151,7 @@ def _prepare(frame: LogFrame, target: tuple[int, int], skip: frozenset, slack: f
     except LogError:
         return Prepared(frame, None, None, "undecodable_image")
     resized = resize_sample(sample, target)
-    return Prepared(frame, resized.image, resized.K, "ok")
+    return Prepared(frame, resized.image, resized.K, "ok", reused=key in reuse)
 
 
 def _yield_to_model(nice: int) -> None:
@@ -213,7 +217,8 @@ def in_background(items: Iterator, maxsize: int, name: str, nice: int = 0) -> It
 
 def _decoded_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_size: int,
                      skip: frozenset, slack: float, sample_hz: float | None = None,
-                     sampled_batch_messages: int = PipelineConfig.sampled_batch_messages) -> Iterator[list[Prepared]]:
+                     sampled_batch_messages: int = PipelineConfig.sampled_batch_messages,
+                     reuse: frozenset = frozenset()) -> Iterator[list[Prepared]]:
     """Batches of ``batch_size`` frames; with ``sample_hz``, of ``batch_size`` frames kept by the sampler and
     the frames left out between them (at most ``sampled_batch_messages`` in all)."""
     batch: list[Prepared] = []
@@ -230,7 +235,7 @@ def _decoded_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_
             batch.append(_sampled_out(frame, target, slack))
         else:
             last_t[frame.camera] = frame.t_s
-            batch.append(_prepare(frame, target, skip, slack))
+            batch.append(_prepare(frame, target, skip, slack, reuse))
             kept += 1
         if kept >= batch_size or len(batch) >= sampled_batch_messages:
             yield batch
@@ -241,14 +246,16 @@ def _decoded_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_
 
 def frame_batches(frames: Iterator[LogFrame], target: tuple[int, int], batch_size: int, prefetch: int,
                   skip: frozenset = frozenset(), config: PipelineConfig | None = None,
-                  sample_hz: float | None = None) -> Iterator[list[Prepared]]:
+                  sample_hz: float | None = None, reuse: frozenset = frozenset()) -> Iterator[list[Prepared]]:
     """Batches of decoded frames at the network size ``target`` (width, height), decoded in a background
     thread (OpenCV releases the GIL) at a low priority (so that it fills the model's idle gaps) into a queue
-    of ``prefetch`` batches. Frames ``(camera, index)`` in ``skip`` come back as :data:`PRECOMPUTED`; with
-    ``sample_hz``, the frames :class:`FrameSampler` leaves out as :data:`SAMPLED_OUT`, undecoded."""
+    of ``prefetch`` batches. Frames ``(camera, index)`` in ``skip`` come back as :data:`PRECOMPUTED`,
+    undecoded; those in ``reuse`` are decoded but marked ``reused`` (:func:`inferred_batches` leaves them
+    out: a resumed run with an image estimator has their network outputs); with ``sample_hz``, the frames
+    :class:`FrameSampler` leaves out as :data:`SAMPLED_OUT`, undecoded."""
     config = config or PipelineConfig()
     return in_background(_decoded_batches(frames, target, batch_size, skip, config.reduced_decode_slack, sample_hz,
-                                          config.sampled_batch_messages),
+                                          config.sampled_batch_messages, reuse),
                          prefetch, "reco-monitor-decode", nice=config.decode_thread_nice)
 
 
@@ -266,15 +273,15 @@ class Inferred:
 
 
 def inferred_batches(batches: Iterator[list[Prepared]], model: RECO, variant: str) -> Iterator[Inferred]:
-    """The network over each batch's usable frames, up to the tensor half of the detections' decoding (the
-    NumPy half, NMS, is left to the consumer, so that this stage is torch alone).
+    """The network over each batch's usable frames (not those ``reused``), up to the tensor half of the
+    detections' decoding (the NumPy half, NMS, is left to the consumer, so that this stage is torch alone).
 
     The batch moves to the model's device (its ``mean`` buffer's: a GPU with ``--device cuda``) and the
     network's outputs come back to the CPU here, so everything after this stage is CPU NumPy either way.
     """
     device = model.mean.device
     for batch in batches:
-        ready = [p for p in batch if p.status == "ok"]
+        ready = [p for p in batch if p.status == "ok" and not p.reused]
         if not ready:
             yield Inferred(batch, ready)
             continue

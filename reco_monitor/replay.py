@@ -21,8 +21,10 @@ unchanged, and RECO always runs (its detections are an output, and they mask mov
 
 The reference window is the tracker's (``replay_frames(reference_s=...)``, which ``monitor_log`` resolves once
 per run; without one, :func:`reco_monitor.tracking.reference_seconds` of the log's duration). A resumed run
-with a classical estimator recomputes every frame: its offsets are relative to the first frame, which a
-resumed run has not decoded.
+with an image estimator decodes every frame again and steps the estimator and the trackers through them (its
+offsets are relative to the reference frames, its tracks follow the frames), but takes the network's outputs
+of the frames the interrupted run saved instead of running it again: about two thirds of a default replay's
+work per frame is not repeated (README, "Fleet scale").
 """
 
 from __future__ import annotations
@@ -199,8 +201,9 @@ def replay_frames(
     """
     precomputed = precomputed or {}
     classical = options.estimator != "reco"
-    if classical:  # offsets relative to the first frame: a resumed run must see it again
-        precomputed = {}
+    reuse: dict[tuple[str, int], FrameResult] = {}
+    if classical:  # the estimator's state is built from every frame: a resumed run decodes them again
+        precomputed, reuse = _network_outputs_to_reuse(precomputed)
     states: dict[str, FusedEstimator] = {}
     pipe = options.pipeline
     if options.sample_hz is not None:  # the reader's priority in a sampled replay (PipelineConfig)
@@ -220,7 +223,7 @@ def replay_frames(
     start = time.perf_counter()
     skip = frozenset(precomputed)
     batches = frame_batches(reader.iter_frames(), target, options.batch_size, options.prefetch_batches, skip, pipe,
-                            options.sample_hz)
+                            options.sample_hz, frozenset(reuse))
     # Three stages overlap: decoding (its own thread), the network (its own thread: torch releases the GIL,
     # so it runs beside the per-frame work) and, here, NMS, the estimator, the trackers and Rerun
     # (``on_frame``). One batch waits between the last two.
@@ -242,6 +245,11 @@ def replay_frames(
                 for j, p in enumerate(ready):
                     # copies: views would keep each batch's whole offset and boundary arrays alive with the rows
                     outputs[id(p)] = (item.offsets[j].copy(), item.boundaries[j].copy(), detections[j])
+            for p in batch:
+                if p.reused:  # the network's outputs of an interrupted run, which saved them
+                    earlier = reuse[(p.frame.camera, p.frame.index)]
+                    outputs[id(p)] = (np.stack([earlier.model_near, earlier.model_far]), earlier.boundaries_m,
+                                      earlier.detections)
             for p in batch:
                 f = p.frame
                 cam = cameras.setdefault(f.camera, CameraRun(f.camera, appearance_window_s=appearance_window_s))
@@ -293,6 +301,19 @@ def replay_frames(
                   reader.has_ground_truth, time.perf_counter() - start,
                   model_frames / model_seconds if model_seconds else float("nan"), options.estimator,
                   estimator_seconds, options.sample_hz, reader.start_ns, reader.end_ns)
+
+
+def _network_outputs_to_reuse(precomputed: dict) -> tuple[dict, dict]:
+    """An interrupted run's results split for a resumed run with an image estimator: (frames to take as they
+    are, frames whose network outputs are reused). The estimator's state is built from every frame it saw, so
+    the frames it saw ("ok") are decoded and stepped through it again, with RECO's saved offsets and
+    detections instead of the network; frames skipped for a reason of their own are taken as they are. Partial
+    results of a version that did not save RECO's own offsets are recomputed whole."""
+    skipped = {key: r for key, r in precomputed.items() if r.status != "ok"}
+    seen = {key: r for key, r in precomputed.items() if r.status == "ok"}
+    if any(r.model_near is None or r.model_far is None for r in seen.values()):
+        return {}, {}
+    return skipped, seen
 
 
 def _stored_reference(baseline, frame: LogFrame) -> dict:

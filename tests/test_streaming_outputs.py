@@ -102,10 +102,11 @@ def test_a_string_column_without_values_reads_back_as_the_whole_table(tmp_path):
                                                           "whole-some.parquet"]
 
 
+@pytest.mark.parametrize("estimator", ["reco", "fused"])
 def test_an_interrupted_run_leaves_no_result_file_and_resumes_to_the_same_files(two_camera_log, model, tmp_path,
-                                                                                small_blocks):
+                                                                                small_blocks, monkeypatch, estimator):
     reference = tmp_path / "reference"
-    replay_to_dir(two_camera_log, reference, model, options("reco"))
+    replay_to_dir(two_camera_log, reference, model, options(estimator))
     out = tmp_path / "out"
 
     def interrupt(done, total):
@@ -113,10 +114,21 @@ def test_an_interrupted_run_leaves_no_result_file_and_resumes_to_the_same_files(
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        replay_to_dir(two_camera_log, out, model, options("reco"), on_progress=interrupt)
+        replay_to_dir(two_camera_log, out, model, options(estimator), on_progress=interrupt)
     names = {p.name for p in out.iterdir()}
     assert "INCOMPLETE.json" in names and not names & {"estimates.parquet", "detections.parquet", "tracks.parquet"}
     assert not list(out.rglob("*.tmp"))
-    replay_to_dir(two_camera_log, out, model, options("reco"), resume=True)
+    inferred = []
+    forward = model.forward
+
+    def counted(images, *args, **kwargs):
+        inferred.append(len(images))
+        return forward(images, *args, **kwargs)
+
+    monkeypatch.setattr(model, "forward", counted)
+    replay_to_dir(two_camera_log, out, model, options(estimator), resume=True)
+    # the network runs on the frames the interrupted run had not reached, with the fused estimator too (which
+    # sees every frame again, with the saved network outputs)
+    assert sum(inferred) == 120 - 60
     for name in ("estimates.parquet", "detections.parquet", "tracks.parquet"):
         assert_frame_equal(pd.read_parquet(out / name), pd.read_parquet(reference / name), check_exact=True)
