@@ -231,7 +231,8 @@ def test_partial_results_are_saved_as_parts_of_the_new_rows_only_and_load_back_w
         det = {"boxes_3d": np.full((2, 7), float(i), np.float32), "scores": np.array([0.9, 0.5], np.float32),
                "classes": np.array(["Car", "Cyclist"], dtype=object)}
         return FrameResult("cam0", i, 0.1 * i, "ok", np.full(6, i * 0.01), np.full(6, -i * 0.01), np.array([60.0]),
-                           det)
+                           det, estimator_status="ok" if i % 2 else "tracking_lost",
+                           model_near=np.full(6, i * 0.02), model_far=np.full(6, -i * 0.02))
 
     rows = [row(i) for i in range(7)]
     assert save_partial(tmp_path, rows[:4]) == 4
@@ -245,6 +246,9 @@ def test_partial_results_are_saved_as_parts_of_the_new_rows_only_and_load_back_w
     np.testing.assert_array_equal(loaded[("cam0", 5)].near, rows[5].near)
     assert loaded[("cam0", 5)].detections["boxes_3d"].dtype == np.float32
     assert list(loaded[("cam0", 5)].detections["classes"]) == ["Car", "Cyclist"]
+    # what a resumed run with an image estimator feeds it instead of the network
+    np.testing.assert_array_equal(loaded[("cam0", 5)].model_far, rows[5].model_far)
+    assert [loaded[("cam0", i)].estimator_status for i in (4, 5)] == ["tracking_lost", "ok"]
     # a resumed run saves the same rows again from the start: the parts are replaced, nothing is doubled
     assert save_partial(tmp_path, rows[:5]) == 5
     assert sorted(load_partial(tmp_path)) == [("cam0", i) for i in range(7)]
