@@ -79,6 +79,10 @@ class MatrixConfig:
         random_sites: how many random sites to add; each is a bundled site's layout with a random pole height
             in ``height_range_m``, depression in ``depression_range_deg``, and buildings / traffic cycling
             through (with, light), (without, heavy), (without, light), (with, heavy) so both appear.
+        random_sloped_every: every this-many-th random site (the 2nd, 4th, ... with 2) stands on a ground profile
+            drawn by :func:`reco.data.ground.random_ground_profile` (a grade break at 30-90 m, grades of
+            +-2-8 %, cross slope, camber) instead of the plane; 0: all flat. The profiles come from their own
+            random stream, so the flat sites, onsets and signs of a seed are those drawn without them.
         light_traffic, heavy_traffic: vehicles per lane (``Site.traffic_per_lane``) of light and heavy traffic.
         seeds: fresh repetitions of every cell (a new traffic / noise seed, sign, onset each).
         calm: calm logs per site and repetition; combined: the :data:`COMBINED` cases per site and repetition.
@@ -102,6 +106,7 @@ class MatrixConfig:
     cells: tuple[tuple[str, str, float], ...] | None = None
     sites: tuple[str, ...] = ("intersection-a", "intersection-b", "highway-c", "junction-d", "boulevard-e")
     random_sites: int = 2
+    random_sloped_every: int = 2
     height_range_m: tuple[float, float] = (4.0, 12.0)
     depression_range_deg: tuple[float, float] = (6.0, 20.0)
     light_traffic: float = 3.0
@@ -218,7 +223,7 @@ def tolerances_for_site(site, config: MatrixConfig) -> dict[str, float]:
                                     min_height_m=height_floor_m(config.tolerance_estimator))
 
 
-def _sites(config: MatrixConfig, rng: np.random.Generator) -> list[tuple[str, str, dict]]:
+def _sites(config: MatrixConfig, rng: np.random.Generator, seed: int) -> list[tuple[str, str, dict]]:
     """(label, bundled base name, overrides) per site of the matrix."""
     from reco.data.synthetic import SITES, bundled_site
 
@@ -237,11 +242,32 @@ def _sites(config: MatrixConfig, rng: np.random.Generator) -> list[tuple[str, st
             "buildings": buildings,
             "traffic_per_lane": traffic,
         }
-        out.append((f"random-{i}", str(bases[int(rng.integers(len(bases)))]), overrides))
+        base = str(bases[int(rng.integers(len(bases)))])
+        if config.random_sloped_every and (i + 1) % config.random_sloped_every == 0:
+            overrides["ground"] = _drawn_ground(base, overrides, seed, i)
+        out.append((f"random-{i}", base, overrides))
     return out
 
 
+def _drawn_ground(base: str, overrides: dict, seed: int, index: int) -> dict:
+    """A random ground profile (as a scenario's ``ground`` table) for random site ``index`` of matrix ``seed``."""
+    import dataclasses
+
+    from reco.data.ground import random_ground_profile
+    from reco.data.synthetic import site_with_overrides
+
+    site = site_with_overrides(base, overrides)
+    profile = random_ground_profile(np.random.default_rng([int(seed), 21, int(index)]), site.height_m,
+                                    site.road_offset_m, site.road_half_width_m)
+    return {k: [round(float(x), 3) for x in v] if isinstance(v, tuple) else round(float(v), 3)
+            for k, v in dataclasses.asdict(profile).items()}
+
+
 def _toml_value(v) -> str:
+    if isinstance(v, dict):  # an inline table (a ground profile)
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
@@ -281,7 +307,7 @@ def generate_matrix(config: MatrixConfig | None = None, seed: int = 0) -> list[M
     noise = ("\n[noise]\naxes = [" + ", ".join(f'"{a}"' for a in config.noise_axes) + "]\nsigma = ["
              + ", ".join(f"{s:g}" for s in config.noise_sigma) + "]\n")
     width, height = config.image_size
-    for label, base, overrides in _sites(config, rng):
+    for label, base, overrides in _sites(config, rng, seed):
         site = site_with_overrides(base, overrides)
         tol = tolerances_for_site(site, config)
         info = {"base": base, "height_m": site.height_m, "depression_deg": site.depression_deg,

@@ -1087,6 +1087,9 @@ def report(folder: str, out_path: str) -> None:
               help="RECO checkpoint (default: the bundled model, reco/checkpoints/default.pt).")
 @click.option("--random-sites", type=click.IntRange(0), default=None,
               help=f"Random sites beside the bundled ones (default {MatrixConfig.random_sites}; ignored with --quick).")
+@click.option("--random-sloped-every", type=click.IntRange(0), default=MatrixConfig.random_sloped_every,
+              show_default=True, help="Every N-th random site stands on a randomly drawn sloped ground profile "
+              "(grade break at 30-90 m, +-2-8 %); 0: all random sites flat.")
 @click.option("--sites", default=None, help="Comma-separated bundled sites, flat or -sloped (intersection-a-sloped, ...; default: the five flat ones; ignored with --quick).")
 @click.option("--repeats", type=click.IntRange(1), default=None,
               help=f"Fresh draws (traffic, noise, sign, onset) of every cell (default {MatrixConfig.seeds}).")
@@ -1094,7 +1097,8 @@ def report(folder: str, out_path: str) -> None:
               help=f"Frame rate of the simulated logs (default {MatrixConfig.fps:g}).")
 @click.option("--threads", type=click.IntRange(1), default=None, help="Torch threads (default: the checkpoint's).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
-def accuracy(seed, quick, estimators, out, checkpoint, random_sites, sites, repeats, fps, threads, quiet) -> None:
+def accuracy(seed, quick, estimators, out, checkpoint, random_sites, random_sloped_every, sites, repeats, fps, threads,
+             quiet) -> None:
     """Generate the accuracy matrix from a seed, replay and score it, print the confusion matrices.
 
     Every axis x kind (step, ramp, jitter burst) x magnitude (1x and 3x the axis's tolerance at the site) x
@@ -1121,6 +1125,8 @@ def accuracy(seed, quick, estimators, out, checkpoint, random_sites, sites, repe
     config = quick_config() if quick else MatrixConfig()
     if not quick and random_sites is not None:
         config = dataclasses.replace(config, random_sites=random_sites)
+    if not quick:
+        config = dataclasses.replace(config, random_sloped_every=random_sloped_every)
     if not quick and sites:
         config = dataclasses.replace(config, sites=tuple(s.strip() for s in sites.split(",") if s.strip()))
     if fps is not None:

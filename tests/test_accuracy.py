@@ -58,6 +58,29 @@ def test_random_sites_span_the_issues_ranges_with_and_without_buildings_and_both
     assert {c.site_info["traffic_per_lane"] for c in cases} == {config.light_traffic, config.heavy_traffic}
 
 
+def test_every_second_random_site_stands_on_sloped_ground_and_the_flat_cases_stay_as_they_were(tmp_path):
+    import dataclasses
+    import re
+
+    from reco_monitor.scenario import parse_scenario
+    from reco_monitor.simulate import simulate
+
+    config = MatrixConfig(sites=(), random_sites=4, cells=(("step", "yaw", 3.0),), calm=0, combined=())
+    cases = generate_matrix(config, seed=11)
+    breaks = {c.site: c.site_info["grade_break_m"] for c in cases}
+    assert breaks["random-0"] is None and breaks["random-2"] is None
+    assert 30.0 <= breaks["random-1"] <= 90.0 and 30.0 <= breaks["random-3"] <= 90.0
+    all_flat = generate_matrix(dataclasses.replace(config, random_sloped_every=0), seed=11)
+    flat = [c.scenario.text for c in cases if breaks[c.site] is None]
+    assert flat == [c.scenario.text for c in all_flat if c.site in ("random-0", "random-2")]
+    # the scenario file carries the profile, and the simulator renders it
+    sloped = next(c for c in cases if c.site == "random-1")
+    assert "ground = { breaks_m = [" in sloped.scenario.text
+    text = re.sub(r"duration_s = .*", "duration_s = 0.2", re.sub(r"start_s = .*", "start_s = 0.1", sloped.scenario.text))
+    simulate(parse_scenario(text, "sloped.toml"), tmp_path / "sloped.mcap")
+    assert (tmp_path / "sloped.mcap").stat().st_size > 0
+
+
 def test_the_matrix_is_the_same_for_a_seed_and_new_for_another():
     texts = [c.scenario.text for c in generate_matrix(ONE_SITE, seed=5)]
     assert texts == [c.scenario.text for c in generate_matrix(ONE_SITE, seed=5)]
