@@ -40,6 +40,7 @@ the tracker's threshold, so they show where detection starts; the goals are chec
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -367,11 +368,13 @@ def run_matrix(
     threads: int | None = None,
     batch_size: int = 8,
     tracker: TrackerConfig | None = None,
+    homography=None,
 ) -> list[MatrixRun]:
     """Simulate every case (cached in ``work_dir/logs`` by the scenario text's hash; None: a temporary folder)
     and replay it with each estimator (:func:`reco_monitor.monitor.monitor_log`, the replay defaults, no
-    Rerun); ``on_progress(stage, done, total)`` after each simulation ("simulate") and each replay ("replay"),
-    counting cases (simulate) and runs (replay)."""
+    Rerun; ``tracker`` and ``homography``, a :class:`~reco_monitor.estimators.HomographyConfig`, replace the
+    defaults); ``on_progress(stage, done, total)`` after each simulation ("simulate") and each replay
+    ("replay"), counting cases (simulate) and runs (replay)."""
     import tempfile
 
     from reco_monitor.logs import open_log
@@ -400,8 +403,10 @@ def run_matrix(
         total = len(cases) * len(estimators)
         for case in cases:
             for est in estimators:
-                options = MonitorOptions(ReplayOptions(batch_size=batch_size, threads=threads, estimator=est),
-                                         tracker or TrackerConfig(), maps_every=0)
+                replay = ReplayOptions(batch_size=batch_size, threads=threads, estimator=est)
+                if homography is not None:
+                    replay = dataclasses.replace(replay, homography=homography)
+                options = MonitorOptions(replay, tracker or TrackerConfig(), maps_every=0)
                 t0 = time.perf_counter()
                 result = monitor_log(open_log(logs[case.name]), model, options)
                 segment = result.current(result.cameras[0]) if result.cameras else None
