@@ -320,3 +320,34 @@ def test_tracks_seeded_by_the_explanation_follow_a_move_a_stale_homography_loses
     stale, seeded, both = found(), found(seeds=truth), found(seeds=truth, both=True)
     assert seeded >= 5 * stale
     assert both >= 0.8 * seeded
+
+
+def _held_explanation_slid_to_yaw(reacquire_ground: bool) -> tuple[list[np.ndarray], HomographyEstimator]:
+    """Frames of a 0.9 m sideways step at intersection-a (480x272) after a held explanation that slid to a
+    rotation (yaw -0.45 deg with ty -0.3 m: what the matrix's ty step was read as before, the near ground
+    lost and the building faces explained by a yaw): the estimates (display units) and the estimator."""
+    world = SyntheticWorld("intersection-a", image_size=(480, 272), seed=0)
+    ref = world.render(0.0)
+    est = HomographyEstimator(HomographyConfig(reacquire_ground=reacquire_ground))
+    est.set_reference(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
+    for i in range(1, 4):  # calm tracked frames: the near ground agrees with the held explanation
+        s = world.render(0.1 * i)
+        assert est.estimate(s.image, s.K, s.T_nominal, s.boxes_2d).ok
+    est._last_d = np.r_[0.0, 0.0, math.radians(-0.45), 0.0, -0.3, 0.0]
+    results = []
+    for i in range(4, 7):
+        s = world.render(0.1 * i, offset(ty=-0.9)[1])
+        results.append(est.estimate(s.image, s.K, s.T_nominal, s.boxes_2d).offset)
+    return results, est
+
+
+def test_near_ground_that_stops_agreeing_is_reacquired_and_a_sideways_step_is_not_held_as_yaw():
+    """LK cannot follow the near ground 20-45 px from where the wrong explanation seeds it, so the far structure
+    (which the yaw explains) keeps it; the re-acquisition finds where a sideways candidate puts the ground."""
+    reacquired, est = _held_explanation_slid_to_yaw(True)
+    assert est.reacquired_frames >= 1
+    for ty_yaw in reacquired:
+        assert abs(ty_yaw[4] + 0.9) < 0.12 and abs(ty_yaw[2]) < 0.16, ty_yaw
+    held, est_off = _held_explanation_slid_to_yaw(False)
+    assert est_off.reacquired_frames == 0
+    assert held[0][2] < -0.3 and held[0][4] > -0.5  # without it the rotation stays

@@ -37,6 +37,14 @@ sky above the horizon are masked - and for a new frame
    others and moving it by small pair-search steps only (the tracks agree with it, so the camera has not
    jumped). Calm frames then cost one refinement, not five, and their estimates do not hop between
    explanations the images barely tell apart.
+   After a sideways or height step the near ground moves 20-45 px from where the held explanation seeds its
+   tracks, and LK on road texture does not follow that, not even over a pyramid; the far structure, which a
+   rotation explains, keeps its tracks, so the fit would slide to a rotation and hold it. Where the near-ground
+   tracks agreeing with the held explanation fall below ``reacquire_drop`` of their recent count
+   (``reacquire_ground``), candidate offsets along the confused pairs (height with pitch, sideways with yaw,
+   forward with roll; the rotation keeping the far structure) are scored by how many near-ground corners LK
+   finds where each puts them, from the reference warped onto the frame by the candidate's ground plane; the
+   best one's near-ground tracks join the frame's and it is judged beside the other hypotheses.
 5. reports a 1-sigma per axis from the residual-scaled Gauss-Newton covariance, and NaN for an axis whose
    sigma is beyond what the data can tell (translation along the ground is weakly observable for a camera
    looking far down the road: a weak prior keeps the solve well posed and the axis is reported
@@ -161,6 +169,23 @@ class HomographyConfig:
     freed_support: float = 0.5  # a feature below the horizon explained only off the ground counts this much
     depth_weights: bool = True  # ... in the Gauss-Newton fits too, not only in the support that judges them
     switch_margin: float = 0.02  # ... another hypothesis explains this fraction more features
+    # --- the near ground re-acquired (a sideways or height step moves it 20-45 px from where the held
+    # explanation seeds its tracks; LK cannot follow that on road texture, even over a pyramid, while the far
+    # structure keeps its tracks and lets the fit slide to a rotation)
+    reacquire_ground: bool = True  # on a tracked frame whose near-ground tracks stop agreeing, search for them
+    reacquire_drop: float = 0.5  # ... when those agreeing with the held explanation fall below this share of
+    # their recent count (the largest on an ok frame, fading by reacquire_fade a frame) ...
+    reacquire_min_near: int = 20  # ... that count being at least this (a camera that sees little near ground
+    # has nothing to re-acquire)
+    reacquire_fade: float = 0.99  # per ok frame
+    reacquire_steps_m: tuple[float, ...] = (0.15, 0.3, 0.45, 0.6, 0.8, 1.0, 1.25)  # candidate translations along
+    # each confused pair (height with pitch, sideways with yaw, forward with roll), the rotation keeping the far
+    # structure where the held explanation has it; each candidate's reference warped onto the frame by its
+    # ground plane, and LK at full resolution from where it puts the near-ground corners
+    reacquire_probe_corners: int = 80  # near-ground corners (strongest first) scoring each candidate
+    reacquire_gain: float = 2.0  # the best candidate must bring this many times the held explanation's near-ground
+    # agreement on those corners, and at least half of reacquire_min_near; its tracks then join the frame's and
+    # the full search judges it beside the other hypotheses
     hold_on_tracks: bool = True  # on a tracked frame, refine the held explanation alone (with the prior below)
     # and keep it while it explains at least hold_keep_share of the share of tracks it explained when the full
     # search chose it; the seed, ground, line and pair searches run only when it does not
@@ -399,6 +424,10 @@ class HomographyEstimator:
         self._last_d: np.ndarray | None = None  # ... and the model's offset (rad, m) from the reference pose
         self._last_H: np.ndarray | None = None  # ... and its homography (seeds the tracking fallback)
         self._held_share: float | None = None  # share of the tracks the full search's choice explained
+        self._near_ref: float | None = None  # recent near-ground tracks agreeing with the explanation (reacquire)
+        #: frames whose near ground was searched for (``reacquire_ground``), and re-acquired by a candidate
+        self.reacquire_searches = 0
+        self.reacquired_frames = 0
         #: the last frame's hypotheses: (name, support, offset rad/m) each (diagnostics)
         self.last_hypotheses: list = []
         self._sky_cache: tuple | None = None  # (image size, scale, K, T) -> sky mask of that calibration
@@ -457,6 +486,7 @@ class HomographyEstimator:
         self._last_d = None
         self._last_H = None
         self._held_share = None
+        self._near_ref = None
 
     def update_reference(self, image: np.ndarray, K: np.ndarray, T_nominal: np.ndarray,
                          boxes_2d: np.ndarray | None = None) -> HomographyEstimate:
@@ -523,8 +553,13 @@ class HomographyEstimator:
         # tracks agreeing with it falls back to the descriptor path.
         tracks = None if previous_H is None else self._tracks_agreeing_with(ref, frame, *previous_H)
         close_to_seed = None
+        reacquired = reacquired_agree = None  # a candidate that re-acquired the near ground, its agreeing tracks
         if tracks is not None:
             *tracks, close_to_seed = tracks
+            found = self._reacquire_ground(ref, frame, *tracks)
+            if found is not None:
+                reacquired, tracks, (reacquired_agree, old_slot) = found
+                close_to_seed = np.append(close_to_seed, False)[old_slot] | reacquired_agree
         from_tracks = tracks is not None
         if not from_tracks and cfg.track_fallback:
             # a fast shake: the descriptors may match too little of a moved frame (too few features survive
@@ -564,6 +599,9 @@ class HomographyEstimator:
             # a re-seed: the new homography seeds the tracks, and so does the last explanation (a homography
             # brings one plane only; where the descriptors re-seed on noise the explanation still holds)
             tracks = self._track(ref, frame, H, self._explanation_pixels(ref), both=True) if cfg.refine_lk else None
+            found = None if tracks is None else self._reacquire_ground(ref, frame, *tracks)
+            if found is not None:
+                reacquired, tracks, (reacquired_agree, _) = found
         seed = self._rotation_seed(H, ref.K, K, ref.T)
         if seed is None or np.degrees(np.abs(seed)).max() > cfg.max_rotation_deg:
             return HomographyEstimate.failed("degenerate", n_matches), None
@@ -579,6 +617,8 @@ class HomographyEstimator:
             rays, inv_depth = ref.corner_rays[ref_idx], ref.corner_inv_depth[ref_idx]
             p_ref_used = ref.corners[ref_idx]
             use = close_to_seed if close_to_seed is not None else self._close_to_seed(ref, ref_idx, p_cur, H, None, thr)
+            if reacquired_agree is not None:
+                use = use | reacquired_agree
             if not from_tracks:
                 agreement = float(use.mean())
             if use.sum() < cfg.min_inliers:
@@ -594,14 +634,15 @@ class HomographyEstimator:
         self.last_hypotheses = []
         gain = cfg.free_depth_gain_px / frame.scale
         hold = None
-        if cfg.hold_on_tracks and from_tracks and kind == "lk" and self._last_d is not None:
+        if cfg.hold_on_tracks and from_tracks and kind == "lk" and self._last_d is not None and reacquired is None:
             hold = (self._last_d.copy(), np.array([math.radians(cfg.hold_prior_deg)] * 3 + [cfg.hold_prior_m] * 3))
         held_fit, keep = self._held_on_tracks(hold, rays, inv_depth, p_cur, use, K, ref.T, huber, inl_thr, gain)
         best = held_fit if keep else None
         if best is None:
             self.searched_frames += 1
+            extra = () if reacquired is None else (("reacquired", reacquired),)
             best, failure = self._search(seed, use, rays, inv_depth, p_cur, p_ref_used, K, ref.T, huber, inl_thr,
-                                         gain, thr, held_fit)
+                                         gain, thr, held_fit, extra)
             if best is not None:
                 self._held_share = best[3] / len(p_cur)
             if best is not held_fit:
@@ -647,7 +688,113 @@ class HomographyEstimator:
         self._last_H = H
         self._last_offset = offset
         self._last_d = d.copy()
+        if kind == "lk":
+            self._note_near_ground(ref, ref_idx, p_cur, d, thr)
         return HomographyEstimate(offset, sigma, "ok", n_in, n_matches), (kind, ref_idx[use])
+
+    def _near_ground_agreeing(self, ref: _Reference, idx: np.ndarray, p_cur: np.ndarray, d: np.ndarray,
+                              thr: float) -> np.ndarray:
+        """(N,) which tracks (reference corners ``idx`` at ``p_cur``) are near-ground corners (ground nearer than
+        ``near_ground_m``) within ``thr`` of where the offset ``d`` puts them."""
+        near = ref.corner_inv_depth[idx] >= 1.0 / self.config.near_ground_m
+        with np.errstate(invalid="ignore"):
+            return near & (np.linalg.norm(self._model_pixels(ref, d)[idx] - p_cur, axis=1) < thr)
+
+    def _note_near_ground(self, ref: _Reference, idx: np.ndarray, p_cur: np.ndarray, d: np.ndarray,
+                          thr: float) -> None:
+        """Keep the recent count of near-ground tracks agreeing with the explanation (``reacquire_ground``)."""
+        count = float(self._near_ground_agreeing(ref, idx, p_cur, d, thr).sum())
+        fading = 0.0 if self._near_ref is None else self.config.reacquire_fade * self._near_ref
+        self._near_ref = max(fading, count)
+
+    def _reacquire_ground(self, ref: _Reference, frame: _Frame, idx: np.ndarray, p_cur: np.ndarray):
+        """On a tracked frame whose near-ground tracks stopped agreeing with the held explanation (fewer than
+        ``reacquire_drop`` of their recent count): the candidate offsets along the confused pairs
+        (:meth:`_ground_candidates`) scored by how many near-ground corners LK finds where each puts them, from
+        the reference warped onto the frame by that candidate's ground plane. The best, if it brings
+        ``reacquire_gain`` times the held explanation's agreement: (its offset, the frame's tracks with its
+        near-ground tracks joined ((corner index, pixels)), (which joined tracks agree with it, the index of each
+        joined track's old track or the new-track slot)); None otherwise."""
+        cfg = self.config
+        if not cfg.reacquire_ground or self._last_d is None or self._near_ref is None:
+            return None
+        if self._near_ref < cfg.reacquire_min_near:
+            return None
+        thr = cfg.ransac_threshold_px / frame.scale
+        held_near = self._near_ground_agreeing(ref, idx, p_cur, self._last_d, thr)
+        if held_near.sum() >= cfg.reacquire_drop * self._near_ref:
+            return None
+        self.reacquire_searches += 1
+        near = np.nonzero(ref.corner_inv_depth >= 1.0 / cfg.near_ground_m)[0]
+        probe = near[:cfg.reacquire_probe_corners]  # goodFeaturesToTrack lists the strongest first
+        candidates = np.concatenate([self._last_d[None], self._ground_candidates(ref)])
+        scores = np.array([self._warped_near_tracks(ref, frame, d, probe, backward=False)[0].size
+                           for d in candidates])
+        best = int(np.argmax(scores))
+        if best == 0 or scores[best] < max(cfg.reacquire_gain * scores[0], 0.5 * cfg.reacquire_min_near):
+            return None
+        d_best = candidates[best]
+        new_idx, new_p = self._warped_near_tracks(ref, frame, d_best, near, backward=True)
+        if len(new_idx) < 0.5 * cfg.reacquire_min_near:
+            return None
+        self.reacquired_frames += 1
+        # join: a corner tracked both ways keeps the candidate's track (the held explanation's lost the ground)
+        keep_old = ~np.isin(idx, new_idx)
+        joined_idx = np.concatenate([idx[keep_old], new_idx])
+        joined_p = np.concatenate([p_cur[keep_old], new_p])
+        order = np.argsort(joined_idx, kind="stable")
+        joined_idx, joined_p = joined_idx[order], joined_p[order]
+        # where each joined track's "close to the held explanation" flag comes from: its old slot, or a new one
+        old_slot = np.concatenate([np.nonzero(keep_old)[0], np.full(len(new_idx), len(idx))])[order]
+        agrees = self._near_ground_agreeing(ref, joined_idx, joined_p, d_best, thr)
+        return d_best, (joined_idx, joined_p), (agrees, old_slot)
+
+    def _ground_candidates(self, ref: _Reference) -> np.ndarray:
+        """(M, 6) offsets from the held explanation: each confused pair's translation moved by every
+        ``reacquire_steps_m`` both ways, the rotation keeping the far structure in place."""
+        moves = [(ri, ti, sign, "far") for ri, ti in self._CONFUSED_PAIRS for sign in (1.0, -1.0)]
+        return np.concatenate([self._pair_candidates(self._last_d, moves, step, ref.corner_rays, ref.corner_inv_depth,
+                                                     ref.K, ref.T)
+                               for step in self.config.reacquire_steps_m])
+
+    def _warped_near_tracks(self, ref: _Reference, frame: _Frame, d: np.ndarray, corners: np.ndarray,
+                            backward: bool) -> tuple[np.ndarray, np.ndarray]:
+        """LK of the reference ``corners`` (indices) from the reference warped onto ``frame`` by the ground plane
+        under the offset ``d``, started where ``d`` puts them (full resolution): (corner indices, input pixels)
+        of those that land within the RANSAC threshold of that start (and pass the forward-backward check with
+        ``backward``), on static structure of the frame."""
+        cfg = self.config
+        s = frame.scale
+        empty = (np.zeros(0, np.int64), np.zeros((0, 2)))
+        if len(corners) < 4 or frame.gray is None or ref.frame.gray is None or ref.frame.gray.shape != frame.gray.shape:
+            return empty
+        pred = self._model_pixels(ref, d)[corners]
+        fin = np.isfinite(pred).all(axis=1)
+        if fin.sum() < 4:
+            return empty
+        src = ((ref.corners[corners[fin]] + 0.5) * s - 0.5).astype(np.float32)
+        dst = ((pred[fin] + 0.5) * s - 0.5).astype(np.float32)
+        plane, _ = cv2.findHomography(src, dst, 0)  # the near-ground corners lie on the ground: exact
+        if plane is None or not np.all(np.isfinite(plane)):
+            return empty
+        hp, wp = frame.gray.shape
+        warped = cv2.warpPerspective(ref.frame.gray, plane, (wp, hp), flags=cv2.INTER_LINEAR)
+        win = (cfg.lk_window_px, cfg.lk_window_px)
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(warped, frame.gray, dst, dst.copy(), winSize=win, maxLevel=0,
+                                             criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        if p1 is None:
+            return empty
+        ok = (st.ravel() == 1) & (np.linalg.norm(p1 - dst, axis=1) < cfg.ransac_threshold_px)
+        if backward:
+            pb, st_b, _ = cv2.calcOpticalFlowPyrLK(frame.gray, warped, p1, dst.copy(), winSize=win, maxLevel=0,
+                                                   criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            ok &= (st_b.ravel() == 1) & (np.linalg.norm(pb - dst, axis=1) < cfg.lk_fb_max_px)
+        inside = (p1[:, 0] >= 0) & (p1[:, 0] <= wp - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= hp - 1)
+        xi = np.clip(np.round(p1[:, 0]).astype(int), 0, wp - 1)
+        yi = np.clip(np.round(p1[:, 1]).astype(int), 0, hp - 1)
+        ok &= inside & (frame.mask[yi, xi] > 0)
+        return corners[fin][ok], (p1[ok].astype(np.float64) + 0.5) / s - 0.5
 
     def _held_on_tracks(self, hold, rays, inv_depth, p_cur, use, K, T_ref, huber, inl_thr, gain):
         """The held explanation refined alone under its prior ``hold`` (see :meth:`_gauss_newton`; None: not
@@ -663,10 +810,11 @@ class HomographyEstimator:
         return fit, fit[3] >= self.config.hold_keep_share * self._held_share * len(p_cur)
 
     def _search(self, seed, use, rays, inv_depth, p_cur, p_ref_used, K, T_ref, huber, inl_thr, gain, thr,
-                held_fit=None):
+                held_fit=None, extra_starts=()):
         """The full search of one frame's explanation: the hypotheses (rotation seed, near ground, held) refined
         and judged by their support, the line search between the two best, the pair search where they
-        disagree; ``held_fit`` (:meth:`_held_on_tracks`'s) is judged among them as the held explanation.
+        disagree; ``held_fit`` (:meth:`_held_on_tracks`'s) is judged among them as the held explanation;
+        ``extra_starts``: (name, offset) more hypotheses, each refined on the features it explains itself.
         (best fit or None, the failure status when None)."""
         cfg = self.config
         starts = [("seed", np.concatenate([seed, np.zeros(3)]), use)]
@@ -689,6 +837,11 @@ class HomographyEstimator:
                 near_held = np.linalg.norm(self.predict_pixels(self._last_d, rays, inv_depth, K, T_ref) - p_cur,
                                            axis=1) < thr
             starts.append(("held", self._last_d.copy(), near_held if near_held.sum() >= cfg.min_inliers else use))
+        for name, d0 in extra_starts:
+            with np.errstate(invalid="ignore"):
+                near_d0 = np.linalg.norm(self.predict_pixels(d0, rays, inv_depth, K, T_ref) - p_cur, axis=1) < thr
+            if near_d0.sum() >= cfg.min_inliers:
+                starts.append((name, np.asarray(d0, np.float64).copy(), near_d0))
         best, failure = None, "degenerate"
         fits = []
         for name, d0, use0 in starts:
