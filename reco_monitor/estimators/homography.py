@@ -174,10 +174,11 @@ class HomographyConfig:
     # structure keeps its tracks and lets the fit slide to a rotation)
     reacquire_ground: bool = True  # on a tracked frame whose near-ground tracks stop agreeing, search for them
     reacquire_drop: float = 0.5  # ... when those agreeing with the held explanation fall below this share of
-    # their recent count (the largest on an ok frame, fading by reacquire_fade a frame) ...
+    # their recent count (the median over the last reacquire_window_frames ok tracked frames: traffic that
+    # covers the near ground swings the count, a step drops it at once) ...
     reacquire_min_near: int = 20  # ... that count being at least this (a camera that sees little near ground
     # has nothing to re-acquire)
-    reacquire_fade: float = 0.99  # per ok frame
+    reacquire_window_frames: int = 30
     reacquire_steps_m: tuple[float, ...] = (0.15, 0.3, 0.45, 0.6, 0.8, 1.0, 1.25)  # candidate translations along
     # each confused pair (height with pitch, sideways with yaw, forward with roll), the rotation keeping the far
     # structure where the held explanation has it; each candidate's reference warped onto the frame by its
@@ -425,6 +426,7 @@ class HomographyEstimator:
         self._last_H: np.ndarray | None = None  # ... and its homography (seeds the tracking fallback)
         self._held_share: float | None = None  # share of the tracks the full search's choice explained
         self._near_ref: float | None = None  # recent near-ground tracks agreeing with the explanation (reacquire)
+        self._near_counts: list[float] = []  # ... the counts it is the median of
         #: frames whose near ground was searched for (``reacquire_ground``), and re-acquired by a candidate
         self.reacquire_searches = 0
         self.reacquired_frames = 0
@@ -487,6 +489,7 @@ class HomographyEstimator:
         self._last_H = None
         self._held_share = None
         self._near_ref = None
+        self._near_counts = []
 
     def update_reference(self, image: np.ndarray, K: np.ndarray, T_nominal: np.ndarray,
                          boxes_2d: np.ndarray | None = None) -> HomographyEstimate:
@@ -704,8 +707,8 @@ class HomographyEstimator:
                           thr: float) -> None:
         """Keep the recent count of near-ground tracks agreeing with the explanation (``reacquire_ground``)."""
         count = float(self._near_ground_agreeing(ref, idx, p_cur, d, thr).sum())
-        fading = 0.0 if self._near_ref is None else self.config.reacquire_fade * self._near_ref
-        self._near_ref = max(fading, count)
+        self._near_counts = (self._near_counts + [count])[-self.config.reacquire_window_frames:]
+        self._near_ref = float(np.median(self._near_counts))
 
     def _reacquire_ground(self, ref: _Reference, frame: _Frame, idx: np.ndarray, p_cur: np.ndarray):
         """On a tracked frame whose near-ground tracks stopped agreeing with the held explanation (fewer than
