@@ -252,8 +252,6 @@ def _sites(config: MatrixConfig, rng: np.random.Generator, seed: int) -> list[tu
 
 def _drawn_ground(base: str, overrides: dict, seed: int, index: int) -> dict:
     """A random ground profile (as a scenario's ``ground`` table) for random site ``index`` of matrix ``seed``."""
-    import dataclasses
-
     from reco.data.ground import random_ground_profile
     from reco.data.synthetic import site_with_overrides
 

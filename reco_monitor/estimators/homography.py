@@ -271,6 +271,20 @@ class HomographyEstimate:
         return cls(np.full(6, np.nan), np.full(6, np.inf), status, inliers, matches)
 
 
+#: Pyramidal LK's stopping rule: 30 iterations or a step below 0.01 px.
+_LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+
+
+def _on_static_structure(frame: "_Frame", p1: np.ndarray) -> np.ndarray:
+    """(M,) which tracked points ``p1`` (M, 2), processing pixels, landed inside ``frame`` on its static mask
+    (not onto a moving object of this frame)."""
+    hp, wp = frame.gray.shape
+    xi = np.clip(np.round(p1[:, 0]).astype(int), 0, wp - 1)
+    yi = np.clip(np.round(p1[:, 1]).astype(int), 0, hp - 1)
+    inside = (p1[:, 0] >= 0) & (p1[:, 0] <= wp - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= hp - 1)
+    return inside & (frame.mask[yi, xi] > 0)
+
+
 # ----------------------------------------------------------------------------- small numpy geometry
 
 
@@ -559,10 +573,11 @@ class HomographyEstimator:
         reacquired = reacquired_agree = None  # a candidate that re-acquired the near ground, its agreeing tracks
         if tracks is not None:
             *tracks, close_to_seed = tracks
-            found = self._reacquire_ground(ref, frame, *tracks)
+            held_close = close_to_seed if cfg.track_with_model else None  # close to the explanation's seeds
+            found = self._reacquire_ground(ref, frame, *tracks, held_close=held_close)
             if found is not None:
                 reacquired, tracks, (reacquired_agree, old_slot) = found
-                close_to_seed = np.append(close_to_seed, False)[old_slot] | reacquired_agree
+                close_to_seed = np.append(close_to_seed, False)[old_slot]
         from_tracks = tracks is not None
         if not from_tracks and cfg.track_fallback:
             # a fast shake: the descriptors may match too little of a moved frame (too few features survive
@@ -710,21 +725,27 @@ class HomographyEstimator:
         self._near_counts = (self._near_counts + [count])[-self.config.reacquire_window_frames:]
         self._near_ref = float(np.median(self._near_counts))
 
-    def _reacquire_ground(self, ref: _Reference, frame: _Frame, idx: np.ndarray, p_cur: np.ndarray):
+    def _reacquire_ground(self, ref: _Reference, frame: _Frame, idx: np.ndarray, p_cur: np.ndarray,
+                          held_close: np.ndarray | None = None):
         """On a tracked frame whose near-ground tracks stopped agreeing with the held explanation (fewer than
         ``reacquire_drop`` of their recent count): the candidate offsets along the confused pairs
         (:meth:`_ground_candidates`) scored by how many near-ground corners LK finds where each puts them, from
         the reference warped onto the frame by that candidate's ground plane. The best, if it brings
         ``reacquire_gain`` times the held explanation's agreement: (its offset, the frame's tracks with its
         near-ground tracks joined ((corner index, pixels)), (which joined tracks agree with it, the index of each
-        joined track's old track or the new-track slot)); None otherwise."""
+        joined track's old track or the new-track slot)); None otherwise. ``held_close``: which tracks are within
+        the RANSAC threshold of where the held explanation puts them, when the caller has it (the tracking gate
+        seeded by that explanation); computed here otherwise."""
         cfg = self.config
         if not cfg.reacquire_ground or self._last_d is None or self._near_ref is None:
             return None
         if self._near_ref < cfg.reacquire_min_near:
             return None
         thr = cfg.ransac_threshold_px / frame.scale
-        held_near = self._near_ground_agreeing(ref, idx, p_cur, self._last_d, thr)
+        if held_close is None:
+            held_near = self._near_ground_agreeing(ref, idx, p_cur, self._last_d, thr)
+        else:
+            held_near = held_close & (ref.corner_inv_depth[idx] >= 1.0 / cfg.near_ground_m)
         if held_near.sum() >= cfg.reacquire_drop * self._near_ref:
             return None
         self.reacquire_searches += 1
@@ -783,7 +804,7 @@ class HomographyEstimator:
         hp, wp = frame.gray.shape
         warped = cv2.warpPerspective(ref.frame.gray, plane, (wp, hp), flags=cv2.INTER_LINEAR)
         win = (cfg.lk_window_px, cfg.lk_window_px)
-        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+        crit = _LK_CRITERIA
         p1, st, _ = cv2.calcOpticalFlowPyrLK(warped, frame.gray, dst, dst.copy(), winSize=win, maxLevel=0,
                                              criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         if p1 is None:
@@ -793,10 +814,7 @@ class HomographyEstimator:
             pb, st_b, _ = cv2.calcOpticalFlowPyrLK(frame.gray, warped, p1, dst.copy(), winSize=win, maxLevel=0,
                                                    criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
             ok &= (st_b.ravel() == 1) & (np.linalg.norm(pb - dst, axis=1) < cfg.lk_fb_max_px)
-        inside = (p1[:, 0] >= 0) & (p1[:, 0] <= wp - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= hp - 1)
-        xi = np.clip(np.round(p1[:, 0]).astype(int), 0, wp - 1)
-        yi = np.clip(np.round(p1[:, 1]).astype(int), 0, hp - 1)
-        ok &= inside & (frame.mask[yi, xi] > 0)
+        ok &= _on_static_structure(frame, p1)
         return corners[fin][ok], (p1[ok].astype(np.float64) + 0.5) / s - 0.5
 
     def _held_on_tracks(self, hold, rays, inv_depth, p_cur, use, K, T_ref, huber, inl_thr, gain):
@@ -1240,7 +1258,7 @@ class HomographyEstimator:
         forward-backward error (M,)) or None."""
         cfg = self.config
         win = (cfg.lk_window_px, cfg.lk_window_px)
-        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+        crit = _LK_CRITERIA
         p1, st, _ = cv2.calcOpticalFlowPyrLK(ref_gray, frame.gray, p0, p1.copy(), winSize=win, maxLevel=levels,
                                              criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         if p1 is None:
@@ -1249,11 +1267,7 @@ class HomographyEstimator:
                                                criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         fb = np.linalg.norm(pb - p0, axis=1)
         ok = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < cfg.lk_fb_max_px)
-        hp, wp = frame.gray.shape
-        xi = np.clip(np.round(p1[:, 0]).astype(int), 0, wp - 1)
-        yi = np.clip(np.round(p1[:, 1]).astype(int), 0, hp - 1)
-        inside = (p1[:, 0] >= 0) & (p1[:, 0] <= wp - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= hp - 1)
-        ok &= inside & (frame.mask[yi, xi] > 0)  # not onto a moving object of this frame
+        ok &= _on_static_structure(frame, p1)
         return ok, p1, fb
 
     def _match(self, desc_ref: np.ndarray, desc_cur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
