@@ -231,6 +231,31 @@ def test_supports_and_free_depths_of_many_offsets_equal_one_at_a_time():
         np.testing.assert_allclose(row, est._free_depth(d, rays, w0, p_cur, ref.K, ref.T_nominal, 0.3), rtol=1e-12)
 
 
+@pytest.mark.parametrize("joint", [True, False])
+def test_structure_taken_at_infinity_but_80_m_away_does_not_turn_a_height_change_into_pitch(joint):
+    """Features the reference puts at infinity (above the horizon) really on building faces 80 m away move
+    under a height change; holding them at infinity, the fit reads part of the change as pitch. Solving
+    their depth with the offset (``far_depth_joint``) leaves the pitch at zero and the height whole."""
+    _, est0, ref = world_and_estimator("highway-c")  # its horizon is in view
+    est = HomographyEstimator(HomographyConfig(far_depth_joint=joint))
+    K, T = ref.K, ref.T_nominal
+    u, v = np.meshgrid(np.linspace(10, SIZE[0] - 10, 24), np.linspace(10, SIZE[1] - 10, 14))
+    rays, inv_depth = est0.ground_rays(np.column_stack([u.ravel(), v.ravel()]), K, T)  # the image, every 26 px
+    far = inv_depth == 0
+    assert far.sum() >= 30 and (~far).sum() >= 30
+    true_depth = np.where(far, 1.0 / 80.0, inv_depth)
+    true_d = np.r_[0.0, 0.0, 0.0, 0.0, 0.0, -0.2]
+    p_cur = est.predict_pixels(true_d, rays, true_depth, K, T)
+    ok = np.isfinite(p_cur).all(axis=1)
+    d, cov, converged = est._gauss_newton(np.zeros(6), rays[ok], inv_depth[ok], p_cur[ok], K, T, huber=0.75)
+    assert converged
+    pitch_deg, tz_m = math.degrees(d[1]), d[5]
+    if joint:
+        assert abs(pitch_deg) < 0.01 and abs(tz_m + 0.2) < 0.005
+    else:  # the bias this protects against, on the same features
+        assert abs(pitch_deg) > 0.03
+
+
 def test_pair_search_evaluated_in_sweeps_is_the_one_move_at_a_time_search():
     est, ref, rays, w0, p_cur = _scene_for_batched_search()
     K, T = ref.K, ref.T_nominal
@@ -322,13 +347,14 @@ def test_tracks_seeded_by_the_explanation_follow_a_move_a_stale_homography_loses
     assert both >= 0.8 * seeded
 
 
-def _held_explanation_slid_to_yaw(reacquire_ground: bool) -> tuple[list[np.ndarray], HomographyEstimator]:
+def _held_explanation_slid_to_yaw(reacquire_ground: bool, far_depth_joint: bool = True
+                                  ) -> tuple[list[np.ndarray], HomographyEstimator]:
     """Frames of a 0.9 m sideways step at intersection-a (480x272) after a held explanation that slid to a
     rotation (yaw -0.45 deg with ty -0.3 m: what the matrix's ty step was read as before, the near ground
     lost and the building faces explained by a yaw): the estimates (display units) and the estimator."""
     world = SyntheticWorld("intersection-a", image_size=(480, 272), seed=0)
     ref = world.render(0.0)
-    est = HomographyEstimator(HomographyConfig(reacquire_ground=reacquire_ground))
+    est = HomographyEstimator(HomographyConfig(reacquire_ground=reacquire_ground, far_depth_joint=far_depth_joint))
     est.set_reference(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
     for i in range(1, 4):  # calm tracked frames: the near ground agrees with the held explanation
         s = world.render(0.1 * i)
@@ -348,6 +374,7 @@ def test_near_ground_that_stops_agreeing_is_reacquired_and_a_sideways_step_is_no
     assert est.reacquired_frames >= 1
     for ty_yaw in reacquired:
         assert abs(ty_yaw[4] + 0.9) < 0.12 and abs(ty_yaw[2]) < 0.16, ty_yaw
-    held, est_off = _held_explanation_slid_to_yaw(False)
+    # without it, and with the far structure held at infinity (whose parallax a yaw explains), the rotation stays
+    held, est_off = _held_explanation_slid_to_yaw(False, far_depth_joint=False)
     assert est_off.reacquired_frames == 0
-    assert held[0][2] < -0.3 and held[0][4] > -0.5  # without it the rotation stays
+    assert held[0][2] < -0.3 and held[0][4] > -0.5

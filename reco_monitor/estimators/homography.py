@@ -20,7 +20,11 @@ sky above the horizon are masked - and for a new frame
    its ground intersection under the reference pose (z = 0), or inverse depth 0 (a point at infinity) where
    the ray is above the horizon or meets the ground beyond ``far_range_m``. Rotation alone moves every
    feature by ``K R K^-1`` independently of that depth, so building faces (whose ground depth is wrong) are
-   exact for rotations; height and position changes are measured by the parallax of ground features;
+   exact for rotations; height and position changes are measured by the parallax of ground features.
+   A feature put at infinity is not known to be there (a building face 80 m away moves about a pixel under a
+   0.15 m height change, and held at infinity it reads that as pitch): with ``far_depth_joint`` its inverse
+   depth (>= 0, under a weak prior towards 0) is solved with the offset in every fit (Schur complement), so
+   it constrains the offset only across the direction its depth moves it;
    Three hypotheses of the same images are refined and judged by the same score (:meth:`_support`): the
    rotation seed; the **near ground** alone with the rotation held first (a height change moves near ground
    points much more than far ones, a pitch change moves all by the same angle: the near ground carries the
@@ -159,6 +163,10 @@ class HomographyConfig:
     far_range_m: float = 250.0  # ground intersections farther than this are treated as points at infinity
     free_depth: bool = True  # features off the ground (building faces, poles) get their own depth when that fits
     free_depth_gain_px: float = 0.3  # ... only if it lowers their residual by this much (processing px)
+    far_depth_joint: bool = True  # features taken to be at infinity (above the horizon, beyond far_range_m) get
+    # their inverse depth (>= 0) solved with the offset in every fit, not after it: building faces at 80 m move
+    # about a pixel under a 0.15 m height change, and a fit that holds them at infinity reads that as pitch
+    far_depth_prior_m: float = 30.0  # ... under a zero-mean prior on that inverse depth of 1-sigma 1 / this
     min_depth_m: float = 2.0  # a freed feature is at least this far from the camera
     rounds: int = 5  # rounds of (fit, depth update, inlier re-selection)
     max_rotation_deg: float = 15.0  # a seed rotation larger than this is "degenerate" (not a small offset)
@@ -1378,6 +1386,38 @@ class HomographyEstimator:
         angles = _euler(r_d)
         return angles if np.all(np.isfinite(angles)) else None
 
+    def _eliminate_far_depths(self, d, far, rays, inv_depth, pred, jac, p_cur, K, T_ref, w, s2, info, grad):
+        """One Gauss-Newton step's normal equations with the inverse depths ``inv_depth[far]`` (1/m, >= 0) of
+        the features ``far`` (indices) eliminated (Schur complement), under a zero-mean prior of 1-sigma
+        ``1 / far_depth_prior_m``: a feature at unknown distance then constrains the offset only across the
+        direction its depth moves it (its epipolar line). A feature held at depth 0 whose best depth under the
+        current offset is negative stays at infinity and keeps its full constraint (it cannot be beyond).
+
+        ``pred``, ``jac``: (N, 2), (N, 2, 6) the current pixels and Jacobian; ``w`` (N,) the robust weights;
+        ``s2`` the residual scale; ``info`` (6, 6), ``grad`` (6,) the full normal equations. Returns the
+        reduced ``(info, grad)`` and a function of the offset's step (6,) that gives the depths' step (F,)."""
+        rot = _camera_rotations(np.asarray(d, np.float64)[None, :], T_ref)[0]
+        a = rot @ K.T
+        d_uvw = -(d[3:] @ a)  # d uvw / d inverse depth: the same for every feature (uvw = (ray - w t) a)
+        uvw = (rays[far] - inv_depth[far, None] * d[None, 3:]) @ a
+        z = uvw[:, 2]
+        g = (d_uvw[None, :2] - pred[far] * d_uvw[2]) / z[:, None]  # (F, 2) d pixel / d inverse depth
+        wf = w[far]
+        r = pred[far] - p_cur[far]
+        lam = self.config.far_depth_prior_m ** 2
+        gg = wf * (g * g).sum(axis=1) / s2 + lam
+        jg = np.einsum("f,fki,fk->fi", wf, jac[far], g) / s2  # (F, 6)
+        gr = wf * (g * r).sum(axis=1) / s2 + lam * inv_depth[far]
+        best = inv_depth[far] - gr / gg
+        free = np.isfinite(best) & np.isfinite(gg) & ((best > 0) | (inv_depth[far] > 0))
+        jg_f, gg_f, gr_f = jg[free], gg[free], gr[free]
+        info = info - (jg_f.T / gg_f) @ jg_f
+        grad = grad - jg_f.T @ (gr_f / gg_f)
+
+        def depth_step(delta):
+            return np.where(free, -(gr + jg @ delta) / gg, 0.0)
+        return info, grad, depth_step
+
     def _gauss_newton(self, d0: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, p_cur: np.ndarray,
                       K: np.ndarray, T_ref: np.ndarray, huber: float, hold_rotation: bool = False,
                       hold: tuple[np.ndarray, np.ndarray] | None = None, weights: np.ndarray | None = None
@@ -1386,7 +1426,8 @@ class HomographyEstimator:
         ``hold_rotation``: the rotation stays at ``d0``'s (only the translation is fitted). ``hold``: (offset (6,),
         1-sigma (6,), rad and m) a prior towards the held explanation; the covariance returned leaves it out (it
         is what the images say, not what the prior adds). ``weights`` (N,): each feature's weight beside
-        Huber's (:meth:`_depth_weights`)."""
+        Huber's (:meth:`_depth_weights`). With ``far_depth_joint`` the features given at infinity (inverse depth
+        0) have their inverse depth solved with the offset (:meth:`_eliminate_far_depths`)."""
         n = len(rays)
         if n < 6:
             return d0, np.full((6, 6), np.inf), False
@@ -1401,6 +1442,8 @@ class HomographyEstimator:
             hold_info = np.diag(1.0 / np.square(np.asarray(hold[1], np.float64)))
             prior_mean_hold = np.asarray(hold[0], np.float64)
         d = d0.astype(np.float64).copy()
+        far = np.nonzero(inv_depth == 0)[0] if self.config.far_depth_joint else np.zeros(0, np.int64)
+        inv_depth = inv_depth.astype(np.float64).copy()  # the far features' entries are solved below
         info = None
         for _ in range(self.config.gn_iterations):
             pred, jac = self.predict_pixels_with_jacobian(d, rays, inv_depth, K, T_ref)
@@ -1421,6 +1464,10 @@ class HomographyEstimator:
             grad = jtw @ r / s2 + prior_info @ (d - prior_mean)
             if hold is not None:
                 grad = grad + hold_info @ (d - prior_mean_hold)
+            depth_step = None
+            if len(far):
+                info, grad, depth_step = self._eliminate_far_depths(d, far, rays, inv_depth, pred, jac, p_cur, K,
+                                                                    T_ref, w, s2, info, grad)
             try:
                 delta = -np.linalg.solve(info + hold_info, grad)
             except np.linalg.LinAlgError:
@@ -1428,9 +1475,11 @@ class HomographyEstimator:
             if not np.all(np.isfinite(delta)):
                 return d, np.full((6, 6), np.inf), False
             d = d + delta
+            if depth_step is not None:
+                inv_depth[far] = np.clip(inv_depth[far] + depth_step(delta), 0.0, 1.0 / self.config.min_depth_m)
             if np.abs(delta[:3]).max() < self.config.gn_step_rad and np.abs(delta[3:]).max() < self.config.gn_step_m:
                 break
-        # Covariance at the solution (residual-scaled).
+        # Covariance at the solution (residual-scaled; with the far features' depths eliminated).
         pred = self.predict_pixels(d, rays, inv_depth, K, T_ref)
         r = (pred - p_cur).ravel()
         if not np.all(np.isfinite(r)) or info is None:
