@@ -4,6 +4,8 @@
                                                                      # keeping every tracker's inputs
     python tests/accuracy_tracker_replay.py score SEED OUT [k=v ...] # re-run only the trackers, TrackerConfig
                                                                      # fields overridden (review_bursts=0, ...)
+    python tests/accuracy_tracker_replay.py levels SEED OUT [k=v ...] # per log: the moved axes' level / truth
+                                                                     # and the largest level on an unmoved axis
 
 ``record`` replays the cells of ``tests/accuracy_subset.py`` with the default estimator and keeps, per log, what
 each DriftTracker was given (its config, tolerances, reference and every update / set_tolerances / finish) in
@@ -99,6 +101,42 @@ def score(seed, out, overrides, verbose=True):
     return sc
 
 
+def _held_for(t: np.ndarray, dev: np.ndarray, hold_s: float) -> float:
+    """The largest value that ``dev`` (one sign at a time) stays beyond for ``hold_s`` seconds in a row."""
+    best = 0.0
+    for sign in (1.0, -1.0):
+        y = sign * dev
+        for i in range(len(t)):
+            j = int(np.searchsorted(t, t[i] - hold_s))
+            if t[i] - t[j] < hold_s - 0.15:
+                continue
+            window = y[j:i + 1][np.isfinite(y[j:i + 1])]
+            if len(window):
+                best = max(best, float(window.min()))
+    return best
+
+
+def levels(seed, out, overrides):
+    """Per log: each moved axis's held level in tolerances (a 3x step should read 3) and the two largest held
+    levels on axes that did not move (a persistent episode there needs one beyond the detect fraction)."""
+    from reco_monitor.tracking.tracker import AXES
+    config, cases = sub.subset(seed)
+    with open(Path(out) / "tracker_inputs.pkl", "rb") as f:
+        per_case = pickle.load(f)
+    for case in cases:
+        moved = {e.axis for e in case.truth if e.kind == "persistent"}
+        for rec in per_case[case.name]:
+            tr = replay(rec, overrides)
+            t = tr._out_t.array()[:, 0]
+            level = tr._out_level.array()
+            held = np.array([max(_held_for(t, level[:, ch] - tr._ref[ch], tr.config.hold_s)
+                                 for ch in (a, len(AXES) + a)) / tr.tolerances[name]
+                             for a, name in enumerate(AXES)])
+            on = " ".join(f"{a}={held[AXES.index(a)]:.2f}" for a in sorted(moved))
+            off = sorted(((held[i], a) for i, a in enumerate(AXES) if a not in moved), reverse=True)[:2]
+            print(f"{case.name:48s} moved [{on:22s}] unmoved " + " ".join(f"{a}={v:.2f}" for v, a in off))
+
+
 def parse(kv):
     out = {}
     for s in kv:
@@ -109,10 +147,12 @@ def parse(kv):
 
 
 if __name__ == "__main__":
-    if len(sys.argv) < 4 or sys.argv[1] not in ("record", "score"):
+    if len(sys.argv) < 4 or sys.argv[1] not in ("record", "score", "levels"):
         print(__doc__)
         sys.exit(2)
     if sys.argv[1] == "record":
         record(int(sys.argv[2]), sys.argv[3])
+    elif sys.argv[1] == "levels":
+        levels(int(sys.argv[2]), sys.argv[3], parse(sys.argv[4:]))
     else:
         score(int(sys.argv[2]), sys.argv[3], parse(sys.argv[4:]))

@@ -130,7 +130,8 @@ def test_a_tolerance_changed_mid_log_applies_from_then_on(tolerances):
             tracker.set_tolerances({"tz": 0.05})
         tracker.update(t[i], near[i], far[i])
     tracker.finish(float(t[-1]))
-    assert tracker.tolerances["tz"] == 0.05 and tracker.thresholds()["persistent"][2, 5] >= 0.05
+    assert tracker.tolerances["tz"] == 0.05
+    assert tracker.thresholds()["persistent"][2, 5] >= tracker.config.detect_fraction * 0.05
     found = [e for e in only(tracker.episodes, "persistent") if e.axis == "tz"]
     assert len(found) == 1 and found[0].level == pytest.approx(0.1, abs=0.03)
     with pytest.raises(ValueError):
@@ -245,10 +246,12 @@ def test_jitter_bursts_are_transient(tolerances, seed):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_a_step_too_small_to_confirm_is_not_reported_as_jitter(tolerances, seed):
-    # a yaw step just under the tolerance, seen by a precise estimator: the trailing level lags it for a second
-    # or two, which looks like a burst, but the camera never came back, so it is not a transient
+    # a yaw step just under the persistent threshold (detect_fraction of the tolerance), seen by a precise
+    # estimator: the trailing level lags it for a second or two, which looks like a burst, but the camera never
+    # came back, so it is not a transient
     t, near, far = precise_series(60.0, seed)
-    add(near, far, YAW, np.where(t >= 30.0, 0.9 * tolerances["yaw"], 0.0))
+    step = (TrackerConfig().detect_fraction - 0.05) * tolerances["yaw"]
+    add(near, far, YAW, np.where(t >= 30.0, step, 0.0))
     tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
     assert [e for e in only(tracker.episodes, "transient") if e.axis == "yaw"] == []
     # ... while the same tracker without the review calls it jitter

@@ -125,7 +125,8 @@ class TrackerConfig:
     transient_clear_s: float = 0.5  # a transient ends when its amplitude stayed below threshold this long
     transient_noise_k: float = 2.5  # transient threshold >= this many noise sigmas (amplitude)
     level_noise_k: float = 5.0  # persistent threshold >= this many sigmas of (level - reference)
-    detect_fraction: float = 1.0  # persistent threshold >= this fraction of the tolerance
+    detect_fraction: float = 0.85  # persistent threshold >= this fraction of the tolerance: a change of the
+    # tolerance itself must be found, and the level of one reads 0.8-1.05 of it (the estimator's level error)
     band_k: float = 2.0  # provisional onset: last time the level was within band_k sigmas of the reference
     onset_fraction: float = 0.3  # dated onset: the per-frame values stay beyond this fraction of the change ...
     onset_stay: float = 0.9  # ... on at least this share of the frames from then to the confirmation ...
