@@ -261,6 +261,21 @@ def test_a_step_too_small_to_confirm_is_not_reported_as_jitter(tolerances, seed)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_wobble_a_second_before_a_small_step_is_not_its_onset(tolerances, seed):
+    # half the tolerance for 1.4 s, back at the reference for 0.8 s, then a step of the tolerance: the step is
+    # dated at its own frame, not at the wobble (beyond a third of the change, with the 0.8 s back within the
+    # 10 % of frames up to the confirmation that the dating forgives)
+    t, near, far = precise_series(60.0, seed)
+    tol = tolerances["yaw"]
+    add(near, far, YAW, np.where((t >= 27.8) & (t < 29.2), 0.5 * tol, 0.0) + np.where(t >= 30.0, tol, 0.0))
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+    found = [e for e in only(tracker.episodes, "persistent") if e.axis == "yaw"]
+    assert len(found) == 1 and 29.5 <= found[0].start_s <= 30.5, found
+    without = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0, onset_gap_s=1e9), tolerances)
+    assert [e.start_s for e in only(without.episodes, "persistent") if e.axis == "yaw"][0] < 29.0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
 def test_a_ramp_is_a_drift_not_jitter(tolerances, seed):
     t, near, far = precise_series(60.0, seed)
     add(near, far, YAW, np.clip((t - 30.0) / 3.0, 0.0, 1.0) * 2.0)  # a 3 s ramp to 2 deg

@@ -166,7 +166,9 @@ class HomographyConfig:
     far_depth_joint: bool = True  # features taken to be at infinity (above the horizon, beyond far_range_m) get
     # their inverse depth (>= 0) solved with the offset in every fit, not after it: building faces at 80 m move
     # about a pixel under a 0.15 m height change, and a fit that holds them at infinity reads that as pitch
-    far_depth_prior_m: float = 30.0  # ... under a zero-mean prior on that inverse depth of 1-sigma 1 / this
+    far_depth_prior_m: float = 60.0  # ... under a zero-mean prior on that inverse depth of 1-sigma 1 / this (30
+    # let a calm log on a sloped site flip between two explanations along the pitch / height ridge; 100 reads
+    # height steps 10-30 % low)
     min_depth_m: float = 2.0  # a freed feature is at least this far from the camera
     rounds: int = 5  # rounds of (fit, depth update, inlier re-selection)
     max_rotation_deg: float = 15.0  # a seed rotation larger than this is "degenerate" (not a small offset)

@@ -131,7 +131,9 @@ class TrackerConfig:
     onset_fraction: float = 0.3  # dated onset: the per-frame values stay beyond this fraction of the change ...
     onset_stay: float = 0.9  # ... on at least this share of the frames from then to the confirmation ...
     onset_smooth_s: float = 0.5  # ... smoothed by a centred median over this long ...
-    onset_lookback_s: float = 20.0  # ... looking back at most this far from the confirmation
+    onset_lookback_s: float = 20.0  # ... looking back at most this far from the confirmation ...
+    onset_gap_s: float = 0.5  # ... and after the last stretch longer than this back within that fraction (a
+    # wobble of a second before a small step, then the level back at the reference, is not the step's start)
     segment_k: float = 4.0  # settled level restarts when the level leaves it by this many sigmas
     settle_clip_k: float = 3.0  # settled level: samples are clipped this many noise sigmas from its mean
     clear_s: float = 1.0  # an unconfirmed excursion is dropped after this long back within tolerance
@@ -501,7 +503,8 @@ class DriftTracker:
         filtered per-frame values rather than the trailing level (whose lag and whose wander in a tight band
         date a step seconds early): the earliest frame, within ``onset_lookback_s``, from which the values
         smoothed over ``onset_smooth_s`` stay beyond ``onset_fraction`` of ``dev`` (from the reference, on its
-        side) on at least ``onset_stay`` of the frames up to now. A step is dated to its first frame, a ramp
+        side) on at least ``onset_stay`` of the frames up to now, and not before the last stretch of more than
+        ``onset_gap_s`` within it. A step is dated to its first frame, a ramp
         to the time it passed that fraction (its start plus that fraction of its length). NaN when the
         values say nothing (the provisional onset stands)."""
         c = self.config
@@ -527,6 +530,17 @@ class DriftTracker:
         with np.errstate(divide="ignore", invalid="ignore"):
             share = np.where(cnt > 0, hit / np.maximum(cnt, 1), 0.0)
         ok = (share >= c.onset_stay) & (beyond == 1.0)
+        within = np.isfinite(beyond) & (beyond == 0.0)
+        run_start, gaps = None, []
+        for i in range(len(times) + 1):  # stretches of consecutive frames back within the fraction
+            if i < len(times) and within[i]:
+                run_start = i if run_start is None else run_start
+            elif run_start is not None:
+                gaps.append((run_start, i - 1))
+                run_start = None
+        long_gaps = [end for start, end in gaps if times[end] - times[start] > c.onset_gap_s]
+        if long_gaps:
+            ok[: long_gaps[-1] + 1] = False
         if not ok.any():
             return float("nan")
         return float(times[int(np.argmax(ok))])
