@@ -530,17 +530,12 @@ class DriftTracker:
         with np.errstate(divide="ignore", invalid="ignore"):
             share = np.where(cnt > 0, hit / np.maximum(cnt, 1), 0.0)
         ok = (share >= c.onset_stay) & (beyond == 1.0)
-        within = np.isfinite(beyond) & (beyond == 0.0)
-        run_start, gaps = None, []
-        for i in range(len(times) + 1):  # stretches of consecutive frames back within the fraction
-            if i < len(times) and within[i]:
-                run_start = i if run_start is None else run_start
-            elif run_start is not None:
-                gaps.append((run_start, i - 1))
-                run_start = None
-        long_gaps = [end for start, end in gaps if times[end] - times[start] > c.onset_gap_s]
-        if long_gaps:
-            ok[: long_gaps[-1] + 1] = False
+        # stretches of consecutive frames back within the fraction: the onset comes after the last long one
+        edges = np.diff(np.r_[0, (np.isfinite(beyond) & (beyond == 0.0)).astype(int), 0])
+        starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0] - 1
+        long_ends = ends[times[ends] - times[starts] > c.onset_gap_s]
+        if len(long_ends):
+            ok[: long_ends[-1] + 1] = False
         if not ok.any():
             return float("nan")
         return float(times[int(np.argmax(ok))])
