@@ -40,7 +40,8 @@ class SnapshotError(RuntimeError):
 class SnapshotConfig:
     """width, height: the browser window (px). load_s: time given to the viewer to load the recording after
     its canvas appears; tab_s: after each layout change (seconds; the software renderer on two shared cores
-    needs several). page_timeout_s: for the page and its canvas. chromium: the browser binary (None: PATH)."""
+    needs several). page_timeout_s: for the page, its canvas and each screenshot. chromium: the browser binary
+    (None: PATH)."""
 
     width: int = 1600
     height: int = 1000
@@ -172,7 +173,8 @@ def snapshot(rrd: str | Path, out_dir: str | Path, config: SnapshotConfig | None
                     page.wait_for_timeout(config.tab_s * 1000)
                     _wake(page, config)
                     path = out_dir / f"{names.index(tab):02d}-{safe_file_name(tab)}.png"
-                    page.screenshot(path=str(path))
+                    # the software renderer on shared cores can take longer than Playwright's 30 s default
+                    page.screenshot(path=str(path), timeout=config.page_timeout_s * 1000)
                     written.append(path)
             except PlaywrightError as exc:
                 raise SnapshotError(f"the web viewer did not load in Chromium: {exc}") from exc
