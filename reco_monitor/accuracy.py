@@ -357,6 +357,47 @@ def generate_matrix(config: MatrixConfig | None = None, seed: int = 0) -> list[M
 # ----------------------------------------------------------------------------- running
 
 
+def _replay_case(model, case: MatrixCase, log_path: Path, estimators: Sequence[str], threads: int | None,
+                 batch_size: int, tracker: TrackerConfig | None, homography) -> list[MatrixRun]:
+    """One case's simulated log replayed with each estimator (the replay defaults, no Rerun)."""
+    from reco_monitor.logs import open_log
+    from reco_monitor.monitor import MonitorOptions, monitor_log
+    from reco_monitor.replay import ReplayOptions
+
+    runs = []
+    for est in estimators:
+        replay = ReplayOptions(batch_size=batch_size, threads=threads, estimator=est)
+        if homography is not None:
+            replay = dataclasses.replace(replay, homography=homography)
+        options = MonitorOptions(replay, tracker or TrackerConfig(), maps_every=0)
+        t0 = time.perf_counter()
+        result = monitor_log(open_log(log_path), model, options)
+        segment = result.current(result.cameras[0]) if result.cameras else None
+        runs.append(MatrixRun(case, est, result.episodes_frame(), time.perf_counter() - t0,
+                              dict(segment.tolerances) if segment is not None else {}))
+    return runs
+
+
+_WORKER_MODEL = None  # a pool worker's model, loaded once by _worker_init
+
+
+def _worker_init(checkpoint: Path | None, threads: int) -> None:
+    global _WORKER_MODEL
+    from reco_monitor.replay import load_replay_model
+
+    _WORKER_MODEL = load_replay_model(checkpoint, threads=threads)
+
+
+def _worker_simulate(case: MatrixCase, logs_dir: Path) -> Path:
+    return cached_log(case.scenario, case.name, logs_dir, None)
+
+
+def _worker_replay(case: MatrixCase, log_path: Path, estimators: Sequence[str], threads: int, batch_size: int,
+                   tracker: TrackerConfig | None, homography) -> list[MatrixRun]:
+    assert _WORKER_MODEL is not None, "the pool initializer did not run"
+    return _replay_case(_WORKER_MODEL, case, log_path, estimators, threads, batch_size, tracker, homography)
+
+
 def run_matrix(
     cases: Sequence[MatrixCase],
     checkpoint: Path | None = None,
@@ -367,22 +408,29 @@ def run_matrix(
     batch_size: int = 8,
     tracker: TrackerConfig | None = None,
     homography=None,
+    workers: int = 1,
 ) -> list[MatrixRun]:
     """Simulate every case (cached in ``work_dir/logs`` by the scenario text's hash; None: a temporary folder)
     and replay it with each estimator (:func:`reco_monitor.monitor.monitor_log`, the replay defaults, no
     Rerun; ``tracker`` and ``homography``, a :class:`~reco_monitor.estimators.HomographyConfig`, replace the
-    defaults); ``on_progress(stage, done, total)`` after each simulation ("simulate") and each replay
-    ("replay"), counting cases (simulate) and runs (replay)."""
+    defaults); ``on_progress(stage, done, total)`` after each simulation ("simulate") and each case's replays
+    ("replay"), counting cases (simulate) and runs (replay).
+
+    ``workers`` > 1 spreads the cases over that many processes ("spawn"), each with its own model and
+    ``threads`` torch threads (default 1 there): most of a replay's work outside the network (simulation,
+    decoding, the homography) runs on one core, so processes use the cores better than torch threads do. The
+    runs come back in the cases' order; they equal a single process's up to the network's floating-point
+    reductions under another thread count (levels differ by about 1e-6)."""
     import tempfile
 
-    from reco_monitor.logs import open_log
-    from reco_monitor.monitor import MonitorOptions, monitor_log
-    from reco_monitor.replay import ReplayOptions, load_replay_model
+    from reco_monitor.replay import load_replay_model
 
     estimators = list(dict.fromkeys(estimators))
     bad = [e for e in estimators if e not in ESTIMATORS]
     if bad or not estimators:
         raise ValueError(f"estimators must be some of {', '.join(ESTIMATORS)}, got {list(estimators)}")
+    if int(workers) < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
     names = [c.name for c in cases]
     if len(set(names)) != len(names):
         raise ValueError("two matrix cases share a name")
@@ -390,32 +438,56 @@ def run_matrix(
     if work_dir is None:
         temp = tempfile.TemporaryDirectory(prefix="reco-accuracy-")
         work_dir = Path(temp.name)
+    logs_dir = Path(work_dir) / "logs"
+    total = len(cases) * len(estimators)
     try:
-        logs = {}
-        for i, case in enumerate(cases):
-            logs[case.name] = cached_log(case.scenario, case.name, Path(work_dir) / "logs", None)
-            if on_progress is not None:
-                on_progress("simulate", i + 1, len(cases))
-        model = load_replay_model(Path(checkpoint) if checkpoint else None, threads=threads)
-        runs: list[MatrixRun] = []
-        total = len(cases) * len(estimators)
-        for case in cases:
-            for est in estimators:
-                replay = ReplayOptions(batch_size=batch_size, threads=threads, estimator=est)
-                if homography is not None:
-                    replay = dataclasses.replace(replay, homography=homography)
-                options = MonitorOptions(replay, tracker or TrackerConfig(), maps_every=0)
-                t0 = time.perf_counter()
-                result = monitor_log(open_log(logs[case.name]), model, options)
-                segment = result.current(result.cameras[0]) if result.cameras else None
-                runs.append(MatrixRun(case, est, result.episodes_frame(), time.perf_counter() - t0,
-                                      dict(segment.tolerances) if segment is not None else {}))
+        if workers == 1 or len(cases) <= 1:
+            logs = []
+            for i, case in enumerate(cases):
+                logs.append(cached_log(case.scenario, case.name, logs_dir, None))
+                if on_progress is not None:
+                    on_progress("simulate", i + 1, len(cases))
+            model = load_replay_model(Path(checkpoint) if checkpoint else None, threads=threads)
+            runs: list[MatrixRun] = []
+            for case, log_path in zip(cases, logs):
+                runs += _replay_case(model, case, log_path, estimators, threads, batch_size, tracker, homography)
                 if on_progress is not None:
                     on_progress("replay", len(runs), total)
+            return runs
+        return _run_parallel(cases, checkpoint, estimators, logs_dir, on_progress, threads or 1, batch_size,
+                             tracker, homography, min(int(workers), len(cases)))
     finally:
         if temp is not None:
             temp.cleanup()
-    return runs
+
+
+def _run_parallel(cases, checkpoint, estimators, logs_dir, on_progress, threads, batch_size, tracker, homography,
+                  workers) -> list[MatrixRun]:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    total = len(cases) * len(estimators)
+    context = multiprocessing.get_context("spawn")  # fork is unsafe with torch's threads
+    with ProcessPoolExecutor(workers, mp_context=context) as pool:
+        futures = {pool.submit(_worker_simulate, case, logs_dir): i for i, case in enumerate(cases)}
+        logs: dict[int, Path] = {}
+        for future in as_completed(futures):
+            logs[futures[future]] = future.result()
+            if on_progress is not None:
+                on_progress("simulate", len(logs), len(cases))
+    checkpoint = Path(checkpoint) if checkpoint else None
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
+                             initargs=(checkpoint, threads)) as pool:
+        futures = {pool.submit(_worker_replay, case, logs[i], estimators, threads, batch_size, tracker, homography): i
+                   for i, case in enumerate(cases)}
+        per_case: dict[int, list[MatrixRun]] = {}
+        done = 0
+        for future in as_completed(futures):
+            per_case[futures[future]] = future.result()
+            done += len(estimators)
+            if on_progress is not None:
+                on_progress("replay", done, total)
+    return [run for i in range(len(cases)) for run in per_case[i]]
 
 
 # ----------------------------------------------------------------------------- scoring

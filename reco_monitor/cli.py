@@ -1095,10 +1095,14 @@ def report(folder: str, out_path: str) -> None:
               help=f"Fresh draws (traffic, noise, sign, onset) of every cell (default {MatrixConfig.seeds}).")
 @click.option("--fps", type=click.FloatRange(min=1.0), default=None,
               help=f"Frame rate of the simulated logs (default {MatrixConfig.fps:g}).")
-@click.option("--threads", type=click.IntRange(1), default=None, help="Torch threads (default: the checkpoint's).")
+@click.option("--threads", type=click.IntRange(1), default=None,
+              help="Torch threads per process (default: the checkpoint's with one worker, 1 with several).")
+@click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
+              help="Processes to spread the logs over, each with its own model and 1 torch thread unless --threads "
+              "says otherwise (on 2 cores: 2, about 1.15x faster than one process with 2 threads).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def accuracy(seed, quick, estimators, out, checkpoint, random_sites, random_sloped_every, sites, repeats, fps, threads,
-             quiet) -> None:
+             workers, quiet) -> None:
     """Generate the accuracy matrix from a seed, replay and score it, print the confusion matrices.
 
     Every axis x kind (step, ramp, jitter burst) x magnitude (1x and 3x the axis's tolerance at the site) x
@@ -1150,7 +1154,7 @@ def accuracy(seed, quick, estimators, out, checkpoint, random_sites, random_slop
     t0 = time.perf_counter()
     try:
         runs = run_matrix(cases, Path(checkpoint) if checkpoint else None, names, Path(out), on_progress,
-                          threads=threads)
+                          threads=threads, workers=workers)
     except (CheckpointError, ValueError) as exc:
         raise UserError(str(exc)) from None
     finally:
