@@ -10,7 +10,7 @@ import pytest
 
 from reco.geometry import AXES
 from reco_monitor.accuracy import (COMBINED, KINDS, MatrixConfig, MatrixRun, format_matrix, generate_matrix,
-                                   quick_config, score_matrix, write_matrix, issue_goals)
+                                   quick_config, run_matrix, score_matrix, write_matrix, issue_goals)
 
 ONE_SITE = MatrixConfig(sites=("intersection-a",), random_sites=0)
 
@@ -273,3 +273,19 @@ def test_sloped_sites_join_the_matrix_with_their_grade_break():
     assert cases[0].site_info["grade_break_m"] == pytest.approx(35.0)
     flat = generate_matrix(MatrixConfig(sites=("intersection-a",), random_sites=0, calm=1, combined=(), cells=()), seed=5)
     assert flat[0].site_info["grade_break_m"] is None
+
+
+@pytest.mark.slow
+def test_logs_spread_over_worker_processes_give_the_runs_of_one_process_in_the_cases_order(tmp_path):
+    config = MatrixConfig(cells=(("step", "yaw", 3.0),), sites=("intersection-a",), random_sites=0, calm=1,
+                          combined=(), duration_s=16.0, fps=5.0)
+    cases = generate_matrix(config, seed=3)
+    one = run_matrix(cases, work_dir=tmp_path / "one", threads=1)
+    two = run_matrix(cases, work_dir=tmp_path / "two", threads=1, workers=2)
+    assert [r.case.name for r in two] == [c.name for c in cases] == [r.case.name for r in one]
+    assert any(len(r.episodes) for r in one)  # the steps are found: the comparison is not of empty tables
+    for a, b in zip(one, two):
+        pd.testing.assert_frame_equal(a.episodes, b.episodes)
+        assert a.tolerances == b.tolerances
+    assert sorted(p.name for p in (tmp_path / "two" / "logs").glob("*.mcap")) == \
+        sorted(p.name for p in (tmp_path / "one" / "logs").glob("*.mcap"))

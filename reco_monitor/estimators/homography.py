@@ -1397,7 +1397,7 @@ class HomographyEstimator:
 
         ``pred``, ``jac``: (N, 2), (N, 2, 6) the current pixels and Jacobian; ``w`` (N,) the robust weights;
         ``s2`` the residual scale; ``info`` (6, 6), ``grad`` (6,) the full normal equations. Returns the
-        reduced ``(info, grad)`` and a function of the offset's step (6,) that gives the depths' step (F,)."""
+        reduced ``(info, grad)`` and the terms :meth:`_far_depth_step` turns an offset step into depth steps."""
         rot = _camera_rotations(np.asarray(d, np.float64)[None, :], T_ref)[0]
         a = rot @ K.T
         d_uvw = -(d[3:] @ a)  # d uvw / d inverse depth: the same for every feature (uvw = (ray - w t) a)
@@ -1415,10 +1415,14 @@ class HomographyEstimator:
         jg_f, gg_f, gr_f = jg[free], gg[free], gr[free]
         info = info - (jg_f.T / gg_f) @ jg_f
         grad = grad - jg_f.T @ (gr_f / gg_f)
+        return info, grad, (jg, gr, gg, free)
 
-        def depth_step(delta):
-            return np.where(free, -(gr + jg @ delta) / gg, 0.0)
-        return info, grad, depth_step
+    @staticmethod
+    def _far_depth_step(terms, delta: np.ndarray) -> np.ndarray:
+        """The eliminated inverse depths' step (F,) for the offset's step ``delta`` (6,) (back-substitution;
+        ``terms`` from :meth:`_eliminate_far_depths`); 0 for the features kept at infinity."""
+        jg, gr, gg, free = terms
+        return np.where(free, -(gr + jg @ delta) / gg, 0.0)
 
     def _gauss_newton(self, d0: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, p_cur: np.ndarray,
                       K: np.ndarray, T_ref: np.ndarray, huber: float, hold_rotation: bool = False,
@@ -1445,7 +1449,8 @@ class HomographyEstimator:
             prior_mean_hold = np.asarray(hold[0], np.float64)
         d = d0.astype(np.float64).copy()
         far = np.nonzero(inv_depth == 0)[0] if self.config.far_depth_joint else np.zeros(0, np.int64)
-        inv_depth = inv_depth.astype(np.float64).copy()  # the far features' entries are solved below
+        # the far features' entries are solved below, in a copy; without them the caller's array is only read
+        inv_depth = inv_depth.astype(np.float64) if len(far) else np.asarray(inv_depth, np.float64)
         info = None
         for _ in range(self.config.gn_iterations):
             pred, jac = self.predict_pixels_with_jacobian(d, rays, inv_depth, K, T_ref)
@@ -1466,10 +1471,10 @@ class HomographyEstimator:
             grad = jtw @ r / s2 + prior_info @ (d - prior_mean)
             if hold is not None:
                 grad = grad + hold_info @ (d - prior_mean_hold)
-            depth_step = None
+            far_terms = None
             if len(far):
-                info, grad, depth_step = self._eliminate_far_depths(d, far, rays, inv_depth, pred, jac, p_cur, K,
-                                                                    T_ref, w, s2, info, grad)
+                info, grad, far_terms = self._eliminate_far_depths(d, far, rays, inv_depth, pred, jac, p_cur, K,
+                                                                   T_ref, w, s2, info, grad)
             try:
                 delta = -np.linalg.solve(info + hold_info, grad)
             except np.linalg.LinAlgError:
@@ -1477,8 +1482,9 @@ class HomographyEstimator:
             if not np.all(np.isfinite(delta)):
                 return d, np.full((6, 6), np.inf), False
             d = d + delta
-            if depth_step is not None:
-                inv_depth[far] = np.clip(inv_depth[far] + depth_step(delta), 0.0, 1.0 / self.config.min_depth_m)
+            if far_terms is not None:
+                inv_depth[far] = np.clip(inv_depth[far] + self._far_depth_step(far_terms, delta), 0.0,
+                                         1.0 / self.config.min_depth_m)
             if np.abs(delta[:3]).max() < self.config.gn_step_rad and np.abs(delta[3:]).max() < self.config.gn_step_m:
                 break
         # Covariance at the solution (residual-scaled; with the far features' depths eliminated).
