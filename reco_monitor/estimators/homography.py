@@ -337,17 +337,30 @@ def _camera_rotations(d: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
     return offset_to_rotation(d) @ T_ref[:3, :3].T
 
 
+def _ray_terms(rot: np.ndarray, t: np.ndarray, rays: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(P, Q)``, (M, N, 3) and (M, 1, 3): the homogeneous pixel of reference feature n (``rays`` (N, 3) unit
+    ego rays) at inverse depth ``w`` (1/m) seen by moved camera m (``rot`` (M, 3, 3) from
+    :func:`_camera_rotations`, ``t`` (M, 3) m) is ``P[m, n] - w Q[m]``: linear in ``w``, so one product serves
+    every depth tried (:func:`_pixels_from_terms`)."""
+    a = rot @ K.T
+    return rays @ a, t[:, None, :] @ a
+
+
+def _pixels_from_terms(terms: tuple[np.ndarray, np.ndarray], inv_depth: np.ndarray) -> np.ndarray:
+    """Pixels (M, N, 2) of :func:`_ray_terms` at inverse depths ``inv_depth`` (N,) or (M, N), 1/m; NaN behind
+    the camera."""
+    p, q = terms
+    w = inv_depth if inv_depth.ndim == 2 else inv_depth[None, :]
+    uvw = p - w[:, :, None] * q
+    z = uvw[..., 2]
+    return uvw[..., :2] / np.where(z > 1e-9, z, np.nan)[..., None]
+
+
 def _project(rot: np.ndarray, t: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pixels (M, N, 2) of reference features (``rays`` (N, 3) unit ego rays, ``inv_depth`` (N,) or (M, N)
     1/m) seen by M moved cameras (``rot`` (M, 3, 3) from :func:`_camera_rotations`, ``t`` (M, 3) m); NaN
     behind the camera. See :meth:`HomographyEstimator.predict_pixels`."""
-    w = inv_depth if inv_depth.ndim == 2 else inv_depth[None, :]
-    cam = (rays[None, :, :] - w[:, :, None] * t[:, None, :]) @ rot
-    uvw = cam @ K.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        pix = uvw[..., :2] / uvw[..., 2:3]
-    pix[uvw[..., 2] <= 1e-9] = np.nan
-    return pix
+    return _pixels_from_terms(_ray_terms(rot, t, rays, K), inv_depth)
 
 
 def _project_with_jacobian(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, K: np.ndarray,
@@ -358,20 +371,20 @@ def _project_with_jacobian(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarra
     w = inv_depth if inv_depth.ndim == 2 else np.broadcast_to(inv_depth[None, :], (len(d), len(rays)))
     v = rays[None, :, :] - w[:, :, None] * d[:, None, 3:]
     uvw = v @ a
-    # d uvw / d angle_k = v dR_k C K^T; d uvw / d t_j = -w (row j of R_d C K^T)
+    # d uvw_j / d angle_k = (v dR_k C K^T)_j; d uvw_j / d t_l = -w (R_d C K^T)_lj. Laid out (M, N, 3 j, 6) so
+    # the Jacobian comes out (M, N, 2, 6) without a transpose.
     m, n = v.shape[:2]
-    d_uvw = np.empty((m, n, 6, 3))
+    d_uvw = np.empty((m, n, 3, 6))
     derivatives = (_rot_xyz_derivatives(*d[0, :3])[None] if m == 1 else _rot_xyz_derivatives_batch(d[:, :3]))
-    d_uvw[:, :, :3] = np.einsum("mni,mkij->mnkj", v, derivatives @ (T_ref[:3, :3].T @ K.T))
-    d_uvw[:, :, 3:] = -w[:, :, None, None] * a[:, None, :, :]
+    b = derivatives @ (T_ref[:3, :3].T @ K.T)  # (M, 3 k, 3 i, 3 j)
+    # sum_i v_i b_kij as one matrix product per offset: (N, 3 i) @ (3 i, 3 j x 3 k)
+    d_uvw[..., :3] = (v @ b.transpose(0, 2, 3, 1).reshape(m, 3, 9)).reshape(m, n, 3, 3)
+    d_uvw[..., 3:] = -w[:, :, None, None] * a.transpose(0, 2, 1)[:, None, :, :]
     z = uvw[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        pix = uvw[..., :2] / z[..., None]
-        jac = (d_uvw[..., :2] - pix[:, :, None, :] * d_uvw[..., 2:3]) / z[..., None, None]  # (M, N, 6, 2)
-    behind = z <= 1e-9
-    pix[behind] = np.nan
-    jac[behind] = np.nan
-    return pix, jac.transpose(0, 1, 3, 2)
+    z = np.where(z > 1e-9, z, np.nan)  # behind the camera: NaN pixels and Jacobian
+    pix = uvw[..., :2] / z[..., None]
+    jac = (d_uvw[:, :, :2, :] - pix[..., None] * d_uvw[:, :, 2:3, :]) / z[..., None, None]  # (M, N, 2, 6)
+    return pix, jac
 
 
 def _euler(r: np.ndarray) -> np.ndarray:
@@ -1054,17 +1067,17 @@ class HomographyEstimator:
 
     def _supports(self, d, rays, inv_depth_ground, p_cur, K, T_ref, thr) -> np.ndarray:
         """(M,) :meth:`_support` of each offset of ``d`` (M, 6), evaluated together."""
-        rot, t = _camera_rotations(d, T_ref), d[:, 3:]
+        terms = _ray_terms(_camera_rotations(d, T_ref), d[:, 3:], rays, K)
 
         def score(w):
-            r = np.linalg.norm(_project(rot, t, rays, w, K) - p_cur[None], axis=-1)
+            r = np.linalg.norm(_pixels_from_terms(terms, w) - p_cur[None], axis=-1)
             r = np.where(np.isfinite(r), np.minimum(r, thr), thr)
             return 1.0 - (r / thr) ** 2
 
         s0 = score(inv_depth_ground)
         if not self.config.free_depth:
             return s0.sum(axis=-1)
-        s1 = score(self._free_depths(d, rays, inv_depth_ground, p_cur, K, T_ref, 0.0))
+        s1 = score(self._free_depths(d, rays, inv_depth_ground, p_cur, K, T_ref, 0.0, terms))
         s1 = np.where(inv_depth_ground > 0, self.config.freed_support * s1, s1)
         return np.maximum(s0, s1).sum(axis=-1)
 
@@ -1337,12 +1350,14 @@ class HomographyEstimator:
         return self._free_depths(np.asarray(d, np.float64)[None, :], rays, ground_inv_depth, p_cur, K, T_ref, gain)[0]
 
     def _free_depths(self, d: np.ndarray, rays: np.ndarray, ground_inv_depth: np.ndarray, p_cur: np.ndarray,
-                     K: np.ndarray, T_ref: np.ndarray, gain: float) -> np.ndarray:
-        """(M, N) :meth:`_free_depth` under each offset of ``d`` (M, 6), evaluated together."""
-        rot, t = _camera_rotations(d, T_ref), d[:, 3:]
+                     K: np.ndarray, T_ref: np.ndarray, gain: float, terms=None) -> np.ndarray:
+        """(M, N) :meth:`_free_depth` under each offset of ``d`` (M, 6), evaluated together (``terms``: their
+        :func:`_ray_terms` when the caller has them)."""
+        if terms is None:
+            terms = _ray_terms(_camera_rotations(d, T_ref), d[:, 3:], rays, K)
 
         def residual(w):
-            return _project(rot, t, rays, w, K) - p_cur[None]
+            return _pixels_from_terms(terms, w) - p_cur[None]
 
         w0 = ground_inv_depth
         r0 = residual(w0)
@@ -1408,7 +1423,7 @@ class HomographyEstimator:
         r = pred[far] - p_cur[far]
         lam = self.config.far_depth_prior_m ** 2
         gg = wf * (g * g).sum(axis=1) / s2 + lam
-        jg = np.einsum("f,fki,fk->fi", wf, jac[far], g) / s2  # (F, 6)
+        jg = (g[:, None, :] @ jac[far])[:, 0, :] * (wf / s2)[:, None]  # (F, 6)
         gr = wf * (g * r).sum(axis=1) / s2 + lam * inv_depth[far]
         best = inv_depth[far] - gr / gg
         free = np.isfinite(best) & np.isfinite(gg) & ((best > 0) | (inv_depth[far] > 0))
