@@ -151,6 +151,43 @@ def test_numpy_model_matches_reco_geometry():
     np.testing.assert_allclose(got, want.numpy(), atol=1e-6)
 
 
+def test_the_projection_jacobian_is_the_derivative_of_the_pixels_for_many_offsets_and_depths():
+    """The Gauss-Newton fits and the pair search use the analytic Jacobian: it must match central differences
+    of the pixels, per offset of a batch, for features on the ground, off it and at infinity (inverse depth 0)."""
+    _, est, ref = world_and_estimator("junction-d")
+    rays, inv_depth = est.ground_rays(est.reference_points[:60], ref.K, ref.T_nominal)
+    inv_depth = inv_depth.copy()
+    inv_depth[::3] = 0.0  # at infinity
+    inv_depth[1::3] *= 2.0  # nearer than the ground
+    offsets = np.random.default_rng(5).normal(0, [0.01, 0.01, 0.01, 0.3, 0.3, 0.3], (4, 6))
+    pix, jac = hmod._project_with_jacobian(offsets, rays, inv_depth, ref.K, ref.T_nominal)
+    assert pix.shape == (4, 60, 2) and jac.shape == (4, 60, 2, 6)
+    np.testing.assert_allclose(pix, hmod._project(hmod._camera_rotations(offsets, ref.T_nominal), offsets[:, 3:],
+                                                  rays, inv_depth, ref.K), rtol=1e-12)
+    step = np.array([1e-6] * 3 + [1e-5] * 3)
+    for k in range(6):
+        plus, minus = offsets.copy(), offsets.copy()
+        plus[:, k] += step[k]
+        minus[:, k] -= step[k]
+        numeric = (np.stack([est.predict_pixels(d, rays, inv_depth, ref.K, ref.T_nominal) for d in plus])
+                   - np.stack([est.predict_pixels(d, rays, inv_depth, ref.K, ref.T_nominal) for d in minus])) / (2 * step[k])
+        np.testing.assert_allclose(jac[..., k], numeric, rtol=1e-5, atol=1e-4 * np.abs(jac[..., k]).max())
+    one_pix, one_jac = est.predict_pixels_with_jacobian(offsets[2], rays, inv_depth, ref.K, ref.T_nominal)
+    np.testing.assert_allclose(one_jac, jac[2], rtol=1e-12)
+    np.testing.assert_allclose(one_pix, pix[2], rtol=1e-12)
+
+
+def test_a_feature_behind_the_moved_camera_has_no_pixel_and_no_jacobian():
+    _, est, ref = world_and_estimator("junction-d")
+    rays, inv_depth = est.ground_rays(est.reference_points[:5], ref.K, ref.T_nominal)
+    d = np.zeros((1, 6))
+    d[0, 3] = 2.0 / inv_depth[0]  # the camera moved forward past the first feature
+    pix, jac = hmod._project_with_jacobian(d, rays, inv_depth, ref.K, ref.T_nominal)
+    assert np.isnan(pix[0, 0]).all() and np.isnan(jac[0, 0]).all()
+    still = hmod._project_with_jacobian(np.zeros((1, 6)), rays, inv_depth, ref.K, ref.T_nominal)
+    assert np.isfinite(still[0]).all() and np.isfinite(still[1]).all()  # the same features before the move
+
+
 def test_update_reference_accumulates_healthy_frames_only():
     world = SyntheticWorld("junction-d", image_size=SIZE, seed=0)
     ref = world.render(0.0)
