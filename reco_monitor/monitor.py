@@ -115,8 +115,9 @@ class MonitorResult:
         """unknown | healthy | jitter | drift | miscalibrated.
 
         drift: the camera moved during the log and needs a recalibration; miscalibrated: it was already off its
-        calibration when the log began (the absolute check); unknown: too few processed frames to say anything
-        (:meth:`verdict_reason` says why). No verdict without evidence.
+        calibration when the log began (the absolute check); unknown: too few processed frames to say anything,
+        or nothing would be found but some axis was measured on too few frames to call the camera healthy
+        (``TrackerConfig.min_measured_share``; :meth:`verdict_reason` says why). No verdict without evidence.
         """
         if self.verdict_reason(camera) is not None:
             return "unknown"
@@ -131,8 +132,21 @@ class MonitorResult:
         processed = self.run.cameras[camera].frames_processed if camera in self.run.cameras else 0
         if processed == 0:
             return "no frame was processed"
-        if self.current(camera) is None or processed < self.min_frames:
+        seg = self.current(camera)
+        if seg is None or processed < self.min_frames:
             return f"only {processed} processed frame(s); a verdict needs at least {self.min_frames}"
+        check = self.calibration.get(camera)
+        if seg.tracker.verdict() == "healthy" and not (check is not None and check.status == "off"):
+            unmeasured = seg.tracker.unmeasured_axes()
+            if unmeasured:  # a drift or jitter verdict stands on what was measured; "healthy" needs every axis
+                cov = seg.tracker.coverage()
+                least = min(cov["measured"][a] for a in unmeasured)
+                last = [cov["last_measured_s"][a] for a in unmeasured]
+                since = ("never" if all(v is None for v in last)
+                         else f"last at {max(v for v in last if v is not None):.1f} s")
+                return (f"{', '.join(unmeasured)} measured on as few as {least} of the {cov['frames']} frames after "
+                        f"the reference window ({since}); healthy needs "
+                        f"{seg.tracker.config.min_measured_share:.0%} of them")
         return None
 
     def needs_recalibration(self) -> list[str]:
@@ -514,6 +528,7 @@ def summary_dict(result: MonitorResult) -> dict:
                 "calibration_fingerprint": calibration_fingerprint(seg.K, seg.T_nominal, seg.image_size),
                 "reference_source": seg.reference_source,
                 "reference": seg.tracker.reference_level(),
+                "coverage": seg.tracker.coverage(),
             })
             if seg.baseline is not None:
                 entry["baseline"] = seg.baseline.info()

@@ -68,7 +68,10 @@ def test_every_frame_is_accounted_for_and_every_file_is_written(tiny_checkpoint,
     frames_in_log = {c.name: c.image_count for c in reader.cameras}
     for name, cam in summary["cameras"].items():
         assert cam["frames_processed"] + cam["frames_skipped"] == cam["frames_total"] == frames_in_log[name]
-        assert cam["verdict"] in ("healthy", "jitter", "drift")
+        # the untrained tiny model at 160x96 leaves the homography few features: "unknown" says so
+        assert cam["verdict"] in ("healthy", "jitter", "drift") or (cam["verdict"] == "unknown"
+                                                                    and cam["verdict_reason"])
+        assert cam["coverage"]["frames"] > 0 and set(cam["coverage"]["measured"]) == set(cam["tolerances"])
     for name in ("estimates.parquet", "detections.parquet", "tracks.parquet", "episodes.csv", "alerts.jsonl",
                  "ground_truth_episodes.csv", "summary.json"):
         assert (tmp_path / name).exists(), name

@@ -465,3 +465,24 @@ def test_shifting_every_input_by_a_constant_changes_nothing(tolerances, seed, sh
     np.testing.assert_allclose([e.level for e in a.episodes], [e.level for e in b.episodes], atol=1e-9)
     assert [(x.t_s, x.severity, x.axis) for x in a.alerts] == [(x.t_s, x.severity, x.axis) for x in b.alerts]
     np.testing.assert_allclose(a.persistent_offset()[0], b.persistent_offset()[0], atol=1e-9)
+
+
+def test_axes_left_unmeasured_after_the_reference_window_are_named_with_when_they_were_last_seen(tolerances):
+    """A view the estimator lost after the reference window (NaN on ty from 12 s) gives no evidence of health
+    there: the tracker counts the measured frames per axis, and below min_measured_share names the axis."""
+    t, near, far = precise_series(40.0, seed=3)
+    ty = AXES.index("ty")
+    near[t >= 12.0, ty] = np.nan
+    far[t >= 12.0, ty] = np.nan
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+    assert tracker.verdict() == "healthy"  # nothing found: the monitor turns this into "unknown" (its reason)
+    assert tracker.unmeasured_axes() == ["ty_m"]
+    coverage = tracker.coverage()
+    assert coverage["frames"] == 300  # the 30 s after the 10 s reference window, at 10 fps
+    assert coverage["measured"]["ty_m"] == 20 and coverage["measured"]["yaw_deg"] == 300
+    assert coverage["last_measured_s"]["ty_m"] == pytest.approx(11.9)
+    # measured on 60 % of those frames: enough at the default share, not at 0.7
+    near[t >= 12.0, ty] = far[t >= 12.0, ty] = np.where(np.arange((t >= 12.0).sum()) % 5 < 3, 0.0, np.nan)
+    assert DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances).unmeasured_axes() == []
+    strict = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0, min_measured_share=0.7), tolerances)
+    assert strict.unmeasured_axes() == ["ty_m"]

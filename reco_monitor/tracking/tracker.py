@@ -100,6 +100,7 @@ __all__ = [
 ]
 
 _NA = len(AXES)
+_DISPLAY_NAMES = tuple(f"{a}_{AXIS_UNITS[a]}" for a in AXES)  # roll_deg, ..., tz_m
 _NCH = len(REGIONS) * _NA  # channel index = region * 6 + axis
 _DETECT = 2 * _NA  # near and far channels carry detectors
 
@@ -145,6 +146,8 @@ class TrackerConfig:
     min_transient_s: float = 0.5  # shorter excursions of the transient amplitude are noise, not jitter
     review_bursts: bool = True  # a finished burst must still stand out once its best step or ramp is taken out
     review_window_s: float = 30.0  # filtered values kept for that review (a longer burst is not reviewed)
+    min_measured_share: float = 0.5  # "healthy" needs every axis measured on this share of the frames after the
+    # reference window: a view the estimator lost (too few features, a blind axis) has no evidence of health
 
     def reference_window(self, duration_s: float | None = None) -> float:
         """The reference window in seconds: ``reference_s`` when set; else the first ``reference_max_s`` of a log
@@ -307,6 +310,10 @@ class DriftTracker:
         # jitter RMS accumulators
         self._tr_sq = np.zeros(_NCH)
         self._tr_n = np.zeros(_NCH)
+        # evidence after the reference window: frames fed, and per axis those with an estimate (near or far)
+        self._watched_frames = 0
+        self._measured_frames = np.zeros(_NA, dtype=int)
+        self._last_measured_t = np.full(_NA, np.nan)
         # per-frame output rows
         self._out_t = _OutputRows(1)
         self._out_raw = _OutputRows(_NCH)
@@ -416,6 +423,12 @@ class DriftTracker:
                 self._ref_rows.append(clean)
             else:
                 self._fix_reference()
+
+        if not in_reference:
+            measured = np.isfinite(both)
+            self._watched_frames += 1
+            self._measured_frames += measured
+            self._last_measured_t = np.where(measured, t, self._last_measured_t)
 
         # 2. level and transient part
         self._levelw.push(t, clean)
@@ -733,6 +746,23 @@ class DriftTracker:
         if "transient" in kinds:
             return "jitter"
         return "healthy"
+
+    def coverage(self) -> dict:
+        """The evidence after the reference window: ``frames`` fed, and per axis (display names) the frames with
+        an estimate (``measured``) and the time of the last one (``last_measured_s``, None: never)."""
+        return {"frames": int(self._watched_frames),
+                "measured": {n: int(v) for n, v in zip(_DISPLAY_NAMES, self._measured_frames)},
+                "last_measured_s": {n: (float(v) if np.isfinite(v) else None)
+                                    for n, v in zip(_DISPLAY_NAMES, self._last_measured_t)}}
+
+    def unmeasured_axes(self) -> list[str]:
+        """Display names of the axes measured on fewer than ``min_measured_share`` of the frames after the
+        reference window (none before ``min_noise_samples`` such frames)."""
+        n = self._watched_frames
+        if n < self.config.min_noise_samples:
+            return []
+        short = self._measured_frames < self.config.min_measured_share * n
+        return [name for name, s in zip(_DISPLAY_NAMES, short) if s]
 
     def jitter_rms(self) -> np.ndarray:
         """(6,) RMS of the transient part (filtered - level) of the combined near/far series, noise included."""
