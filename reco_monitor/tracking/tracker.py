@@ -66,6 +66,7 @@ import numpy as np
 import pandas as pd
 
 from reco.geometry import AXES, AXIS_UNITS
+from reco_monitor.tables import DISPLAY_NAMES
 from reco_monitor.tracking.detectors import (
     REGIONS,
     AlertConfig,
@@ -100,7 +101,6 @@ __all__ = [
 ]
 
 _NA = len(AXES)
-_DISPLAY_NAMES = tuple(f"{a}_{AXIS_UNITS[a]}" for a in AXES)  # roll_deg, ..., tz_m
 _NCH = len(REGIONS) * _NA  # channel index = region * 6 + axis
 _DETECT = 2 * _NA  # near and far channels carry detectors
 
@@ -751,9 +751,9 @@ class DriftTracker:
         """The evidence after the reference window: ``frames`` fed, and per axis (display names) the frames with
         an estimate (``measured``) and the time of the last one (``last_measured_s``, None: never)."""
         return {"frames": int(self._watched_frames),
-                "measured": {n: int(v) for n, v in zip(_DISPLAY_NAMES, self._measured_frames)},
+                "measured": {n: int(v) for n, v in zip(DISPLAY_NAMES, self._measured_frames)},
                 "last_measured_s": {n: (float(v) if np.isfinite(v) else None)
-                                    for n, v in zip(_DISPLAY_NAMES, self._last_measured_t)}}
+                                    for n, v in zip(DISPLAY_NAMES, self._last_measured_t)}}
 
     def unmeasured_axes(self) -> list[str]:
         """Display names of the axes measured on fewer than ``min_measured_share`` of the frames after the
@@ -762,7 +762,7 @@ class DriftTracker:
         if n < self.config.min_noise_samples:
             return []
         short = self._measured_frames < self.config.min_measured_share * n
-        return [name for name, s in zip(_DISPLAY_NAMES, short) if s]
+        return [name for name, s in zip(DISPLAY_NAMES, short) if s]
 
     def jitter_rms(self) -> np.ndarray:
         """(6,) RMS of the transient part (filtered - level) of the combined near/far series, noise included."""
