@@ -442,12 +442,13 @@ def run_matrix(
     total = len(cases) * len(estimators)
     try:
         if workers == 1 or len(cases) <= 1:
+            # the model first: a bad checkpoint is refused before minutes of simulation
+            model = load_replay_model(Path(checkpoint) if checkpoint else None, threads=threads)
             logs = []
             for i, case in enumerate(cases):
                 logs.append(cached_log(case.scenario, case.name, logs_dir, None))
                 if on_progress is not None:
                     on_progress("simulate", i + 1, len(cases))
-            model = load_replay_model(Path(checkpoint) if checkpoint else None, threads=threads)
             runs: list[MatrixRun] = []
             for case, log_path in zip(cases, logs):
                 runs += _replay_case(model, case, log_path, estimators, threads, batch_size, tracker, homography)
@@ -466,7 +467,11 @@ def _run_parallel(cases, checkpoint, estimators, logs_dir, on_progress, threads,
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
+    from reco_monitor.replay import load_replay_model
+
     total = len(cases) * len(estimators)
+    checkpoint = Path(checkpoint) if checkpoint else None
+    load_replay_model(checkpoint, threads=threads)  # a bad checkpoint fails here with its own error, not in a pool
     context = multiprocessing.get_context("spawn")  # fork is unsafe with torch's threads
     with ProcessPoolExecutor(workers, mp_context=context) as pool:
         futures = {pool.submit(_worker_simulate, case, logs_dir): i for i, case in enumerate(cases)}
@@ -475,7 +480,6 @@ def _run_parallel(cases, checkpoint, estimators, logs_dir, on_progress, threads,
             logs[futures[future]] = future.result()
             if on_progress is not None:
                 on_progress("simulate", len(logs), len(cases))
-    checkpoint = Path(checkpoint) if checkpoint else None
     with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
                              initargs=(checkpoint, threads)) as pool:
         futures = {pool.submit(_worker_replay, case, logs[i], estimators, threads, batch_size, tracker, homography): i

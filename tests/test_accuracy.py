@@ -289,3 +289,18 @@ def test_logs_spread_over_worker_processes_give_the_runs_of_one_process_in_the_c
         assert a.tolerances == b.tolerances
     assert sorted(p.name for p in (tmp_path / "two" / "logs").glob("*.mcap")) == \
         sorted(p.name for p in (tmp_path / "one" / "logs").glob("*.mcap"))
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_a_bad_checkpoint_is_refused_in_one_line_before_anything_is_simulated(tmp_path, workers):
+    from click.testing import CliRunner
+
+    from reco_monitor.cli import main
+
+    bad = tmp_path / "not-a-model.pt"
+    bad.write_bytes(b"this is not a checkpoint")
+    result = CliRunner().invoke(main, ["accuracy", "--quick", "--workers", workers, "--checkpoint", str(bad),
+                                       "--out", str(tmp_path / "out"), "--quiet"])
+    assert result.exit_code == 1 and "not-a-model.pt" in result.output, result.output
+    assert len(result.output.strip().splitlines()) == 1
+    assert not (tmp_path / "out" / "logs").exists()
