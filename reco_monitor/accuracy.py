@@ -439,7 +439,6 @@ def run_matrix(
         temp = tempfile.TemporaryDirectory(prefix="reco-accuracy-")
         work_dir = Path(temp.name)
     logs_dir = Path(work_dir) / "logs"
-    total = len(cases) * len(estimators)
     try:
         if workers == 1 or len(cases) <= 1:
             # the model first: a bad checkpoint is refused before minutes of simulation
@@ -450,6 +449,7 @@ def run_matrix(
                 if on_progress is not None:
                     on_progress("simulate", i + 1, len(cases))
             runs: list[MatrixRun] = []
+            total = len(cases) * len(estimators)
             for case, log_path in zip(cases, logs):
                 runs += _replay_case(model, case, log_path, estimators, threads, batch_size, tracker, homography)
                 if on_progress is not None:

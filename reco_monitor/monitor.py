@@ -122,8 +122,7 @@ class MonitorResult:
         if self.verdict_reason(camera) is not None:
             return "unknown"
         verdict = self.current(camera).tracker.verdict()
-        check = self.calibration.get(camera)
-        if verdict != "drift" and check is not None and check.status == "off":
+        if verdict != "drift" and self._check_is_off(camera):
             return "miscalibrated"
         return verdict
 
@@ -135,19 +134,13 @@ class MonitorResult:
         seg = self.current(camera)
         if seg is None or processed < self.min_frames:
             return f"only {processed} processed frame(s); a verdict needs at least {self.min_frames}"
-        check = self.calibration.get(camera)
-        if seg.tracker.verdict() == "healthy" and not (check is not None and check.status == "off"):
-            unmeasured = seg.tracker.unmeasured_axes()
-            if unmeasured:  # a drift or jitter verdict stands on what was measured; "healthy" needs every axis
-                cov = seg.tracker.coverage()
-                least = min(cov["measured"][a] for a in unmeasured)
-                last = [cov["last_measured_s"][a] for a in unmeasured]
-                since = ("never" if all(v is None for v in last)
-                         else f"last at {max(v for v in last if v is not None):.1f} s")
-                return (f"{', '.join(unmeasured)} measured on as few as {least} of the {cov['frames']} frames after "
-                        f"the reference window ({since}); healthy needs "
-                        f"{seg.tracker.config.min_measured_share:.0%} of them")
+        if seg.tracker.verdict() == "unknown" and not self._check_is_off(camera):
+            return seg.tracker.evidence_gap()  # an axis measured too rarely to call the camera healthy
         return None
+
+    def _check_is_off(self, camera: str) -> bool:
+        check = self.calibration.get(camera)
+        return check is not None and check.status == "off"
 
     def needs_recalibration(self) -> list[str]:
         return [c for c in self.cameras if self.verdict(c) in ("drift", "miscalibrated")]
@@ -395,7 +388,10 @@ class _Monitor:
                  for e in persistent]
         transients = sum(e.kind == "transient" for e in tracker.episodes)
         lines.append(f"{transients} transient episode(s); {len(segs) - 1} recalibration(s)")
-        self.rerun.log_verdict(camera, tracker.verdict(), lines)
+        verdict = tracker.verdict()
+        if verdict == "unknown":
+            lines.append(tracker.evidence_gap())
+        self.rerun.log_verdict(camera, verdict, lines)
 
     def finish(self, duration_s: float) -> None:
         for camera, segs in self.segments.items():

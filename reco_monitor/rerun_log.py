@@ -833,7 +833,7 @@ class RerunLogger:
         self._send_points(path, camera, (start_s, end_s), (value, value))
 
     def log_verdict(self, camera: str, verdict: str, lines: list[str] | tuple[str, ...] = ()) -> None:
-        """The camera's verdict (``healthy`` | ``jitter`` | ``drift``) and a few lines of detail as a static
+        """The camera's verdict (``healthy`` | ``jitter`` | ``drift`` | ``unknown``) and a few lines of detail as a static
         markdown document at ``/cameras/{c}/verdict`` (the overview tab shows it beside the levels)."""
         text = "\n".join([f"## {camera}: **{verdict}**", ""] + [f"- {line}" for line in lines])
         self.rec.log(f"/cameras/{entity_path_part(camera)}/verdict", rr.TextDocument(text, media_type="text/markdown"),

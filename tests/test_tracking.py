@@ -475,8 +475,10 @@ def test_axes_left_unmeasured_after_the_reference_window_are_named_with_when_the
     near[t >= 12.0, ty] = np.nan
     far[t >= 12.0, ty] = np.nan
     tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
-    assert tracker.verdict() == "healthy"  # nothing found: the monitor turns this into "unknown" (its reason)
+    assert tracker.verdict() == "unknown"  # nothing found, but ty was not watched: no evidence of health
     assert tracker.unmeasured_axes() == ["ty_m"]
+    assert tracker.evidence_gap() == ("ty_m measured on as few as 20 of the 300 frames after the reference window "
+                                      "(last at 11.9 s); healthy needs 50% of them")
     coverage = tracker.coverage()
     assert coverage["frames"] == 300  # the 30 s after the 10 s reference window, at 10 fps
     assert coverage["measured"]["ty_m"] == 20 and coverage["measured"]["yaw_deg"] == 300

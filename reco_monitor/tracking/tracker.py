@@ -739,13 +739,26 @@ class DriftTracker:
         })
 
     def verdict(self) -> str:
-        """"drift" if any persistent episode, else "jitter" if any transient one, else "healthy"."""
+        """"drift" if any persistent episode, else "jitter" if any transient one, else "healthy" when every axis
+        was measured enough to say so (:meth:`unmeasured_axes`), else "unknown" (:meth:`evidence_gap` says why)."""
         kinds = {ep.kind for ep in self._raw_episodes}
         if "persistent" in kinds:
             return "drift"
         if "transient" in kinds:
             return "jitter"
-        return "healthy"
+        return "unknown" if self.unmeasured_axes() else "healthy"
+
+    def evidence_gap(self) -> str | None:
+        """Why the axes of :meth:`unmeasured_axes` give no evidence of health (None when there are none): their
+        measured frames and when they were last measured."""
+        unmeasured = self.unmeasured_axes()
+        if not unmeasured:
+            return None
+        least = int(min(self._measured_frames[DISPLAY_NAMES.index(a)] for a in unmeasured))
+        last = self._last_measured_t[[DISPLAY_NAMES.index(a) for a in unmeasured]]
+        since = f"last at {np.nanmax(last):.1f} s" if np.isfinite(last).any() else "never"
+        return (f"{', '.join(unmeasured)} measured on as few as {least} of the {self._watched_frames} frames after "
+                f"the reference window ({since}); healthy needs {self.config.min_measured_share:.0%} of them")
 
     def coverage(self) -> dict:
         """The evidence after the reference window: ``frames`` fed, and per axis (display names) the frames with
