@@ -163,8 +163,11 @@ def snapshot(rrd: str | Path, out_dir: str | Path, config: SnapshotConfig | None
             browser = pw.chromium.launch(executable_path=browser_path, headless=True, args=list(CHROMIUM_ARGS))
             try:
                 page = browser.new_page(viewport={"width": config.width, "height": config.height})
-                page.goto(server.viewer_url, timeout=config.page_timeout_s * 1000)
-                page.wait_for_selector("canvas", timeout=config.page_timeout_s * 1000)
+                # the software renderer on shared cores can take longer than Playwright's 30 s default, for every
+                # call: the stability check's screenshots as much as the saved ones
+                page.set_default_timeout(config.page_timeout_s * 1000)
+                page.goto(server.viewer_url)
+                page.wait_for_selector("canvas")
                 _wait_loaded(page, config)
                 for tab in wanted:
                     stream.send_blueprint(build_blueprint(cameras, layout["geometry"], active_tab=tab),
@@ -173,8 +176,7 @@ def snapshot(rrd: str | Path, out_dir: str | Path, config: SnapshotConfig | None
                     page.wait_for_timeout(config.tab_s * 1000)
                     _wake(page, config)
                     path = out_dir / f"{names.index(tab):02d}-{safe_file_name(tab)}.png"
-                    # the software renderer on shared cores can take longer than Playwright's 30 s default
-                    page.screenshot(path=str(path), timeout=config.page_timeout_s * 1000)
+                    page.screenshot(path=str(path))
                     written.append(path)
             except PlaywrightError as exc:
                 raise SnapshotError(f"the web viewer did not load in Chromium: {exc}") from exc
