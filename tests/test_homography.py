@@ -415,3 +415,44 @@ def test_near_ground_that_stops_agreeing_is_reacquired_and_a_sideways_step_is_no
     held, est_off = _held_explanation_slid_to_yaw(False, far_depth_joint=False)
     assert est_off.reacquired_frames == 0
     assert held[0][2] < -0.3 and held[0][4] > -0.5
+
+
+def _shaken_feature_poor_view(config: HomographyConfig, frames: int = 30) -> list[tuple[float, object]]:
+    """(true roll, estimate) over a 1 deg, 2.5 Hz roll shake at 10 fps on boulevard-e's layout without buildings
+    and under heavy traffic (the matrix's random-1): road and lane edges only, about 70 corners tracked per
+    calm frame."""
+    from reco.data.synthetic import site_with_overrides
+
+    site = site_with_overrides("boulevard-e", {"buildings": False, "traffic_per_lane": 20.0, "height_m": 8.93,
+                                               "depression_deg": 19.7})
+    world = SyntheticWorld(site, image_size=(480, 272), seed=3)
+    ref = world.render(0.0)
+    est = HomographyEstimator(config)
+    est.set_reference(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
+    out = []
+    for i in range(1, frames + 1):
+        t = 0.1 * i
+        roll = 0.0 if i <= 4 else 1.0 * math.sin(2 * math.pi * 2.5 * (t - 0.45))  # calm, then the shake
+        sample = world.render(t, offset(roll=roll)[1])
+        out.append((roll, est.estimate(sample.image, sample.K, sample.T_nominal, sample.boxes_2d)))
+    return out
+
+
+def _followed(frames) -> tuple[int, int]:
+    """(shaken frames measured within 0.1 deg of the true roll, shaken frames)."""
+    shaken = [(roll, r) for roll, r in frames if abs(roll) > 0.3]
+    return sum(r.ok and abs(r.offset[0] - roll) < 0.1 for roll, r in shaken), len(shaken)
+
+
+def test_a_shake_on_a_view_with_little_texture_is_followed_frame_by_frame():
+    followed, shaken = _followed(_shaken_feature_poor_view(HomographyConfig()))
+    assert followed >= 0.9 * shaken, (followed, shaken)
+
+
+def test_the_fallback_re_tracks_from_its_coarse_homography_at_full_resolution():
+    # tracked over the coarse levels only, and held to twice the inliers the descriptors need, the fallback
+    # keeps too few tracks on this view and most of the shake goes unmeasured
+    coarse_only = HomographyConfig(fallback_seed_inliers=40, fallback_refine_levels=2)
+    followed_coarse, shaken = _followed(_shaken_feature_poor_view(coarse_only))
+    followed, _ = _followed(_shaken_feature_poor_view(HomographyConfig()))
+    assert followed_coarse < 0.7 * shaken <= followed, (followed_coarse, followed, shaken)

@@ -132,6 +132,11 @@ class HomographyConfig:
     # it loses the near ground, which alone tells the translation from a rotation
     track_fallback: bool = True  # where the descriptors fail a frame, LK from the last ok homography is tried
     fallback_lk_levels: int = 2  # ... over this many pyramid levels (measured: 4 keeps fewer tracks than 2)
+    fallback_seed_inliers: int = 10  # ... whose RANSAC homography, with at least this many inliers, only seeds
+    # the fallback's own tracks: on a view with little texture the coarse levels follow the motion but keep a
+    # third of the tracks; tracked again at full resolution from that homography (fallback_refine_levels) they
+    # are as many as on a calm frame, and those must give min_inliers RANSAC inliers, as the descriptors must
+    fallback_refine_levels: int = 0
     tracked_lk_levels: int = 0  # pyramid levels of the tracks seeded by the last explanation (track_with_model):
     # none, the seeds are within a pixel or two on a tracked frame, and a coarse level only lets a track jump to
     # another structure (a frame that moved more fails the gate and the descriptors re-seed)
@@ -652,7 +657,7 @@ class HomographyEstimator:
             rays, inv_depth = ref.rays_ego[ref_idx], ref.inv_depth[ref_idx]
             p_ref_used = p_ref
             use = ransac_in
-        if tracks is not None and len(tracks[0]) >= 2 * cfg.min_inliers:
+        if tracks is not None and (from_tracks or len(tracks[0]) >= 2 * cfg.min_inliers):
             kind = "lk"
             ref_idx, p_cur = tracks
             rays, inv_depth = ref.corner_rays[ref_idx], ref.corner_inv_depth[ref_idx]
@@ -1094,20 +1099,34 @@ class HomographyEstimator:
         return H is None or mask is None or int(mask.sum()) < cfg.min_inliers
 
     def _fallback_tracks(self, ref: _Reference, frame: _Frame, thr: float):
-        """LK tracks of the reference corners seeded by the last ok frame's homography (identity before one),
-        over a deeper pyramid, and the RANSAC homography of those tracks: (H, share of tracks within ``thr``
-        of it, tracks) or None."""
+        """LK tracks of the reference corners seeded by the last ok frame's homography (identity before one)
+        over a deeper pyramid, their RANSAC homography, the corners tracked again from it at full resolution,
+        and the RANSAC homography of those: (H, share of tracks within ``thr`` of it, tracks) or None."""
         cfg = self.config
         seed_H = self._last_H if self._last_H is not None else np.eye(3)
-        tracks = self._track(ref, frame, seed_H, levels=max(cfg.lk_levels, cfg.fallback_lk_levels))
-        if tracks is None or len(tracks[0]) < 2 * cfg.min_inliers:
+        coarse = self._track(ref, frame, seed_H, levels=max(cfg.lk_levels, cfg.fallback_lk_levels))
+        found = self._tracks_homography(ref, coarse, thr, cfg.fallback_seed_inliers)
+        if found is None:
+            return None
+        tracks = self._track(ref, frame, found[0], levels=cfg.fallback_refine_levels)
+        found = self._tracks_homography(ref, tracks, thr, cfg.min_inliers)
+        if found is None:
+            return None
+        H, mask = found
+        return H, float(mask.mean()), tracks
+
+    def _tracks_homography(self, ref: _Reference, tracks, thr: float, min_inliers: int):
+        """The RANSAC homography from the reference corners to their ``tracks`` (index, input pixels) and its
+        inlier mask, or None when it has fewer than ``min_inliers`` inliers (or is not finite)."""
+        cfg = self.config
+        if tracks is None or len(tracks[0]) < max(min_inliers, 4):
             return None
         idx, p_cur = tracks
         H, mask = cv2.findHomography(ref.corners[idx], p_cur, cv2.RANSAC, thr, maxIters=cfg.ransac_max_iters,
                                      confidence=cfg.ransac_confidence)
-        if H is None or mask is None or int(mask.sum()) < 2 * cfg.min_inliers or not np.all(np.isfinite(H)):
+        if H is None or mask is None or int(mask.sum()) < min_inliers or not np.all(np.isfinite(H)):
             return None
-        return H, float(mask.mean()), tracks
+        return H, mask.ravel().astype(bool)
 
     def _agrees_with_last(self, offset: np.ndarray) -> bool:
         """Whether ``offset`` (display units) is within the seed tolerances of the last ok frame's offset."""
