@@ -59,7 +59,7 @@ from reco_monitor.scenario import Scenario, parse_scenario
 from reco_monitor.tracking import TrackerConfig
 
 __all__ = ["MatrixConfig", "MatrixCase", "MatrixRun", "MatrixScore", "KINDS", "COMBINED", "generate_matrix",
-           "run_matrix", "score_matrix", "issue_goals", "format_matrix", "write_matrix", "tolerances_for_site", "quick_config"]
+           "select_cases", "changed_runs", "run_matrix", "score_matrix", "issue_goals", "format_matrix", "write_matrix", "tolerances_for_site", "quick_config"]
 
 #: Perturbation kinds of the matrix cells (the scenario file's ``kind``).
 KINDS: tuple[str, ...] = ("step", "ramp", "jitter")
@@ -355,6 +355,51 @@ def generate_matrix(config: MatrixConfig | None = None, seed: int = 0) -> list[M
 
 
 # ----------------------------------------------------------------------------- running
+
+
+def select_cases(cases: Sequence[MatrixCase], patterns: Sequence[str]) -> list[MatrixCase]:
+    """The cases whose name matches any of ``patterns`` (regular expressions, searched anywhere in the name:
+    ``random-1``, ``step-t[yz]-3x``), in their order; every case when ``patterns`` is empty.
+
+    Raises:
+        ValueError: a pattern is not a regular expression, or no case matches one (a typo would otherwise
+            replay nothing, or everything).
+    """
+    import re
+
+    if not patterns:
+        return list(cases)
+    compiled = []
+    for pattern in patterns:
+        try:
+            compiled.append(re.compile(pattern))
+        except re.error as exc:
+            raise ValueError(f"--only {pattern!r} is not a regular expression: {exc}") from None
+    unmatched = [p.pattern for p in compiled if not any(p.search(c.name) for c in cases)]
+    if unmatched:
+        raise ValueError(f"no case of this matrix matches {', '.join(repr(p) for p in unmatched)} (names look "
+                         f"like {cases[0].name if cases else '(none)'})")
+    return [c for c in cases if any(p.search(c.name) for p in compiled)]
+
+
+def changed_runs(runs: pd.DataFrame, previous: pd.DataFrame) -> pd.DataFrame:
+    """The runs (``MatrixScore.runs`` rows) whose goal verdict differs from the same run in ``previous`` (an
+    earlier ``accuracy_runs.csv`` of the same seed: same case names), with columns estimator, case, before
+    ("ok" or the earlier ``why``), after, change ("fixed" | "broken"). Runs absent from ``previous`` are left
+    out."""
+    columns = ["estimator", "case", "before", "after", "change"]
+    missing = {"estimator", "case", "goal", "why"} - set(previous.columns)
+    if missing:
+        raise ValueError(f"the earlier runs table lacks the column(s) {', '.join(sorted(missing))}")
+    old = {(r.estimator, r.case): r for r in previous.itertuples(index=False)}
+    rows = []
+    for r in runs.itertuples(index=False):
+        o = old.get((r.estimator, r.case))
+        if o is None or bool(o.goal) == bool(r.goal):
+            continue
+        rows.append({"estimator": r.estimator, "case": r.case, "before": "ok" if o.goal else str(o.why),
+                     "after": "ok" if r.goal else str(r.why), "change": "fixed" if r.goal else "broken"})
+    return pd.DataFrame(rows, columns=columns)
 
 
 def _replay_case(model, case: MatrixCase, log_path: Path, estimators: Sequence[str], threads: int | None,
@@ -755,9 +800,13 @@ def format_matrix(score: MatrixScore) -> str:
     return "\n".join(lines)
 
 
-def write_matrix(score: MatrixScore, out_dir: Path, cases: Sequence[MatrixCase] = ()) -> list[Path]:
-    """``accuracy_confusion.csv``, ``accuracy_cells.csv``, ``accuracy_runs.csv`` and ``accuracy.json`` (all the
-    tables, every run's episodes, the config and the cases' scenario TOML) in ``out_dir``."""
+def write_matrix(score: MatrixScore, out_dir: Path, cases: Sequence[MatrixCase] = (),
+                 stem: str = "accuracy") -> list[Path]:
+    """``accuracy_confusion.csv``, ``accuracy_cells.csv``, ``accuracy_runs.csv``, ``accuracy_goals.csv`` and
+    ``accuracy.json`` (all the tables, every run's episodes, the config and the cases' scenario TOML) in
+    ``out_dir``; ``stem`` replaces "accuracy" in the names (a subset's tables beside the whole matrix's)."""
+    if not stem or not all(ch.isalnum() or ch in "-_" for ch in stem):
+        raise ValueError(f"stem must be letters, digits, - and _, got {stem!r}")
     from reco_monitor.outputs import atomic_write
 
     out_dir = Path(out_dir)
@@ -765,7 +814,7 @@ def write_matrix(score: MatrixScore, out_dir: Path, cases: Sequence[MatrixCase] 
     paths = []
     for name, table in (("confusion", score.confusion), ("cells", score.cells), ("runs", score.runs),
                         ("goals", issue_goals(score))):
-        path = out_dir / f"accuracy_{name}.csv"
+        path = out_dir / f"{stem}_{name}.csv"
         atomic_write(path, lambda p, t=table: t.to_csv(p, index=False))
         paths.append(path)
     doc = {"config": asdict(score.config), "info": score.info,
@@ -775,7 +824,7 @@ def write_matrix(score: MatrixScore, out_dir: Path, cases: Sequence[MatrixCase] 
            "cases": {c.name: {"site": c.site, "site_info": c.site_info, "cell": c.cell,
                               "tolerances": c.tolerances, "toml": c.scenario.text} for c in cases}}
     text = json.dumps(jsonable(doc), indent=2)
-    path = out_dir / "accuracy.json"
+    path = out_dir / f"{stem}.json"
     atomic_write(path, lambda p: p.write_text(text))
     paths.append(path)
     return paths

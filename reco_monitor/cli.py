@@ -1100,9 +1100,16 @@ def report(folder: str, out_path: str) -> None:
 @click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
               help="Processes to spread the logs over, each with its own model and 1 torch thread unless --threads "
               "says otherwise (on 2 cores: 2, about 1.15x faster than one process with 2 threads).")
+@click.option("--only", "only", multiple=True, metavar="REGEX",
+              help="Only the cases whose name matches (searched; repeatable), e.g. --only random-1 --only "
+                   "'step-t[yz]-3x': the cells an earlier run missed, again. Their tables are written as "
+                   "OUT/accuracy_only_*, beside the whole matrix's.")
+@click.option("--against", "against", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="An earlier accuracy_runs.csv of the same seed: print the runs whose goal verdict changed "
+                   "since (fixed / broken).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def accuracy(seed, quick, estimators, out, checkpoint, random_sites, random_sloped_every, sites, repeats, fps, threads,
-             workers, quiet) -> None:
+             workers, only, against, quiet) -> None:
     """Generate the accuracy matrix from a seed, replay and score it, print the confusion matrices.
 
     Every axis x kind (step, ramp, jitter burst) x magnitude (1x and 3x the axis's tolerance at the site) x
@@ -1118,8 +1125,10 @@ def accuracy(seed, quick, estimators, out, checkpoint, random_sites, random_slop
     from tqdm import tqdm
 
     from reco.model.checkpoint import CheckpointError
-    from reco_monitor.accuracy import generate_matrix, quick_config, run_matrix, score_matrix, format_matrix, \
-        write_matrix
+    import pandas as pd
+
+    from reco_monitor.accuracy import changed_runs, format_matrix, generate_matrix, quick_config, run_matrix, \
+        score_matrix, select_cases, write_matrix
 
     names = [e.strip() for e in estimators.split(",") if e.strip()]
     unknown = [e for e in names if e not in ESTIMATORS]
@@ -1137,8 +1146,14 @@ def accuracy(seed, quick, estimators, out, checkpoint, random_sites, random_slop
         config = dataclasses.replace(config, fps=fps)
     if repeats is not None:
         config = dataclasses.replace(config, seeds=repeats)
+    previous = None
+    if against is not None:
+        try:
+            previous = pd.read_csv(against)
+        except (OSError, ValueError) as exc:
+            raise UserError(f"{against}: not a runs table ({exc})") from None
     try:
-        cases = generate_matrix(config, seed)
+        cases = select_cases(generate_matrix(config, seed), only)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     bars: dict = {}
@@ -1162,9 +1177,19 @@ def accuracy(seed, quick, estimators, out, checkpoint, random_sites, random_slop
             bar.close()
     score = score_matrix(runs, config)
     score.info.update({"seed": seed, "quick": quick, "estimators": names, "checkpoint": checkpoint,
-                       "wall_s": round(time.perf_counter() - t0, 1), "logs": len(cases)})
+                       "wall_s": round(time.perf_counter() - t0, 1), "logs": len(cases), "only": list(only)})
     click.echo(format_matrix(score))
-    paths = write_matrix(score, Path(out), cases)
+    if previous is not None:
+        try:
+            changed = changed_runs(score.runs, previous)
+        except ValueError as exc:
+            raise UserError(f"{against}: {exc}") from None
+        click.echo(f"\nsince {against}: {(changed['change'] == 'fixed').sum()} fixed, "
+                   f"{(changed['change'] == 'broken').sum()} broken")
+        if len(changed):
+            click.echo(changed.to_string(index=False))
+    # a subset's tables go beside the whole matrix's (same folder, same cached logs), not over them
+    paths = write_matrix(score, Path(out), cases, stem="accuracy_only" if only else "accuracy")
     click.echo(f"{len(cases)} logs x {len(names)} estimator(s) in {score.info['wall_s'] / 60:.1f} min; wrote "
                + ", ".join(str(p) for p in paths))
 

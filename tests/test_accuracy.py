@@ -9,8 +9,9 @@ import pandas as pd
 import pytest
 
 from reco.geometry import AXES
-from reco_monitor.accuracy import (COMBINED, KINDS, MatrixConfig, MatrixRun, format_matrix, generate_matrix,
-                                   quick_config, run_matrix, score_matrix, write_matrix, issue_goals)
+from reco_monitor.accuracy import (COMBINED, KINDS, MatrixConfig, MatrixRun, changed_runs, format_matrix,
+                                   generate_matrix, issue_goals, quick_config, run_matrix, score_matrix,
+                                   select_cases, write_matrix)
 
 ONE_SITE = MatrixConfig(sites=("intersection-a",), random_sites=0)
 
@@ -200,6 +201,46 @@ def test_the_report_prints_and_writes_csv_and_json(hand_scored, tmp_path):
     assert pd.read_csv(tmp_path / "accuracy_cells.csv")["cell"].tolist() == hand_scored.cells["cell"].tolist()
 
 
+def test_a_subset_is_chosen_by_case_name_and_a_pattern_that_matches_nothing_is_refused():
+    cases = generate_matrix(ONE_SITE, seed=3)
+    chosen = select_cases(cases, ["step-t[yz]-3x", "calm"])
+    assert [c.cell for c in chosen] == [c.cell for c in cases if c.cell in ("step ty 3x", "step tz 3x", "calm")]
+    assert select_cases(cases, []) == cases
+    with pytest.raises(ValueError, match="no case of this matrix matches 'random-7'"):
+        select_cases(cases, ["calm", "random-7"])
+    with pytest.raises(ValueError, match="not a regular expression"):
+        select_cases(cases, ["step-(yaw"])
+
+
+def test_runs_whose_goal_changed_since_an_earlier_table_are_named_fixed_or_broken(hand_scored):
+    now = hand_scored.runs
+    before = now.copy()
+    yaw = before["case"].str.contains("step-yaw")
+    calm = before["case"].str.contains("calm")
+    assert now.loc[yaw, "goal"].all() and now.loc[calm, "goal"].all()
+    before.loc[yaw, ["goal", "why"]] = [False, "persistent yaw missed"]  # it was missed then, is found now
+    before.loc[calm, ["goal", "why"]] = [True, ""]
+    now = now.copy()
+    now.loc[calm, ["goal", "why"]] = [False, "false transient tz"]  # and the calm log broke
+    changed = changed_runs(now, before.iloc[::-1])  # matched by name, not by row order
+    assert changed.set_index("change")[["before", "after"]].to_dict("index") == {
+        "fixed": {"before": "persistent yaw missed", "after": "ok"},
+        "broken": {"before": "ok", "after": "false transient tz"}}
+    assert changed_runs(now, before[~calm]).shape[0] == 1  # a run the earlier table lacks is left out
+    with pytest.raises(ValueError, match="lacks the column"):
+        changed_runs(now, before.drop(columns=["why"]))
+
+
+def test_a_subsets_tables_are_written_beside_the_whole_matrixs(hand_scored, tmp_path):
+    cases = generate_matrix(quick_config(), seed=7)
+    write_matrix(hand_scored, tmp_path, cases)
+    write_matrix(hand_scored, tmp_path, cases, stem="accuracy_only")
+    assert {p.name for p in tmp_path.iterdir()} >= {"accuracy_runs.csv", "accuracy_only_runs.csv",
+                                                    "accuracy.json", "accuracy_only.json"}
+    with pytest.raises(ValueError, match="stem"):
+        write_matrix(hand_scored, tmp_path, cases, stem="../elsewhere")
+
+
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     """``reco-monitor accuracy --quick --seed 7`` with the bundled model and the default (fused) estimator."""
@@ -256,6 +297,25 @@ def test_the_command_refuses_an_unknown_estimator_or_site_in_one_line(tmp_path):
     assert result.exit_code == 1 and "--estimators: unknown magic" in result.output
     result = CliRunner().invoke(main, ["accuracy", "--sites", "nowhere", "--out", str(tmp_path)])
     assert result.exit_code == 1 and "unknown site 'nowhere'" in result.output
+
+
+@pytest.mark.slow
+def test_one_cell_again_gives_the_same_verdict_and_says_what_changed_since_the_whole_run(quick_run):
+    from click.testing import CliRunner
+
+    from reco_monitor.cli import main
+
+    out, _ = quick_run
+    args = ["accuracy", "--quick", "--seed", "7", "--out", str(out), "--quiet", "--only", "calm",
+            "--against", str(out / "accuracy_runs.csv")]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert "0 fixed, 0 broken" in result.output
+    runs = pd.read_csv(out / "accuracy_only_runs.csv")
+    assert runs["case"].str.contains("calm").all() and len(runs) == 1
+    assert len(pd.read_csv(out / "accuracy_runs.csv")) == 5  # the whole quick matrix's table is still there
+    refused = CliRunner().invoke(main, ["accuracy", "--quick", "--out", str(out), "--only", "nowhere"])
+    assert refused.exit_code == 1 and "no case of this matrix matches 'nowhere'" in refused.output
 
 
 def test_repeats_draw_every_cell_afresh():
