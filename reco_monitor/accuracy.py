@@ -59,7 +59,8 @@ from reco_monitor.scenario import Scenario, parse_scenario
 from reco_monitor.tracking import TrackerConfig
 
 __all__ = ["MatrixConfig", "MatrixCase", "MatrixRun", "MatrixScore", "KINDS", "COMBINED", "generate_matrix",
-           "select_cases", "changed_runs", "run_matrix", "score_matrix", "issue_goals", "format_matrix", "write_matrix", "tolerances_for_site", "quick_config"]
+           "select_cases", "changed_runs", "run_matrix", "score_matrix", "issue_goals", "format_matrix",
+           "write_matrix", "tolerances_for_site", "quick_config"]
 
 #: Perturbation kinds of the matrix cells (the scenario file's ``kind``).
 KINDS: tuple[str, ...] = ("step", "ramp", "jitter")
@@ -374,7 +375,7 @@ def select_cases(cases: Sequence[MatrixCase], patterns: Sequence[str]) -> list[M
         try:
             compiled.append(re.compile(pattern))
         except re.error as exc:
-            raise ValueError(f"--only {pattern!r} is not a regular expression: {exc}") from None
+            raise ValueError(f"{pattern!r} is not a regular expression: {exc}") from None
     unmatched = [p.pattern for p in compiled if not any(p.search(c.name) for c in cases)]
     if unmatched:
         raise ValueError(f"no case of this matrix matches {', '.join(repr(p) for p in unmatched)} (names look "

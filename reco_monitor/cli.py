@@ -1122,11 +1122,10 @@ def accuracy(seed, quick, estimators, out, checkpoint, random_sites, random_slop
     import sys
     import time
 
+    import pandas as pd
     from tqdm import tqdm
 
     from reco.model.checkpoint import CheckpointError
-    import pandas as pd
-
     from reco_monitor.accuracy import changed_runs, format_matrix, generate_matrix, quick_config, run_matrix, \
         score_matrix, select_cases, write_matrix
 
