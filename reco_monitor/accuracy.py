@@ -59,7 +59,7 @@ from reco_monitor.scenario import Scenario, parse_scenario
 from reco_monitor.tracking import TrackerConfig
 
 __all__ = ["MatrixConfig", "MatrixCase", "MatrixRun", "MatrixScore", "KINDS", "COMBINED", "generate_matrix",
-           "select_cases", "changed_runs", "run_matrix", "score_matrix", "issue_goals", "format_matrix",
+           "select_cases", "read_runs_table", "changed_runs", "run_matrix", "score_matrix", "issue_goals", "format_matrix",
            "write_matrix", "tolerances_for_site", "quick_config"]
 
 #: Perturbation kinds of the matrix cells (the scenario file's ``kind``).
@@ -383,15 +383,36 @@ def select_cases(cases: Sequence[MatrixCase], patterns: Sequence[str]) -> list[M
     return [c for c in cases if any(p.search(c.name) for p in compiled)]
 
 
+_RUN_KEYS = ("estimator", "case", "goal", "why")  # what changed_runs compares an earlier runs table by
+
+
+def _check_runs_table(table: pd.DataFrame) -> None:
+    missing = set(_RUN_KEYS) - set(table.columns)
+    if missing:
+        raise ValueError(f"the earlier runs table lacks the column(s) {', '.join(sorted(missing))}")
+
+
+def read_runs_table(path: Path) -> pd.DataFrame:
+    """An earlier ``accuracy_runs.csv``, checked to carry what :func:`changed_runs` compares (before any log is
+    replayed against it). Raises ValueError naming the file when it is not such a table."""
+    try:
+        table = pd.read_csv(path)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: not a runs table ({exc})") from None
+    try:
+        _check_runs_table(table)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    return table
+
+
 def changed_runs(runs: pd.DataFrame, previous: pd.DataFrame) -> pd.DataFrame:
     """The runs (``MatrixScore.runs`` rows) whose goal verdict differs from the same run in ``previous`` (an
     earlier ``accuracy_runs.csv`` of the same seed: same case names), with columns estimator, case, before
     ("ok" or the earlier ``why``), after, change ("fixed" | "broken"). Runs absent from ``previous`` are left
     out."""
     columns = ["estimator", "case", "before", "after", "change"]
-    missing = {"estimator", "case", "goal", "why"} - set(previous.columns)
-    if missing:
-        raise ValueError(f"the earlier runs table lacks the column(s) {', '.join(sorted(missing))}")
+    _check_runs_table(previous)
     old = {(r.estimator, r.case): r for r in previous.itertuples(index=False)}
     rows = []
     for r in runs.itertuples(index=False):

@@ -1122,12 +1122,11 @@ def accuracy(seed, quick, estimators, out, checkpoint, random_sites, random_slop
     import sys
     import time
 
-    import pandas as pd
     from tqdm import tqdm
 
     from reco.model.checkpoint import CheckpointError
-    from reco_monitor.accuracy import changed_runs, format_matrix, generate_matrix, quick_config, run_matrix, \
-        score_matrix, select_cases, write_matrix
+    from reco_monitor.accuracy import changed_runs, format_matrix, generate_matrix, quick_config, read_runs_table, \
+        run_matrix, score_matrix, select_cases, write_matrix
 
     names = [e.strip() for e in estimators.split(",") if e.strip()]
     unknown = [e for e in names if e not in ESTIMATORS]
@@ -1146,11 +1145,11 @@ def accuracy(seed, quick, estimators, out, checkpoint, random_sites, random_slop
     if repeats is not None:
         config = dataclasses.replace(config, seeds=repeats)
     previous = None
-    if against is not None:
+    if against is not None:  # checked before minutes of replay, not after
         try:
-            previous = pd.read_csv(against)
-        except (OSError, ValueError) as exc:
-            raise UserError(f"{against}: not a runs table ({exc})") from None
+            previous = read_runs_table(Path(against))
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
     try:
         cases = select_cases(generate_matrix(config, seed), only)
     except ValueError as exc:
@@ -1179,10 +1178,7 @@ def accuracy(seed, quick, estimators, out, checkpoint, random_sites, random_slop
                        "wall_s": round(time.perf_counter() - t0, 1), "logs": len(cases), "only": list(only)})
     click.echo(format_matrix(score))
     if previous is not None:
-        try:
-            changed = changed_runs(score.runs, previous)
-        except ValueError as exc:
-            raise UserError(f"{against}: {exc}") from None
+        changed = changed_runs(score.runs, previous)
         click.echo(f"\nsince {against}: {(changed['change'] == 'fixed').sum()} fixed, "
                    f"{(changed['change'] == 'broken').sum()} broken")
         if len(changed):

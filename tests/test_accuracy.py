@@ -318,6 +318,21 @@ def test_one_cell_again_gives_the_same_verdict_and_says_what_changed_since_the_w
     assert refused.exit_code == 1 and "no case of this matrix matches 'nowhere'" in refused.output
 
 
+def test_an_earlier_table_that_is_not_a_runs_table_is_refused_before_anything_is_replayed(tmp_path):
+    from click.testing import CliRunner
+
+    from reco_monitor.cli import main
+
+    cells = tmp_path / "accuracy_cells.csv"
+    cells.write_text("estimator,cell,logs\nfused,calm,1\n")
+    result = CliRunner().invoke(main, ["accuracy", "--quick", "--out", str(tmp_path / "out"), "--against",
+                                       str(cells), "--checkpoint", str(tmp_path / "absent.pt")])
+    # refused for the table, before the (missing) checkpoint is even looked at
+    assert result.exit_code == 1, result.output
+    assert f"{cells}: the earlier runs table lacks the column(s) case, goal, why" in result.output
+    assert not (tmp_path / "out" / "logs").exists()
+
+
 def test_repeats_draw_every_cell_afresh():
     cases = generate_matrix(MatrixConfig(sites=("junction-d",), random_sites=0, seeds=2, calm=1, combined=(),
                                          cells=(("ramp", "yaw", 3.0),)), seed=2)

@@ -444,15 +444,21 @@ def _followed(frames) -> tuple[int, int]:
     return sum(r.ok and abs(r.offset[0] - roll) < 0.1 for roll, r in shaken), len(shaken)
 
 
-def test_a_shake_on_a_view_with_little_texture_is_followed_frame_by_frame():
-    followed, shaken = _followed(_shaken_feature_poor_view(HomographyConfig()))
+@pytest.fixture(scope="module")
+def shake_followed_by_default() -> tuple[int, int]:
+    """:func:`_followed` of the shaken feature-poor view under the default estimator (both tests below)."""
+    return _followed(_shaken_feature_poor_view(HomographyConfig()))
+
+
+def test_a_shake_on_a_view_with_little_texture_is_followed_frame_by_frame(shake_followed_by_default):
+    followed, shaken = shake_followed_by_default
     assert followed >= 0.9 * shaken, (followed, shaken)
 
 
-def test_the_fallback_re_tracks_from_its_coarse_homography_at_full_resolution():
+def test_the_fallback_re_tracks_from_its_coarse_homography_at_full_resolution(shake_followed_by_default):
     # tracked over the coarse levels only, and held to twice the inliers the descriptors need, the fallback
     # keeps too few tracks on this view and most of the shake goes unmeasured
     coarse_only = HomographyConfig(fallback_seed_inliers=40, fallback_refine_levels=2)
     followed_coarse, shaken = _followed(_shaken_feature_poor_view(coarse_only))
-    followed, _ = _followed(_shaken_feature_poor_view(HomographyConfig()))
+    followed, _ = shake_followed_by_default
     assert followed_coarse < 0.7 * shaken <= followed, (followed_coarse, followed, shaken)
