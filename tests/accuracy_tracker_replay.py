@@ -1,19 +1,24 @@
-"""The accuracy subset's tracker alone, for comparing tracker rules (issue 19); not a test.
+"""The accuracy matrix's tracker alone, for comparing tracker rules (issue 19); not a test.
 
-    python tests/accuracy_tracker_replay.py record SEED OUT          # replay the subset once (as accuracy_subset.py),
-                                                                     # keeping every tracker's inputs
-    python tests/accuracy_tracker_replay.py score SEED OUT [k=v ...] # re-run only the trackers, TrackerConfig
-                                                                     # fields overridden (review_bursts=0, ...)
-    python tests/accuracy_tracker_replay.py levels SEED OUT [k=v ...] # per log: the moved axes' level / truth
-                                                                     # and the largest level on an unmoved axis
+    python tests/accuracy_tracker_replay.py record SEED OUT [--only REGEX ...] [--part I/N]
+    python tests/accuracy_tracker_replay.py score SEED OUT [k=v ...]   # re-run only the trackers, TrackerConfig
+                                                                       # fields overridden (review_bursts=0, ...)
+    python tests/accuracy_tracker_replay.py levels SEED OUT [k=v ...]  # per log: the moved axes' level / truth
+                                                                       # and the largest level on an unmoved axis
 
-``record`` replays the cells of ``tests/accuracy_subset.py`` with the default estimator and keeps, per log, what
-each DriftTracker was given (its config, tolerances, reference and every update / set_tolerances / finish) in
-``OUT/tracker_inputs.pkl``; ``score`` feeds those inputs to trackers built with the overrides and prints the
-matrix's tables (seconds, not the replay's minutes). The pickle is this script's own output: load only your own.
-The figures are in the README, "A step is not jitter".
+``record`` replays, with the default estimator, the cells of ``tests/accuracy_subset.py``, or with ``--only``
+the cases of the whole matrix of SEED whose names match a regular expression (as ``reco-monitor accuracy
+--only``), and keeps, per log, what each DriftTracker was given (its config, tolerances, reference and every
+update / set_tolerances / finish) in ``OUT/tracker_inputs_I.pkl``; ``--part I/N`` replays every N-th of those
+cases from the I-th (0-based; run N of them at once, one per core, into the same OUT). ``score`` and ``levels``
+read every part in OUT and feed those inputs to trackers built with the overrides: ``score`` prints the matrix's
+tables (seconds, not the replay's minutes). The selection is kept in ``OUT/tracker_cases.json``. The pickles
+are this script's own output: load only your own. The figures are in the README, "A step is not jitter" and
+"Where the remaining misses come from".
 """
 import dataclasses
+import glob
+import json
 import pickle
 import sys
 import time
@@ -24,7 +29,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import accuracy_subset as sub  # noqa: E402
 import reco_monitor.monitor as mon  # noqa: E402
-from reco_monitor.accuracy import MatrixRun, format_matrix, run_matrix, score_matrix  # noqa: E402
+from reco_monitor.accuracy import (MatrixConfig, MatrixRun, format_matrix, generate_matrix, run_matrix,  # noqa: E402
+                                   score_matrix, select_cases)
 from reco_monitor.monitor import episodes_table  # noqa: E402
 from reco_monitor.tracking import TrackerConfig, DriftTracker  # noqa: E402
 
@@ -50,9 +56,33 @@ class Recording(DriftTracker):
         super().finish(t_end_s)
 
 
-def record(seed, out):
+def selection(seed, only=()):
+    """(MatrixConfig, cases): the subset's, or the whole matrix's cases matching ``only``."""
+    if not only:
+        return sub.subset(seed)
+    config = MatrixConfig()
+    return config, select_cases(generate_matrix(config, seed), only)
+
+
+def recorded(seed, out):
+    """(MatrixConfig, cases, {case name: tracker inputs}) of what ``record`` kept in ``out``."""
+    out = Path(out)
+    kept = out / "tracker_cases.json"
+    only = json.loads(kept.read_text())["only"] if kept.exists() else []
+    per_case = {}
+    for path in sorted(glob.glob(str(out / "tracker_inputs*.pkl"))):
+        with open(path, "rb") as f:
+            per_case.update(pickle.load(f))
+    config, cases = selection(seed, only)
+    return config, [c for c in cases if c.name in per_case], per_case
+
+
+def record(seed, out, only=(), part=(0, 1)):
     mon.DriftTracker = Recording
-    config, cases = sub.subset(seed)
+    config, cases = selection(seed, only)
+    cases = cases[part[0]::part[1]]
+    Path(out).mkdir(parents=True, exist_ok=True)
+    (Path(out) / "tracker_cases.json").write_text(json.dumps({"seed": seed, "only": list(only)}))
     per_case = {}
     marks = [0]
 
@@ -65,7 +95,7 @@ def record(seed, out):
     runs = run_matrix(cases, None, ["fused"], Path(out), progress)
     score = score_matrix(runs, config)
     print(format_matrix(score))
-    with open(Path(out) / "tracker_inputs.pkl", "wb") as f:
+    with open(Path(out) / f"tracker_inputs_{part[0]}.pkl", "wb") as f:
         pickle.dump(per_case, f)
     print(f"{(time.time() - t0) / 60:.1f} min")
 
@@ -87,9 +117,7 @@ def replay(rec, overrides):
 
 
 def score(seed, out, overrides, verbose=True):
-    config, cases = sub.subset(seed)
-    with open(Path(out) / "tracker_inputs.pkl", "rb") as f:
-        per_case = pickle.load(f)
+    config, cases, per_case = recorded(seed, out)
     runs = []
     for case in cases:
         trackers = [replay(rec, overrides) for rec in per_case[case.name]]
@@ -120,9 +148,7 @@ def levels(seed, out, overrides):
     """Per log: each moved axis's held level in tolerances (a 3x step should read 3) and the two largest held
     levels on axes that did not move (a persistent episode there needs one beyond the detect fraction)."""
     from reco_monitor.tracking.tracker import AXES
-    config, cases = sub.subset(seed)
-    with open(Path(out) / "tracker_inputs.pkl", "rb") as f:
-        per_case = pickle.load(f)
+    config, cases, per_case = recorded(seed, out)
     for case in cases:
         moved = {e.axis for e in case.truth if e.kind == "persistent"}
         for rec in per_case[case.name]:
@@ -151,7 +177,16 @@ if __name__ == "__main__":
         print(__doc__)
         sys.exit(2)
     if sys.argv[1] == "record":
-        record(int(sys.argv[2]), sys.argv[3])
+        rest, only, part = sys.argv[4:], [], (0, 1)
+        while rest:
+            flag, value, rest = rest[0], rest[1] if len(rest) > 1 else "", rest[2:]
+            if flag == "--only" and value:
+                only.append(value)
+            elif flag == "--part" and "/" in value:
+                part = tuple(int(v) for v in value.split("/"))
+            else:
+                sys.exit(f"unknown option {flag!r} (--only REGEX, --part I/N)")
+        record(int(sys.argv[2]), sys.argv[3], only, part)
     elif sys.argv[1] == "levels":
         levels(int(sys.argv[2]), sys.argv[3], parse(sys.argv[4:]))
     else:

@@ -3,13 +3,25 @@
     python tests/bench_homography.py record LOG CALLS.npz [END_S] [SAMPLE_HZ]
     python tests/bench_homography.py play CALLS.npz [OUT.npz]
     python tests/bench_homography.py compare A.npz B.npz
+    python tests/bench_homography.py levels CALLS.npz ONSET_S [FIELD=VALUE ...]
+    python tests/bench_homography.py rendered SITE AXIS AMOUNT [FIELD=VALUE ...]
 
 ``record`` replays LOG with the default (fused) estimator and keeps every call the replay makes to a
 HomographyEstimator (set_reference / update_reference / estimate, with its image, K, T and boxes), up to
 END_S seconds of log, optionally sampled at SAMPLE_HZ. ``play`` makes the same calls on fresh estimators of
 this checkout, prints the process CPU time per call (one thread) and saves each call's status, offset and
 sigma. ``compare`` prints how many statuses differ and the largest offset difference between two plays (of
-two checkouts: ``git stash`` in between). The figures are in the README, "Fleet scale".
+two checkouts: ``git stash`` in between). The figures are in the README, "Fleet scale". ``levels`` plays the
+calls of a log with one change at ONSET_S (log seconds, frames at the recorded rate, 10 fps for the accuracy
+matrix) through estimators configured with the given :class:`HomographyConfig` fields (JSON values:
+``hold_prior_m=1.0``, ``reacquire_steps_m=[0.3,0.6]``) and prints each axis's change of level (median from
+2 s after the onset on, minus the median up to 0.5 s before it; deg / m) and the spread after: which axes a
+step is read on, and whether a setting moves it, in seconds instead of a replay's minutes (README, "Where the
+remaining misses come from"). ``rendered`` needs no log: it renders 12 s of a bundled site at 10 fps and
+480x272 (traffic seed 11) with the accuracy matrix's per-frame pose noise and a step of AMOUNT (deg / m) on
+AXIS at 5 s, reads it with the homography given the ground-truth 2D boxes (no detector), and prints the
+step's reading per axis and the correlation of the per-frame errors of pitch and tz, and of tx and tz,
+before the step.
 """
 import shutil
 import sys
@@ -88,6 +100,83 @@ def play(calls_path: str, out: str | None = None) -> None:
         np.savez(out, statuses=np.array(statuses), offsets=np.array(offsets), sigmas=np.array(sigmas))
 
 
+def levels(calls_path: str, onset_s: float, fields: list[str], fps: float = 10.0) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+    overrides = _overrides(fields)
+    config = H.HomographyConfig(**overrides)
+    data = np.load(calls_path, allow_pickle=False)
+    estimators, offsets = {}, []
+    for i in range(int(data["count"])):
+        owner, which = (int(v) for v in data[f"{i}_meta"])
+        boxes = data[f"{i}_boxes"] if f"{i}_boxes" in data else None
+        est = estimators.setdefault(owner, H.HomographyEstimator(config))
+        result = getattr(est, _CALLS[which])(data[f"{i}_image"], data[f"{i}_K"], data[f"{i}_T"], boxes)
+        if _CALLS[which] == "estimate":
+            ok = result is not None and result.status == "ok"
+            offsets.append(np.asarray(result.offset, np.float64) if ok else np.full(6, np.nan))
+    o = np.array(offsets).reshape(-1, 6)
+    t = (np.arange(len(o)) + 1) / fps  # the first frame is the reference
+    before, after = o[t < onset_s - 0.5], o[t > onset_s + 2.0]
+    if not len(before) or not len(after):
+        raise SystemExit(f"{calls_path}: no estimates before and after {onset_s} s")
+    change = np.nanmedian(after, axis=0) - np.nanmedian(before, axis=0)
+    spread = np.nanstd(after, axis=0)
+    print(" ".join(f"{a}={c:+.3f}" for a, c in zip(("roll", "pitch", "yaw", "tx", "ty", "tz"), change)),
+          "| spread after", " ".join(f"{v:.3f}" for v in spread), "|", overrides or "defaults")
+
+
+def _overrides(fields: list[str]) -> dict:
+    import json
+
+    overrides = {}
+    for item in fields:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"{item!r}: expected FIELD=VALUE")
+        overrides[name] = json.loads(value)
+    return overrides
+
+
+def rendered(site: str, axis: str, amount: float, fields: list[str]) -> None:
+    import math
+
+    import cv2
+
+    from reco.data.synthetic import SyntheticWorld
+    from reco.geometry import AXES
+
+    cv2.setNumThreads(1)
+    config = H.HomographyConfig(**_overrides(fields))
+    world = SyntheticWorld(site, seed=11)
+    rng = np.random.default_rng(3)
+    noise = np.array([math.radians(0.01), math.radians(0.02), math.radians(0.02), 0.0, 0.0, 0.003])  # MatrixConfig's
+    step = np.zeros(6)
+    a = AXES.index(axis)
+    step[a] = math.radians(amount) if a < 3 else amount
+    est, errors = H.HomographyEstimator(config), []
+    fps, onset = 10.0, 50
+    for i in range(120):
+        offset = (rng.normal(0.0, 1.0, 6) * noise if i else np.zeros(6)) + (step if i >= onset else 0.0)
+        sample = world.render(i / fps, offset)
+        if i == 0:
+            est.set_reference(sample.image, sample.K, sample.T_nominal, sample.boxes_2d)
+            continue
+        result = est.estimate(sample.image, sample.K, sample.T_nominal, sample.boxes_2d)
+        truth = np.r_[np.degrees(offset[:3]), offset[3:]]
+        ok = result is not None and result.status == "ok"
+        errors.append((i, np.asarray(result.offset, np.float64) - truth if ok else np.full(6, np.nan)))
+    frames = np.array([i for i, _ in errors])
+    e = np.array([x for _, x in errors])
+    before, after = e[frames < onset - 2], e[frames > onset + 10]
+    change = np.nanmedian(after, axis=0) - np.nanmedian(before, axis=0) + np.r_[np.degrees(step[:3]), step[3:]]
+    fin = np.isfinite(before).all(axis=1)
+    corr = np.corrcoef(before[fin].T)
+    print(f"{site}, {axis} {amount:+g} read as", " ".join(f"{n}={c:+.3f}" for n, c in zip(AXES, change)),
+          f"| errors before it: corr(pitch, tz) {corr[1, 5]:+.2f}, corr(tx, tz) {corr[3, 5]:+.2f}, {fin.sum()} frames")
+
+
 def compare(a_path: str, b_path: str) -> None:
     a, b = np.load(a_path), np.load(b_path)
     differ = int((a["statuses"] != b["statuses"]).sum())
@@ -106,5 +195,9 @@ if __name__ == "__main__":
         play(rest[0], rest[1] if len(rest) > 1 else None)
     elif command == "compare":
         compare(rest[0], rest[1])
+    elif command == "levels":
+        levels(rest[0], float(rest[1]), rest[2:])
+    elif command == "rendered":
+        rendered(rest[0], rest[1], float(rest[2]), rest[3:])
     else:
         print(__doc__)
