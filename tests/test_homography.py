@@ -293,6 +293,35 @@ def test_structure_taken_at_infinity_but_80_m_away_does_not_turn_a_height_change
         assert abs(pitch_deg) > 0.03
 
 
+@pytest.mark.parametrize("joint_beyond_m", [60.0, 0.0])
+def test_walls_the_ground_puts_far_behind_them_do_not_turn_a_sideways_step_into_yaw(joint_beyond_m):
+    """Corners below the horizon on building walls 80 m away get the depth where their rays meet the ground,
+    100-250 m behind the walls. Under a 0.9 m sideways step they move more than that depth says, and a fit
+    that holds them there reads part of the step as yaw. Solving their depth with the offset, at most the
+    ground's (``far_ground_joint_m``), reads the step whole; the near ground decides it."""
+    _, est0, ref = world_and_estimator("boulevard-e")  # 10 deg down: much of its view is far
+    est = HomographyEstimator(HomographyConfig(far_ground_joint_m=joint_beyond_m))
+    K, T = ref.K, ref.T_nominal
+    u, v = np.meshgrid(np.linspace(10, SIZE[0] - 10, 24), np.linspace(10, SIZE[1] - 10, 14))
+    rays, inv_depth = est0.ground_rays(np.column_stack([u.ravel(), v.ravel()]), K, T)
+    ground_m = np.where(inv_depth > 0, 1.0 / np.maximum(inv_depth, 1e-12), np.inf)
+    walls = (ground_m > 100.0) & (ground_m < 250.0)
+    near = ground_m < 60.0
+    assert walls.sum() >= 20 and near.sum() >= 20
+    keep = walls | near
+    true_depth = np.where(walls, 1.0 / 80.0, inv_depth)
+    true_d = offset(ty=-0.9)[1]
+    p_cur = est.predict_pixels(true_d, rays, true_depth, K, T)
+    ok = keep & np.isfinite(p_cur).all(axis=1)
+    d, cov, converged = est._gauss_newton(np.zeros(6), rays[ok], inv_depth[ok], p_cur[ok], K, T, huber=0.75)
+    assert converged
+    yaw_deg, ty_m = math.degrees(d[2]), d[4]
+    if joint_beyond_m:
+        assert abs(yaw_deg) < 0.02 and abs(ty_m + 0.9) < 0.02, (yaw_deg, ty_m)
+    else:  # the bias this protects against, on the same features
+        assert abs(yaw_deg) > 0.05, (yaw_deg, ty_m)
+
+
 def test_pair_search_evaluated_in_sweeps_is_the_one_move_at_a_time_search():
     est, ref, rays, w0, p_cur = _scene_for_batched_search()
     K, T = ref.K, ref.T_nominal

@@ -24,7 +24,9 @@ sky above the horizon are masked - and for a new frame
    A feature put at infinity is not known to be there (a building face 80 m away moves about a pixel under a
    0.15 m height change, and held at infinity it reads that as pitch): with ``far_depth_joint`` its inverse
    depth (>= 0, under a weak prior towards 0) is solved with the offset in every fit (Schur complement), so
-   it constrains the offset only across the direction its depth moves it;
+   it constrains the offset only across the direction its depth moves it. A feature whose ray meets the
+   ground beyond ``far_ground_joint_m`` is not known to lie there either (a wall's ray below the horizon
+   meets the ground behind the wall): its inverse depth is solved the same way, at least the ground's;
    Three hypotheses of the same images are refined and judged by the same score (:meth:`_support`): the
    rotation seed; the **near ground** alone with the rotation held first (a height change moves near ground
    points much more than far ones, a pitch change moves all by the same angle: the near ground carries the
@@ -174,6 +176,12 @@ class HomographyConfig:
     far_depth_prior_m: float = 60.0  # ... under a zero-mean prior on that inverse depth of 1-sigma 1 / this (30
     # let a calm log on a sloped site flip between two explanations along the pitch / height ridge; 100 reads
     # height steps 10-30 % low)
+    far_ground_joint_m: float = 60.0  # features whose reference ray meets the ground beyond this may stand on it
+    # nearer (a building's wall below the horizon: its ray meets the ground behind it): their inverse depth is
+    # solved with the offset as the far features' is, at least the ground's, under the same prior about the
+    # ground's; held at the ground's depth, a wall 80 m away that the ground puts at 150 m moves 2 px more under
+    # a 0.9 m sideways step than its depth says, and the fit reads the step as yaw (0: off)
+    far_ground_prior_m: float = 150.0  # ... under a prior of 1-sigma 1 / this about the ground's inverse depth
     min_depth_m: float = 2.0  # a freed feature is at least this far from the camera
     rounds: int = 5  # rounds of (fit, depth update, inlier re-selection)
     max_rotation_deg: float = 15.0  # a seed rotation larger than this is "degenerate" (not a small offset)
@@ -1422,12 +1430,15 @@ class HomographyEstimator:
         angles = _euler(r_d)
         return angles if np.all(np.isfinite(angles)) else None
 
-    def _eliminate_far_depths(self, d, far, rays, inv_depth, pred, jac, p_cur, K, T_ref, w, s2, info, grad):
+    def _eliminate_far_depths(self, d, far, rays, inv_depth, pred, jac, p_cur, K, T_ref, w, s2, info, grad,
+                              floor=None):
         """One Gauss-Newton step's normal equations with the inverse depths ``inv_depth[far]`` (1/m, >= 0) of
-        the features ``far`` (indices) eliminated (Schur complement), under a zero-mean prior of 1-sigma
-        ``1 / far_depth_prior_m``: a feature at unknown distance then constrains the offset only across the
-        direction its depth moves it (its epipolar line). A feature held at depth 0 whose best depth under the
-        current offset is negative stays at infinity and keeps its full constraint (it cannot be beyond).
+        the features ``far`` (indices) eliminated (Schur complement), under a prior of 1-sigma
+        ``1 / far_depth_prior_m`` about ``floor`` (F,) (the least inverse depth each may take: 0 for a feature
+        at infinity, the ground's for one that may stand on it; None: 0): a feature at unknown distance then
+        constrains the offset only across the direction its depth moves it (its epipolar line). A feature held
+        at its floor whose best depth under the current offset is beyond it stays there and keeps its full
+        constraint (it cannot be beyond).
 
         ``pred``, ``jac``: (N, 2), (N, 2, 6) the current pixels and Jacobian; ``w`` (N,) the robust weights;
         ``s2`` the residual scale; ``info`` (6, 6), ``grad`` (6,) the full normal equations. Returns the
@@ -1440,12 +1451,13 @@ class HomographyEstimator:
         g = (d_uvw[None, :2] - pred[far] * d_uvw[2]) / z[:, None]  # (F, 2) d pixel / d inverse depth
         wf = w[far]
         r = pred[far] - p_cur[far]
-        lam = self.config.far_depth_prior_m ** 2
+        low = np.zeros(len(far)) if floor is None else floor
+        lam = np.where(low > 0, self.config.far_ground_prior_m, self.config.far_depth_prior_m) ** 2
         gg = wf * (g * g).sum(axis=1) / s2 + lam
         jg = (g[:, None, :] @ jac[far])[:, 0, :] * (wf / s2)[:, None]  # (F, 6)
-        gr = wf * (g * r).sum(axis=1) / s2 + lam * inv_depth[far]
+        gr = wf * (g * r).sum(axis=1) / s2 + lam * (inv_depth[far] - low)
         best = inv_depth[far] - gr / gg
-        free = np.isfinite(best) & np.isfinite(gg) & ((best > 0) | (inv_depth[far] > 0))
+        free = np.isfinite(best) & np.isfinite(gg) & ((best > low) | (inv_depth[far] > low))
         jg_f, gg_f, gr_f = jg[free], gg[free], gr[free]
         info = info - (jg_f.T / gg_f) @ jg_f
         grad = grad - jg_f.T @ (gr_f / gg_f)
@@ -1467,7 +1479,8 @@ class HomographyEstimator:
         1-sigma (6,), rad and m) a prior towards the held explanation; the covariance returned leaves it out (it
         is what the images say, not what the prior adds). ``weights`` (N,): each feature's weight beside
         Huber's (:meth:`_depth_weights`). With ``far_depth_joint`` the features given at infinity (inverse depth
-        0) have their inverse depth solved with the offset (:meth:`_eliminate_far_depths`)."""
+        0), and those given a ground depth beyond ``far_ground_joint_m``, have their inverse depth solved with the
+        offset (:meth:`_eliminate_far_depths`), at least the one given."""
         n = len(rays)
         if n < 6:
             return d0, np.full((6, 6), np.inf), False
@@ -1482,7 +1495,12 @@ class HomographyEstimator:
             hold_info = np.diag(1.0 / np.square(np.asarray(hold[1], np.float64)))
             prior_mean_hold = np.asarray(hold[0], np.float64)
         d = d0.astype(np.float64).copy()
-        far = np.nonzero(inv_depth == 0)[0] if self.config.far_depth_joint else np.zeros(0, np.int64)
+        cfg = self.config
+        joint = inv_depth == 0
+        if cfg.far_ground_joint_m > 0:
+            joint = joint | (inv_depth < 1.0 / cfg.far_ground_joint_m)
+        far = np.nonzero(joint)[0] if cfg.far_depth_joint else np.zeros(0, np.int64)
+        floor = np.asarray(inv_depth, np.float64)[far].copy()
         # the far features' entries are solved below, in a copy; without them the caller's array is only read
         inv_depth = inv_depth.astype(np.float64) if len(far) else np.asarray(inv_depth, np.float64)
         info = None
@@ -1508,7 +1526,7 @@ class HomographyEstimator:
             far_terms = None
             if len(far):
                 info, grad, far_terms = self._eliminate_far_depths(d, far, rays, inv_depth, pred, jac, p_cur, K,
-                                                                   T_ref, w, s2, info, grad)
+                                                                   T_ref, w, s2, info, grad, floor)
             try:
                 delta = -np.linalg.solve(info + hold_info, grad)
             except np.linalg.LinAlgError:
@@ -1517,7 +1535,7 @@ class HomographyEstimator:
                 return d, np.full((6, 6), np.inf), False
             d = d + delta
             if far_terms is not None:
-                inv_depth[far] = np.clip(inv_depth[far] + self._far_depth_step(far_terms, delta), 0.0,
+                inv_depth[far] = np.clip(inv_depth[far] + self._far_depth_step(far_terms, delta), floor,
                                          1.0 / self.config.min_depth_m)
             if np.abs(delta[:3]).max() < self.config.gn_step_rad and np.abs(delta[3:]).max() < self.config.gn_step_m:
                 break
