@@ -178,10 +178,12 @@ class HomographyConfig:
     # height steps 10-30 % low)
     far_ground_joint_m: float = 60.0  # features whose reference ray meets the ground beyond this may stand on it
     # nearer (a building's wall below the horizon: its ray meets the ground behind it): their inverse depth is
-    # solved with the offset as the far features' is, at least the ground's, under the same prior about the
-    # ground's; held at the ground's depth, a wall 80 m away that the ground puts at 150 m moves 2 px more under
-    # a 0.9 m sideways step than its depth says, and the fit reads the step as yaw (0: off)
+    # solved with the offset as the far features' is, at least the ground's; held at the ground's depth, a wall
+    # 80 m away that the ground puts at 150 m moves 2 px more under a 0.9 m sideways step than its depth says,
+    # and the fit reads the step as yaw (0: off) ...
     far_ground_prior_m: float = 150.0  # ... under a prior of 1-sigma 1 / this about the ground's inverse depth
+    # (1 / 60, the far features', doubles the per-frame scatter of a calm log whose near ground traffic hides;
+    # 1 / 300 holds the walls back and reads the sideways step 7 % short)
     min_depth_m: float = 2.0  # a freed feature is at least this far from the camera
     rounds: int = 5  # rounds of (fit, depth update, inlier re-selection)
     max_rotation_deg: float = 15.0  # a seed rotation larger than this is "degenerate" (not a small offset)
@@ -1433,9 +1435,10 @@ class HomographyEstimator:
     def _eliminate_far_depths(self, d, far, rays, inv_depth, pred, jac, p_cur, K, T_ref, w, s2, info, grad,
                               floor=None):
         """One Gauss-Newton step's normal equations with the inverse depths ``inv_depth[far]`` (1/m, >= 0) of
-        the features ``far`` (indices) eliminated (Schur complement), under a prior of 1-sigma
-        ``1 / far_depth_prior_m`` about ``floor`` (F,) (the least inverse depth each may take: 0 for a feature
-        at infinity, the ground's for one that may stand on it; None: 0): a feature at unknown distance then
+        the features ``far`` (indices) eliminated (Schur complement), under a prior about ``floor`` (F,) (the
+        least inverse depth each may take: 0 for a feature at infinity, the ground's for one that may stand on
+        it; None: 0) of 1-sigma ``1 / far_depth_prior_m`` at infinity and ``1 / far_ground_prior_m`` on the
+        ground: a feature at unknown distance then
         constrains the offset only across the direction its depth moves it (its epipolar line). A feature held
         at its floor whose best depth under the current offset is beyond it stays there and keeps its full
         constraint (it cannot be beyond).
