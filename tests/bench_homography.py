@@ -71,22 +71,29 @@ def record(log: str, out: str, end_s: float | None = None, sample_hz: float | No
     print(f"{len(calls)} calls recorded to {out}")
 
 
-def play(calls_path: str, out: str | None = None) -> None:
+def _recorded_calls(calls_path: str, config: H.HomographyConfig | None = None):
+    """The recorded calls in order, each as (name, the bound method of its owner's estimator of this checkout,
+    its arguments); one estimator (``config``) per recorded owner."""
     import cv2
 
     cv2.setNumThreads(1)
     data = np.load(calls_path, allow_pickle=False)
-    estimators, statuses, offsets, sigmas = {}, [], [], []
-    seconds, timed = 0.0, 0
+    estimators = {}
     for i in range(int(data["count"])):
         owner, which = (int(v) for v in data[f"{i}_meta"])
         name = _CALLS[which]
         boxes = data[f"{i}_boxes"] if f"{i}_boxes" in data else None
-        args = (data[f"{i}_image"], data[f"{i}_K"], data[f"{i}_T"], boxes)
-        est = estimators.setdefault(owner, H.HomographyEstimator())
+        est = estimators.setdefault(owner, H.HomographyEstimator(config))
+        yield name, getattr(est, name), (data[f"{i}_image"], data[f"{i}_K"], data[f"{i}_T"], boxes)
+
+
+def play(calls_path: str, out: str | None = None) -> None:
+    statuses, offsets, sigmas = [], [], []
+    seconds, timed = 0.0, 0
+    for name, call, args in _recorded_calls(calls_path):
         start = time.process_time()
         try:
-            result = getattr(est, name)(*args)
+            result = call(*args)
         except ValueError:
             result = None
         seconds += time.process_time() - start
@@ -101,19 +108,13 @@ def play(calls_path: str, out: str | None = None) -> None:
 
 
 def levels(calls_path: str, onset_s: float, fields: list[str], fps: float = 10.0) -> None:
-    import cv2
+    from reco.geometry import AXES
 
-    cv2.setNumThreads(1)
     overrides = _overrides(fields)
-    config = H.HomographyConfig(**overrides)
-    data = np.load(calls_path, allow_pickle=False)
-    estimators, offsets = {}, []
-    for i in range(int(data["count"])):
-        owner, which = (int(v) for v in data[f"{i}_meta"])
-        boxes = data[f"{i}_boxes"] if f"{i}_boxes" in data else None
-        est = estimators.setdefault(owner, H.HomographyEstimator(config))
-        result = getattr(est, _CALLS[which])(data[f"{i}_image"], data[f"{i}_K"], data[f"{i}_T"], boxes)
-        if _CALLS[which] == "estimate":
+    offsets = []
+    for name, call, args in _recorded_calls(calls_path, H.HomographyConfig(**overrides)):
+        result = call(*args)
+        if name == "estimate":
             ok = result is not None and result.status == "ok"
             offsets.append(np.asarray(result.offset, np.float64) if ok else np.full(6, np.nan))
     o = np.array(offsets).reshape(-1, 6)
@@ -123,7 +124,7 @@ def levels(calls_path: str, onset_s: float, fields: list[str], fps: float = 10.0
         raise SystemExit(f"{calls_path}: no estimates before and after {onset_s} s")
     change = np.nanmedian(after, axis=0) - np.nanmedian(before, axis=0)
     spread = np.nanstd(after, axis=0)
-    print(" ".join(f"{a}={c:+.3f}" for a, c in zip(("roll", "pitch", "yaw", "tx", "ty", "tz"), change)),
+    print(" ".join(f"{a}={c:+.3f}" for a, c in zip(AXES, change)),
           "| spread after", " ".join(f"{v:.3f}" for v in spread), "|", overrides or "defaults")
 
 
@@ -146,12 +147,18 @@ def rendered(site: str, axis: str, amount: float, fields: list[str]) -> None:
 
     from reco.data.synthetic import SyntheticWorld
     from reco.geometry import AXES
+    from reco.geometry_np import offset_from_display
+    from reco_monitor.accuracy import MatrixConfig
 
     cv2.setNumThreads(1)
     config = H.HomographyConfig(**_overrides(fields))
     world = SyntheticWorld(site, seed=11)
     rng = np.random.default_rng(3)
-    noise = np.array([math.radians(0.01), math.radians(0.02), math.radians(0.02), 0.0, 0.0, 0.003])  # MatrixConfig's
+    matrix = MatrixConfig()
+    noise_display = np.zeros(6)
+    for noisy_axis, sigma in zip(matrix.noise_axes, matrix.noise_sigma):
+        noise_display[AXES.index(noisy_axis)] = sigma
+    noise = offset_from_display(noise_display)  # the matrix's per-frame vibration, library units
     step = np.zeros(6)
     a = AXES.index(axis)
     step[a] = math.radians(amount) if a < 3 else amount

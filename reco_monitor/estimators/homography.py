@@ -1433,11 +1433,11 @@ class HomographyEstimator:
         return angles if np.all(np.isfinite(angles)) else None
 
     def _eliminate_far_depths(self, d, far, rays, inv_depth, pred, jac, p_cur, K, T_ref, w, s2, info, grad,
-                              floor=None):
+                              floor):
         """One Gauss-Newton step's normal equations with the inverse depths ``inv_depth[far]`` (1/m, >= 0) of
         the features ``far`` (indices) eliminated (Schur complement), under a prior about ``floor`` (F,) (the
         least inverse depth each may take: 0 for a feature at infinity, the ground's for one that may stand on
-        it; None: 0) of 1-sigma ``1 / far_depth_prior_m`` at infinity and ``1 / far_ground_prior_m`` on the
+        it) of 1-sigma ``1 / far_depth_prior_m`` at infinity and ``1 / far_ground_prior_m`` on the
         ground: a feature at unknown distance then
         constrains the offset only across the direction its depth moves it (its epipolar line). A feature held
         at its floor whose best depth under the current offset is beyond it stays there and keeps its full
@@ -1454,13 +1454,12 @@ class HomographyEstimator:
         g = (d_uvw[None, :2] - pred[far] * d_uvw[2]) / z[:, None]  # (F, 2) d pixel / d inverse depth
         wf = w[far]
         r = pred[far] - p_cur[far]
-        low = np.zeros(len(far)) if floor is None else floor
-        lam = np.where(low > 0, self.config.far_ground_prior_m, self.config.far_depth_prior_m) ** 2
+        lam = np.where(floor > 0, self.config.far_ground_prior_m, self.config.far_depth_prior_m) ** 2
         gg = wf * (g * g).sum(axis=1) / s2 + lam
         jg = (g[:, None, :] @ jac[far])[:, 0, :] * (wf / s2)[:, None]  # (F, 6)
-        gr = wf * (g * r).sum(axis=1) / s2 + lam * (inv_depth[far] - low)
+        gr = wf * (g * r).sum(axis=1) / s2 + lam * (inv_depth[far] - floor)
         best = inv_depth[far] - gr / gg
-        free = np.isfinite(best) & np.isfinite(gg) & ((best > low) | (inv_depth[far] > low))
+        free = np.isfinite(best) & np.isfinite(gg) & ((best > floor) | (inv_depth[far] > floor))
         jg_f, gg_f, gr_f = jg[free], gg[free], gr[free]
         info = info - (jg_f.T / gg_f) @ jg_f
         grad = grad - jg_f.T @ (gr_f / gg_f)
