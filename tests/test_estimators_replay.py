@@ -67,7 +67,7 @@ def test_homography_sees_the_yaw_step_whatever_the_untrained_model_says(runs):
     _, est = runs["homography"]
     assert (est["status"] == "ok").all()  # the frame accounting is RECO's: every frame was usable
     assert set(est["estimator_status"]) <= {"ok", "too_few_features", "too_few_inliers", "low_texture",
-                                            "degenerate", "no_reference"}
+                                            "degenerate", "no_reference", "unsupported_switch"}
     ok = est["estimator_status"] == "ok"
     assert ok.mean() >= 0.6
     assert np.isnan(est.loc[~ok, "near_yaw_deg"]).all()  # a failed frame is NaN, never a zero offset

@@ -413,14 +413,14 @@ def test_tracks_seeded_by_the_explanation_follow_a_move_a_stale_homography_loses
     assert both >= 0.8 * seeded
 
 
-def _held_explanation_slid_to_yaw(reacquire_ground: bool, far_depth_joint: bool = True
-                                  ) -> tuple[list[np.ndarray], HomographyEstimator]:
+def _held_explanation_slid_to_yaw(reacquire_ground: bool, **config) -> tuple[list[np.ndarray], HomographyEstimator]:
     """Frames of a 0.9 m sideways step at intersection-a (480x272) after a held explanation that slid to a
     rotation (yaw -0.45 deg with ty -0.3 m: what the matrix's ty step was read as before, the near ground
-    lost and the building faces explained by a yaw): the estimates (display units) and the estimator."""
+    lost and the building faces explained by a yaw): the estimates (display units) and the estimator, configured
+    by ``config`` (HomographyConfig fields) beside ``reacquire_ground``."""
     world = SyntheticWorld("intersection-a", image_size=(480, 272), seed=0)
     ref = world.render(0.0)
-    est = HomographyEstimator(HomographyConfig(reacquire_ground=reacquire_ground, far_depth_joint=far_depth_joint))
+    est = HomographyEstimator(HomographyConfig(reacquire_ground=reacquire_ground, **config))
     est.set_reference(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
     for i in range(1, 4):  # calm tracked frames: the near ground agrees with the held explanation
         s = world.render(0.1 * i)
@@ -440,10 +440,21 @@ def test_near_ground_that_stops_agreeing_is_reacquired_and_a_sideways_step_is_no
     assert est.reacquired_frames >= 1
     for ty_yaw in reacquired:
         assert abs(ty_yaw[4] + 0.9) < 0.12 and abs(ty_yaw[2]) < 0.16, ty_yaw
-    # without it, and with the far structure held at infinity (whose parallax a yaw explains), the rotation stays
-    held, est_off = _held_explanation_slid_to_yaw(False, far_depth_joint=False)
+    # without it, with the far structure held at infinity (whose parallax a yaw explains) and no ground check,
+    # the rotation stays
+    held, est_off = _held_explanation_slid_to_yaw(False, far_depth_joint=False, ground_check=False)
     assert est_off.reacquired_frames == 0
     assert held[0][2] < -0.3 and held[0][4] > -0.5
+
+
+def test_the_near_ground_s_alignment_judges_a_sideways_step_that_the_features_read_as_yaw():
+    """The same held yaw, without the re-acquisition and with the far structure at infinity: the matched
+    features support the yaw, but the hypotheses disagree and the reference's near ground, laid onto the frame
+    by each, aligns only under the sideways step."""
+    judged, est = _held_explanation_slid_to_yaw(False, far_depth_joint=False)
+    assert est.reacquired_frames == 0
+    for ty_yaw in judged:
+        assert abs(ty_yaw[4] + 0.9) < 0.12 and abs(ty_yaw[2]) < 0.16, ty_yaw
 
 
 def _shaken_feature_poor_view(config: HomographyConfig, frames: int = 30) -> list[tuple[float, object]]:

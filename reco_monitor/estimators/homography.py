@@ -51,6 +51,13 @@ sky above the horizon are masked - and for a new frame
    forward with roll; the rotation keeping the far structure) are scored by how many near-ground corners LK
    finds where each puts them, from the reference warped onto the frame by the candidate's ground plane; the
    best one's near-ground tracks join the frame's and it is judged beside the other hypotheses.
+   Features of unknown depth (far structure, walls, poles that the reference puts on the ground behind them)
+   cannot tell a sideways move from a yaw, and after a step in heavy traffic they can be most of what is
+   matched. The road near the camera can: with ``ground_check`` the reference's static ground nearer than
+   ``ground_check_range_m`` is sampled (band-passed grey values at its ground depth), and where the
+   hypotheses disagree the one that lays those samples best onto the frame wins (zero-mean normalised
+   correlation); a frame whose explanation departs from the held one must align them better than the held
+   one does, or it fails (``unsupported_switch``) and the held explanation stays.
 5. reports a 1-sigma per axis from the residual-scaled Gauss-Newton covariance, and NaN for an axis whose
    sigma is beyond what the data can tell (translation along the ground is weakly observable for a camera
    looking far down the road: a weak prior keeps the solve well posed and the axis is reported
@@ -93,6 +100,7 @@ __all__ = [
 STATUSES: tuple[str, ...] = ("ok", "too_few_features", "too_few_inliers", "low_texture", "degenerate", "no_reference")
 
 _DEG = 180.0 / math.pi
+_PYRDOWN_SIGMA_PX = 1.1  # the Gaussian sigma of cv2.pyrDown's 5-tap kernel, input pixels
 
 
 def available_features() -> tuple[str, ...]:
@@ -212,6 +220,18 @@ class HomographyConfig:
     reacquire_gain: float = 2.0  # the best candidate must bring this many times the held explanation's near-ground
     # agreement on those corners, and at least half of reacquire_min_near; its tracks then join the frame's and
     # the full search judges it beside the other hypotheses
+    ground_check: bool = True  # a frame whose explanation departs from the held one (beyond track_seed_deg /
+    # track_seed_m) must align the reference's near ground with the frame better than the held one does, or it
+    # fails ("unsupported_switch"): the matched features alone can be a few poles and stopped vehicles (their
+    # ground depth is wrong) while the road that would say otherwise is not matched after a sideways step
+    ground_check_range_m: float = 40.0  # ... the reference's static ground nearer than this, ...
+    ground_check_step_px: int = 4  # ... sampled every this many processing pixels, ...
+    ground_check_band_px: tuple[float, float] = (1.5, 5.0)  # ... band-passed (the difference of Gaussian blurs of
+    # these sigmas, processing px: the road's markings and texture, not its shading nor its pixel noise, so
+    # that a pixel of per-frame vibration does not decide) and compared by zero-mean normalised correlation
+    # with the frame's at where each explanation puts the samples
+    ground_check_min_samples: int = 300  # fewer samples visible under both: no check (too little road seen)
+    ground_check_max_samples: int = 6000  # more are thinned evenly (the cost is per sample and candidate)
     hold_on_tracks: bool = True  # on a tracked frame, refine the held explanation alone (with the prior below)
     # and keep it while it explains at least hold_keep_share of the share of tracks it explained when the full
     # search chose it; the seed, ground, line and pair searches run only when it does not
@@ -450,6 +470,11 @@ class _Reference:
     corner_inv_depth: np.ndarray  # (M,)
     corner_support: np.ndarray  # (M,)
     updates: int = 0
+    # the static near ground's band-passed grey values (S,) and their rays (S, 3) and inverse depths (S,)
+    # (ground_check); empty without a grey image
+    ground_values: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    ground_rays: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    ground_inv_depth: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 class HomographyEstimator:
@@ -482,6 +507,9 @@ class HomographyEstimator:
         #: frames whose near ground was searched for (``reacquire_ground``), and re-acquired by a candidate
         self.reacquire_searches = 0
         self.reacquired_frames = 0
+        #: frames refused because their explanation aligned the near ground worse than the held one
+        #: (``ground_check``)
+        self.unsupported_switches = 0
         #: the last frame's hypotheses: (name, support, offset rad/m) each (diagnostics)
         self.last_hypotheses: list = []
         self._sky_cache: tuple | None = None  # (image size, scale, K, T) -> sky mask of that calibration
@@ -535,6 +563,8 @@ class HomographyEstimator:
         c_rays, c_inv = self.ground_rays(corners, K, T)
         self._reference = _Reference(frame, K, T, rays, inv_depth, np.zeros(len(rays), np.int64),
                                      corners, c_rays, c_inv, np.zeros(len(corners), np.int64))
+        if self.config.ground_check:
+            self._sample_ground(self._reference)
         self._previous_H = None
         self._last_offset = None
         self._last_d = None
@@ -694,11 +724,18 @@ class HomographyEstimator:
             hold = (self._last_d.copy(), np.array([math.radians(cfg.hold_prior_deg)] * 3 + [cfg.hold_prior_m] * 3))
         held_fit, keep = self._held_on_tracks(hold, rays, inv_depth, p_cur, use, K, ref.T, huber, inl_thr, gain)
         best = held_fit if keep else None
+        band = None  # the frame band-passed for ground_check, where a search or a switch needs it
         if best is None:
             self.searched_frames += 1
             extra = () if reacquired is None else (("reacquired", reacquired),)
+            align = None
+            if cfg.ground_check:
+                band = self._band_pass(frame.gray)
+
+                def align(ds):
+                    return self._ground_alignments(ref, frame, band, ds)
             best, failure = self._search(seed, use, rays, inv_depth, p_cur, p_ref_used, K, ref.T, huber, inl_thr,
-                                         gain, thr, held_fit, extra)
+                                         gain, thr, held_fit, extra, align)
             if best is not None:
                 self._held_share = best[3] / len(p_cur)
             if best is not held_fit:
@@ -733,6 +770,14 @@ class HomographyEstimator:
         sigma[unobservable] = np.inf
         if unobservable[:3].any():  # without the rotation nothing is trustworthy
             return HomographyEstimate.failed("degenerate", n_matches, n_in), None
+        if cfg.ground_check and self._last_offset is not None and not self._agrees_with_last(offset):
+            # a switch of explanation: the images (their near ground), not the matched features alone, decide
+            band = self._band_pass(frame.gray) if band is None else band
+            new_align, held_align = self._ground_alignments(ref, frame, band, np.stack([d, self._last_d]))
+            if np.isfinite(new_align) and np.isfinite(held_align) and held_align >= new_align:
+                self.unsupported_switches += 1
+                return HomographyEstimate.failed("unsupported_switch", n_matches, n_in), None
+
         if cfg.track_from_previous and kind == "lk" and (from_tracks or self._agrees_with_last(offset)):
             # The next frame is tracked and gated with this same homography (not one refitted to the final
             # inliers: the 6-DoF fit's weak axes, roll above all, depend on which tracks start in its inlier
@@ -811,6 +856,88 @@ class HomographyEstimator:
         agrees = self._near_ground_agreeing(ref, joined_idx, joined_p, d_best, thr)
         return d_best, (joined_idx, joined_p), (agrees, old_slot)
 
+    def _band_pass(self, gray: np.ndarray | None) -> tuple[np.ndarray, np.ndarray] | None:
+        """The grey image (processing scale) blurred at the two sigmas of ``ground_check_band_px``, for
+        :meth:`_band_at`: (fine (H, W), coarse at half resolution) float32; the coarse one is blurred after a
+        ``pyrDown`` (whose own kernel is about 1.1 px), a third of the cost of blurring at full resolution."""
+        if gray is None:
+            return None
+        g = gray.astype(np.float32)
+        fine_px, coarse_px = self.config.ground_check_band_px
+        fine = cv2.GaussianBlur(g, (0, 0), fine_px)
+        coarse = cv2.pyrDown(g)
+        sigma_half = math.sqrt(max(coarse_px ** 2 - _PYRDOWN_SIGMA_PX ** 2, 0.0)) / 2.0
+        if sigma_half > 0:
+            coarse = cv2.GaussianBlur(coarse, (0, 0), sigma_half)
+        return fine, coarse
+
+    @staticmethod
+    def _band_at(band: tuple[np.ndarray, np.ndarray], u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The band-passed grey value (the difference of :meth:`_band_pass`'s blurs) at processing pixels
+        ``u``, ``v`` (any equal shapes, inside the image; bilinear), float64."""
+        fine, coarse = band
+        shape = np.shape(u)
+        u32 = np.asarray(u, np.float32).reshape(1, -1) if np.ndim(u) != 2 else np.ascontiguousarray(u, np.float32)
+        v32 = np.asarray(v, np.float32).reshape(1, -1) if np.ndim(v) != 2 else np.ascontiguousarray(v, np.float32)
+        # pyrDown keeps the even pixels: full-resolution pixel x is half-resolution x / 2
+        # (the last full-resolution row and column of an even-sized image fall half a pixel past the coarse
+        # image's: its edge is repeated, not taken as 0)
+        out = (cv2.remap(fine, u32, v32, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+               - cv2.remap(coarse, u32 * 0.5, v32 * 0.5, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE).astype(np.float64))
+        return out.reshape(shape)
+
+    def _sample_ground(self, ref: _Reference) -> None:
+        """Sample the reference's static ground nearer than ``ground_check_range_m`` (``ground_check``)."""
+        cfg, f = self.config, ref.frame
+        band = self._band_pass(f.gray)
+        if band is None:
+            return
+        hp, wp = f.gray.shape
+        step = max(1, int(cfg.ground_check_step_px))
+        vv, uu = np.mgrid[step // 2:hp:step, step // 2:wp:step]
+        uu, vv = uu.ravel(), vv.ravel()
+        static = f.mask[vv, uu] > 0
+        uu, vv = uu[static], vv[static]
+        pixels = (np.stack([uu, vv], axis=1).astype(np.float64) + 0.5) / f.scale - 0.5
+        rays, inv_depth = self.ground_rays(pixels, ref.K, ref.T)
+        near = np.nonzero(inv_depth >= 1.0 / cfg.ground_check_range_m)[0]
+        near = near[::max(1, -(-len(near) // cfg.ground_check_max_samples))]
+        ref.ground_values = self._band_at(band, uu[near].astype(np.float64), vv[near].astype(np.float64))
+        ref.ground_rays, ref.ground_inv_depth = rays[near], inv_depth[near]
+
+    def _ground_alignment(self, ref: _Reference, frame: _Frame, band: tuple | None, d: np.ndarray) -> float:
+        """:meth:`_ground_alignments` of one offset ``d`` (6,)."""
+        return float(self._ground_alignments(ref, frame, band, np.asarray(d, np.float64)[None, :])[0])
+
+    def _ground_alignments(self, ref: _Reference, frame: _Frame, band: tuple | None, ds: np.ndarray
+                           ) -> np.ndarray:
+        """(M,) zero-mean normalised correlation (-1..1) of the reference's near-ground samples with the frame's
+        band-passed grey image ``band`` (:meth:`_band_pass`) at where each offset ``ds[m]`` (M, 6; rad, m) puts them, over the samples
+        that land on the frame's static structure; NaN where fewer than ``ground_check_min_samples`` do."""
+        ds = np.asarray(ds, np.float64).reshape(-1, 6)
+        out = np.full(len(ds), np.nan)
+        need = self.config.ground_check_min_samples
+        if band is None or frame.mask is None or len(ref.ground_values) < need:
+            return out
+        p = _project(_camera_rotations(ds, ref.T), ds[:, 3:], ref.ground_rays, ref.ground_inv_depth, ref.K)
+        p = (p + 0.5) * frame.scale - 0.5  # (M, S, 2) processing pixels
+        hp, wp = band[0].shape
+        with np.errstate(invalid="ignore"):
+            valid = (np.isfinite(p).all(axis=2) & (p[..., 0] >= 0) & (p[..., 0] <= wp - 1)
+                     & (p[..., 1] >= 0) & (p[..., 1] <= hp - 1))
+        p = np.where(valid[..., None], p, 0.0).astype(np.float32)
+        valid &= frame.mask[np.rint(p[..., 1]).astype(np.int64), np.rint(p[..., 0]).astype(np.int64)] > 0
+        cur = self._band_at(band, p[..., 0], p[..., 1])
+        n = valid.sum(axis=1)
+        a = np.where(valid, ref.ground_values[None, :].astype(np.float64), 0.0)
+        b = np.where(valid, cur, 0.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            a = np.where(valid, a - (a.sum(axis=1) / n)[:, None], 0.0)
+            b = np.where(valid, b - (b.sum(axis=1) / n)[:, None], 0.0)
+            ncc = (a * b).sum(axis=1) / np.sqrt((a * a).sum(axis=1) * (b * b).sum(axis=1))
+        return np.where((n >= need) & np.isfinite(ncc), ncc, np.nan)
+
     def _ground_candidates(self, ref: _Reference) -> np.ndarray:
         """(M, 6) offsets from the held explanation: each confused pair's translation moved by every
         ``reacquire_steps_m`` both ways, the rotation keeping the far structure in place."""
@@ -869,11 +996,15 @@ class HomographyEstimator:
         return fit, fit[3] >= self.config.hold_keep_share * self._held_share * len(p_cur)
 
     def _search(self, seed, use, rays, inv_depth, p_cur, p_ref_used, K, T_ref, huber, inl_thr, gain, thr,
-                held_fit=None, extra_starts=()):
+                held_fit=None, extra_starts=(), align=None):
         """The full search of one frame's explanation: the hypotheses (rotation seed, near ground, held) refined
         and judged by their support, the line search between the two best, the pair search where they
         disagree; ``held_fit`` (:meth:`_held_on_tracks`'s) is judged among them as the held explanation;
         ``extra_starts``: (name, offset) more hypotheses, each refined on the features it explains itself.
+        ``align``: offset -> how well it aligns the reference's near ground with the frame (``ground_check``):
+        among hypotheses that disagree (beyond ``track_seed_deg`` / ``track_seed_m``) the best aligned wins,
+        not the best supported: features of unknown depth (far structure, walls, poles) cannot tell a
+        sideways move from a yaw, the road near the camera can.
         (best fit or None, the failure status when None)."""
         cfg = self.config
         starts = [("seed", np.concatenate([seed, np.zeros(3)]), use)]
@@ -889,6 +1020,10 @@ class HomographyEstimator:
                     ground_use[near[mg.ravel().astype(bool)]] = True
                     held_rot = self._last_d[:3] if self._last_d is not None else np.zeros(3)
                     starts.append(("ground", np.concatenate([held_rot, np.zeros(3)]), ground_use))
+                    if align is not None and np.abs(held_rot).max() > math.radians(cfg.track_seed_deg):
+                        # a held rotation may be the confusion itself (a sideways step read as yaw): the
+                        # reference's rotation too, which only the near ground's alignment can judge
+                        starts.append(("ground at the reference rotation", np.zeros(6), ground_use))
         if cfg.hold_explanation and self._last_d is not None:
             # judged on the features it explains itself, not on the homography's inliers (on those it can only
             # converge to the seed's explanation, and a re-seed would flip it)
@@ -905,7 +1040,7 @@ class HomographyEstimator:
         fits = []
         for name, d0, use0 in starts:
             fit = self._refine(d0, rays, inv_depth, p_cur, use0, K, T_ref, huber, inl_thr,
-                               gain, hold_rotation_first=name == "ground")
+                               gain, hold_rotation_first=name.startswith("ground"))
             if isinstance(fit, str):
                 if name == "seed":
                     failure = fit
@@ -948,7 +1083,21 @@ class HomographyEstimator:
                         self.last_hypotheses.append(("pairs", fit[3], fit[0].copy()))
                         if fit[3] > best[3]:
                             best = fit
+                        fits.append(("pairs", fit))
+        if align is not None and best is not None and len(fits) > 1:
+            rivals = [f for _, f in fits if f[1].sum() >= cfg.min_inliers]
+            if any(self._differs(f[0], best[0]) for f in rivals):
+                scores = align(np.stack([f[0] for f in rivals]))
+                if np.isfinite(scores).any():
+                    best = rivals[int(np.nanargmax(scores))]
         return best, failure
+
+    def _differs(self, d1: np.ndarray, d2: np.ndarray) -> bool:
+        """Whether two offsets (rad, m) differ beyond the tracking seed's tolerances (``track_seed_deg``,
+        ``track_seed_m``) on any axis."""
+        diff = np.abs(np.asarray(d1, np.float64) - np.asarray(d2, np.float64))
+        return bool((diff[:3] > math.radians(self.config.track_seed_deg)).any()
+                    or (diff[3:] > self.config.track_seed_m).any())
 
     def _refine(self, d, rays, inv_depth_ground, p_cur, use, K, T_ref, huber, inl_thr, gain,
                 hold_rotation_first: bool = False, hold: tuple[np.ndarray, np.ndarray] | None = None):
