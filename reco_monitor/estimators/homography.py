@@ -231,6 +231,8 @@ class HomographyConfig:
     # that a pixel of per-frame vibration does not decide) and compared by zero-mean normalised correlation
     # with the frame's at where each explanation puts the samples
     ground_check_min_samples: int = 300  # fewer samples visible under both: no check (too little road seen)
+    ground_check_min_shift_px: float = 1.5  # explanations that put those samples less than this far apart (RMS,
+    # processing px: about the band's finer blur) are not told apart by the ground: the features' support decides
     ground_check_max_samples: int = 6000  # more are thinned evenly (the cost is per sample and candidate)
     hold_on_tracks: bool = True  # on a tracked frame, refine the held explanation alone (with the prior below)
     # and keep it while it explains at least hold_keep_share of the share of tracks it explained when the full
@@ -475,6 +477,8 @@ class _Reference:
     ground_values: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     ground_rays: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     ground_inv_depth: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # (S,) -1 for the farther half of the samples, 0 / 1 for the nearer half's left / right of the image
+    ground_side: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 class HomographyEstimator:
@@ -774,7 +778,9 @@ class HomographyEstimator:
             # a switch of explanation: the images (their near ground), not the matched features alone, decide
             band = self._band_pass(frame.gray) if band is None else band
             new_align, held_align = self._ground_alignments(ref, frame, band, np.stack([d, self._last_d]))
-            if np.isfinite(new_align) and np.isfinite(held_align) and held_align >= new_align:
+            apart = self._ground_shifts_px(d, self._last_d[None])[0] >= cfg.ground_check_min_shift_px
+            # (a switch needs the ground's support: a failed frame costs a gap, a wrong switch an episode)
+            if apart and np.isfinite(new_align[0]) and np.isfinite(held_align[0]) and held_align[0] >= new_align[0]:
                 self.unsupported_switches += 1
                 return HomographyEstimate.failed("unsupported_switch", n_matches, n_in), None
 
@@ -905,18 +911,35 @@ class HomographyEstimator:
         near = near[::max(1, -(-len(near) // cfg.ground_check_max_samples))]
         ref.ground_values = self._band_at(band, uu[near].astype(np.float64), vv[near].astype(np.float64))
         ref.ground_rays, ref.ground_inv_depth = rays[near], inv_depth[near]
+        if len(near):
+            right = (uu[near] >= wp / 2).astype(np.int64)
+            ref.ground_side = np.where(inv_depth[near] >= np.median(inv_depth[near]), right, -1)
+
+    def _ground_shifts_px(self, d: np.ndarray, others: np.ndarray) -> np.ndarray:
+        """(M,) root-mean-square distance (processing pixels) between where the offset ``d`` (6,) and each of
+        ``others`` (M, 6) put the reference's near-ground samples (``ground_check``); 0 without samples."""
+        ref = self._reference
+        if ref is None or not len(ref.ground_values):
+            return np.zeros(len(others))
+        ds = np.concatenate([np.asarray(d, np.float64)[None], np.asarray(others, np.float64)])
+        p = _project(_camera_rotations(ds, ref.T), ds[:, 3:], ref.ground_rays, ref.ground_inv_depth, ref.K)
+        with np.errstate(invalid="ignore"):
+            dist2 = ((p[1:] - p[:1]) ** 2).sum(axis=2)
+        return np.sqrt(np.nanmean(dist2, axis=1)) * ref.frame.scale
 
     def _ground_alignment(self, ref: _Reference, frame: _Frame, band: tuple | None, d: np.ndarray) -> float:
         """:meth:`_ground_alignments` of one offset ``d`` (6,)."""
-        return float(self._ground_alignments(ref, frame, band, np.asarray(d, np.float64)[None, :])[0])
+        return float(self._ground_alignments(ref, frame, band, np.asarray(d, np.float64)[None, :])[0, 0])
 
     def _ground_alignments(self, ref: _Reference, frame: _Frame, band: tuple | None, ds: np.ndarray
                            ) -> np.ndarray:
-        """(M,) zero-mean normalised correlation (-1..1) of the reference's near-ground samples with the frame's
-        band-passed grey image ``band`` (:meth:`_band_pass`) at where each offset ``ds[m]`` (M, 6; rad, m) puts them, over the samples
-        that land on the frame's static structure; NaN where fewer than ``ground_check_min_samples`` do."""
+        """(M, 3) zero-mean normalised correlations (-1..1) of the reference's near-ground samples with the
+        frame's band-passed grey image ``band`` (:meth:`_band_pass`) at where each offset ``ds[m]`` (M, 6; rad, m)
+        puts them, over the samples that land on the frame's static structure: over all of them (column 0),
+        and over those nearer than the samples' median depth left and right of the image's middle (columns 1,
+        2); NaN where fewer than ``ground_check_min_samples`` (a quarter of it for a side) land."""
         ds = np.asarray(ds, np.float64).reshape(-1, 6)
-        out = np.full(len(ds), np.nan)
+        out = np.full((len(ds), 3), np.nan)
         need = self.config.ground_check_min_samples
         if band is None or frame.mask is None or len(ref.ground_values) < need:
             return out
@@ -929,14 +952,29 @@ class HomographyEstimator:
         p = np.where(valid[..., None], p, 0.0).astype(np.float32)
         valid &= frame.mask[np.rint(p[..., 1]).astype(np.int64), np.rint(p[..., 0]).astype(np.int64)] > 0
         cur = self._band_at(band, p[..., 0], p[..., 1])
-        n = valid.sum(axis=1)
-        a = np.where(valid, ref.ground_values[None, :].astype(np.float64), 0.0)
-        b = np.where(valid, cur, 0.0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            a = np.where(valid, a - (a.sum(axis=1) / n)[:, None], 0.0)
-            b = np.where(valid, b - (b.sum(axis=1) / n)[:, None], 0.0)
-            ncc = (a * b).sum(axis=1) / np.sqrt((a * a).sum(axis=1) * (b * b).sum(axis=1))
-        return np.where((n >= need) & np.isfinite(ncc), ncc, np.nan)
+        groups = [np.ones(len(ref.ground_values), bool), ref.ground_side == 0, ref.ground_side == 1]
+        for k, (group, least) in enumerate(zip(groups, [need, need / 4, need / 4])):
+            v = valid & group[None, :]
+            n = v.sum(axis=1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                a = np.where(v, ref.ground_values[None, :], 0.0)
+                b = np.where(v, cur, 0.0)
+                a = np.where(v, a - (a.sum(axis=1) / n)[:, None], 0.0)
+                b = np.where(v, b - (b.sum(axis=1) / n)[:, None], 0.0)
+                ncc = (a * b).sum(axis=1) / np.sqrt((a * a).sum(axis=1) * (b * b).sum(axis=1))
+            out[:, k] = np.where((n >= least) & np.isfinite(ncc), ncc, np.nan)
+        return out
+
+    def _ground_prefers(self, scores: np.ndarray, over: np.ndarray) -> bool:
+        """Whether the near ground aligns better under one explanation than another: its alignment
+        (:meth:`_ground_alignments`'s row ``scores``) is higher than the other's (``over``) over the whole
+        ground and on its nearer half's left and right sides. The nearer ground is what tells a
+        translation from a rotation (the farther half moves alike under the two); both sides must agree, so a
+        building face among the samples (its ray meets the ground behind it) or a local occluder on one side
+        does not decide."""
+        if not (np.all(np.isfinite(scores)) and np.all(np.isfinite(over))):
+            return False
+        return bool(np.all(scores > over))
 
     def _ground_candidates(self, ref: _Reference) -> np.ndarray:
         """(M, 6) offsets from the held explanation: each confused pair's translation moved by every
@@ -1085,11 +1123,16 @@ class HomographyEstimator:
                             best = fit
                         fits.append(("pairs", fit))
         if align is not None and best is not None and len(fits) > 1:
-            rivals = [f for _, f in fits if f[1].sum() >= cfg.min_inliers]
-            if any(self._differs(f[0], best[0]) for f in rivals):
-                scores = align(np.stack([f[0] for f in rivals]))
-                if np.isfinite(scores).any():
-                    best = rivals[int(np.nanargmax(scores))]
+            # only the rivals that put the near ground elsewhere than the best supported does: where they move
+            # it alike, its alignment cannot tell them apart and would pick on noise
+            rivals = [f for _, f in fits if f is not best and f[1].sum() >= cfg.min_inliers]
+            shifts = self._ground_shifts_px(best[0], np.stack([f[0] for f in rivals])) if rivals else np.zeros(0)
+            rivals = [f for f, shift in zip(rivals, shifts) if shift >= cfg.ground_check_min_shift_px]
+            if rivals:
+                scores = align(np.stack([best[0]] + [f[0] for f in rivals]))
+                better = [i for i in range(1, len(scores)) if self._ground_prefers(scores[i], scores[0])]
+                if better:
+                    best = rivals[max(better, key=lambda i: scores[i, 0]) - 1]
         return best, failure
 
     def _differs(self, d1: np.ndarray, d2: np.ndarray) -> bool:
