@@ -1,7 +1,7 @@
 """CPU per frame of the homography estimator on a replay's own inputs, and whether two versions agree; not a test.
 
     python tests/bench_homography.py record LOG CALLS.npz [END_S] [SAMPLE_HZ]
-    python tests/bench_homography.py play CALLS.npz [OUT.npz]
+    python tests/bench_homography.py play CALLS.npz [OUT.npz] [FIELD=VALUE ...]
     python tests/bench_homography.py compare A.npz B.npz
     python tests/bench_homography.py levels CALLS.npz ONSET_S [FIELD=VALUE ...]
     python tests/bench_homography.py rendered SITE AXIS AMOUNT [FIELD=VALUE ...]
@@ -9,7 +9,7 @@
 ``record`` replays LOG with the default (fused) estimator and keeps every call the replay makes to a
 HomographyEstimator (set_reference / update_reference / estimate, with its image, K, T and boxes), up to
 END_S seconds of log, optionally sampled at SAMPLE_HZ. ``play`` makes the same calls on fresh estimators of
-this checkout, prints the process CPU time per call (one thread) and saves each call's status, offset and
+this checkout (configured by the given :class:`HomographyConfig` fields, as ``levels``), prints the process CPU time per call (one thread) and saves each call's status, offset and
 sigma. ``compare`` prints how many statuses differ and the largest offset difference between two plays (of
 two checkouts: ``git stash`` in between). The figures are in the README, "Fleet scale". ``levels`` plays the
 calls of a log with one change at ONSET_S (log seconds, frames at the recorded rate, 10 fps for the accuracy
@@ -87,10 +87,10 @@ def _recorded_calls(calls_path: str, config: H.HomographyConfig | None = None):
         yield name, getattr(est, name), (data[f"{i}_image"], data[f"{i}_K"], data[f"{i}_T"], boxes)
 
 
-def play(calls_path: str, out: str | None = None) -> None:
+def play(calls_path: str, out: str | None = None, fields: list[str] = ()) -> None:
     statuses, offsets, sigmas = [], [], []
     seconds, timed = 0.0, 0
-    for name, call, args in _recorded_calls(calls_path):
+    for name, call, args in _recorded_calls(calls_path, H.HomographyConfig(**_overrides(fields))):
         start = time.process_time()
         try:
             result = call(*args)
@@ -199,7 +199,8 @@ if __name__ == "__main__":
     if command == "record":
         record(rest[0], rest[1], float(rest[2]) if len(rest) > 2 else None, float(rest[3]) if len(rest) > 3 else None)
     elif command == "play":
-        play(rest[0], rest[1] if len(rest) > 1 else None)
+        out = rest[1] if len(rest) > 1 and "=" not in rest[1] else None
+        play(rest[0], out, [item for item in rest[1:] if "=" in item])
     elif command == "compare":
         compare(rest[0], rest[1])
     elif command == "levels":
