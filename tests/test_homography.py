@@ -502,3 +502,28 @@ def test_the_fallback_re_tracks_from_its_coarse_homography_at_full_resolution(sh
     followed_coarse, shaken = _followed(_shaken_feature_poor_view(coarse_only))
     followed, _ = shake_followed_by_default
     assert followed_coarse < 0.7 * shaken <= followed, (followed_coarse, followed, shaken)
+
+
+def test_the_band_pass_of_a_flat_image_is_zero_up_to_its_last_row_and_column():
+    """The coarse blur is taken at half resolution: the last row and column of an even-sized image fall half a
+    pixel past it, and must read its edge, not 0 (the near ground is at the bottom of the image)."""
+    est = HomographyEstimator()
+    band = est._band_pass(np.full((272, 480), 117, np.uint8))
+    v, u = np.mgrid[0:272, 0:480].astype(np.float64)
+    assert np.abs(est._band_at(band, u.ravel(), v.ravel())).max() < 1e-3
+
+
+def test_the_near_ground_aligns_best_at_the_true_offset():
+    """The reference's near ground laid onto a frame pitched by -0.7 deg: the alignment peaks there, within
+    0.02 deg, and falls off to both sides."""
+    world, est, _ = world_and_estimator("junction-d")
+    want, rad = offset(pitch=-0.7)
+    sample = world.render(0.0, rad)
+    frame = est._prepare(sample.image, sample.K, sample.T_nominal, sample.boxes_2d)
+    band = est._band_pass(frame.gray)
+    pitches = np.arange(-0.9, -0.495, 0.01)
+    tried = np.repeat(rad[None], len(pitches), axis=0)
+    tried[:, 1] = np.radians(pitches)
+    scores = est._ground_alignments(est._reference, frame, band, tried)[:, 0]
+    assert abs(pitches[int(np.argmax(scores))] - -0.7) <= 0.02
+    assert scores.max() > 0.95 and scores[0] < scores.max() - 0.05 and scores[-1] < scores.max() - 0.05

@@ -883,15 +883,20 @@ class HomographyEstimator:
         ``u``, ``v`` (any equal shapes, inside the image; bilinear), float64."""
         fine, coarse = band
         shape = np.shape(u)
-        u32 = np.asarray(u, np.float32).reshape(1, -1) if np.ndim(u) != 2 else np.ascontiguousarray(u, np.float32)
-        v32 = np.asarray(v, np.float32).reshape(1, -1) if np.ndim(v) != 2 else np.ascontiguousarray(v, np.float32)
+        # remap's maps must be under 32767 on a side: rows of 4096, the last one padded
+        n = int(np.prod(shape))
+        rows = max(1, -(-n // 4096))
+        u32 = np.zeros(rows * 4096, np.float32)
+        v32 = np.zeros(rows * 4096, np.float32)
+        u32[:n], v32[:n] = np.ravel(u), np.ravel(v)
+        u32, v32 = u32.reshape(rows, 4096), v32.reshape(rows, 4096)
         # pyrDown keeps the even pixels: full-resolution pixel x is half-resolution x / 2
         # (the last full-resolution row and column of an even-sized image fall half a pixel past the coarse
         # image's: its edge is repeated, not taken as 0)
         out = (cv2.remap(fine, u32, v32, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
                - cv2.remap(coarse, u32 * 0.5, v32 * 0.5, cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REPLICATE).astype(np.float64))
-        return out.reshape(shape)
+        return out.ravel()[:n].reshape(shape)
 
     def _sample_ground(self, ref: _Reference) -> None:
         """Sample the reference's static ground nearer than ``ground_check_range_m`` (``ground_check``)."""
