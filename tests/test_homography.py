@@ -504,6 +504,45 @@ def test_the_fallback_re_tracks_from_its_coarse_homography_at_full_resolution(sh
     assert followed_coarse < 0.7 * shaken <= followed, (followed_coarse, followed, shaken)
 
 
+def test_a_switch_of_explanation_needs_the_near_ground_on_both_sides():
+    """Alignments (whole ground, nearer half's left, right) as the matrix's junction-d ty step showed them
+    while a truck that no box masked covered the bottom of the image: the wild explanation aligned better
+    overall by chance, and neither aligned the near halves, so the ground supports no switch. A side that
+    neither sees (NaN) does not decide; the whole ground must be seen."""
+    supports = HomographyEstimator._ground_supports_switch
+    covered_wild, covered_held = np.array([0.29, -0.01, 0.01]), np.array([0.18, 0.01, -0.03])
+    assert not supports(covered_wild, covered_held)
+    assert supports(np.array([0.79, 1.0, 0.99]), np.array([0.68, 0.34, 0.96]))  # the step, once the road shows
+    assert supports(np.array([0.84, np.nan, 0.99]), np.array([0.38, np.nan, 0.19]))
+    assert not supports(np.array([0.84, np.nan, np.nan]), np.array([0.38, np.nan, np.nan]))
+    assert not supports(np.array([np.nan, 0.9, 0.9]), np.array([np.nan, 0.1, 0.1]))
+
+
+def test_a_near_ground_covered_by_an_unmasked_vehicle_aligns_under_no_explanation():
+    """A flat-coloured object across the lower 55 % of a frame after a 0.9 m sideways step, without a box: the
+    near ground's halves align neither the truth nor a wild explanation (what 25 features on the far structure
+    and the object's edge gave in the matrix), so the wild one cannot take over; uncovered, the same frame
+    supports the switch from that wild explanation to the truth."""
+    world, est, _ = world_and_estimator("junction-d")
+    truth = offset(ty=-0.9)[1]
+    wild = offset(roll=-0.19, pitch=-0.36, yaw=-2.96, tx=0.65, ty=0.24, tz=-0.34)[1]
+    sample = world.render(3.0, truth)
+    covered = sample.image.copy()
+    rows = slice(int(0.45 * covered.shape[0]), None)
+    noise = np.random.default_rng(0).normal(0.0, 3.0, covered[rows].shape)
+    covered[rows] = np.clip(np.array([196.0, 160.0, 40.0]) + noise, 0, 255).astype(np.uint8)
+
+    def alignments(image, offsets):
+        frame = est._prepare(image, sample.K, sample.T_nominal, sample.boxes_2d)
+        return est._ground_alignments(est._reference, frame, est._band_pass(frame.gray), np.stack(offsets))
+
+    wild_covered, truth_covered = alignments(covered, [wild, truth])
+    assert np.all(np.abs(wild_covered[1:]) < 0.15) and np.all(np.abs(truth_covered[1:]) < 0.15)
+    assert not est._ground_supports_switch(wild_covered, truth_covered)
+    truth_seen, wild_seen = alignments(sample.image, [truth, wild])
+    assert np.all(truth_seen > 0.9) and est._ground_supports_switch(truth_seen, wild_seen)
+
+
 def test_the_band_pass_of_a_flat_image_is_zero_up_to_its_last_row_and_column():
     """The coarse blur is taken at half resolution: the last row and column of an even-sized image fall half a
     pixel past it, and must read its edge, not 0 (the near ground is at the bottom of the image)."""

@@ -57,7 +57,9 @@ sky above the horizon are masked - and for a new frame
    ``ground_check_range_m`` is sampled (band-passed grey values at its ground depth), and where the
    hypotheses disagree the one that lays those samples best onto the frame wins (zero-mean normalised
    correlation); a frame whose explanation departs from the held one must align them better than the held
-   one does, or it fails (``unsupported_switch``) and the held explanation stays.
+   one does, over the whole ground and on each side (left, right) of its nearer half that both see, or it
+   fails (``unsupported_switch``) and the held explanation stays. A near ground that neither explanation
+   aligns (covered by a vehicle that no box masks) supports no switch.
 5. reports a 1-sigma per axis from the residual-scaled Gauss-Newton covariance, and NaN for an axis whose
    sigma is beyond what the data can tell (translation along the ground is weakly observable for a camera
    looking far down the road: a weak prior keeps the solve well posed and the axis is reported
@@ -221,9 +223,10 @@ class HomographyConfig:
     # agreement on those corners, and at least half of reacquire_min_near; its tracks then join the frame's and
     # the full search judges it beside the other hypotheses
     ground_check: bool = True  # a frame whose explanation departs from the held one (beyond track_seed_deg /
-    # track_seed_m) must align the reference's near ground with the frame better than the held one does, or it
-    # fails ("unsupported_switch"): the matched features alone can be a few poles and stopped vehicles (their
-    # ground depth is wrong) while the road that would say otherwise is not matched after a sideways step
+    # track_seed_m) must align the reference's near ground with the frame better than the held one does (overall
+    # and on each side of the nearer half), or it fails ("unsupported_switch"): the matched features alone can
+    # be a few poles, stopped vehicles (their ground depth is wrong) or the edge of a truck no box masks, while
+    # the road that would say otherwise is not matched after a sideways step or is covered
     ground_check_range_m: float = 40.0  # ... the reference's static ground nearer than this, ...
     ground_check_step_px: int = 4  # ... sampled every this many processing pixels, ...
     ground_check_band_px: tuple[float, float] = (1.5, 5.0)  # ... band-passed (the difference of Gaussian blurs of
@@ -780,7 +783,8 @@ class HomographyEstimator:
             new_align, held_align = self._ground_alignments(ref, frame, band, np.stack([d, self._last_d]))
             apart = self._ground_shifts_px(d, self._last_d[None])[0] >= cfg.ground_check_min_shift_px
             # (a switch needs the ground's support: a failed frame costs a gap, a wrong switch an episode)
-            if apart and np.isfinite(new_align[0]) and np.isfinite(held_align[0]) and held_align[0] >= new_align[0]:
+            if apart and len(ref.ground_values) >= cfg.ground_check_min_samples \
+                    and not self._ground_supports_switch(new_align, held_align):
                 self.unsupported_switches += 1
                 return HomographyEstimate.failed("unsupported_switch", n_matches, n_in), None
 
@@ -980,6 +984,19 @@ class HomographyEstimator:
         if not (np.all(np.isfinite(scores)) and np.all(np.isfinite(over))):
             return False
         return bool(np.all(scores > over))
+
+    @staticmethod
+    def _ground_supports_switch(new: np.ndarray, held: np.ndarray) -> bool:
+        """Whether the near ground supports replacing the held explanation by a new one: its alignment
+        (:meth:`_ground_alignments`'s rows) is higher under the new one over the whole ground and on each side of
+        the nearer half that both see, and the whole ground and at least one side are seen. A near ground
+        covered by something the masks missed (a truncated truck across the bottom of the image) aligns
+        under neither explanation, and says nothing for the new one: the switch waits for a frame that shows
+        the road."""
+        seen = np.isfinite(new) & np.isfinite(held)
+        if not (seen[0] and seen[1:].any()):
+            return False
+        return bool(np.all(new[seen] > held[seen]))
 
     def _ground_candidates(self, ref: _Reference) -> np.ndarray:
         """(M, 6) offsets from the held explanation: each confused pair's translation moved by every
