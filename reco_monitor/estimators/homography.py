@@ -987,12 +987,17 @@ class HomographyEstimator:
 
     @staticmethod
     def _ground_supports_switch(new: np.ndarray, held: np.ndarray) -> bool:
-        """Whether the near ground supports replacing the held explanation by a new one: its alignment
-        (:meth:`_ground_alignments`'s rows) is higher under the new one over the whole ground and on each side of
-        the nearer half that both see, and the whole ground and at least one side are seen. A near ground
-        covered by something the masks missed (a truncated truck across the bottom of the image) aligns
-        under neither explanation, and says nothing for the new one: the switch waits for a frame that shows
-        the road."""
+        """Whether the near ground supports replacing the held explanation by a new one.
+
+        Args:
+            new, held: (3,) alignments under each (a row of :meth:`_ground_alignments`: whole ground, nearer
+                half's left, right; -1..1, NaN where too few samples land).
+
+        True when ``new`` is higher over the whole ground and on each side that both see, with the whole ground
+        and at least one side seen. A near ground covered by something the masks missed (a truncated truck
+        across the bottom of the image) aligns under neither explanation; one of them may come out higher
+        over the whole ground by chance, but not on both sides, and the switch waits for a frame that shows the
+        road."""
         seen = np.isfinite(new) & np.isfinite(held)
         if not (seen[0] and seen[1:].any()):
             return False
