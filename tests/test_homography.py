@@ -509,7 +509,9 @@ def test_a_switch_of_explanation_needs_the_near_ground_on_both_sides():
     while a truck that no box masked covered the bottom of the image: the wild explanation aligned better
     overall by chance, and neither aligned the near halves, so the ground supports no switch. A side that
     neither sees (NaN) does not decide; the whole ground must be seen."""
-    supports = HomographyEstimator._ground_supports_switch
+    def supports(new, held):
+        return HomographyEstimator._ground_prefers(new, held, every_side=False)
+
     covered_wild, covered_held = np.array([0.29, -0.01, 0.01]), np.array([0.18, 0.01, -0.03])
     assert not supports(covered_wild, covered_held)
     assert supports(np.array([0.79, 1.0, 0.99]), np.array([0.68, 0.34, 0.96]))  # the step, once the road shows
@@ -538,9 +540,9 @@ def test_a_near_ground_covered_by_an_unmasked_vehicle_aligns_under_no_explanatio
 
     wild_covered, truth_covered = alignments(covered, [wild, truth])
     assert np.all(np.abs(wild_covered[1:]) < 0.15) and np.all(np.abs(truth_covered[1:]) < 0.15)
-    assert not est._ground_supports_switch(wild_covered, truth_covered)
+    assert not est._ground_prefers(wild_covered, truth_covered, every_side=False)
     truth_seen, wild_seen = alignments(sample.image, [truth, wild])
-    assert np.all(truth_seen > 0.9) and est._ground_supports_switch(truth_seen, wild_seen)
+    assert np.all(truth_seen > 0.9) and est._ground_prefers(truth_seen, wild_seen, every_side=False)
 
 
 def test_the_band_pass_of_a_flat_image_is_zero_up_to_its_last_row_and_column():

@@ -779,14 +779,15 @@ class HomographyEstimator:
             return HomographyEstimate.failed("degenerate", n_matches, n_in), None
         if cfg.ground_check and self._last_offset is not None and not self._agrees_with_last(offset):
             # a switch of explanation: the images (their near ground), not the matched features alone, decide
-            band = self._band_pass(frame.gray) if band is None else band
-            new_align, held_align = self._ground_alignments(ref, frame, band, np.stack([d, self._last_d]))
+            # where the reference has enough of it and the two explanations put it apart
             apart = self._ground_shifts_px(d, self._last_d[None])[0] >= cfg.ground_check_min_shift_px
-            # (a switch needs the ground's support: a failed frame costs a gap, a wrong switch an episode)
-            if apart and len(ref.ground_values) >= cfg.ground_check_min_samples \
-                    and not self._ground_supports_switch(new_align, held_align):
-                self.unsupported_switches += 1
-                return HomographyEstimate.failed("unsupported_switch", n_matches, n_in), None
+            if apart and len(ref.ground_values) >= cfg.ground_check_min_samples:
+                band = self._band_pass(frame.gray) if band is None else band
+                new_align, held_align = self._ground_alignments(ref, frame, band, np.stack([d, self._last_d]))
+                # (a switch needs the ground's support: a failed frame costs a gap, a wrong switch an episode)
+                if not self._ground_prefers(new_align, held_align, every_side=False):
+                    self.unsupported_switches += 1
+                    return HomographyEstimate.failed("unsupported_switch", n_matches, n_in), None
 
         if cfg.track_from_previous and kind == "lk" and (from_tracks or self._agrees_with_last(offset)):
             # The next frame is tracked and gated with this same homography (not one refitted to the final
@@ -936,10 +937,6 @@ class HomographyEstimator:
             dist2 = ((p[1:] - p[:1]) ** 2).sum(axis=2)
         return np.sqrt(np.nanmean(dist2, axis=1)) * ref.frame.scale
 
-    def _ground_alignment(self, ref: _Reference, frame: _Frame, band: tuple | None, d: np.ndarray) -> float:
-        """:meth:`_ground_alignments` of one offset ``d`` (6,)."""
-        return float(self._ground_alignments(ref, frame, band, np.asarray(d, np.float64)[None, :])[0, 0])
-
     def _ground_alignments(self, ref: _Reference, frame: _Frame, band: tuple | None, ds: np.ndarray
                            ) -> np.ndarray:
         """(M, 3) zero-mean normalised correlations (-1..1) of the reference's near-ground samples with the
@@ -974,34 +971,26 @@ class HomographyEstimator:
             out[:, k] = np.where((n >= least) & np.isfinite(ncc), ncc, np.nan)
         return out
 
-    def _ground_prefers(self, scores: np.ndarray, over: np.ndarray) -> bool:
-        """Whether the near ground aligns better under one explanation than another: its alignment
-        (:meth:`_ground_alignments`'s row ``scores``) is higher than the other's (``over``) over the whole
-        ground and on its nearer half's left and right sides. The nearer ground is what tells a
-        translation from a rotation (the farther half moves alike under the two); both sides must agree, so a
-        building face among the samples (its ray meets the ground behind it) or a local occluder on one side
-        does not decide."""
-        if not (np.all(np.isfinite(scores)) and np.all(np.isfinite(over))):
-            return False
-        return bool(np.all(scores > over))
-
     @staticmethod
-    def _ground_supports_switch(new: np.ndarray, held: np.ndarray) -> bool:
-        """Whether the near ground supports replacing the held explanation by a new one.
+    def _ground_prefers(scores: np.ndarray, over: np.ndarray, every_side: bool = True) -> bool:
+        """Whether the near ground aligns better under one explanation than under another.
 
         Args:
-            new, held: (3,) alignments under each (a row of :meth:`_ground_alignments`: whole ground, nearer
+            scores, over: (3,) alignments under each (a row of :meth:`_ground_alignments`: whole ground, nearer
                 half's left, right; -1..1, NaN where too few samples land).
+            every_side: the whole ground and both sides must be seen under both (the search's hypotheses);
+                False: the whole ground and at least one side (a switch from the held explanation).
 
-        True when ``new`` is higher over the whole ground and on each side that both see, with the whole ground
-        and at least one side seen. A near ground covered by something the masks missed (a truncated truck
-        across the bottom of the image) aligns under neither explanation; one of them may come out higher
-        over the whole ground by chance, but not on both sides, and the switch waits for a frame that shows the
-        road."""
-        seen = np.isfinite(new) & np.isfinite(held)
-        if not (seen[0] and seen[1:].any()):
+        True when ``scores`` is higher on every column seen under both. The nearer ground is what tells a
+        translation from a rotation (the farther half moves alike under the two); both sides must agree, so a
+        building face among the samples (its ray meets the ground behind it) or a local occluder on one side
+        does not decide. A near ground covered by something the masks missed (a truncated truck across the
+        bottom of the image) aligns under neither explanation; one of them may come out higher over the whole
+        ground by chance, but not on both sides, and a switch waits for a frame that shows the road."""
+        seen = np.isfinite(scores) & np.isfinite(over)
+        if not (seen.all() if every_side else seen[0] and seen[1:].any()):
             return False
-        return bool(np.all(new[seen] > held[seen]))
+        return bool(np.all(scores[seen] > over[seen]))
 
     def _ground_candidates(self, ref: _Reference) -> np.ndarray:
         """(M, 6) offsets from the held explanation: each confused pair's translation moved by every
@@ -1161,13 +1150,6 @@ class HomographyEstimator:
                 if better:
                     best = rivals[max(better, key=lambda i: scores[i, 0]) - 1]
         return best, failure
-
-    def _differs(self, d1: np.ndarray, d2: np.ndarray) -> bool:
-        """Whether two offsets (rad, m) differ beyond the tracking seed's tolerances (``track_seed_deg``,
-        ``track_seed_m``) on any axis."""
-        diff = np.abs(np.asarray(d1, np.float64) - np.asarray(d2, np.float64))
-        return bool((diff[:3] > math.radians(self.config.track_seed_deg)).any()
-                    or (diff[3:] > self.config.track_seed_m).any())
 
     def _refine(self, d, rays, inv_depth_ground, p_cur, use, K, T_ref, huber, inl_thr, gain,
                 hold_rotation_first: bool = False, hold: tuple[np.ndarray, np.ndarray] | None = None):
