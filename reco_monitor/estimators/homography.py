@@ -237,6 +237,19 @@ class HomographyConfig:
     ground_check_min_shift_px: float = 1.5  # explanations that put those samples less than this far apart (RMS,
     # processing px: about the band's finer blur) are not told apart by the ground: the features' support decides
     ground_check_max_samples: int = 6000  # more are thinned evenly (the cost is per sample and candidate)
+    ground_check_min_alignment: float = 0.5  # the ground is seen under an explanation where its alignment reaches
+    # this (whole ground and each side it is judged on): a switch needs it under the new explanation, and a move
+    # along the ridge (below) under the fit; under a truck that no box masks the correlations are 0.0-0.4, noise
+    # that a judgement or a move must not follow
+    ground_ridge: bool = True  # after the final fit, move the explanation along the pitch / height ridge (the
+    # height changed, the pitch that keeps the far structure in place) to where the near ground samples align best,
+    # if that aligns them better over the whole ground and on both sides of its nearer half: features of unknown
+    # depth (far structure solved with the offset, walls, poles) leave that direction loosely held, and a calm
+    # camera's per-frame fits slide along it to one side (a -0.045 m height bias on a calm boulevard-e)
+    ground_ridge_steps_m: tuple[float, ...] = (0.04, 0.015)  # ... by parabolic steps through three alignments
+    # each, spaced this far in height (m), coarse to fine ...
+    ground_ridge_range_m: float = 0.1  # ... moving the height by at most this (m)
+    ground_ridge_max_samples: int = 1500  # ... on the near ground samples thinned evenly to at most this many,
     hold_on_tracks: bool = True  # on a tracked frame, refine the held explanation alone (with the prior below)
     # and keep it while it explains at least hold_keep_share of the share of tracks it explained when the full
     # search chose it; the seed, ground, line and pair searches run only when it does not
@@ -765,9 +778,7 @@ class HomographyEstimator:
                                         weights=None if weights is None else weights[use])
         if not ok or not np.all(np.isfinite(d)):
             return HomographyEstimate.failed("degenerate", n_matches, n_in), None
-        T_ref = torch.from_numpy(ref.T)
-        T_est = geometry.apply_offset(T_ref, torch.from_numpy(d))
-        offset = geometry.offset_to_display(geometry.relative_offset(T_ref, T_est)).numpy().copy()
+        offset = self._relative_to_reference(ref, d)
         scale = np.array([_DEG] * 3 + [1.0] * 3)
         sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None)) * scale
         sigma = np.maximum(sigma, np.asarray(cfg.sigma_floor, np.float64))
@@ -785,9 +796,19 @@ class HomographyEstimator:
                 band = self._band_pass(frame.gray) if band is None else band
                 new_align, held_align = self._ground_alignments(ref, frame, band, np.stack([d, self._last_d]))
                 # (a switch needs the ground's support: a failed frame costs a gap, a wrong switch an episode)
-                if not self._ground_prefers(new_align, held_align, every_side=False):
+                if not self._ground_prefers(new_align, held_align, every_side=False,
+                                            least=cfg.ground_check_min_alignment):
                     self.unsupported_switches += 1
                     return HomographyEstimate.failed("unsupported_switch", n_matches, n_in), None
+        if cfg.ground_ridge and len(ref.ground_values) >= cfg.ground_check_min_samples:
+            # after the switch is judged (on the fit itself: a move towards the ground's best would favour the
+            # new explanation in that judgement)
+            band = self._band_pass(frame.gray) if band is None else band
+            moved = self._along_ground_ridge(ref, frame, band, d)
+            if moved is not d:
+                d = moved
+                offset = self._relative_to_reference(ref, d)
+                offset[unobservable] = np.nan
 
         if cfg.track_from_previous and kind == "lk" and (from_tracks or self._agrees_with_last(offset)):
             # The next frame is tracked and gated with this same homography (not one refitted to the final
@@ -937,19 +958,67 @@ class HomographyEstimator:
             dist2 = ((p[1:] - p[:1]) ** 2).sum(axis=2)
         return np.sqrt(np.nanmean(dist2, axis=1)) * ref.frame.scale
 
-    def _ground_alignments(self, ref: _Reference, frame: _Frame, band: tuple | None, ds: np.ndarray
-                           ) -> np.ndarray:
+    @staticmethod
+    def _relative_to_reference(ref: _Reference, d: np.ndarray) -> np.ndarray:
+        """(6,) the offset ``d`` (library units) as reported: relative to the reference (``reco.geometry``), deg / m."""
+        T_ref = torch.from_numpy(ref.T)
+        T_est = geometry.apply_offset(T_ref, torch.from_numpy(d))
+        return geometry.offset_to_display(geometry.relative_offset(T_ref, T_est)).numpy().copy()
+
+    def _along_ground_ridge(self, ref: _Reference, frame: _Frame, band: tuple | None, d: np.ndarray) -> np.ndarray:
+        """The offset ``d`` (6,; rad, m) moved along the pitch / height ridge to where the reference's near ground
+        aligns best with the frame (``ground_ridge``), or ``d`` itself where that does not align the ground better
+        over the whole of it and on both sides (:meth:`_ground_prefers`), or where the ground is not seen under
+        ``d`` (an alignment under ``ground_check_min_alignment``).
+
+        The ridge is the height changed by ``s`` metres with the pitch that keeps the far structure in place
+        (:meth:`_compensating_rotations`, linear in ``s`` over these few centimetres). Its best ``s`` is found by
+        parabolic steps (``ground_ridge_steps_m``) through the whole-ground correlation at three points each,
+        within ``ground_ridge_range_m``."""
+        cfg = self.config
+        unit_m = 0.05
+        moved = self._pair_candidates(d, [(1, 5, 1.0, "far")], unit_m, ref.corner_rays, ref.corner_inv_depth,
+                                      ref.K, ref.T)[0]
+        direction = (moved - d) / unit_m  # per metre of height
+        stride = max(1, -(-len(ref.ground_values) // cfg.ground_ridge_max_samples))
+        at_m, at_d = 0.0, None
+        for h in cfg.ground_ridge_steps_m:
+            s = at_m + np.array([-h, 0.0, h])
+            a = self._ground_alignments(ref, frame, band, d[None] + s[:, None] * direction[None], stride)
+            if at_d is None:
+                at_d = a[1]  # d's own alignment, the one a move must beat
+                if not np.all(at_d >= cfg.ground_check_min_alignment):  # (NaN: a side unseen)
+                    return d
+            whole = a[:, 0]
+            if not np.isfinite(whole).all():
+                return d
+            curvature = whole[0] - 2.0 * whole[1] + whole[2]
+            if curvature < 0:  # a peak: the parabola's vertex, no farther than one step
+                at_m += float(np.clip(h * (whole[0] - whole[2]) / (2.0 * curvature), -h, h))
+            else:  # no peak between: towards the better end
+                at_m = float(s[int(np.argmax(whole))])
+            at_m = float(np.clip(at_m, -cfg.ground_ridge_range_m, cfg.ground_ridge_range_m))
+        candidate = d + at_m * direction
+        a = self._ground_alignments(ref, frame, band, candidate[None], stride)[0]
+        return candidate if self._ground_prefers(a, at_d) else d
+
+    def _ground_alignments(self, ref: _Reference, frame: _Frame, band: tuple | None, ds: np.ndarray,
+                           stride: int = 1) -> np.ndarray:
         """(M, 3) zero-mean normalised correlations (-1..1) of the reference's near-ground samples with the
         frame's band-passed grey image ``band`` (:meth:`_band_pass`) at where each offset ``ds[m]`` (M, 6; rad, m)
         puts them, over the samples that land on the frame's static structure: over all of them (column 0),
         and over those nearer than the samples' median depth left and right of the image's middle (columns 1,
-        2); NaN where fewer than ``ground_check_min_samples`` (a quarter of it for a side) land."""
+        2); NaN where fewer than ``ground_check_min_samples`` (a quarter of it for a side) land. ``stride``: every
+        this many samples only (a cheaper, coarser look, with the same need of samples)."""
         ds = np.asarray(ds, np.float64).reshape(-1, 6)
         out = np.full((len(ds), 3), np.nan)
         need = self.config.ground_check_min_samples
+        values, side = ref.ground_values[::stride], ref.ground_side[::stride]
         if band is None or frame.mask is None or len(ref.ground_values) < need:
             return out
-        p = _project(_camera_rotations(ds, ref.T), ds[:, 3:], ref.ground_rays, ref.ground_inv_depth, ref.K)
+        need = need / stride  # the thinned samples stand for stride times as many
+        p = _project(_camera_rotations(ds, ref.T), ds[:, 3:], ref.ground_rays[::stride],
+                     ref.ground_inv_depth[::stride], ref.K)
         p = (p + 0.5) * frame.scale - 0.5  # (M, S, 2) processing pixels
         hp, wp = band[0].shape
         with np.errstate(invalid="ignore"):
@@ -958,12 +1027,12 @@ class HomographyEstimator:
         p = np.where(valid[..., None], p, 0.0).astype(np.float32)
         valid &= frame.mask[np.rint(p[..., 1]).astype(np.int64), np.rint(p[..., 0]).astype(np.int64)] > 0
         cur = self._band_at(band, p[..., 0], p[..., 1])
-        groups = [np.ones(len(ref.ground_values), bool), ref.ground_side == 0, ref.ground_side == 1]
+        groups = [np.ones(len(values), bool), side == 0, side == 1]
         for k, (group, least) in enumerate(zip(groups, [need, need / 4, need / 4])):
             v = valid & group[None, :]
             n = v.sum(axis=1)
             with np.errstate(invalid="ignore", divide="ignore"):
-                a = np.where(v, ref.ground_values[None, :], 0.0)
+                a = np.where(v, values[None, :], 0.0)
                 b = np.where(v, cur, 0.0)
                 a = np.where(v, a - (a.sum(axis=1) / n)[:, None], 0.0)
                 b = np.where(v, b - (b.sum(axis=1) / n)[:, None], 0.0)
@@ -972,7 +1041,7 @@ class HomographyEstimator:
         return out
 
     @staticmethod
-    def _ground_prefers(scores: np.ndarray, over: np.ndarray, every_side: bool = True) -> bool:
+    def _ground_prefers(scores: np.ndarray, over: np.ndarray, every_side: bool = True, least: float = -1.0) -> bool:
         """Whether the near ground aligns better under one explanation than under another.
 
         Args:
@@ -980,6 +1049,7 @@ class HomographyEstimator:
                 half's left, right; -1..1, NaN where too few samples land).
             every_side: the whole ground and both sides must be seen under both (the search's hypotheses);
                 False: the whole ground and at least one side (a switch from the held explanation).
+            least: ``scores`` must reach this on every column compared (the ground is seen under it).
 
         True when ``scores`` is higher on every column seen under both. The nearer ground is what tells a
         translation from a rotation (the farther half moves alike under the two); both sides must agree, so a
@@ -990,7 +1060,7 @@ class HomographyEstimator:
         seen = np.isfinite(scores) & np.isfinite(over)
         if not (seen.all() if every_side else seen[0] and seen[1:].any()):
             return False
-        return bool(np.all(scores[seen] > over[seen]))
+        return bool(np.all(scores[seen] > over[seen]) and np.all(scores[seen] >= least))
 
     def _ground_candidates(self, ref: _Reference) -> np.ndarray:
         """(M, 6) offsets from the held explanation: each confused pair's translation moved by every
