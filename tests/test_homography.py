@@ -518,6 +518,10 @@ def test_a_switch_of_explanation_needs_the_near_ground_on_both_sides():
     assert supports(np.array([0.84, np.nan, 0.99]), np.array([0.38, np.nan, 0.19]))
     assert not supports(np.array([0.84, np.nan, np.nan]), np.array([0.38, np.nan, np.nan]))
     assert not supports(np.array([np.nan, 0.9, 0.9]), np.array([np.nan, 0.1, 0.1]))
+    # higher everywhere, but not seen: correlations near zero are noise (random-1, heavy traffic after a step)
+    assert not HomographyEstimator._ground_prefers(np.array([0.42, 0.05, 0.01]), np.array([0.36, -0.07, -0.16]),
+                                                   every_side=False,
+                                                   least=HomographyConfig().ground_check_min_alignment)
 
 
 def test_a_near_ground_covered_by_an_unmasked_vehicle_aligns_under_no_explanation():
@@ -568,3 +572,41 @@ def test_the_near_ground_aligns_best_at_the_true_offset():
     scores = est._ground_alignments(est._reference, frame, band, tried)[:, 0]
     assert abs(pitches[int(np.argmax(scores))] - -0.7) <= 0.02
     assert scores.max() > 0.95 and scores[0] < scores.max() - 0.05 and scores[-1] < scores.max() - 0.05
+
+
+def _calm_height_errors(config: HomographyConfig, site: str, frames: int = 60) -> np.ndarray:
+    """Per-frame height errors (m) of a calm camera shaken by the accuracy matrix's per-frame vibration
+    (480x272, traffic moving), frame after frame against the first."""
+    from reco.geometry import AXES
+    from reco.geometry_np import offset_from_display
+    from reco_monitor.accuracy import MatrixConfig
+
+    matrix = MatrixConfig()
+    sigma = np.zeros(6)
+    for axis, s in zip(matrix.noise_axes, matrix.noise_sigma):
+        sigma[AXES.index(axis)] = s
+    rng = np.random.default_rng(3)
+    world = SyntheticWorld(site, image_size=(480, 272), seed=11)
+    ref = world.render(0.0)
+    est = HomographyEstimator(config)
+    est.set_reference(ref.image, ref.K, ref.T_nominal, ref.boxes_2d)
+    errors = []
+    for i in range(1, frames):
+        d = offset_from_display(rng.normal(0.0, 1.0, 6) * sigma)
+        s = world.render(i / 10.0, d)
+        r = est.estimate(s.image, s.K, s.T_nominal, s.boxes_2d)
+        if r.ok:
+            errors.append(r.offset[5] - d[5])
+    return np.array(errors)
+
+
+@pytest.mark.slow
+def test_the_near_ground_holds_a_calm_camera_s_height_where_the_features_leave_it_loose():
+    """boulevard-e's features leave the pitch / height ridge loosely held (far structure of unknown depth): the
+    per-frame fits of a calm, vibrating camera slide along it. Moved to where the near ground aligns best, the
+    height's per-frame error scatters far less (0.017 against 0.031 m when measured)."""
+    along = _calm_height_errors(HomographyConfig(), "boulevard-e")
+    loose = _calm_height_errors(HomographyConfig(ground_ridge=False), "boulevard-e")
+    assert len(along) >= 50 and len(loose) >= 50
+    assert np.std(along) < 0.75 * np.std(loose), (np.std(along), np.std(loose))
+    assert np.std(along) < 0.025 and abs(np.median(along)) < 0.02

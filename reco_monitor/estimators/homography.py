@@ -59,7 +59,12 @@ sky above the horizon are masked - and for a new frame
    correlation); a frame whose explanation departs from the held one must align them better than the held
    one does, over the whole ground and on each side (left, right) of its nearer half that both see, or it
    fails (``unsupported_switch``) and the held explanation stays. A near ground that neither explanation
-   aligns (covered by a vehicle that no box masks) supports no switch.
+   aligns (covered by a vehicle that no box masks) supports no switch, nor one that the new explanation does
+   not align to at least ``ground_check_min_alignment`` (correlations near zero are noise).
+   The same samples then place the explanation along the pitch / height ridge (``ground_ridge``): the
+   features leave that direction loosely held where much of what they see is of unknown depth, and a calm
+   camera's fits slide along it, to one side; the height is moved (with the pitch that keeps the far
+   structure in place) to where the near ground aligns best, where that is better on both sides.
 5. reports a 1-sigma per axis from the residual-scaled Gauss-Newton covariance, and NaN for an axis whose
    sigma is beyond what the data can tell (translation along the ground is weakly observable for a camera
    looking far down the road: a weak prior keeps the solve well posed and the axis is reported
