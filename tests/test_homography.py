@@ -610,3 +610,10 @@ def test_the_near_ground_holds_a_calm_camera_s_height_where_the_features_leave_i
     assert len(along) >= 50 and len(loose) >= 50
     assert np.std(along) < 0.75 * np.std(loose), (np.std(along), np.std(loose))
     assert np.std(along) < 0.025 and abs(np.median(along)) < 0.02
+
+
+@pytest.mark.parametrize("bad", [{"ground_ridge_steps_m": ()}, {"ground_ridge_steps_m": (0.04, 0.0)},
+                                 {"ground_ridge_range_m": 0.0}, {"ground_ridge_max_samples": 0}])
+def test_a_ridge_setting_that_cannot_search_is_refused(bad):
+    with pytest.raises(ValueError, match="ground_ridge"):
+        HomographyConfig(**bad)

@@ -254,7 +254,7 @@ class HomographyConfig:
     ground_ridge_steps_m: tuple[float, ...] = (0.04, 0.015)  # ... by parabolic steps through three alignments
     # each, spaced this far in height (m), coarse to fine ...
     ground_ridge_range_m: float = 0.1  # ... moving the height by at most this (m)
-    ground_ridge_max_samples: int = 1500  # ... on the near ground samples thinned evenly to at most this many,
+    ground_ridge_max_samples: int = 1500  # ... on the near ground samples thinned evenly to at most this many
     hold_on_tracks: bool = True  # on a tracked frame, refine the held explanation alone (with the prior below)
     # and keep it while it explains at least hold_keep_share of the share of tracks it explained when the full
     # search chose it; the seed, ground, line and pair searches run only when it does not
@@ -297,6 +297,11 @@ class HomographyConfig:
             raise ValueError(f"translation_prior_m must be three positive values, got {self.translation_prior_m}")
         if len(self.sigma_floor) != 6:
             raise ValueError(f"sigma_floor must have 6 values, got {self.sigma_floor}")
+        if not self.ground_ridge_steps_m or min(self.ground_ridge_steps_m) <= 0 or self.ground_ridge_range_m <= 0:
+            raise ValueError(f"ground_ridge_steps_m and ground_ridge_range_m must be positive, got "
+                             f"{self.ground_ridge_steps_m} and {self.ground_ridge_range_m}")
+        if self.ground_ridge_max_samples < 1:
+            raise ValueError(f"ground_ridge_max_samples must be at least 1, got {self.ground_ridge_max_samples}")
 
     @property
     def feature_type(self) -> str:
@@ -981,7 +986,7 @@ class HomographyEstimator:
         parabolic steps (``ground_ridge_steps_m``) through the whole-ground correlation at three points each,
         within ``ground_ridge_range_m``."""
         cfg = self.config
-        unit_m = 0.05
+        unit_m = 0.05  # the step the ridge's direction is measured over (any few centimetres: it is linear there)
         moved = self._pair_candidates(d, [(1, 5, 1.0, "far")], unit_m, ref.corner_rays, ref.corner_inv_depth,
                                       ref.K, ref.T)[0]
         direction = (moved - d) / unit_m  # per metre of height
