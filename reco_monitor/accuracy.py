@@ -138,6 +138,14 @@ class MatrixConfig:
     level_goal_fraction: float = 0.1
     false_transients_per_10min: float = 1.0  # goal: unmatched transient episodes per 10 minutes of log
 
+    def noise_sigma_by_axis(self) -> np.ndarray:
+        """(6,) the per-frame vibration's 1-sigma on each axis of ``AXES`` (display units, deg / m; 0 where
+        ``noise_axes`` has none)."""
+        sigma = np.zeros(len(AXES))
+        for axis, value in zip(self.noise_axes, self.noise_sigma):
+            sigma[AXES.index(axis)] = value
+        return sigma
+
     def cell_list(self) -> tuple[tuple[str, str, float], ...]:
         """The ``(kind, axis, multiple)`` cells drawn per site and repetition."""
         if self.cells is not None:

@@ -154,11 +154,7 @@ def rendered(site: str, axis: str, amount: float, fields: list[str]) -> None:
     config = H.HomographyConfig(**_overrides(fields))
     world = SyntheticWorld(site, seed=11)
     rng = np.random.default_rng(3)
-    matrix = MatrixConfig()
-    noise_display = np.zeros(6)
-    for noisy_axis, sigma in zip(matrix.noise_axes, matrix.noise_sigma):
-        noise_display[AXES.index(noisy_axis)] = sigma
-    noise = offset_from_display(noise_display)  # the matrix's per-frame vibration, library units
+    noise = offset_from_display(MatrixConfig().noise_sigma_by_axis())  # the matrix's per-frame vibration, library units
     step = np.zeros(6)
     a = AXES.index(axis)
     step[a] = math.radians(amount) if a < 3 else amount

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -379,3 +380,8 @@ def test_a_bad_checkpoint_is_refused_in_one_line_before_anything_is_simulated(tm
     assert result.exit_code == 1 and "not-a-model.pt" in result.output, result.output
     assert len(result.output.strip().splitlines()) == 1
     assert not (tmp_path / "out" / "logs").exists()
+
+
+def test_the_matrix_s_vibration_is_given_per_axis_in_display_units():
+    config = MatrixConfig(noise_axes=("yaw", "tz"), noise_sigma=(0.02, 0.003))
+    np.testing.assert_array_equal(config.noise_sigma_by_axis(), [0.0, 0.0, 0.02, 0.0, 0.0, 0.003])

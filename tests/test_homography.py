@@ -577,14 +577,10 @@ def test_the_near_ground_aligns_best_at_the_true_offset():
 def _calm_height_errors(config: HomographyConfig, site: str, frames: int = 60) -> np.ndarray:
     """Per-frame height errors (m) of a calm camera shaken by the accuracy matrix's per-frame vibration
     (480x272, traffic moving), frame after frame against the first."""
-    from reco.geometry import AXES
     from reco.geometry_np import offset_from_display
     from reco_monitor.accuracy import MatrixConfig
 
-    matrix = MatrixConfig()
-    sigma = np.zeros(6)
-    for axis, s in zip(matrix.noise_axes, matrix.noise_sigma):
-        sigma[AXES.index(axis)] = s
+    sigma = MatrixConfig().noise_sigma_by_axis()
     rng = np.random.default_rng(3)
     world = SyntheticWorld(site, image_size=(480, 272), seed=11)
     ref = world.render(0.0)
