@@ -139,6 +139,8 @@ class HomographyConfig:
     lk_window_px: int = 15  # LK window side, processing pixels
     lk_levels: int = 2  # LK pyramid levels above the seed (the homography already brings tracks within a few px)
     lk_fb_max_px: float = 0.25  # forward-backward error allowed, processing pixels
+    lk_iterations: int = 30  # LK iterations per corner and level, at most ...
+    lk_epsilon_px: float = 0.01  # ... ending once a step moves the track less than this (processing pixels)
     track_from_previous: bool = True  # after an ok frame, seed LK with its homography and skip the descriptors
     track_min_agreement: float = 0.95  # ... while the share of tracks within the RANSAC threshold of that
     # homography stays at least this fraction of what it was when the descriptors gave it (a height step moves
@@ -300,6 +302,9 @@ class HomographyConfig:
         if not self.ground_ridge_steps_m or min(self.ground_ridge_steps_m) <= 0 or self.ground_ridge_range_m <= 0:
             raise ValueError(f"ground_ridge_steps_m and ground_ridge_range_m must be positive, got "
                              f"{self.ground_ridge_steps_m} and {self.ground_ridge_range_m}")
+        if self.lk_iterations < 1 or self.lk_epsilon_px <= 0:
+            raise ValueError(f"lk_iterations must be at least 1 and lk_epsilon_px positive, got "
+                             f"{self.lk_iterations} and {self.lk_epsilon_px}")
         if self.ground_ridge_max_samples < 1:
             raise ValueError(f"ground_ridge_max_samples must be at least 1, got {self.ground_ridge_max_samples}")
 
@@ -345,9 +350,6 @@ class HomographyEstimate:
 
 
 #: Pyramidal LK's stopping rule: 30 iterations or a step below 0.01 px.
-_LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
-
-
 def _on_static_structure(frame: "_Frame", p1: np.ndarray) -> np.ndarray:
     """(M,) which tracked points ``p1`` (M, 2), processing pixels, landed inside ``frame`` on its static mask
     (not onto a moving object of this frame)."""
@@ -1103,7 +1105,7 @@ class HomographyEstimator:
         hp, wp = frame.gray.shape
         warped = cv2.warpPerspective(ref.frame.gray, plane, (wp, hp), flags=cv2.INTER_LINEAR)
         win = (cfg.lk_window_px, cfg.lk_window_px)
-        crit = _LK_CRITERIA
+        crit = self._lk_criteria()
         p1, st, _ = cv2.calcOpticalFlowPyrLK(warped, frame.gray, dst, dst.copy(), winSize=win, maxLevel=0,
                                              criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         if p1 is None:
@@ -1585,13 +1587,17 @@ class HomographyEstimator:
         idx = np.nonzero(best[0])[0]
         return idx, (best[1][idx].astype(np.float64) + 0.5) / s - 0.5
 
+    def _lk_criteria(self) -> tuple[int, int, float]:
+        cfg = self.config
+        return (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, cfg.lk_iterations, cfg.lk_epsilon_px)
+
     def _lk(self, ref_gray: np.ndarray, frame: _Frame, p0: np.ndarray, p1: np.ndarray, levels: int):
         """Pyramidal LK (``levels`` levels above the image) of the reference corners ``p0`` (M, 2) from the
         starts ``p1``, processing pixels, with the forward-backward check: (valid (M,), tracked pixels (M, 2),
         forward-backward error (M,)) or None."""
         cfg = self.config
         win = (cfg.lk_window_px, cfg.lk_window_px)
-        crit = _LK_CRITERIA
+        crit = self._lk_criteria()
         p1, st, _ = cv2.calcOpticalFlowPyrLK(ref_gray, frame.gray, p0, p1.copy(), winSize=win, maxLevel=levels,
                                              criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         if p1 is None:
