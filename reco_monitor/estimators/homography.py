@@ -349,7 +349,6 @@ class HomographyEstimate:
         return cls(np.full(6, np.nan), np.full(6, np.inf), status, inliers, matches)
 
 
-#: Pyramidal LK's stopping rule: 30 iterations or a step below 0.01 px.
 def _on_static_structure(frame: "_Frame", p1: np.ndarray) -> np.ndarray:
     """(M,) which tracked points ``p1`` (M, 2), processing pixels, landed inside ``frame`` on its static mask
     (not onto a moving object of this frame)."""
@@ -1602,11 +1601,16 @@ class HomographyEstimator:
                                              criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         if p1 is None:
             return None
-        pb, st_b, _ = cv2.calcOpticalFlowPyrLK(frame.gray, ref_gray, p1, p0.copy(), winSize=win, maxLevel=levels,
-                                               criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-        fb = np.linalg.norm(pb - p0, axis=1)
-        ok = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < cfg.lk_fb_max_px)
-        ok &= _on_static_structure(frame, p1)
+        # the backward pass only for the tracks that can still pass (found, on static structure): LK tracks each
+        # point on its own, so the others' errors would only be thrown away (infinite here)
+        ok = (st.ravel() == 1) & _on_static_structure(frame, p1)
+        fb = np.full(len(p0), np.inf)
+        check = np.nonzero(ok)[0]
+        if len(check):
+            pb, st_b, _ = cv2.calcOpticalFlowPyrLK(frame.gray, ref_gray, p1[check], p0[check].copy(), winSize=win,
+                                                   maxLevel=levels, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            fb[check] = np.where(st_b.ravel() == 1, np.linalg.norm(pb - p0[check], axis=1), np.inf)
+        ok &= fb < cfg.lk_fb_max_px
         return ok, p1, fb
 
     def _match(self, desc_ref: np.ndarray, desc_cur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
