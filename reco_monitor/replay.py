@@ -24,7 +24,7 @@ per run; without one, :func:`reco_monitor.tracking.reference_seconds` of the log
 with an image estimator decodes every frame again and steps the estimator and the trackers through them (its
 offsets are relative to the reference frames, its tracks follow the frames), but takes the network's outputs
 of the frames the interrupted run saved instead of running it again: about two thirds of a default replay's
-work per frame is not repeated (README, "Fleet scale").
+work per frame is not repeated (reco_monitor/RESULTS.md, "Fleet scale").
 """
 
 from __future__ import annotations

@@ -6,9 +6,9 @@ Replays, with the default estimator, the cells the verdicts depend on most, on i
 site (default): steps of every axis at 3x the tolerance, pitch / ty / tz ramps and roll / pitch / tz bursts at
 3x, pitch / yaw / tz steps at 1x, a calm log and the three combined cases per site: 38 logs, 20 s at 480x272
 and 10 fps, cached in OUT/logs by scenario hash (as ``reco-monitor accuracy``, which runs the whole matrix).
-Prints and writes the same tables. The figures are in the README, "Tracked frames". RANDOM_SLOPED_EVERY is
-``MatrixConfig.random_sloped_every`` (0: every random site flat; default 2); ONLY_SITE keeps one site's logs
-(``random-1``: the second random site, sloped by default, so ``... "" 2 2 random-1`` against ``... "" 2 0
+Prints and writes the same tables. The figures are in reco_monitor/RESULTS.md, "Tracked frames".
+RANDOM_SLOPED_EVERY is ``MatrixConfig.random_sloped_every`` (0: every random site flat; default 2); ONLY_SITE
+keeps one site's logs (``random-1``: the second random site, sloped by default, so ``... "" 2 2 random-1`` against ``... "" 2 0
 random-1`` compares one site on sloped and on flat ground). ``homography.K=V`` sets a
 :class:`~reco_monitor.estimators.HomographyConfig` field (``homography.max_image_side=240``: the homography at
 half the network size), to compare an estimator setting on the same logs.

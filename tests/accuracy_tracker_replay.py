@@ -13,7 +13,8 @@ update / set_tolerances / finish) in ``OUT/tracker_inputs_I.pkl``; ``--part I/N`
 cases from the I-th (0-based; run N of them at once, one per core, into the same OUT). ``score`` and ``levels``
 read every part in OUT and feed those inputs to trackers built with the overrides: ``score`` prints the matrix's
 tables (seconds, not the replay's minutes). The selection is kept in ``OUT/tracker_cases.json``. The pickles
-are this script's own output: load only your own. The figures are in the README, "A step is not jitter" and
+are this script's own output: load only your own. The figures are in reco_monitor/RESULTS.md, "A step is not
+jitter" and
 "Where the remaining misses come from".
 """
 import dataclasses

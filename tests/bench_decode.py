@@ -5,7 +5,7 @@
 A rendered 1920x1080 frame of the bench site at JPEG quality 80; OpenCV's full decode (then INTER_AREA),
 its reduced decodes (libjpeg DCT scaling: IMREAD_REDUCED_COLOR_2/4, then INTER_AREA, as the replay does),
 Pillow's draft mode (the same scaling) and OpenCV's RGB output flag, three rounds of REPEATS decodes each,
-one thread, process CPU time (README, "Fleet scale").
+one thread, process CPU time (reco_monitor/RESULTS.md, "Fleet scale").
 """
 import io
 import sys

@@ -11,12 +11,14 @@ HomographyEstimator (set_reference / update_reference / estimate, with its image
 END_S seconds of log, optionally sampled at SAMPLE_HZ. ``play`` makes the same calls on fresh estimators of
 this checkout (configured by the given :class:`HomographyConfig` fields, as ``levels``), prints the process CPU time per call (one thread) and saves each call's status, offset and
 sigma. ``compare`` prints how many statuses differ and the largest offset difference between two plays (of
-two checkouts: ``git stash`` in between). The figures are in the README, "Fleet scale". ``levels`` plays the
+two checkouts: ``git stash`` in between). The figures are in reco_monitor/RESULTS.md, "Fleet scale".
+``levels`` plays the
 calls of a log with one change at ONSET_S (log seconds, frames at the recorded rate, 10 fps for the accuracy
 matrix) through estimators configured with the given :class:`HomographyConfig` fields (JSON values:
 ``hold_prior_m=1.0``, ``reacquire_steps_m=[0.3,0.6]``) and prints each axis's change of level (median from
 2 s after the onset on, minus the median up to 0.5 s before it; deg / m) and the spread after: which axes a
-step is read on, and whether a setting moves it, in seconds instead of a replay's minutes (README, "Where the
+step is read on, and whether a setting moves it, in seconds instead of a replay's minutes
+(reco_monitor/RESULTS.md, "Where the
 remaining misses come from"). ``rendered`` needs no log: it renders 12 s of a bundled site at 10 fps and
 480x272 (traffic seed 11) with the accuracy matrix's per-frame pose noise and a step of AMOUNT (deg / m) on
 AXIS at 5 s, reads it with the homography given the ground-truth 2D boxes (no detector), and prints the

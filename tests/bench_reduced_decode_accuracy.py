@@ -5,7 +5,7 @@
 Replays LOG (e.g. ``bench.bench_log(folder, 10.0, (1920, 1080))``) with the bundled model and the default
 estimator twice: with the default decode at 1/2, 1/4 or 1/8 scale (``PipelineConfig.reduced_decode_slack``)
 and with full decoding (a slack that no reduction meets), and prints the per-frame differences of the
-estimator's offsets and both summaries' verdicts and levels (README, "Fleet scale").
+estimator's offsets and both summaries' verdicts and levels (reco_monitor/RESULTS.md, "Fleet scale").
 """
 import dataclasses, json, sys, time
 import numpy as np

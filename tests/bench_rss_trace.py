@@ -3,7 +3,7 @@
     python tests/bench_rss_trace.py LOG.mcap OUT_DIR [replay options...]
 
 Prints VmRSS, VmHWM, RssAnon and RssFile (MB, /proc/self/status, Linux) every 10 s while ``reco-monitor
-replay LOG --out OUT_DIR -q --no-rerun [options]`` runs in this process (README, "Fleet scale").
+replay LOG --out OUT_DIR -q --no-rerun [options]`` runs in this process (reco_monitor/RESULTS.md, "Fleet scale").
 """
 import sys
 import threading
