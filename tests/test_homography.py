@@ -613,3 +613,33 @@ def test_the_near_ground_holds_a_calm_camera_s_height_where_the_features_leave_i
 def test_a_ridge_setting_that_cannot_search_is_refused(bad):
     with pytest.raises(ValueError, match="ground_ridge"):
         HomographyConfig(**bad)
+
+
+@pytest.mark.parametrize("bad", [{"lk_iterations": 0}, {"lk_epsilon_px": 0.0}, {"lk_epsilon_px": -0.01}])
+def test_an_lk_stopping_rule_that_never_tracks_is_refused(bad):
+    with pytest.raises(ValueError, match="lk_"):
+        HomographyConfig(**bad)
+
+
+def test_the_backward_lk_pass_on_the_surviving_tracks_keeps_every_track_a_full_pass_keeps():
+    """The forward-backward check runs only for tracks found on static structure; LK tracks each point on its
+    own, so the valid tracks and their positions are those of a backward pass over every corner."""
+    world, est, _ = world_and_estimator("intersection-a")
+    ref = est._reference
+    sample = world.render(2.0, offset(yaw=0.3, tz=0.1)[1])  # traffic has moved: some tracks land on vehicles
+    frame = est._prepare(sample.image, sample.K, sample.T_nominal, sample.boxes_2d)
+    s = frame.scale
+    p0 = ((ref.corners + 0.5) * s - 0.5).astype(np.float32)
+    ok, p1, fb = est._lk(ref.frame.gray, frame, p0, p0.copy(), 2)
+    win, crit = (est.config.lk_window_px,) * 2, est._lk_criteria()
+    q1, st, _ = cv2.calcOpticalFlowPyrLK(ref.frame.gray, frame.gray, p0, p0.copy(), winSize=win, maxLevel=2,
+                                         criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    qb, st_b, _ = cv2.calcOpticalFlowPyrLK(frame.gray, ref.frame.gray, q1, p0.copy(), winSize=win, maxLevel=2,
+                                           criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    full_fb = np.linalg.norm(qb - p0, axis=1)
+    full_ok = ((st.ravel() == 1) & (st_b.ravel() == 1) & (full_fb < est.config.lk_fb_max_px)
+               & hmod._on_static_structure(frame, q1))
+    assert 0 < ok.sum() < len(ok) and (~hmod._on_static_structure(frame, q1)).any()
+    np.testing.assert_array_equal(ok, full_ok)
+    np.testing.assert_array_equal(p1, q1)
+    np.testing.assert_array_equal(fb[ok], full_fb[ok])
