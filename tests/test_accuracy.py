@@ -283,7 +283,8 @@ def test_the_quick_matrix_runs_end_to_end_and_meets_the_issue_s_goals(quick_run)
 @pytest.mark.slow
 def test_the_quick_matrix_raises_at_most_one_false_transient_per_ten_minutes(quick_run):
     """It raised one (height, on the pitch step's log) until tracked frames kept the held explanation
-    (2026-12-23); the quick cells of seed 0 still raise one (README, limits)."""
+    (2026-12-23); the quick cells of seed 0 still raise one (reco_monitor/RESULTS.md, "Limits: the history of
+    each")."""
     out, output = quick_run
     goals = pd.read_csv(out / "accuracy_goals.csv").set_index("goal")
     assert bool(goals.loc["false transients per 10 min", "met"]), output
