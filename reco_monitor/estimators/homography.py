@@ -1109,12 +1109,10 @@ class HomographyEstimator:
                                              criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         if p1 is None:
             return empty
-        ok = (st.ravel() == 1) & (np.linalg.norm(p1 - dst, axis=1) < cfg.ransac_threshold_px)
+        ok = ((st.ravel() == 1) & (np.linalg.norm(p1 - dst, axis=1) < cfg.ransac_threshold_px)
+              & _on_static_structure(frame, p1))
         if backward:
-            pb, st_b, _ = cv2.calcOpticalFlowPyrLK(frame.gray, warped, p1, dst.copy(), winSize=win, maxLevel=0,
-                                                   criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-            ok &= (st_b.ravel() == 1) & (np.linalg.norm(pb - dst, axis=1) < cfg.lk_fb_max_px)
-        ok &= _on_static_structure(frame, p1)
+            ok &= self._backward_errors(warped, frame, dst, p1, ok, 0) < cfg.lk_fb_max_px
         return corners[fin][ok], (p1[ok].astype(np.float64) + 0.5) / s - 0.5
 
     def _held_on_tracks(self, hold, rays, inv_depth, p_cur, use, K, T_ref, huber, inl_thr, gain):
@@ -1601,17 +1599,26 @@ class HomographyEstimator:
                                              criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         if p1 is None:
             return None
-        # the backward pass only for the tracks that can still pass (found, on static structure): LK tracks each
-        # point on its own, so the others' errors would only be thrown away (infinite here)
         ok = (st.ravel() == 1) & _on_static_structure(frame, p1)
-        fb = np.full(len(p0), np.inf)
-        check = np.nonzero(ok)[0]
-        if len(check):
-            pb, st_b, _ = cv2.calcOpticalFlowPyrLK(frame.gray, ref_gray, p1[check], p0[check].copy(), winSize=win,
-                                                   maxLevel=levels, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-            fb[check] = np.where(st_b.ravel() == 1, np.linalg.norm(pb - p0[check], axis=1), np.inf)
+        fb = self._backward_errors(ref_gray, frame, p0, p1, ok, levels)
         ok &= fb < cfg.lk_fb_max_px
         return ok, p1, fb
+
+    def _backward_errors(self, ref_gray: np.ndarray, frame: _Frame, p0: np.ndarray, p1: np.ndarray,
+                         check: np.ndarray, levels: int) -> np.ndarray:
+        """(M,) forward-backward errors (processing pixels) of the tracks ``p0`` -> ``p1`` (M, 2) from
+        ``ref_gray`` into ``frame``: LK from each ``p1`` back into ``ref_gray``, started at ``p0``, for the tracks
+        ``check`` (M,) only; infinite for the others and where the backward track is lost. LK tracks each point
+        on its own, so leaving out tracks that already failed changes none of the others."""
+        cfg = self.config
+        fb = np.full(len(p0), np.inf)
+        idx = np.nonzero(check)[0]
+        if len(idx):
+            pb, st_b, _ = cv2.calcOpticalFlowPyrLK(frame.gray, ref_gray, p1[idx], p0[idx].copy(),
+                                                   winSize=(cfg.lk_window_px, cfg.lk_window_px), maxLevel=levels,
+                                                   criteria=self._lk_criteria(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            fb[idx] = np.where(st_b.ravel() == 1, np.linalg.norm(pb - p0[idx], axis=1), np.inf)
+        return fb
 
     def _match(self, desc_ref: np.ndarray, desc_cur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if desc_ref is None or desc_cur is None or len(desc_ref) < 2 or len(desc_cur) < 2:
