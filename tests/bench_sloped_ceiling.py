@@ -20,6 +20,7 @@ their full-resolution images; at 1 the limits of 480x272 pixels leave out nearly
 the two oracles are the same geometry (a check); on sloped frames ``oracle-far - flat`` bounds what a learned
 far offset can win over the global variant when both know the pose (reco/RESULTS.md, issue 21).
 """
+import contextlib
 import sys
 
 import numpy as np
@@ -28,7 +29,7 @@ import torch
 from reco import geometry
 from reco.data.synthetic import site_ground_height_m
 from reco.data.training import SLOPED_TAG, make_batch, parse_sites, site_for_frame
-from reco.evaluate import validation_frames
+from reco.evaluate import predict, validation_frames
 from reco.evaluation.kitti import evaluate_detections
 from reco.model.checkpoint import load_model
 from reco.model.config import PerturbConfig
@@ -55,6 +56,22 @@ def far_plane(site, cfg) -> np.ndarray | None:
     return M
 
 
+@contextlib.contextmanager
+def oracle_region(model, offsets: torch.Tensor, boundaries: torch.Tensor):
+    """``model``'s region head replaced, while inside, by one that returns ``offsets`` (B, 2, 6) and
+    ``boundaries`` (B, 1): RECO.forward then samples the BEV through them, everything else as it is."""
+    class Oracle(torch.nn.Module):
+        def forward(self, features, K, T):
+            return offsets, boundaries
+
+    learned = model.region
+    model.region = Oracle()
+    try:
+        yield
+    finally:
+        model.region = learned
+
+
 def main(seed: int, count: int, height_scale: float = 1.0) -> None:
     torch.set_num_threads(2)
     model, cfg, _ = load_model(None)
@@ -71,43 +88,31 @@ def main(seed: int, count: int, height_scale: float = 1.0) -> None:
             batch = make_batch(frames, idx, PerturbConfig(), rng)  # no calibration error: T_given = T_true
             T = batch.T_given.float()
             K = batch.K.float()
-            with torch.inference_mode():
-                x = model.preprocess(batch.images)
-                with model._low_precision():  # as RECO.forward: the image half in the model's precision
-                    features = model.neck(model.backbone(x))
-                    bev_features = model.bev_reduce(features)
-                bev_features = bev_features.float()
-                planes = [far_plane(sites[i], model.cfg) for i in idx]
-                far = []
-                for j, M in enumerate(planes):
-                    if M is None:
-                        far.append(torch.zeros(6))
-                    else:
-                        T_far = T[j].double() @ torch.from_numpy(M)
-                        far.append(geometry.relative_offset(T[j].double(), T_far).float())
-                breaks = torch.tensor([[sites[i].grade_break_m or 1e3] for i in idx], dtype=torch.float32)
-                for name in pairs:
-                    offsets = torch.zeros(len(idx), 2, 6)
-                    if name == "oracle-far":
-                        offsets[:, 1] = torch.stack(far)
-                    bev, _ = model.sampler(bev_features, K, T, offsets, breaks, "hard")
-                    with model._low_precision():
-                        heatmap, regression = model.head(model.bev_encoder(bev))
-                    out = type("Out", (), {"heatmap": heatmap.float().contiguous(),
-                                           "regression": regression.float().contiguous()})
-                    detections = model.select_detections(model.detection_candidates(out))
-                    for j, det in enumerate(detections):
-                        M = planes[j]
-                        if name == "oracle-far" and M is not None and len(det["boxes_3d"]):
-                            boxes = np.array(det["boxes_3d"], np.float64, copy=True)
-                            beyond = np.hypot(boxes[:, 0], boxes[:, 1]) > float(breaks[j, 0])
-                            centres = np.c_[boxes[beyond, :3], np.ones(beyond.sum())] @ M.T
-                            boxes[beyond, :3] = centres[:, :3]
-                            det = dict(det, boxes_3d=boxes)
-                        gt = {"boxes_3d": batch.boxes_3d[j], "classes": batch.classes[j],
-                              "boxes_2d": np.asarray(batch.boxes_2d[j]) * height_scale, "truncation": batch.truncation[j],
-                              "occlusion": batch.occlusion[j]}
-                        pairs[name].append((gt, det))
+            planes = [far_plane(sites[i], model.cfg) for i in idx]
+            far = torch.zeros(len(idx), 6)
+            for j, M in enumerate(planes):
+                if M is not None:
+                    T_far = T[j].double() @ torch.from_numpy(M)
+                    far[j] = geometry.relative_offset(T[j].double(), T_far).float()
+            breaks = torch.tensor([[sites[i].grade_break_m or 1e3] for i in idx], dtype=torch.float32)
+            for name in pairs:
+                offsets = torch.zeros(len(idx), 2, 6)
+                if name == "oracle-far":
+                    offsets[:, 1] = far
+                with oracle_region(model, offsets, breaks):
+                    detections, _, _ = predict(model, batch.images, K, T, "hard")
+                for j, det in enumerate(detections):
+                    M = planes[j]
+                    if name == "oracle-far" and M is not None and len(det["boxes_3d"]):
+                        boxes = np.array(det["boxes_3d"], np.float64, copy=True)
+                        beyond = np.hypot(boxes[:, 0], boxes[:, 1]) > float(breaks[j, 0])
+                        centres = np.c_[boxes[beyond, :3], np.ones(beyond.sum())] @ M.T
+                        boxes[beyond, :3] = centres[:, :3]
+                        det = dict(det, boxes_3d=boxes)
+                    gt = {"boxes_3d": batch.boxes_3d[j], "classes": batch.classes[j],
+                          "boxes_2d": np.asarray(batch.boxes_2d[j]) * height_scale, "truncation": batch.truncation[j],
+                          "occlusion": batch.occlusion[j]}
+                    pairs[name].append((gt, det))
         for name, p in pairs.items():
             car = evaluate_detections(p, classes=tuple(cfg.model.classes))["Car"]
             rows.append(("sloped" if sloped else "flat", name, car))
