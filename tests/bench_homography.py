@@ -12,8 +12,7 @@ END_S seconds of log, optionally sampled at SAMPLE_HZ. ``play`` makes the same c
 this checkout (configured by the given :class:`HomographyConfig` fields, as ``levels``), prints the process CPU time per call (one thread) and saves each call's status, offset and
 sigma. ``compare`` prints how many statuses differ and the largest offset difference between two plays (of
 two checkouts: ``git stash`` in between). The figures are in reco_monitor/RESULTS.md, "Fleet scale".
-``levels`` plays the
-calls of a log with one change at ONSET_S (log seconds, frames at the recorded rate, 10 fps for the accuracy
+``levels`` plays the calls of a log with one change at ONSET_S (log seconds, frames at the recorded rate, 10 fps for the accuracy
 matrix) through estimators configured with the given :class:`HomographyConfig` fields (JSON values:
 ``hold_prior_m=1.0``, ``reacquire_steps_m=[0.3,0.6]``) and prints each axis's change of level (median from
 2 s after the onset on, minus the median up to 0.5 s before it; deg / m) and the spread after: which axes a
