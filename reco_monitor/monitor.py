@@ -418,10 +418,12 @@ def monitor_log(
     precomputed: dict | None = None,
     rows: list | None = None,
     track_spool_dir: Path | None = None,
+    state=None,
 ) -> MonitorResult:
     """Replay one opened log through ``model`` and the drift trackers; ``rerun`` is an optional RerunLogger.
 
-    ``precomputed`` and ``rows``: see :func:`reco_monitor.replay.replay_frames` (resuming interrupted runs).
+    ``precomputed``, ``rows`` and ``state``: see :func:`reco_monitor.replay.replay_frames` (resuming
+    interrupted runs).
     ``track_spool_dir``: the trackers' per-frame rows go to files there as they fill (``CameraSegment.
     track_spool``, :mod:`reco_monitor.streaming`) instead of staying in memory; None keeps them in memory.
     """
@@ -436,7 +438,7 @@ def monitor_log(
     if rerun is not None:
         rerun.send_blueprint([c.name for c in reader.cameras])
     run = replay_frames(reader, model, options.replay, monitor, on_progress, precomputed, rows,
-                        reference_s=reference_s, baseline=matches)
+                        reference_s=reference_s, baseline=matches, state=state)
     monitor.finish(max(run.duration_s, run.latest_t_s()))
     truth = pd.DataFrame.from_records(monitor.truth_rows, columns=["camera", "kind", "axis", "start_s", "end_s",
                                                                    "source", "amplitude"])

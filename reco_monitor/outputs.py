@@ -26,6 +26,7 @@ from reco_monitor.frame_results import FrameResult, FrameResultStore
 from reco_monitor.locks import FolderLockedError, check_unlocked, folder_lock
 from reco_monitor.monitor import MonitorResult, summary_dict
 from reco_monitor.names import safe_file_names, unique_file_name
+from reco_monitor.replay_state import STATE_FILE, ReplayState, StateFormatError, load_replay_state, save_replay_state
 
 __all__ = ["write_outputs", "atomic_write", "RESULT_FILES", "SUMMARY_FILE", "INCOMPLETE_FILE", "has_results",
            "is_incomplete", "replay_to_dir", "save_partial", "load_partial", "remove_partial", "OutputError",
@@ -164,6 +165,15 @@ def save_partial(out_dir: Path, rows: list, start: int = 0) -> int:
     # A resumed run emits the same rows in the same order, so its parts replace the interrupted run's.
     atomic_write(Path(out_dir) / PARTIAL_DIR / f"part-{start:09d}.parquet", lambda p: frame.to_parquet(p, index=False))
     return start + len(new_rows)
+
+
+def _saved_state(out_dir: Path) -> ReplayState | None:
+    """The replay state an interrupted run saved in ``out_dir`` (None without one, or when it cannot be read:
+    the resumed run then steps the estimators through the saved frames again, which gives the same outputs)."""
+    try:
+        return load_replay_state(Path(out_dir) / PARTIAL_DIR / STATE_FILE)
+    except StateFormatError:
+        return None
 
 
 def remove_partial(out_dir: Path) -> None:
@@ -315,8 +325,10 @@ def _replay_locked(reader, log: Path, out_dir: Path, model, options, rerun_sink,
     from reco_monitor.rerun_log import RerunLogger
 
     precomputed = load_partial(out_dir) if resume else {}
+    state = _saved_state(out_dir) if resume else None
     if not resume:
         remove_partial(out_dir)
+    state = state or ReplayState()
     marker = {"log": str(log), "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(),
               "frames_done": len(precomputed), "interrupted": False,
               "note": "this folder's results are not finished; run the same replay with --resume to continue"}
@@ -345,12 +357,16 @@ def _replay_locked(reader, log: Path, out_dir: Path, model, options, rerun_sink,
     def progress(done: int, total: int | None) -> None:
         if done - saved[0] >= _PARTIAL_EVERY:
             saved[0] = save_partial(out_dir, rows, saved[0])
+            # between two batches: the state holds exactly the rows saved (the parts first: a state never
+            # covers a frame whose row is not saved)
+            save_replay_state(out_dir / PARTIAL_DIR / STATE_FILE, state)
         if on_progress is not None:
             on_progress(done, total)
 
     try:
         try:
-            result = monitor_log(reader, model, options, logger, progress, precomputed, rows, track_spool_dir=rows_dir)
+            result = monitor_log(reader, model, options, logger, progress, precomputed, rows, track_spool_dir=rows_dir,
+                                 state=state)
         except BaseException:
             save_partial(out_dir, rows, saved[0])
             marker.update(frames_done=len(rows), interrupted=True)

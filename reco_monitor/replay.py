@@ -21,10 +21,11 @@ unchanged, and RECO always runs (its detections are an output, and they mask mov
 
 The reference window is the tracker's (``replay_frames(reference_s=...)``, which ``monitor_log`` resolves once
 per run; without one, :func:`reco_monitor.tracking.reference_seconds` of the log's duration). A resumed run
-with an image estimator decodes every frame again and steps the estimator and the trackers through them (its
-offsets are relative to the reference frames, its tracks follow the frames), but takes the network's outputs
-of the frames the interrupted run saved instead of running it again: about two thirds of a default replay's
-work per frame is not repeated (reco_monitor/RESULTS.md, "Fleet scale").
+starts from the state its interrupted run saved with its partial results (:mod:`reco_monitor.replay_state`:
+the estimators, and the colours of the absolute check's window): the frames that state covers are neither
+decoded, nor inferred, nor stepped through an estimator again; only the trackers see them, from their saved
+rows. Frames saved after the state (an interruption between two saves) are decoded and stepped through the
+estimator again with the network's saved outputs.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ from reco_monitor.heap import release_free_heap
 from reco_monitor.logs.reader import LogFrame, LogReader
 from reco_monitor.pipeline import (PRECOMPUTED, SAMPLED_OUT, PipelineConfig, frame_batches, in_background,
                                    inferred_batches, setting)
+from reco_monitor.replay_state import ReplayState, state_fingerprint
 from reco_monitor.tables import DISPLAY_NAMES, detections_table, estimates_table
 from reco_monitor.tracking import reference_seconds
 
@@ -186,6 +188,7 @@ def replay_frames(
     rows: list[FrameResult] | None = None,
     reference_s: float | None = None,
     baseline=None,
+    state: ReplayState | None = None,
 ) -> LogRun:
     """Run the model over every frame of an open log, in log-time order.
 
@@ -198,20 +201,35 @@ def replay_frames(
     ``baseline``: camera -> :class:`reco_monitor.baseline.BaselineMatch` (:func:`~reco_monitor.baseline.match_baseline`);
     a camera whose match applies to its calibration is measured against its baseline (the estimators' levels
     fixed at the baseline's; see :class:`~reco_monitor.estimators.FusedEstimator`), the others as usual.
+    ``state``: the estimators and the cameras' appearance (:class:`~reco_monitor.replay_state.ReplayState`),
+    kept up to date here; it is consistent whenever ``on_progress`` is called (a caller saves it then). A
+    resumed run passes the one its interrupted run saved: the ``precomputed`` frames it covers are taken as
+    they are, and the estimators go on from it.
     """
     precomputed = precomputed or {}
     classical = options.estimator != "reco"
-    reuse: dict[tuple[str, int], FrameResult] = {}
-    if classical:  # the estimator's state is built from every frame: a resumed run decodes them again
-        precomputed, reuse = _network_outputs_to_reuse(precomputed)
-    states: dict[str, FusedEstimator] = {}
+    appearance_window_s = reference_seconds(reader.duration_s, reference_s)  # the absolute check's window
+    reference_s = appearance_window_s if classical else 0.0
+    fingerprint = state_fingerprint(options, reference_s, [c.name for c in reader.cameras])
+    if state is None:
+        state = ReplayState(fingerprint)
+    covered = {key: r for key, r in precomputed.items() if state.covers(*key)}
+    if state.fingerprint != fingerprint or len(covered) != state.rows:
+        # a fresh state, one saved under other settings, or one whose frames are not all saved: not used
+        state.reset(fingerprint)
+        covered = {}
+    # the frames after the saved state: the estimators must see them again
+    later, reuse = _network_outputs_to_reuse({k: r for k, r in precomputed.items() if k not in covered}, classical)
+    precomputed = {**covered, **later}
+    states: dict[str, FusedEstimator] = state.estimators
     pipe = options.pipeline
     if options.sample_hz is not None:  # the reader's priority in a sampled replay (PipelineConfig)
         pipe = dataclasses.replace(pipe, decode_thread_nice=pipe.sampled_decode_thread_nice)
-    appearance_window_s = reference_seconds(reader.duration_s, reference_s)  # the absolute check's window
-    reference_s = appearance_window_s if classical else 0.0
     estimator_seconds = 0.0
     cameras = {c.name: CameraRun(c.name, appearance_window_s=appearance_window_s) for c in reader.cameras}
+    for name, colours in state.appearance.items():  # the saved frames' colours (they are not decoded again)
+        cameras.setdefault(name, CameraRun(name, appearance_window_s=appearance_window_s)).appearance = colours
+    state.appearance = {name: cam.appearance for name, cam in cameras.items()}
     expected = sum((c.image_count or 0) for c in reader.cameras) or None
     target = tuple(model.cfg.image_size)
     variant = options.variant or model.cfg.variant
@@ -248,11 +266,14 @@ def replay_frames(
             for p in batch:
                 if p.reused:  # the network's outputs of an interrupted run, which saved them
                     earlier = reuse[(p.frame.camera, p.frame.index)]
-                    outputs[id(p)] = (np.stack([earlier.model_near, earlier.model_far]), earlier.boundaries_m,
-                                      earlier.detections)
+                    near, far = (earlier.model_near, earlier.model_far) if classical else (earlier.near, earlier.far)
+                    outputs[id(p)] = (np.stack([near, far]), earlier.boundaries_m, earlier.detections)
             for p in batch:
                 f = p.frame
-                cam = cameras.setdefault(f.camera, CameraRun(f.camera, appearance_window_s=appearance_window_s))
+                cam = cameras.get(f.camera)
+                if cam is None:
+                    cam = cameras[f.camera] = CameraRun(f.camera, appearance_window_s=appearance_window_s)
+                    state.appearance[f.camera] = cam.appearance
                 cam.frames_total += 1
                 if p.status == SAMPLED_OUT:
                     cam.sampled_out += 1
@@ -275,19 +296,22 @@ def replay_frames(
                         truth = offset_to_display(torch.from_numpy(np.asarray(f.offset_true, np.float64))).numpy()
                     if classical:
                         t0 = time.perf_counter()
-                        state = states.get(f.camera)
-                        if state is None or not state.matches(f.K, f.T_nominal):
-                            state = states[f.camera] = FusedEstimator(
+                        estimator = states.get(f.camera)
+                        if estimator is None or not estimator.matches(f.K, f.T_nominal):
+                            estimator = states[f.camera] = FusedEstimator(
                                 f.K, f.T_nominal, reference_s, options.homography, options.fusion,
                                 homography_only=options.estimator == "homography",
                                 **_stored_reference(baseline, f))
-                        near, far, est_status = state.step(f.t_s, p.image, p.K, f.T_nominal, off[0], off[-1], det)
+                        near, far, est_status = estimator.step(f.t_s, p.image, p.K, f.T_nominal, off[0], off[-1],
+                                                               det)
                         estimator_seconds += time.perf_counter() - t0
                         result = FrameResult(f.camera, f.index, f.t_s, "ok", near, far, bnd, det, truth, est_status,
                                              off[0], off[-1])
                     else:
                         result = FrameResult(f.camera, f.index, f.t_s, "ok", off[0], off[-1], bnd, det, truth)
                 rows.append(result)
+                state.covered[f.camera] = max(f.index, state.covered.get(f.camera, f.index))
+                state.rows = len(rows)
                 if on_frame is not None:
                     on_frame(result, f)
                 done += 1
@@ -303,15 +327,16 @@ def replay_frames(
                   estimator_seconds, options.sample_hz, reader.start_ns, reader.end_ns)
 
 
-def _network_outputs_to_reuse(precomputed: dict) -> tuple[dict, dict]:
-    """An interrupted run's results split for a resumed run with an image estimator: (frames to take as they
-    are, frames whose network outputs are reused). The estimator's state is built from every frame it saw, so
-    the frames it saw ("ok") are decoded and stepped through it again, with RECO's saved offsets and
-    detections instead of the network; frames skipped for a reason of their own are taken as they are. Partial
-    results of a version that did not save RECO's own offsets are recomputed whole."""
+def _network_outputs_to_reuse(precomputed: dict, classical: bool) -> tuple[dict, dict]:
+    """An interrupted run's results beyond its saved state, split for a resumed run: (frames to take as they
+    are, frames whose network outputs are reused). The frames the state did not see ("ok") are decoded and
+    stepped through the estimator and the appearance record again, with RECO's saved offsets and detections
+    instead of the network; frames skipped for a reason of their own are taken as they are. With an image
+    estimator (``classical``), partial results of a version that did not save RECO's own offsets are
+    recomputed whole."""
     skipped = {key: r for key, r in precomputed.items() if r.status != "ok"}
     seen = {key: r for key, r in precomputed.items() if r.status == "ok"}
-    if any(r.model_near is None or r.model_far is None for r in seen.values()):
+    if classical and any(r.model_near is None or r.model_far is None for r in seen.values()):
         return {}, {}
     return skipped, seen
 

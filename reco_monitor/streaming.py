@@ -13,9 +13,9 @@ column, which is only known once the reference window has passed).
 Nothing is renamed into place before the run has finished: :meth:`OutputStreams.commit` closes each file and
 renames it over its final name (a finished run's files are complete, an unfinished run's absent or the
 previous run's); :meth:`OutputStreams.abort` removes the temporary files. An interrupted run's resumable state
-is the partial results (``reco_monitor.outputs``), saved every 500 frames; a resumed run streams the tables
-again from its first frame (the trackers see every frame again), without running the model on the frames
-saved. The files read back equal (``pandas.testing.assert_frame_equal``) the tables built whole
+is the partial results (``reco_monitor.outputs``) and the estimators' state (``reco_monitor.replay_state``),
+saved every 500 frames; a resumed run streams the tables again from its first frame (the trackers see every
+frame again, from the saved rows), without decoding, inferring or estimating the frames the state covers. The files read back equal (``pandas.testing.assert_frame_equal``) the tables built whole
 (``tests/test_streaming_outputs.py``, and the bundled recordings replayed by both).
 """
 

@@ -549,6 +549,18 @@ class HomographyEstimator:
         self._norm = cv2.NORM_HAMMING if feature in ("orb", "akaze") else cv2.NORM_L2
         self._matcher = cv2.BFMatcher(self._norm, crossCheck=False)
 
+    def __getstate__(self) -> dict:
+        """The estimator's state without its OpenCV matcher and its sky-mask cache (both rebuilt on demand)."""
+        state = dict(self.__dict__)
+        state.pop("_matcher", None)
+        state["_sky_cache"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._sky_cache = None
+        self._matcher = cv2.BFMatcher(self._norm, crossCheck=False)
+
     # ------------------------------------------------------------------ reference
 
     @property
