@@ -31,7 +31,7 @@ def main(log: Path, work: Path, save_every: int | None = None) -> None:
     def timed_save(path, state):
         t0 = time.perf_counter()
         save(path, state)
-        saves.append((time.perf_counter() - t0, Path(path).stat().st_size))
+        saves.append((time.perf_counter() - t0, Path(path).stat().st_size, state.rows))
 
     outputs.save_replay_state = timed_save
     shutil.rmtree(work, ignore_errors=True)
@@ -42,8 +42,16 @@ def main(log: Path, work: Path, save_every: int | None = None) -> None:
     print(f"whole: {time.perf_counter() - wall:.1f} s wall, {time.process_time() - cpu:.1f} s CPU")
     frames = len(pd.read_parquet(work / "full" / "estimates.parquet"))
 
+    whole_saves = len(saves)
+    stopped_at = [0]
+
     def interrupt(done, total):
-        if done >= frames // 2:
+        if save_every is None:  # at half the frames
+            stop = done >= frames // 2
+        else:  # just after the first state saved past half the frames
+            stop = len(saves) > whole_saves and saves[-1][2] >= frames // 2
+        if stop:
+            stopped_at[0] = done
             raise KeyboardInterrupt
 
     try:
@@ -51,11 +59,11 @@ def main(log: Path, work: Path, save_every: int | None = None) -> None:
     except KeyboardInterrupt:
         pass
     if saves:
-        print(f"replay state: {len(saves)} saves, {1000 * sum(t for t, _ in saves) / len(saves):.1f} ms each, "
+        print(f"replay state: {len(saves)} saves, {1000 * sum(s[0] for s in saves) / len(saves):.1f} ms each, "
               f"{saves[-1][1] / 1e6:.2f} MB the last")
     wall, cpu = time.perf_counter(), time.process_time()
     replay_to_dir(log, work / "cut", model, options, resume=True)
-    print(f"resumed after {frames // 2} of {frames} frames: {time.perf_counter() - wall:.1f} s wall, "
+    print(f"resumed after {stopped_at[0]} of {frames} frames: {time.perf_counter() - wall:.1f} s wall, "
           f"{time.process_time() - cpu:.1f} s CPU")
     for name in ("estimates.parquet", "detections.parquet", "tracks.parquet"):
         pd.testing.assert_frame_equal(pd.read_parquet(work / "cut" / name), pd.read_parquet(work / "full" / name),
