@@ -205,7 +205,7 @@ def decode_state(doc, arrays: dict[str, np.ndarray]):
                 else:
                     obj.__dict__.update(fields)
                 return obj
-            except (TypeError, ValueError) as exc:
+            except Exception as exc:  # its constructor's own checks, or OpenCV refusing a saved setting
                 raise StateFormatError(f"the saved {name} is refused: {exc}") from exc
         raise StateFormatError(f"unknown entry in the state: {sorted(v)[:3]}")
 

@@ -23,7 +23,7 @@ from reco_monitor.tracking import (
     tolerances_from_geometry,
 )
 from reco_monitor.tracking.detectors import TransientConfig, TransientDetector
-from reco_monitor.tracking.robust import transition_residual
+from reco_monitor.tracking.robust import excursion_residual, transition_residual
 
 FPS = 10.0
 NOISE_SD = np.array([0.2, 0.2, 0.2, 0.05, 0.05, 0.05])  # deg, deg, deg, m, m, m
@@ -292,6 +292,46 @@ def test_a_step_during_a_burst_is_both_a_transient_and_a_drift(tolerances):
     assert kinds == [("persistent", "yaw"), ("transient", "yaw")]
     transient, = only(tracker.episodes, "transient")
     assert abs(transient.start_s - 20.0) <= 1.0
+
+
+@pytest.mark.parametrize("frequency_hz, multiple", [(1.0, 2.0), (1.5, 3.0)])
+@pytest.mark.parametrize("axis", ["pitch", "yaw", "tz"])
+def test_a_shake_swings_both_ways_and_is_jitter(tolerances, axis, frequency_hz, multiple):
+    # the simulator's shake (its second swing about half its first); at 1.5 Hz a shake of twice the
+    # tolerance is above the threshold for less than min_transient_s and is missed (README, "Limits")
+    t, near, far = precise_series(40.0, 5)
+    add(near, far, AXES.index(axis), damped_jitter(t, 20.0, 2.5, multiple * tolerances[axis], frequency_hz))
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+    assert [(e.kind, e.axis) for e in tracker.episodes] == [("transient", axis)]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_one_dip_of_the_estimate_that_comes_back_is_not_jitter(tolerances, seed):
+    # the estimate dips by 2.3 tolerances for 0.8 s and comes back, without the swing to the other side that a
+    # shaking camera makes (an estimator misled for a moment by traffic over its ground): no episode at all
+    t, near, far = precise_series(40.0, seed)
+    add(near, far, TZ, np.where((t >= 20.0) & (t < 20.8), -2.3 * tolerances["tz"], 0.0))
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+    assert tracker.episodes == []
+    # ... while the same tracker that only takes out a step or a ramp calls it jitter
+    unswung = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0, burst_must_swing=False), tolerances)
+    assert [(e.kind, e.axis) for e in unswung.episodes] == [("transient", "tz")]
+
+
+def test_excursion_residual_takes_out_the_best_dip_and_leaves_a_swing():
+    t = np.arange(60) / FPS
+    dip = np.where((t >= 2.0) & (t < 2.8), -1.0, 0.0)
+    dip[10] = np.nan
+    residual, (start, end, rest, level) = excursion_residual(t, dip)
+    assert (start, end, rest, level) == pytest.approx((2.0, 2.8, 0.0, -1.0)) and np.isnan(residual[10])
+    np.testing.assert_allclose(residual[np.isfinite(residual)], 0.0, atol=1e-12)
+    swing = damped_jitter(t, 2.0, 2.5, 1.0, 1.0)
+    residual, _ = excursion_residual(t, swing)
+    assert np.nanmax(np.abs(residual)) > 0.45  # the swings the one excursion did not take
+    short, (start, end, rest, level) = excursion_residual(t[:7], dip[:7])
+    assert np.isnan(start) and np.isnan(end) and rest == level and np.nanmean(short) == pytest.approx(0.0)
+    with pytest.raises(ValueError):
+        excursion_residual(t, dip[:10])
 
 
 def test_transition_residual_takes_out_the_best_step_or_ramp():

@@ -19,6 +19,7 @@ __all__ = [
     "keep_count",
     "oscillation_amplitude",
     "transition_residual",
+    "excursion_residual",
     "Window",
     "SettledLevel",
 ]
@@ -128,6 +129,53 @@ def transition_residual(t: np.ndarray, y: np.ndarray, min_side: int = 3, max_tim
     start, end, level = fit
     out[ok] = v - level
     return out, (float(tv[start]), float(tv[end]))
+
+
+def excursion_residual(t: np.ndarray, y: np.ndarray, min_side: int = 3, min_inside: int = 2
+                       ) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+    """What is left of a series once its best single excursion that returns is taken out (least squares).
+
+    The excursion is one level inside ``[start, end)`` and another outside it, with at least ``min_side``
+    finite samples before the start and from the end on, and at least ``min_inside`` inside: a dip or a bump
+    of the series that comes back to where it was. A shaking camera swings to both sides, several times; one
+    such model leaves its other swings in the residual.
+
+    Args:
+        t: (n,) sample times in seconds, increasing. y: (n,) values (NaN ignored, and NaN in the result).
+
+    Returns:
+        residual (n,), and (start_s, end_s, rest, level) of the excursion found: its times and the levels
+        outside and inside it (a series too short for one: the series minus its mean, NaN times, the mean
+        as both levels).
+    """
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if y.ndim != 1 or t.shape != y.shape:
+        raise ValueError(f"t and y must be (n,) of one length, got {t.shape} and {y.shape}")
+    ok = np.isfinite(y) & np.isfinite(t)
+    tv, v = t[ok], y[ok]
+    n = len(v)
+    out = np.full(len(y), np.nan)
+    if n < 2 * min_side + min_inside:
+        mean = float(v.mean()) if n else float("nan")
+        out[ok] = v - mean
+        return out, (float("nan"), float("nan"), mean, mean)
+    csum = np.concatenate([[0.0], np.cumsum(v)])
+    starts, ends = np.meshgrid(np.arange(min_side, n - min_side - min_inside + 1),
+                               np.arange(min_side + min_inside, n - min_side + 1), indexing="ij")
+    keep = ends - starts >= min_inside
+    starts, ends = starts[keep], ends[keep]
+    inside_n = (ends - starts).astype(float)
+    inside = csum[ends] - csum[starts]
+    outside = csum[n] - inside
+    # the fit's reduction of the sum of squares about zero: sum_in^2 / n_in + sum_out^2 / n_out
+    best = int(np.argmax(inside**2 / inside_n + outside**2 / (n - inside_n)))
+    s, e = int(starts[best]), int(ends[best])
+    rest, level = float(outside[best] / (n - inside_n[best])), float(inside[best] / inside_n[best])
+    fitted = np.full(n, rest)
+    fitted[s:e] = level
+    out[ok] = v - fitted
+    return out, (float(tv[s]), float(tv[e]), rest, level)
 
 
 def _best_transition(tv: np.ndarray, v: np.ndarray, starts: np.ndarray, ends: np.ndarray

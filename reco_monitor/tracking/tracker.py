@@ -43,7 +43,10 @@ Detectors (:mod:`reco_monitor.tracking.detectors`, one object per job) run on th
   (``review_bursts``, :meth:`DriftTracker._is_level_change`): the filtered values from a level window before
   it, less their best single step or ramp (:func:`~reco_monitor.tracking.robust.transition_residual`), must
   still reach the threshold during the burst, or it is no transient (the change is the persistent
-  detector's to judge). A reviewed burst is jitter even where a persistent episode starts (a step during a
+  detector's to judge). A shake also swings to both sides of its rest (``burst_must_swing``): a burst that
+  one excursion which comes back explains (:func:`~reco_monitor.tracking.robust.excursion_residual`) and
+  that never goes beyond the rest on the other side by ``swing_fraction`` of the threshold is an estimator
+  misled for a moment (traffic over the ground it measures), not jitter. A reviewed burst is jitter even where a persistent episode starts (a step during a
   burst gives both); without the review, a transient that overlaps the start of a persistent excursion (the
   blip a step makes) is dropped when that excursion is confirmed.
 
@@ -86,6 +89,7 @@ from reco_monitor.tracking.robust import (
     MEDIAN_HALFNORMAL,
     SettledLevel,
     Window,
+    excursion_residual,
     nanmedian_columns,
     oscillation_amplitude,
     transition_residual,
@@ -146,6 +150,10 @@ class TrackerConfig:
     min_transient_s: float = 0.5  # shorter excursions of the transient amplitude are noise, not jitter
     review_bursts: bool = True  # a finished burst must still stand out once its best step or ramp is taken out
     review_window_s: float = 30.0  # filtered values kept for that review (a longer burst is not reviewed)
+    burst_must_swing: bool = True  # ... and must swing to both sides of its rest: one dip of the estimate that
+    # comes back is not a shake (DriftTracker._is_level_change) ...
+    swing_fraction: float = 0.5  # ... by at least this fraction of the threshold on the other side (a damped
+    # shake's second swing is half its first or more: a damping ratio up to 0.2; steel poles ring far longer)
     min_measured_share: float = 0.5  # "healthy" needs every axis measured on this share of the frames after the
     # reference window: a view the estimator lost (too few features, a blind axis) has no evidence of health
 
@@ -582,12 +590,20 @@ class DriftTracker:
         self._raw_episodes.extend(self._persistent.admit(ep))
 
     def _is_level_change(self, burst: Burst) -> bool:
-        """Whether a finished burst is one change of the level rather than jitter: a step or a ramp that does
-        not return is not a transient, though the trailing level's lag makes it look like one until the level
-        catches up. The filtered values from a level window before the burst to now, less their best single
-        transition (:func:`transition_residual`: a step or a ramp), must still reach the burst's threshold (the
-        same sliding amplitude) somewhere in the burst; a burst that began before the review window is not
-        judged (False)."""
+        """Whether a finished burst is one change of the level, or one excursion that returns, rather than
+        jitter. The filtered values from a level window before the burst to now are judged (a burst that
+        began before the review window is not: False):
+
+        * a step or a ramp that does not return is not a transient, though the trailing level's lag makes it
+          look like one until the level catches up: less their best single transition
+          (:func:`transition_residual`), the values must still reach the burst's threshold (the same sliding
+          amplitude) somewhere in the burst;
+        * with ``burst_must_swing``, a shaking camera swings to both sides of its rest, while a single dip or
+          bump that comes back (an estimator misled for a second by traffic over its ground) does not: a
+          burst that its best single excursion explains (:func:`excursion_residual`: the residual stays
+          within the threshold) and that never goes beyond the rest on the other side by ``swing_fraction``
+          of the threshold is no transient either.
+        """
         c = self.config
         times = np.asarray(self._review.t)
         first = burst.start_s - c.level_window_s
@@ -596,7 +612,19 @@ class DriftTracker:
         keep = times >= first - 1e-9
         times = times[keep]
         values = self._review.array()[keep, burst.channel]
-        residual, _ = transition_residual(times, values)
+        if self._burst_amplitude(burst, times, transition_residual(times, values)[0]) <= burst.threshold:
+            return True
+        if not c.burst_must_swing:
+            return False
+        residual, (_, _, rest, level) = excursion_residual(times, values)
+        if not np.isfinite(rest - level) or self._burst_amplitude(burst, times, residual) > burst.threshold:
+            return False
+        other_side = np.clip(np.sign(rest - level) * (values - rest), 0.0, None)  # beyond the rest, away from it
+        return self._burst_amplitude(burst, times, other_side) < c.swing_fraction * burst.threshold
+
+    def _burst_amplitude(self, burst: Burst, times: np.ndarray, residual: np.ndarray) -> float:
+        """The largest sliding transient amplitude of ``residual`` (at ``times``) within the burst."""
+        c = self.config
         sigma = self._sigma[burst.channel:burst.channel + 1]
         sigma = np.where(np.isfinite(sigma), sigma, 0.0)
         amp_max = 0.0
@@ -605,7 +633,7 @@ class DriftTracker:
             amp = oscillation_amplitude(window[:, None], c.transient_trim, sigma)[0]
             if np.isfinite(amp):
                 amp_max = max(amp_max, float(amp))
-        return amp_max <= burst.threshold
+        return amp_max
 
     def _detect_persistent(self, t: float, level: np.ndarray, sigma_level: np.ndarray) -> None:
         dev = level - self._ref
