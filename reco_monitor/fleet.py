@@ -41,7 +41,6 @@ import json
 import logging
 import multiprocessing
 import os
-import shutil
 import signal
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -84,8 +83,9 @@ class FleetConfig:
     #: Times a job is run again when its worker process died under it (a SIGKILL, the OOM killer). Local
     #: engine: in a fresh process pool (``BrokenProcessPool``); a dead worker breaks the whole pool, so the
     #: jobs running or waiting beside it are run again too. Ray: on a fresh actor that replaces the dead one
-    #: (``RayActorError``), the other actors' jobs going on. Either way a job's folder is emptied before its
-    #: retry, so its outputs are the retry's alone. A job that kills its worker every time fails after the
+    #: (``RayActorError``), the other actors' jobs going on. Either way the retry resumes the run its folder
+    #: holds (``FleetJob.resume``: from the partial results and the replay state saved every 500 frames),
+    #: and its outputs equal an uninterrupted run's. A job that kills its worker every time fails after the
     #: retries (local: with the jobs of the last pool it broke).
     worker_retries: int = 1
 
@@ -123,6 +123,9 @@ class FleetJob:
     epoch: int | None = None  # the planned baseline epoch of make_baseline (a registry's epoch wins)
     registry: Path | None = None  # append the job's rows to this registry (reco_monitor.registry)
     start_ns: int | None = None  # the log's first message time (for ordering)
+    #: a retry after its worker died: continue the run its folder holds from the partial results and the
+    #: replay state saved every few hundred frames (the outputs equal an uninterrupted run's)
+    resume: bool = False
 
     @property
     def label(self) -> str:
@@ -284,7 +287,8 @@ def run_job(model, job: FleetJob, options: MonitorOptions, rerun: bool = True,
             found = (job.baseline / BASELINE_FILE).exists()
             job_options = dataclasses.replace(job_options, baseline=load_baseline(job.baseline) if found else Baseline())
         sink = RerunSink("rrd", path=rrd) if rrd is not None else None
-        summary = replay_to_dir(job.log, job.out_dir, model, job_options, sink, job.recording_id, on_progress)
+        summary = replay_to_dir(job.log, job.out_dir, model, job_options, sink, job.recording_id, on_progress,
+                                resume=job.resume)
         if job.registry is not None:
             from reco_monitor.registry import record_summary
 
@@ -427,11 +431,11 @@ def _pool_run(job: FleetJob, options: MonitorOptions, rerun: bool) -> JobResult:
 def _run_local(jobs: list[FleetJob], checkpoint, variant, workers: int, threads: int, options: MonitorOptions,
                rerun: bool, retries: int = FleetConfig.worker_retries) -> Iterator[JobResult]:
     """The jobs on a process pool; the jobs a dead worker took down with its pool run again in a fresh pool,
-    each at most ``retries`` times (see :class:`FleetConfig`), their folders emptied first."""
-    lost_times = {job: 0 for job in jobs}
+    each at most ``retries`` times (see :class:`FleetConfig`), resuming the runs their folders hold."""
+    lost_times = {job.out_dir: 0 for job in jobs}
     todo = list(jobs)
     while todo:
-        lost: set[FleetJob] = set()
+        lost: list[FleetJob] = []
         pool = ProcessPoolExecutor(max_workers=min(workers, len(todo)),
                                    mp_context=multiprocessing.get_context("spawn"), initializer=_pool_init,
                                    initargs=(checkpoint, variant, threads, options.replay.device))
@@ -442,10 +446,11 @@ def _run_local(jobs: list[FleetJob], checkpoint, variant, workers: int, threads:
                 try:
                     result = future.result()
                 except BrokenProcessPool as exc:  # a worker process died: every job not yet back is lost
-                    if lost_times[job] < retries:
-                        lost.add(job)
+                    if lost_times[job.out_dir] < retries:
+                        lost.append(job)
                         continue
-                    error = f"worker failed: its worker process died {lost_times[job] + 1} time(s) ({_error_text(exc)})"
+                    error = (f"worker failed: its worker process died {lost_times[job.out_dir] + 1} time(s) "
+                             f"({_error_text(exc)})")
                     result = JobResult(job, [_error_row(job, error)], error)
                 except Exception as exc:  # e.g. the result did not pickle
                     error = f"worker failed: {_error_text(exc)}"
@@ -454,9 +459,10 @@ def _run_local(jobs: list[FleetJob], checkpoint, variant, workers: int, threads:
         finally:
             pool.shutdown(wait=True, cancel_futures=True)  # every worker gone: no writer is left in the folders
         for job in lost:
-            lost_times[job] += 1
-            shutil.rmtree(job.out_dir, ignore_errors=True)  # a half-written run: the retry's outputs replace it
-        todo = [job for job in todo if job in lost]
+            lost_times[job.out_dir] += 1
+        # the retries continue where each run saved its state (every finished file is atomic; what the dead
+        # worker left half-done is a temporary file or a part that the resumed run writes again)
+        todo = [dataclasses.replace(job, resume=True) for job in todo if job in lost]
 
 
 def _import_ray():
@@ -471,8 +477,7 @@ def _run_ray(jobs: list[FleetJob], checkpoint, variant, workers: int, threads: i
              rerun: bool, address: str | None, retries: int = FleetConfig.worker_retries) -> Iterator[JobResult]:
     """The jobs on ``workers`` Ray actors. An actor that dies under a job (its process SIGKILLed, the OOM
     killer, its node lost) is replaced by a fresh actor, and the job runs again there, at most ``retries``
-    times, its folder emptied first (so its outputs are the retry's alone, as with the local engine); the jobs
-    on the other actors go on."""
+    times, resuming the run its folder holds (as with the local engine); the jobs on the other actors go on."""
     ray = _import_ray()
     started = False
     if not ray.is_initialized():
@@ -489,7 +494,7 @@ def _run_ray(jobs: list[FleetJob], checkpoint, variant, workers: int, threads: i
         started = True
     actors = []
     try:
-        # no restart by Ray: a dead actor's job is rerun here, on a replacement, after its folder is emptied
+        # no restart by Ray: a dead actor's job is resumed here, on a replacement
         actor_class = ray.remote(_Worker).options(num_cpus=threads, max_restarts=0)
 
         def new_actor():
@@ -500,7 +505,7 @@ def _run_ray(jobs: list[FleetJob], checkpoint, variant, workers: int, threads: i
         idle = [new_actor() for _ in range(workers)]
         options_ref = ray.put(options)
         pending = list(reversed(jobs))
-        lost_times = {job: 0 for job in jobs}
+        lost_times = {job.out_dir: 0 for job in jobs}
         running: dict = {}  # object ref -> (job, actor)
         while pending or running:
             while idle and pending:
@@ -517,14 +522,14 @@ def _run_ray(jobs: list[FleetJob], checkpoint, variant, workers: int, threads: i
                 result = ray.get(ref)
                 idle.append(actor)
             except ray.exceptions.RayActorError as exc:  # its worker died mid-job: a fresh one, maybe a retry
-                if pending or lost_times[job] < retries:
+                if pending or lost_times[job.out_dir] < retries:
                     idle.append(new_actor())
-                if lost_times[job] < retries:
-                    lost_times[job] += 1
-                    shutil.rmtree(job.out_dir, ignore_errors=True)  # a half-written run: the retry's replace it
-                    pending.append(job)
+                if lost_times[job.out_dir] < retries:
+                    lost_times[job.out_dir] += 1
+                    pending.append(dataclasses.replace(job, resume=True))  # from the state the run saved
                     continue
-                error = f"worker failed: its Ray worker died {lost_times[job] + 1} time(s) ({_error_text(exc)})"
+                error = (f"worker failed: its Ray worker died {lost_times[job.out_dir] + 1} time(s) "
+                         f"({_error_text(exc)})")
                 result = JobResult(job, [_error_row(job, error)], error)
             except ray.exceptions.RayError as exc:  # e.g. the result did not come back
                 result = JobResult(job, [_error_row(job, f"worker failed: {_error_text(exc)}")],
@@ -668,7 +673,7 @@ def _run_jobs(planned: list[FleetJob], phases: list[list[FleetJob]], out_dir: Pa
               workers: int, threads: int, rerun: bool, options: MonitorOptions, on_job_done,
               config: FleetConfig) -> pd.DataFrame:
     """:func:`run_fleet` once planned and its folder locked: the phases one after the other."""
-    results: dict[FleetJob, JobResult] = {}
+    results: dict[Path, JobResult] = {}  # by the job's folder (a retry is the same job, resuming)
     jobs = [j for phase in phases for j in phase]
     order = {j.out_dir: i for i, j in enumerate(planned)}  # the table keeps the planned order (log, camera)
     total = len(jobs)
@@ -676,7 +681,7 @@ def _run_jobs(planned: list[FleetJob], phases: list[list[FleetJob]], out_dir: Pa
     def done(result: JobResult) -> None:
         if result.fatal:
             raise FleetError(result.error)
-        results[result.job] = result
+        results[result.job.out_dir] = result
         if on_job_done is not None:
             on_job_done(result, len(results), total)
 
@@ -699,7 +704,7 @@ def _run_jobs(planned: list[FleetJob], phases: list[list[FleetJob]], out_dir: Pa
                 done(result)
         finally:
             stream.close()  # stops the pool / Ray now, also when a callback or a fatal error interrupts
-    table = fleet_table([results[j] for j in sorted(jobs, key=lambda j: order[j.out_dir])])
+    table = fleet_table([results[j.out_dir] for j in sorted(jobs, key=lambda j: order[j.out_dir])])
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(out_dir / SUMMARY_PARQUET, lambda p: table.to_parquet(p, index=False))
     atomic_write(out_dir / SUMMARY_CSV, lambda p: table.to_csv(p, index=False))

@@ -337,6 +337,8 @@ def _replay_locked(reader, log: Path, out_dir: Path, model, options, rerun_sink,
         (out_dir / stale).unlink(missing_ok=True)
     rows_dir = out_dir / ROWS_DIR
     shutil.rmtree(rows_dir, ignore_errors=True)  # a killed run's
+    for stale in out_dir.rglob(".*.tmp"):  # a killed run's temporary files (this run holds the folder's lock)
+        stale.unlink(missing_ok=True)
     rows_dir.mkdir()
     from reco_monitor.streaming import OutputStreams
 
