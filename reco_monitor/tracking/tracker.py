@@ -600,9 +600,9 @@ class DriftTracker:
           amplitude) somewhere in the burst;
         * with ``burst_must_swing``, a shaking camera swings to both sides of its rest, while a single dip or
           bump that comes back (an estimator misled for a second by traffic over its ground) does not: a
-          burst that its best single excursion explains (:func:`excursion_residual`: the residual stays
-          within the threshold) and that never goes beyond the rest on the other side by ``swing_fraction``
-          of the threshold is no transient either.
+          burst that the best single excursion of the values explains (:func:`excursion_residual`: the
+          residual stays within the threshold) and that never goes beyond the rest on the other side by
+          ``swing_fraction`` of the threshold is no transient either.
         """
         c = self.config
         times = np.asarray(self._review.t)
@@ -612,15 +612,21 @@ class DriftTracker:
         keep = times >= first - 1e-9
         times = times[keep]
         values = self._review.array()[keep, burst.channel]
-        if self._burst_amplitude(burst, times, transition_residual(times, values)[0]) <= burst.threshold:
+        after_change = transition_residual(times, values)[0]
+        if self._burst_amplitude(burst, times, after_change) <= burst.threshold:
             return True
-        if not c.burst_must_swing:
-            return False
+        # (one excursion after the best transition was also tried: with two components, a shake of twice the
+        # tolerance whose second swing is half its first was explained away; reco_monitor/RESULTS.md)
+        return c.burst_must_swing and self._is_one_excursion(burst, times, values)
+
+    def _is_one_excursion(self, burst: Burst, times: np.ndarray, values: np.ndarray) -> bool:
+        """Whether the best single excursion of ``values`` explains the burst (the residual stays within its
+        threshold) and the values never go beyond the rest on the other side by ``swing_fraction`` of it."""
         residual, (_, _, rest, level) = excursion_residual(times, values)
         if not np.isfinite(rest - level) or self._burst_amplitude(burst, times, residual) > burst.threshold:
             return False
         other_side = np.clip(np.sign(rest - level) * (values - rest), 0.0, None)  # beyond the rest, away from it
-        return self._burst_amplitude(burst, times, other_side) < c.swing_fraction * burst.threshold
+        return self._burst_amplitude(burst, times, other_side) < self.config.swing_fraction * burst.threshold
 
     def _burst_amplitude(self, burst: Burst, times: np.ndarray, residual: np.ndarray) -> float:
         """The largest sliding transient amplitude of ``residual`` (at ``times``) within the burst."""
