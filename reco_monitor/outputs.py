@@ -361,7 +361,7 @@ def _replay_locked(reader, log: Path, out_dir: Path, model, options, rerun_sink,
             saved[0] = save_partial(out_dir, rows, saved[0])
             # between two batches: the state holds exactly the rows saved (the parts first: a state never
             # covers a frame whose row is not saved)
-            save_replay_state(out_dir / PARTIAL_DIR / STATE_FILE, state)
+            atomic_write(out_dir / PARTIAL_DIR / STATE_FILE, lambda path: save_replay_state(path, state))
         if on_progress is not None:
             on_progress(done, total)
 

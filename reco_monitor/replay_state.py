@@ -219,22 +219,17 @@ def _list(v) -> list:
 
 
 def save_replay_state(path: Path, state: ReplayState) -> None:
-    """Write ``state`` to ``path`` (an .npz: the arrays, and the structure as JSON bytes), atomically.
+    """Write ``state`` to ``path`` (an .npz: the arrays, and the structure as JSON bytes). Not atomic by
+    itself: :mod:`reco_monitor.outputs` writes it under a temporary name and renames it.
 
     Raises:
         TypeError: the state holds a value :func:`encode_state` cannot save (a programming error).
-        OSError: the file cannot be written (the previous one is left as it was).
+        OSError: the file cannot be written.
     """
-    from reco_monitor.outputs import atomic_write
-
     doc, arrays = encode_state(state)
     meta = np.frombuffer(json.dumps({"format": _FORMAT, "state": doc}).encode(), np.uint8)
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, __meta__=meta, **arrays)
-
-    atomic_write(Path(path), write)
+    with open(path, "wb") as fh:
+        np.savez(fh, __meta__=meta, **arrays)
 
 
 def load_replay_state(path: Path) -> ReplayState | None:

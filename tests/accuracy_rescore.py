@@ -55,7 +55,7 @@ def _record_one(args) -> str:
     from reco_monitor.compare import cached_log
     from reco_monitor.logs import open_log
     from reco_monitor.monitor import monitor_log
-    from reco_monitor.outputs import PARTIAL_DIR, save_partial
+    from reco_monitor.outputs import PARTIAL_DIR, atomic_write, save_partial
     from reco_monitor.replay_state import STATE_FILE, ReplayState, save_replay_state
 
     case, out = args
@@ -67,7 +67,8 @@ def _record_one(args) -> str:
     monitor_log(open_log(log), _MODEL, _options(), rows=rows, state=state)
     save_partial(run_dir, rows)
     (run_dir / "log.txt").write_text(str(log))
-    save_replay_state(run_dir / PARTIAL_DIR / STATE_FILE, state)  # last: a case is saved once this exists
+    # last: a case is saved once this exists
+    atomic_write(run_dir / PARTIAL_DIR / STATE_FILE, lambda path: save_replay_state(path, state))
     return case.name
 
 
