@@ -84,6 +84,16 @@ def oscillation_amplitude(a: np.ndarray, trim: float, sigma: np.ndarray) -> np.n
     return np.where(n > 0, amp, np.nan)
 
 
+def _finite_samples(t, y) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mask (n,) of the finite samples, their times, their values) of a series ``t``, ``y`` (n,) each."""
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if y.ndim != 1 or t.shape != y.shape:
+        raise ValueError(f"t and y must be (n,) of one length, got {t.shape} and {y.shape}")
+    ok = np.isfinite(y) & np.isfinite(t)
+    return ok, t[ok], y[ok]
+
+
 def transition_residual(t: np.ndarray, y: np.ndarray, min_side: int = 3, max_times: int = 64
                         ) -> tuple[np.ndarray, tuple[float, float]]:
     """What is left of a series once its best single change of level is taken out (least squares).
@@ -101,14 +111,9 @@ def transition_residual(t: np.ndarray, y: np.ndarray, min_side: int = 3, max_tim
     Returns:
         residual (n,), and (start_s, end_s) of the transition found.
     """
-    t = np.asarray(t, dtype=float)
-    y = np.asarray(y, dtype=float)
-    if y.ndim != 1 or t.shape != y.shape:
-        raise ValueError(f"t and y must be (n,) of one length, got {t.shape} and {y.shape}")
-    ok = np.isfinite(y) & np.isfinite(t)
-    tv, v = t[ok], y[ok]
+    ok, tv, v = _finite_samples(t, y)
     n = len(v)
-    out = np.full(len(y), np.nan)
+    out = np.full(len(ok), np.nan)
     if n == 0:
         return out, (float("nan"), float("nan"))
     if n < 2 * min_side:
@@ -148,14 +153,9 @@ def excursion_residual(t: np.ndarray, y: np.ndarray, min_side: int = 3, min_insi
         outside and inside it (a series too short for one: the series minus its mean, NaN times, the mean
         as both levels).
     """
-    t = np.asarray(t, dtype=float)
-    y = np.asarray(y, dtype=float)
-    if y.ndim != 1 or t.shape != y.shape:
-        raise ValueError(f"t and y must be (n,) of one length, got {t.shape} and {y.shape}")
-    ok = np.isfinite(y) & np.isfinite(t)
-    tv, v = t[ok], y[ok]
+    ok, tv, v = _finite_samples(t, y)
     n = len(v)
-    out = np.full(len(y), np.nan)
+    out = np.full(len(ok), np.nan)
     if n < 2 * min_side + min_inside:
         mean = float(v.mean()) if n else float("nan")
         out[ok] = v - mean
