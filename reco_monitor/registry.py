@@ -58,6 +58,7 @@ import datetime
 import json
 import math
 import sqlite3
+import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -208,10 +209,22 @@ def connect(path: str | Path) -> sqlite3.Connection:
     try:
         conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
         conn.execute("PRAGMA foreign_keys = ON")
-        _check_foreign(conn, path)  # before the journal mode changes: a stranger's file is left as it was
-        if conn.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
-            conn.execute("PRAGMA journal_mode = WAL")
-        _migrate(conn, path)
+        deadline = time.monotonic() + BUSY_TIMEOUT_S
+        while True:
+            try:
+                _check_foreign(conn, path)  # before the journal mode changes: a stranger's file is left as it was
+                if conn.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
+                    conn.execute("PRAGMA journal_mode = WAL")
+                _migrate(conn, path)
+                break
+            except sqlite3.OperationalError as exc:
+                # switching a file another process is opening to WAL can fail at once as locked, whatever the
+                # busy timeout; every step is safe to run again
+                if "locked" not in str(exc) or time.monotonic() > deadline:
+                    raise
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                time.sleep(0.05)
     except sqlite3.DatabaseError as exc:
         conn.close()
         raise RegistryError(f"{path}: not a reco-monitor registry ({exc})") from None
