@@ -226,10 +226,17 @@ def replay_frames(
     if options.sample_hz is not None:  # the reader's priority in a sampled replay (PipelineConfig)
         pipe = dataclasses.replace(pipe, decode_thread_nice=pipe.sampled_decode_thread_nice)
     estimator_seconds = 0.0
-    cameras = {c.name: CameraRun(c.name, appearance_window_s=appearance_window_s) for c in reader.cameras}
-    for name, colours in state.appearance.items():  # the saved frames' colours (they are not decoded again)
-        cameras.setdefault(name, CameraRun(name, appearance_window_s=appearance_window_s)).appearance = colours
-    state.appearance = {name: cam.appearance for name, cam in cameras.items()}
+    cameras: dict[str, CameraRun] = {}
+
+    def camera_run(name: str) -> CameraRun:
+        """A new camera's run; its colours are the state's list (the saved frames' colours on a resumed run,
+        which does not decode those frames again)."""
+        cam = cameras[name] = CameraRun(name, appearance_window_s=appearance_window_s)
+        cam.appearance = state.appearance.setdefault(name, cam.appearance)
+        return cam
+
+    for c in reader.cameras:
+        camera_run(c.name)
     expected = sum((c.image_count or 0) for c in reader.cameras) or None
     target = tuple(model.cfg.image_size)
     variant = options.variant or model.cfg.variant
@@ -270,10 +277,7 @@ def replay_frames(
                     outputs[id(p)] = (np.stack([near, far]), earlier.boundaries_m, earlier.detections)
             for p in batch:
                 f = p.frame
-                cam = cameras.get(f.camera)
-                if cam is None:
-                    cam = cameras[f.camera] = CameraRun(f.camera, appearance_window_s=appearance_window_s)
-                    state.appearance[f.camera] = cam.appearance
+                cam = cameras.get(f.camera) or camera_run(f.camera)
                 cam.frames_total += 1
                 if p.status == SAMPLED_OUT:
                     cam.sampled_out += 1

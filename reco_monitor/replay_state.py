@@ -71,7 +71,11 @@ class ReplayState:
 def state_fingerprint(options, reference_s: float, cameras) -> str:
     """A digest of what a replay's state depends on: the estimator and its configurations, the sample rate,
     the reference window (seconds) and the log's cameras. A state saved under other settings is not used."""
-    parts = {"estimator": options.estimator, "homography": repr(options.homography), "fusion": repr(options.fusion),
+    from reco_monitor.estimators import FusionConfig, HomographyConfig
+
+    # None stands for the defaults: the same settings as the defaults spelled out
+    homography, fusion = options.homography or HomographyConfig(), options.fusion or FusionConfig()
+    parts = {"estimator": options.estimator, "homography": repr(homography), "fusion": repr(fusion),
              "sample_hz": repr(options.sample_hz), "reference_s": repr(float(reference_s)),
              "cameras": sorted(str(c) for c in cameras), "format": _FORMAT}
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()

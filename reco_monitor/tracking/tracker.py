@@ -46,8 +46,8 @@ Detectors (:mod:`reco_monitor.tracking.detectors`, one object per job) run on th
   detector's to judge). A shake also swings to both sides of its rest (``burst_must_swing``): a burst that
   one excursion which comes back explains (:func:`~reco_monitor.tracking.robust.excursion_residual`) and
   that never goes beyond the rest on the other side by ``swing_fraction`` of the threshold is an estimator
-  misled for a moment (traffic over the ground it measures), not jitter. A reviewed burst is jitter even where a persistent episode starts (a step during a
-  burst gives both); without the review, a transient that overlaps the start of a persistent excursion (the
+  misled for a moment (traffic over the ground it measures), not jitter. A reviewed burst is jitter even
+  where a persistent episode starts (a step during a burst gives both); without the review, a transient that overlaps the start of a persistent excursion (the
   blip a step makes) is dropped when that excursion is confirmed.
 
 Near and far episodes of the same kind on the same axis that overlap in time are merged into one with
