@@ -294,15 +294,30 @@ def test_a_step_during_a_burst_is_both_a_transient_and_a_drift(tolerances):
     assert abs(transient.start_s - 20.0) <= 1.0
 
 
-@pytest.mark.parametrize("frequency_hz, multiple", [(1.0, 2.0), (1.5, 3.0)])
+@pytest.mark.parametrize("frequency_hz, multiple", [(1.0, 2.0), (1.5, 2.0), (2.0, 2.0), (1.5, 3.0), (2.5, 3.0)])
 @pytest.mark.parametrize("axis", ["pitch", "yaw", "tz"])
 def test_a_shake_swings_both_ways_and_is_jitter(tolerances, axis, frequency_hz, multiple):
-    # the simulator's shake (its second swing about half its first); at 1.5 Hz a shake of twice the
-    # tolerance is above the threshold for less than min_transient_s and is missed (README, "Limits")
+    # the simulator's shake (its second swing about half its first); from 1.5 Hz on its first swing is one
+    # frame at 10 fps, which the Hampel filter replaces until the next swing shows it was motion
     t, near, far = precise_series(40.0, 5)
     add(near, far, AXES.index(axis), damped_jitter(t, 20.0, 2.5, multiple * tolerances[axis], frequency_hz))
     tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
     assert [(e.kind, e.axis) for e in tracker.episodes] == [("transient", axis)]
+
+
+def test_the_filter_gives_back_a_lone_sample_once_the_next_one_shows_motion(tolerances):
+    t, near, far = precise_series(30.0, 3)
+    spike = np.zeros_like(t)
+    spike[150], spike[152] = 0.6, -0.5  # a fast shake's first two swings, one frame each
+    spike[250] = 0.6  # a lone outlier
+    add(near, far, YAW, spike)
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+    rows = tracker.tracks()
+    yaw = rows[(rows["axis"] == "yaw") & (rows["region"] == "near")].set_index("t_s")
+    filtered = yaw["filtered"]
+    assert filtered.loc[15.0] == pytest.approx(yaw["value"].loc[15.0])  # given back when 15.2 stood out too
+    assert filtered.loc[15.2] == pytest.approx(yaw["value"].loc[15.2])
+    assert abs(filtered.loc[25.0]) < 0.05  # alone: replaced by the window's median
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

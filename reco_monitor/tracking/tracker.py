@@ -218,6 +218,7 @@ class _OutputRows:
         self.width = width
         self._blocks: list[np.ndarray] = []
         self._n = 0  # rows in the last block
+        self.handed = 0  # rows handed over by take_full (no longer kept)
 
     def append(self, row) -> None:
         if not self._blocks or self._n == _OUTPUT_BLOCK_ROWS:
@@ -235,7 +236,15 @@ class _OutputRows:
         if len(self._blocks) < 2:
             return None
         full, self._blocks = self._blocks[:-1], self._blocks[-1:]
+        self.handed += len(full) * _OUTPUT_BLOCK_ROWS
         return np.concatenate(full)
+
+    def add(self, index: int, column: int, delta: float) -> None:
+        """Add ``delta`` to row ``index`` (counted from the first row ever appended), ``column``; nothing if
+        that row was already handed over (:meth:`take_full`)."""
+        offset = index - self.handed
+        if 0 <= offset < len(self):
+            self._blocks[offset // _OUTPUT_BLOCK_ROWS][offset % _OUTPUT_BLOCK_ROWS, column] += delta
 
     def last(self) -> np.ndarray:
         """The last row (a view: copy what you keep)."""
@@ -313,6 +322,9 @@ class DriftTracker:
         self._noise_pushes = 0
         self._prev_clean = np.full(_NCH, np.nan)
         self._last_beyond_t = np.full(_NCH, -math.inf)  # when each channel last stood out of the Hampel band
+        # per channel, the last sample the Hampel filter replaced: (t, its filtered row, its transient row, its
+        # output row index, raw - replacement), put back if the channel stands out again (_restore_motion)
+        self._held_out: list[tuple | None] = [None] * _NCH
         self._n_level = np.zeros(_NCH, dtype=int)
         self._settle = SettledLevel(_NCH, c.segment_k, c.hold_s, c.settle_clip_k)
         # jitter RMS accumulators
@@ -419,6 +431,7 @@ class DriftTracker:
         outlier = beyond & (t - self._last_beyond_t > c.hampel_window_s)  # two within the window are motion
         self._last_beyond_t = np.where(beyond, t, self._last_beyond_t)
         clean = np.where(outlier, med, x)
+        self._restore_motion(beyond & ~outlier, t)
 
         # noise and reference from the reference period
         in_reference = elapsed < self._reference_s
@@ -462,12 +475,29 @@ class DriftTracker:
         self._out_raw.append(x)
         self._out_clean.append(clean)
         self._out_level.append(level)
+        for ch in np.nonzero(outlier)[0]:
+            self._held_out[ch] = (t, clean, tr, self._out_clean.handed + len(self._out_clean) - 1,
+                                 float(x[ch] - med[ch]))
 
         if not np.isfinite(self._sigma).any() or not warm:
             return
         self._detect_transients(t, tr, amp)
         if self._ref_fixed:
             self._detect_persistent(t, level, sigma_level)
+
+    def _restore_motion(self, motion: np.ndarray, t: float) -> None:
+        """Put back the sample the Hampel filter replaced on each channel in ``motion`` (18,) (beyond the band
+        again within ``hampel_window_s``): it stood alone when it came, and it was the first of a motion. At
+        10 fps a fast shake's first swing, its largest, is one frame; replaced, the shake looked half its size.
+        The row objects are those the level, review and reference windows hold, so one change reaches them."""
+        for ch in np.nonzero(motion)[0]:
+            held, self._held_out[ch] = self._held_out[ch], None
+            if held is None or t - held[0] > self.config.hampel_window_s:
+                continue
+            _, clean_row, transient_row, index, delta = held
+            clean_row[ch] += delta
+            transient_row[ch] += delta
+            self._out_clean.add(index, ch, delta)
 
     def _collect_noise(self, d: np.ndarray) -> None:
         """Keep first differences of calm frames (no transient or excursion on the axis) until the buffer is full."""
