@@ -11,8 +11,9 @@ Per channel (region near / far / both = mean of the two, times axis; 18 channels
 
 1. **Pre-filter** (causal Hampel, ``hampel_window_s``): an isolated sample further than ``hampel_k`` robust
    sigmas from the trailing median is replaced by that median ("filtered value"); a second such sample within
-   the window is kept (the camera is really moving: the onset of a jitter burst or a step; a fast shake
-   sampled as +A, 0, -A, 0 never stands out twice in a row).
+   the window is kept, and the first one is given back (the camera is really moving: the onset of a jitter
+   burst or a step; a fast shake sampled as +A, 0, -A, 0 never stands out twice in a row, and its first
+   swing, the largest, is one frame).
 2. **Level**: trailing median of the filtered values over ``level_window_s``. **Transient part** =
    filtered value - level.
 3. **Settled level**: a winsorised running mean of the filtered values that restarts whenever the level
