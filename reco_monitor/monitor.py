@@ -305,7 +305,7 @@ class _Monitor:
         return seg
 
     def _carrier(self, seg: CameraSegment, result: FrameResult) -> None:
-        """The fused estimator hands an axis to RECO after ``homography_gap_s`` without a homography
+        """The fused estimator hands an axis to RECO after ``disagreement_max_age_s`` without a homography
         measurement (the whole segment so far, or since its last ok frame): from then on RECO's height floor
         applies, and the homography's again once it measures."""
         if self.options.replay.estimator != "fused":
@@ -314,7 +314,7 @@ class _Monitor:
         if result.estimator_status == "ok":
             seg.homography_ok_s = result.t_s
         since = seg.homography_ok_s if seg.homography_ok_s is not None else seg.start_s
-        carrier = "reco" if result.t_s - since >= fusion.homography_gap_s else "fused"
+        carrier = "reco" if result.t_s - since >= fusion.disagreement_max_age_s else "fused"
         if carrier != seg.carrier:
             seg.carrier = carrier
             tol = tolerances_from_geometry(seg.K, seg.T_nominal, seg.image_size, self.options.tracker.displacement_m,

@@ -24,6 +24,7 @@ import dataclasses
 import hashlib
 import json
 import zipfile
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,7 +34,7 @@ __all__ = ["ReplayState", "save_replay_state", "load_replay_state", "state_finge
            "decode_state", "StateFormatError", "STATE_FILE"]
 
 STATE_FILE = "replay_state.npz"
-_FORMAT = 2  # 2: no deques (the fused estimator's disagreement window is gone)
+_FORMAT = 1
 
 
 class StateFormatError(ValueError):
@@ -97,7 +98,7 @@ RESTORABLE: tuple[str, ...] = ("ReplayState", "FusedEstimator", "FusionConfig", 
 
 def encode_state(obj) -> tuple[dict, dict[str, np.ndarray]]:
     """(JSON-able structure, arrays by name) of ``obj``: None, bools, ints, floats, strings, lists, tuples,
-    dicts, NumPy arrays and scalars, and instances of :data:`RESTORABLE` classes (their
+    deques, dicts, NumPy arrays and scalars, and instances of :data:`RESTORABLE` classes (their
     ``__getstate__``). An array held in several places is stored once and comes back as one object.
 
     Raises:
@@ -129,6 +130,8 @@ def encode_state(obj) -> tuple[dict, dict[str, np.ndarray]]:
             return [enc(x) for x in v]
         if isinstance(v, tuple):
             return {"__tuple__": [enc(x) for x in v]}
+        if isinstance(v, deque):
+            return {"__deque__": [enc(x) for x in v], "maxlen": v.maxlen}
         if isinstance(v, dict):
             return {"__dict__": [[enc(k), enc(x)] for k, x in v.items()]}
         name = type(v).__name__
@@ -172,6 +175,11 @@ def decode_state(doc, arrays: dict[str, np.ndarray]):
             return array(v["__scalar__"])[()]
         if "__tuple__" in v:
             return tuple(dec(x) for x in _list(v["__tuple__"]))
+        if "__deque__" in v:
+            maxlen = v.get("maxlen")
+            if maxlen is not None and not (isinstance(maxlen, int) and maxlen >= 0):
+                raise StateFormatError(f"a deque's maxlen must be a non-negative integer, got {maxlen!r}")
+            return deque((dec(x) for x in _list(v["__deque__"])), maxlen)
         if "__dict__" in v:
             out = {}
             for pair in _list(v["__dict__"]):

@@ -1,7 +1,57 @@
-"""The replay's fused estimator (reco_monitor.estimators.fused): the homography where it measures, RECO in its long gaps."""
+"""Inverse-variance fusion of per-axis estimates and the replay's fused estimator (reco_monitor.estimators.fused)."""
 
 import numpy as np
 import pytest
+
+from reco_monitor.estimators import fuse
+
+NAN, INF = float("nan"), float("inf")
+
+
+def test_two_estimates_match_the_closed_form():
+    a, sa = np.array([1.0, 2, 3, 0, 0, 0]), np.array([1.0, 1, 2, 1, 1, 1])
+    b, sb = np.array([3.0, 2, 0, 1, 1, 1]), np.array([1.0, 2, 1, 1, 1, 3])
+    value, sigma = fuse([(a, sa), (b, sb)])
+    wa, wb = 1 / sa**2, 1 / sb**2
+    np.testing.assert_allclose(value, (wa * a + wb * b) / (wa + wb))
+    np.testing.assert_allclose(sigma, 1 / np.sqrt(wa + wb))
+    assert value[0] == pytest.approx(2.0) and sigma[0] == pytest.approx(1 / np.sqrt(2))
+    assert value[2] == pytest.approx((3 / 4 + 0) / (1 / 4 + 1))
+
+
+def test_fused_sigma_never_exceeds_the_smallest_input_sigma():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        ests = [(rng.normal(size=6), rng.uniform(0.01, 3, size=6)) for _ in range(int(rng.integers(1, 5)))]
+        _, sigma = fuse(ests)
+        assert np.all(sigma <= np.min([s for _, s in ests], axis=0) + 1e-12)
+
+
+def test_nan_and_inf_entries_are_ignored_per_axis():
+    a = (np.array([1.0, NAN, 3, 4, 5, 6]), np.array([1.0, 1, INF, 1, NAN, 0.0]))
+    b = (np.array([3.0, 7, 5, INF, 9, 8]), np.array([1.0, 2, 1, 1, 1, 2]))
+    value, sigma = fuse([a, b])
+    np.testing.assert_allclose(value, [2.0, 7, 5, 4, 9, 8])
+    np.testing.assert_allclose(sigma, [1 / np.sqrt(2), 2, 1, 1, 1, 2])
+
+
+def test_axes_nobody_informs_are_nan_with_infinite_sigma():
+    value, sigma = fuse([(np.full(6, NAN), np.ones(6)), (np.ones(6), np.full(6, INF))])
+    assert np.all(np.isnan(value)) and np.all(np.isinf(sigma))
+    value, sigma = fuse([])
+    assert value.shape == (6,) and np.all(np.isnan(value)) and np.all(np.isinf(sigma))
+
+
+def test_a_single_estimate_passes_through_and_shapes_are_checked():
+    v, s = np.arange(6.0), np.full(6, 0.5)
+    value, sigma = fuse([(v, s)])
+    np.testing.assert_array_equal(value, v)
+    np.testing.assert_array_equal(sigma, s)
+    with pytest.raises(ValueError):
+        fuse([(np.zeros(6), np.ones(6)), (np.zeros(3), np.ones(3))])
+
+
+# ----------------------------------------------------------------------------- the replay's fused estimator
 
 PITCH, YAW = 1, 2
 REPORTED = np.full(6, 0.02)  # the homography's reported 1-sigma (its floor at the network size)
@@ -31,21 +81,15 @@ def test_a_reco_that_reads_a_height_step_as_pitch_does_not_move_the_homography_s
     np.testing.assert_allclose(after[:, 0], after[:, 1] - np.median([h for t, _, h in out if t < 10]), atol=0.01)
 
 
-def test_a_slow_change_reco_does_not_see_is_the_homography_s_alone_even_where_they_agreed():
-    """RECO and the homography agree on calm frames (RECO looked as good); then a 0.1 deg pitch ramp over 3 s
-    that RECO does not follow. Averaged in, RECO held the fused pitch 0.02-0.035 deg low for seconds and a
-    ramp of the tolerance was missed; the fused value is the homography's, relative to its level."""
+def test_where_reco_is_as_good_as_the_homography_it_is_averaged_in():
     rng = np.random.default_rng(1)
-    camera, out = fused_camera(), []
+    camera, diff = fused_camera(), []
     for i in range(200):
         t = 0.1 * i
-        ramp = np.clip((t - 12.0) / 3.0, 0.0, 1.0) * 0.1
-        reco = rng.normal(0, 0.005, 6)
-        hom = rng.normal(0, 0.005, 6) + ramp * np.eye(6)[PITCH]
-        out.append((feed(camera, t, reco, hom)[PITCH], hom[PITCH] - camera.hom.level[PITCH]))
-    fused, homography = np.array(out).T
-    np.testing.assert_array_equal(fused, homography)
-    assert fused[-20:].mean() == pytest.approx(0.1, abs=0.01)
+        reco, hom = rng.normal(0, 0.005, 6), rng.normal(0, 0.005, 6)
+        fused = feed(camera, t, reco, hom)
+        diff.append(abs(fused[PITCH] - (hom[PITCH] - camera.hom.level[PITCH])))
+    assert np.median(diff[-50:]) > 1e-4  # not the homography's value alone
 
 
 def test_a_failed_homography_frame_is_a_gap_until_the_homography_has_been_gone_30_s():
@@ -60,6 +104,9 @@ def test_a_failed_homography_frame_is_a_gap_until_the_homography_has_been_gone_3
 
 
 def test_a_shake_reco_does_not_follow_is_the_homography_s_alone():
+    """Where RECO has been as good as the homography (calm frames: averaged in), a frame on which they differ
+    by far more than their combined uncertainty (a roll shake RECO does not see) is the homography's: averaged
+    in, RECO's steady reading cancelled most of a 0.9 deg roll burst and it was missed."""
     rng = np.random.default_rng(3)
     camera = fused_camera()
     for i in range(150):
@@ -68,4 +115,4 @@ def test_a_shake_reco_does_not_follow_is_the_homography_s_alone():
     shake = np.zeros(6)
     shake[0] = -0.9
     fused = feed(camera, 15.0, rng.normal(0, 0.005, 6), shake)
-    assert fused[0] == pytest.approx(-0.9 - level, abs=1e-12)
+    assert fused[0] == pytest.approx(-0.9 - level, abs=0.01)

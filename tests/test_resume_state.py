@@ -10,6 +10,7 @@ is data: arrays read without pickle, objects only of the allow-listed classes.
 from __future__ import annotations
 
 import json
+from collections import deque
 
 import numpy as np
 import pandas as pd
@@ -175,7 +176,7 @@ def test_a_state_round_trips_exactly_through_its_file(tmp_path):
     shared = np.arange(6, dtype=np.float32).reshape(2, 3)
     state.estimators["cam0"] = FusedEstimator(np.eye(3), np.eye(4), 10.0)
     est = state.estimators["cam0"]
-    est.last_informed_t = np.array([np.nan, -0.0, 1e-300])
+    est.disagreement.append((1.5, np.array([np.nan, -0.0, 1e-300])))
     est.first_t = np.float64(3.25)
     est.homography._previous_H = (shared, 0.75)
     est.homography._last_H = shared
@@ -183,7 +184,8 @@ def test_a_state_round_trips_exactly_through_its_file(tmp_path):
     back = load_replay_state(tmp_path / STATE_FILE)
     got = back.estimators["cam0"]
     assert back.appearance == state.appearance and back.covered == {"cam0": 7} and back.rows == 8
-    np.testing.assert_array_equal(got.last_informed_t, est.last_informed_t)
+    assert isinstance(got.disagreement, deque) and got.disagreement.maxlen == est.disagreement.maxlen
+    np.testing.assert_array_equal(got.disagreement[0][1], est.disagreement[0][1])
     assert type(got.first_t) is np.float64 and got.first_t == 3.25
     assert got.homography._last_H is got.homography._previous_H[0]  # one array, as it was
     assert got.homography._last_H.dtype == np.float32 and got.homography._last_H.flags.writeable

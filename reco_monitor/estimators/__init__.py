@@ -1,6 +1,6 @@
 """Classical (non-learned) pose-offset estimators and their fusion with RECO's offsets."""
 
-from reco_monitor.estimators.fused import FusedEstimator, FusionConfig
+from reco_monitor.estimators.fused import FusedEstimator, FusionConfig, fuse
 from reco_monitor.estimators.homography import (
     STATUSES,
     HomographyConfig,
@@ -19,4 +19,5 @@ __all__ = [
     "HomographyEstimator",
     "available_features",
     "detection_boxes_2d",
+    "fuse",
 ]
