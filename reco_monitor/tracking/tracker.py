@@ -240,6 +240,10 @@ class _OutputRows:
         self.handed += len(full) * _OUTPUT_BLOCK_ROWS
         return np.concatenate(full)
 
+    def full_rows(self) -> int:
+        """How many rows :meth:`take_full` would hand over now (those of every block before the last)."""
+        return max(len(self._blocks) - 1, 0) * _OUTPUT_BLOCK_ROWS
+
     def add(self, index: int, column: int, delta: float) -> None:
         """Add ``delta`` to row ``index`` (counted from the first row ever appended), ``column``; nothing if
         that row was already handed over (:meth:`take_full`)."""
@@ -767,7 +771,15 @@ class DriftTracker:
         """The per-frame output rows in full blocks of 1024, oldest first, handed over and no longer kept: (t (n,),
         value, filtered, level (n, 18)), or None while there is no full block. :meth:`tracks` then holds only the
         rows after them, and ``tracks(rows)`` turns taken rows into the same table (for a caller that keeps
-        them on disk: reco_monitor.streaming; the numbers are not changed)."""
+        them on disk: reco_monitor.streaming; the numbers are not changed). Blocks wait while a row in them may
+        still be given back by the pre-filter (:meth:`_restore_motion`), so taken rows are final."""
+        window_s = self.config.hampel_window_s
+        for ch, held in enumerate(self._held_out):
+            if held is not None and self._t_last is not None and held[0] + window_s <= self._t_last:
+                self._held_out[ch] = None  # no later frame is within the window of it
+        first_kept = self._out_clean.handed + self._out_clean.full_rows()
+        if any(held is not None and held[3] < first_kept for held in self._held_out):
+            return None
         t = self._out_t.take_full()
         if t is None:
             return None
