@@ -48,8 +48,9 @@ Detectors (:mod:`reco_monitor.tracking.detectors`, one object per job) run on th
   one excursion which comes back explains (:func:`~reco_monitor.tracking.robust.excursion_residual`) and
   that never goes beyond the rest on the other side by ``swing_fraction`` of the threshold is an estimator
   misled for a moment (traffic over the ground it measures), not jitter. A reviewed burst is jitter even
-  where a persistent episode starts (a step during a burst gives both); without the review, a transient that overlaps the start of a persistent excursion (the
-  blip a step makes) is dropped when that excursion is confirmed.
+  where a persistent episode starts (a step during a burst gives both); without the review, a transient that
+  overlaps the start of a persistent excursion (the blip a step makes) is dropped when that excursion is
+  confirmed.
 
 Near and far episodes of the same kind on the same axis that overlap in time are merged into one with
 region "both". Tolerances come from :func:`tolerances_from_geometry` (metres of ground displacement at a
@@ -239,6 +240,11 @@ class _OutputRows:
         full, self._blocks = self._blocks[:-1], self._blocks[-1:]
         self.handed += len(full) * _OUTPUT_BLOCK_ROWS
         return np.concatenate(full)
+
+    @property
+    def appended(self) -> int:
+        """Rows appended so far, handed over or not (the next row's index)."""
+        return self.handed + len(self)
 
     def full_rows(self) -> int:
         """How many rows :meth:`take_full` would hand over now (those of every block before the last)."""
@@ -481,8 +487,7 @@ class DriftTracker:
         self._out_clean.append(clean)
         self._out_level.append(level)
         for ch in np.nonzero(outlier)[0]:
-            self._held_out[ch] = (t, clean, tr, self._out_clean.handed + len(self._out_clean) - 1,
-                                 float(x[ch] - med[ch]))
+            self._held_out[ch] = (t, clean, tr, self._out_clean.appended - 1, float(x[ch] - med[ch]))
 
         if not np.isfinite(self._sigma).any() or not warm:
             return
@@ -773,10 +778,11 @@ class DriftTracker:
         rows after them, and ``tracks(rows)`` turns taken rows into the same table (for a caller that keeps
         them on disk: reco_monitor.streaming; the numbers are not changed). Blocks wait while a row in them may
         still be given back by the pre-filter (:meth:`_restore_motion`), so taken rows are final."""
-        window_s = self.config.hampel_window_s
-        for ch, held in enumerate(self._held_out):
-            if held is not None and self._t_last is not None and held[0] + window_s <= self._t_last:
-                self._held_out[ch] = None  # no later frame is within the window of it
+        if self._t_last is not None:
+            window_s = self.config.hampel_window_s
+            for ch, held in enumerate(self._held_out):
+                if held is not None and held[0] + window_s <= self._t_last:
+                    self._held_out[ch] = None  # no later frame is within the window of it
         first_kept = self._out_clean.handed + self._out_clean.full_rows()
         if any(held is not None and held[3] < first_kept for held in self._held_out):
             return None
