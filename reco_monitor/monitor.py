@@ -38,8 +38,8 @@ from reco_monitor.logs.reader import LogFrame, LogReader
 from reco_monitor.pipeline import SAMPLED_OUT
 from reco_monitor.replay import DISPLAY_NAMES, FrameResult, LogRun, ReplayOptions, replay_frames
 from reco_monitor.estimators import FusionConfig
-from reco_monitor.tracking import (DriftTracker, TrackedEpisode, TrackerConfig, height_floor_m,
-                                   tolerances_from_geometry)
+from reco_monitor.tracking import (DriftTracker, TrackedEpisode, TrackerConfig, ground_displacement_basis,
+                                   height_floor_m, tolerances_from_geometry)
 
 __all__ = ["MonitorOptions", "CameraSegment", "MonitorResult", "monitor_log", "jitter_not_assessed"]
 
@@ -289,7 +289,8 @@ class _Monitor:
             if sigma is not None:  # how well this log was tied to the baseline's keyframes
                 reference["sigma"] = sigma
         cfg = dataclasses.replace(cfg, reference_s=self.reference_s)
-        tracker = DriftTracker(cfg, tolerances, reference)
+        basis = ground_displacement_basis(frame.K, frame.T_nominal, frame.image_size, self.options.tracker.range_m)
+        tracker = DriftTracker(cfg, tolerances, reference, displacement_basis=basis)
         seg = CameraSegment(result.camera, result.t_s, frame.K.copy(), frame.T_nominal.copy(), frame.image_size,
                             tolerances, tracker, reference_source="in-log" if cb is None else "baseline",
                             baseline=None if cb is None else self.baseline_matches[result.camera],

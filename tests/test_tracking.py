@@ -17,6 +17,7 @@ from reco_monitor.tracking import (
     TrackedEpisode,
     TrackerAlert,
     TrackerConfig,
+    ground_displacement_basis,
     nanmedian_columns,
     reference_seconds,
     height_floor_m,
@@ -303,6 +304,64 @@ def test_a_shake_swings_both_ways_and_is_jitter(tolerances, axis, frequency_hz, 
     add(near, far, AXES.index(axis), damped_jitter(t, 20.0, 2.5, multiple * tolerances[axis], frequency_hz))
     tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
     assert [(e.kind, e.axis) for e in tracker.episodes] == [("transient", axis)]
+
+
+def ridge_slide(t: np.ndarray, basis: np.ndarray, start_s: float, tz_m: float) -> np.ndarray:
+    """(N, 6) a fit sliding along the pitch / height / forward ridge and back twice: tz_m of height, with the
+    pitch and forward offset that leave the working-range ground where it was (least squares on ``basis``)."""
+    columns = basis.reshape(-1, 6)
+    pitch_tx = columns[:, [PITCH, AXES.index("tx")]]
+    compensate = np.linalg.lstsq(pitch_tx, -columns[:, TZ] * tz_m, rcond=None)[0]
+    step = np.zeros(6)
+    step[TZ], step[PITCH], step[AXES.index("tx")] = tz_m, compensate[0], compensate[1]
+    on = ((t >= start_s) & (t < start_s + 1.0)) | ((t >= start_s + 2.0) & (t < start_s + 3.0))
+    return np.where(on[:, None], step, 0.0)
+
+
+def test_the_ground_displacement_basis_moves_the_working_range_ground_by_the_tolerance():
+    K, T, size = typical_pole()
+    basis = ground_displacement_basis(K, T, size)
+    tolerances = tolerances_from_geometry(K, T, size, rotation_bounds_deg=(0.0, 2.0), translation_bounds_m=(0.0, 9.0),
+                                          min_height_m=0.0)
+    assert basis.shape[1:] == (2, 6) and len(basis) > 50
+    for a, axis in enumerate(AXES):
+        moved = np.linalg.norm(basis[:, :, a] * tolerances[axis], axis=1)
+        assert np.quantile(moved, 0.9) == pytest.approx(0.3, rel=0.1), axis  # the tolerance's 0.3 m at 50 m
+    # read with the nominal pose, an image taken from higher up puts the ground at 50 m nearer (-x, about
+    # 50 / 6 m per metre), one taken pitched down (+) puts it further: the two are what a fit can confuse
+    assert basis[:, 0, TZ].mean() == pytest.approx(-50.0 / 6.0, rel=0.05)
+    assert basis[:, 0, PITCH].mean() > 0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_fit_that_slides_along_pitch_and_height_without_moving_the_ground_is_no_jitter(tolerances, seed):
+    # heavy traffic over the near ground: the fit hops between explanations that put the working-range ground
+    # in the same place; tz alone swings by 2.5 tolerances, but the ground does not move
+    K, T, size = typical_pole()
+    basis = ground_displacement_basis(K, T, size)
+    t, near, far = precise_series(40.0, seed)
+    slide = ridge_slide(t, basis, 20.0, 2.5 * tolerances["tz"])
+    near += slide
+    far += slide
+    blind = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances)
+    assert ("transient", "tz") in [(e.kind, e.axis) for e in blind.episodes]  # per axis, it looks like a shake
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances, displacement_basis=basis)
+    assert tracker.episodes == []
+
+
+@pytest.mark.parametrize("axis", ["pitch", "tz", "tx", "yaw"])
+def test_a_shake_that_moves_the_ground_stays_jitter_with_the_basis(tolerances, axis):
+    K, T, size = typical_pole()
+    t, near, far = precise_series(40.0, 5)
+    add(near, far, AXES.index(axis), damped_jitter(t, 20.0, 2.5, 2.0 * tolerances[axis], 2.0))
+    tracker = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances,
+                               displacement_basis=ground_displacement_basis(K, T, size))
+    assert [(e.kind, e.axis) for e in tracker.episodes] == [("transient", axis)]
+
+
+def test_a_displacement_basis_of_the_wrong_shape_is_refused(tolerances):
+    with pytest.raises(ValueError, match="displacement_basis"):
+        DriftTracker(TrackerConfig(), tolerances, displacement_basis=np.zeros((10, 6)))
 
 
 def test_the_filter_gives_back_a_lone_sample_once_the_next_one_shows_motion(tolerances):

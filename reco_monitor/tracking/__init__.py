@@ -6,7 +6,12 @@ geometry; the only torch user), ``detectors`` (persistent, transient, alerts) an
 """
 
 from reco_monitor.tracking.robust import nanmedian_columns
-from reco_monitor.tracking.tolerances import HEIGHT_FLOOR_M, height_floor_m, tolerances_from_geometry
+from reco_monitor.tracking.tolerances import (
+    HEIGHT_FLOOR_M,
+    ground_displacement_basis,
+    height_floor_m,
+    tolerances_from_geometry,
+)
 from reco_monitor.tracking.tracker import (
     REGIONS,
     DriftTracker,
@@ -24,6 +29,7 @@ __all__ = [
     "DriftTracker",
     "reference_seconds",
     "tolerances_from_geometry",
+    "ground_displacement_basis",
     "HEIGHT_FLOOR_M",
     "height_floor_m",
     "nanmedian_columns",

@@ -13,7 +13,7 @@ import numpy as np
 
 from reco.geometry import AXES, AXIS_UNITS, ROTATION_AXES
 
-__all__ = ["tolerances_from_geometry", "HEIGHT_FLOOR_M", "height_floor_m"]
+__all__ = ["tolerances_from_geometry", "ground_displacement_basis", "HEIGHT_FLOOR_M", "height_floor_m"]
 
 #: The height tolerance's floor per estimator that carries the axis (metres): about three times the largest
 #: wander of that estimator's tracked tz level on calm logs. RECO's tracked height wanders with passing
@@ -113,3 +113,73 @@ def tolerances_from_geometry(
                 raise ValueError(f"unknown axis {axis!r} in overrides")
             out[axis] = float(value)
     return out
+
+
+def ground_displacement_basis(
+    K,
+    T_nominal,
+    image_size: tuple[int, int] | None,
+    range_m: float = 50.0,
+    half_width_m: float = 10.0,
+    band_m: float = 2.5,
+    cell_m: float = 1.0,
+) -> np.ndarray:
+    """(M, 2, 6) how the ground at the working range moves per unit offset on each axis: ego ``(dx, dy)`` in
+    metres per degree (roll, pitch, yaw) or per metre (tx, ty, tz), at the M visible ground cells within
+    ``band_m`` of ``range_m`` ahead and ``half_width_m`` to either side (the cells the tolerances are measured
+    on; where none is visible there, the visible ones nearest in range).
+
+    The estimators' errors are not independent per axis: where the near ground is hidden a fit slides along
+    combinations (pitch with height and forward position) that move this ground hardly at all, though each
+    axis alone moves it by several tolerances. ``basis @ offset`` is the displacement of a joint offset
+    (first order, central differences), so a tracker can ask whether a motion moves the ground at all.
+    Empty (0, 2, 6) when no ground cell is visible.
+
+    Args:
+        K: (3, 3) intrinsics. T_nominal: (4, 4) ego->camera extrinsic.
+        image_size: ``(width, height)`` pixels (None: the image is unbounded).
+    """
+    import torch
+
+    from reco.geometry import apply_offset, backproject_to_ground, project
+
+    if range_m <= 0 or half_width_m <= 0 or band_m <= 0 or cell_m <= 0:
+        raise ValueError(f"range_m, half_width_m, band_m and cell_m must be positive, got "
+                         f"{range_m}, {half_width_m}, {band_m}, {cell_m}")
+    K_t = torch.as_tensor(np.asarray(K, dtype=np.float64))
+    T_t = torch.as_tensor(np.asarray(T_nominal, dtype=np.float64))
+    if K_t.shape != (3, 3) or T_t.shape != (4, 4):
+        raise ValueError(f"K must be (3, 3) and T_nominal (4, 4), got {tuple(K_t.shape)} and {tuple(T_t.shape)}")
+    xs = torch.arange(max(cell_m / 2, range_m - 30.0), range_m + 30.0 + 1e-9, cell_m, dtype=torch.float64)
+    ys = torch.arange(-half_width_m + cell_m / 2, half_width_m, cell_m, dtype=torch.float64)
+    gx, gy = torch.meshgrid(xs, ys, indexing="ij")
+    ground = torch.stack([gx, gy, torch.zeros_like(gx)], dim=-1).reshape(-1, 3)
+
+    def seen_as(T_a):  # ground points read with the nominal pose from an image taken at T_a, and validity
+        pixels, depth = project(ground, K_t, T_a)
+        points, hits = backproject_to_ground(pixels, K_t, T_t)
+        ok = hits & (depth > 0)
+        if image_size is not None:
+            width, height = image_size
+            ok &= (pixels[:, 0] >= 0) & (pixels[:, 0] < width) & (pixels[:, 1] >= 0) & (pixels[:, 1] < height)
+        return points[:, :2], ok
+
+    visible = seen_as(T_t)[1]
+    columns = []
+    for a, axis in enumerate(AXES):
+        delta = math.radians(0.1) if axis in ROTATION_AXES else 0.02
+        offset = torch.zeros(6, dtype=torch.float64)
+        offset[a] = delta
+        plus, ok_plus = seen_as(apply_offset(T_t, offset))
+        minus, ok_minus = seen_as(apply_offset(T_t, -offset))
+        visible &= ok_plus & ok_minus
+        per_unit = 0.1 if axis in ROTATION_AXES else 0.02  # the step in display units (degrees / metres)
+        columns.append((plus - minus) / (2 * per_unit))
+    basis = torch.stack(columns, dim=-1)  # (N, 2, 6)
+    dist = (gx.reshape(-1) - range_m).abs()
+    if not bool(visible.any()):
+        return np.zeros((0, 2, 6))
+    pick = visible & (dist <= band_m)
+    if not bool(pick.any()):
+        pick = visible & (dist <= dist[visible].min() + band_m)
+    return basis[pick].numpy()

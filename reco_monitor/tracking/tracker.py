@@ -156,6 +156,10 @@ class TrackerConfig:
     # comes back is not a shake (DriftTracker._is_level_change) ...
     swing_fraction: float = 0.5  # ... by at least this fraction of the threshold on the other side (a damped
     # shake's second swing is half its first or more: a damping ratio up to 0.2; steel poles ring far longer)
+    burst_must_move_ground: bool = True  # ... and, where the tracker knows the ground's motion per axis
+    # (DriftTracker(displacement_basis=...)), the joint motion of all six axes seen as this axis's (its ground
+    # displacement projected on the axis's own) must still reach the threshold: an estimator sliding along
+    # pitch + height + forward moves this ground hardly at all, though each axis alone moves it by tolerances
     min_measured_share: float = 0.5  # "healthy" needs every axis measured on this share of the frames after the
     # reference window: a view the estimator lost (too few features, a blind axis) has no evidence of health
 
@@ -181,6 +185,24 @@ class TrackerConfig:
     def alert(self) -> AlertConfig:
         return AlertConfig(warn_fraction=self.warn_fraction, warn_after_s=self.warn_after_s, clear_s=self.clear_s,
                            hold_s=self.hold_s)
+
+
+def _ground_projection(basis: np.ndarray | None) -> np.ndarray | None:
+    """(6, 6) row a: how much of each axis's ground motion, per unit, projects onto axis a's (least squares),
+    1 on the diagonal; from a (M, 2, 6) :func:`~reco_monitor.tracking.ground_displacement_basis`. None
+    without a basis, an empty one, or one where an axis does not move the ground."""
+    if basis is None:
+        return None
+    basis = np.asarray(basis, dtype=float)
+    if basis.ndim != 3 or basis.shape[1:] != (2, _NA):
+        raise ValueError(f"displacement_basis must be (M, 2, {_NA}), got {basis.shape}")
+    if not np.isfinite(basis).all():
+        raise ValueError("displacement_basis must be finite")
+    columns = basis.reshape(-1, _NA)
+    norms = (columns * columns).sum(axis=0)
+    if not len(columns) or (norms <= 1e-18).any():
+        return None
+    return (columns.T @ columns) / norms[:, None]
 
 
 def reference_seconds(duration_s: float | None, requested_s: float | None = None) -> float:
@@ -285,8 +307,10 @@ class DriftTracker:
         config: TrackerConfig,
         tolerances: Mapping[str, float],
         reference: Mapping[str, Mapping[str, float]] | None = None,
+        displacement_basis: np.ndarray | None = None,
     ):
         self.config = config
+        self._ground_projection = _ground_projection(displacement_basis)
         tol = {**{k: float(v) for k, v in tolerances.items()},
                **{k: float(v) for k, v in config.tolerance_overrides.items()}}
         missing = [a for a in AXES if a not in tol]
@@ -397,6 +421,7 @@ class DriftTracker:
         config: TrackerConfig,
         tolerances: Mapping[str, float],
         reference: Mapping[str, Mapping[str, float]] | None = None,
+        displacement_basis: np.ndarray | None = None,
     ) -> "DriftTracker":
         """Track a whole series: ``t_s`` (N,), ``near`` and ``far`` (N, 6) display units; then :meth:`finish`."""
         t_s = np.asarray(t_s, dtype=float)
@@ -404,7 +429,7 @@ class DriftTracker:
         far = np.asarray(far, dtype=float)
         if near.shape != (len(t_s), _NA) or far.shape != (len(t_s), _NA):
             raise ValueError(f"near and far must be ({len(t_s)}, 6), got {near.shape} and {far.shape}")
-        tracker = cls(config, tolerances, reference)
+        tracker = cls(config, tolerances, reference, displacement_basis)
         for i in range(len(t_s)):
             tracker.update(float(t_s[i]), near[i], far[i])
         tracker.finish(float(t_s[-1]) if len(t_s) else 0.0)
@@ -655,9 +680,27 @@ class DriftTracker:
         after_change = transition_residual(times, values)[0]
         if self._burst_amplitude(burst, times, after_change) <= burst.threshold:
             return True
+        if c.burst_must_move_ground and self._ground_projection is not None:
+            seen = self._as_ground_motion(burst, keep, times)
+            if self._burst_amplitude(burst, times, transition_residual(times, seen)[0]) <= burst.threshold:
+                return True
         # (one excursion after the best transition was also tried: with two components, a shake of twice the
         # tolerance whose second swing is half its first was explained away; reco_monitor/RESULTS.md)
         return c.burst_must_swing and self._is_one_excursion(burst, times, values)
+
+    def _as_ground_motion(self, burst: Burst, keep: np.ndarray, times: np.ndarray) -> np.ndarray:
+        """The review window's joint motion of the burst's region (six axes) as the burst's axis would have to
+        move to displace the working-range ground the same way (least squares on the ground displacement):
+        the axis's own values plus the other axes' changes from their rest before the burst, weighted by how
+        much of their ground motion looks like this axis's. NaN where the axis itself has no value."""
+        region, axis = divmod(burst.channel, _NA)
+        values = self._review.array()[keep, region * _NA:(region + 1) * _NA]
+        before = times < burst.start_s - 1e-9
+        rest = nanmedian_columns(values[before] if before.any() else values)[0]
+        change = np.nan_to_num(values - rest, nan=0.0)
+        weights = self._ground_projection[axis].copy()
+        weights[axis] = 0.0
+        return values[:, axis] + change @ weights
 
     def _is_one_excursion(self, burst: Burst, times: np.ndarray, values: np.ndarray) -> bool:
         """Whether the best single excursion of ``values`` explains the burst (the residual stays within its
