@@ -524,6 +524,20 @@ def test_a_switch_of_explanation_needs_the_near_ground_on_both_sides():
                                                    least=HomographyConfig().ground_check_min_alignment)
 
 
+def test_a_side_of_road_that_neither_explanation_aligns_cannot_refuse_a_switch():
+    """Boulevard-e after a 0.15 m height step (seed 3571): the new explanation aligns the whole ground and the
+    left half well, the right half shows no usable texture under either. Judged as seen, that side refused
+    every frame to the end of the log (130 frames without an estimate); it is no evidence either way."""
+    least = HomographyConfig().ground_check_min_alignment
+    new, held = np.array([0.69, 0.59, 0.11]), np.array([0.39, 0.41, 0.03])
+    assert HomographyEstimator._ground_prefers(new, held, every_side=False, least=least)
+    # ... but it cannot support one either: the other side must be seen and prefer the new explanation
+    assert not HomographyEstimator._ground_prefers(np.array([0.69, 0.45, 0.11]), np.array([0.39, 0.41, 0.03]),
+                                                   every_side=False, least=least)
+    assert not HomographyEstimator._ground_prefers(np.array([0.69, 0.39, 0.11]), np.array([0.39, 0.59, 0.03]),
+                                                   every_side=False, least=least)
+
+
 def test_a_near_ground_covered_by_an_unmasked_vehicle_aligns_under_no_explanation():
     """A flat-coloured object across the lower 55 % of a frame after a 0.9 m sideways step, without a box: the
     near ground's halves align neither the truth nor a wild explanation (what 25 features on the far structure

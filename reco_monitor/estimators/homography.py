@@ -1071,7 +1071,10 @@ class HomographyEstimator:
             scores, over: (3,) alignments under each (a row of :meth:`_ground_alignments`: whole ground, nearer
                 half's left, right; -1..1, NaN where too few samples land).
             every_side: the whole ground and both sides must be seen under both (the search's hypotheses);
-                False: the whole ground and at least one side (a switch from the held explanation).
+                False: the whole ground and at least one side (a switch from the held explanation); a side
+                that neither explanation aligns to ``least`` counts as unseen there (its road shows no usable
+                texture, or something covers it under both: it cannot refuse a switch that the whole ground
+                and the other side support, and it cannot support one).
             least: ``scores`` must reach this on every column compared (the ground is seen under it).
 
         True when ``scores`` is higher on every column seen under both. The nearer ground is what tells a
@@ -1081,6 +1084,9 @@ class HomographyEstimator:
         bottom of the image) aligns under neither explanation; one of them may come out higher over the whole
         ground by chance, but not on both sides, and a switch waits for a frame that shows the road."""
         seen = np.isfinite(scores) & np.isfinite(over)
+        if not every_side:
+            with np.errstate(invalid="ignore"):
+                seen[1:] &= np.fmax(scores, over)[1:] >= least
         if not (seen.all() if every_side else seen[0] and seen[1:].any()):
             return False
         return bool(np.all(scores[seen] > over[seen]) and np.all(scores[seen] >= least))
