@@ -33,8 +33,8 @@ Detectors (:mod:`reco_monitor.tracking.detectors`, one object per job) run on th
   The onset is dated retrospectively at confirmation from the filtered per-frame values
   (:meth:`DriftTracker._onset`: the earliest frame from which they stay beyond ``onset_fraction`` of the
   change), so a step is dated to its first frame and a ramp near its start; where the values say nothing,
-  the last time the level was within ``band_k`` sigmas of the reference, minus half the level window. A confirmed episode stays open (``end_s`` None)
-  unless the level returns within ``thr`` for ``hold_s``.
+  the last time the level was within ``band_k`` sigmas of the reference, minus half the level window. A
+  confirmed episode stays open (``end_s`` None) unless the level returns within ``thr`` for ``hold_s``.
 * **Transient** on the transient part: ``amp``, the amplitude of an oscillation with the energy of the
   transient part over ``transient_window_s`` (a trimmed mean of squares, noise removed, so that an outlier
   the pre-filter missed does not count; ~|x| of a short offset) against
@@ -47,7 +47,11 @@ Detectors (:mod:`reco_monitor.tracking.detectors`, one object per job) run on th
   detector's to judge). A shake also swings to both sides of its rest (``burst_must_swing``): a burst that
   one excursion which comes back explains (:func:`~reco_monitor.tracking.robust.excursion_residual`) and
   that never goes beyond the rest on the other side by ``swing_fraction`` of the threshold is an estimator
-  misled for a moment (traffic over the ground it measures), not jitter. A reviewed burst is jitter even
+  misled for a moment (traffic over the ground it measures), not jitter. With the camera's ground
+  displacement basis, a burst must also move the ground (``burst_must_move_ground``): its region's six axes
+  seen as its own axis (the others' changes weighted by how much of their ground motion at the working range
+  looks like its own) must still reach the threshold, less their best step or ramp; a fit that slides along
+  pitch + height + forward position, leaving that ground in place, is no shake. A reviewed burst is jitter even
   where a persistent episode starts (a step during a burst gives both); without the review, a transient that
   overlaps the start of a persistent excursion (the blip a step makes) is dropped when that excursion is
   confirmed.
@@ -300,6 +304,9 @@ class DriftTracker:
         reference: an earlier run's :meth:`reference_level` (``{"near": {axis: v}, "far": {...}}``, optionally
             "both", "noise" and "sigma", the reference level's own 1-sigma, which widens the persistent band and
             enters the levels' sigma); None: measured over the first ``config.reference_window()`` seconds.
+        displacement_basis: (M, 2, 6) how the working-range ground moves per unit offset on each axis
+            (:func:`~reco_monitor.tracking.ground_displacement_basis` of the camera's calibration); with it a
+            burst must also move the ground (``config.burst_must_move_ground``). None: each axis alone.
     """
 
     def __init__(
