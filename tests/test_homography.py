@@ -538,6 +538,33 @@ def test_a_side_of_road_that_neither_explanation_aligns_cannot_refuse_a_switch()
                                                    every_side=False, least=least)
 
 
+def test_a_side_whose_lane_lines_run_along_the_move_is_blind_to_it():
+    """Junction-d's road markings run along ego x: the reference's near ground moved by the pixels between a
+    0.5 m forward move and none still correlates with itself on both sides (it slides along the lines), while
+    a 0.3 m sideways move or a 0.15 m height change decorrelates it."""
+    world, est, _ = world_and_estimator("junction-d")
+    ref = est._reference
+    assert est._sides_blind(ref, offset(tx=0.5)[1], np.zeros(6)).all()
+    assert not est._sides_blind(ref, offset(ty=0.3)[1], np.zeros(6)).any()
+    assert not est._sides_blind(ref, offset(tz=0.15)[1], np.zeros(6)).any()
+
+
+def test_where_every_side_is_blind_to_a_switch_the_whole_ground_decides():
+    """Junction-d's 3x forward shake (seed 3571), a frame 0.57 m forward of the held explanation: the left half
+    aligns both at 0.98 (its lane lines slide along the move), the right half neither; the whole ground prefers
+    the new one, 0.76 against 0.53. Without knowing the left is blind the switch was refused on 5 frames of the
+    shake's 8 and the shake went unreported."""
+    least = HomographyConfig().ground_check_min_alignment
+    new, held = np.array([0.764, 0.981, -0.032]), np.array([0.532, 0.982, 0.003])
+    assert not HomographyEstimator._ground_prefers(new, held, every_side=False, least=least)
+    both = np.array([True, True])
+    assert HomographyEstimator._ground_prefers(new, held, every_side=False, least=least, blind=both)
+    # the whole ground still has to prefer it, and a side that can tell and disagrees still refuses
+    assert not HomographyEstimator._ground_prefers(held, new, every_side=False, least=least, blind=both)
+    assert not HomographyEstimator._ground_prefers(np.array([0.764, 0.60, 0.70]), np.array([0.532, 0.62, 0.10]),
+                                                   every_side=False, least=least, blind=np.array([False, True]))
+
+
 def test_a_near_ground_covered_by_an_unmasked_vehicle_aligns_under_no_explanation():
     """A flat-coloured object across the lower 55 % of a frame after a 0.9 m sideways step, without a box: the
     near ground's halves align neither the truth nor a wild explanation (what 25 features on the far structure

@@ -58,9 +58,12 @@ sky above the horizon are masked - and for a new frame
    hypotheses disagree the one that lays those samples best onto the frame wins (zero-mean normalised
    correlation); a frame whose explanation departs from the held one must align them better than the held
    one does, over the whole ground and on each side (left, right) of its nearer half that both see, or it
-   fails (``unsupported_switch``) and the held explanation stays. A near ground that neither explanation
-   aligns (covered by a vehicle that no box masks) supports no switch, nor one that the new explanation does
-   not align to at least ``ground_check_min_alignment`` (correlations near zero are noise).
+   fails (``unsupported_switch``) and the held explanation stays. A side that neither explanation aligns to
+   ``ground_check_min_alignment``, or whose texture looks the same under both (lane lines along a forward
+   move: ``_sides_blind``), neither supports nor refuses; where every side seen is blind, the whole decides.
+   A near ground that neither explanation aligns (covered by a vehicle that no box masks) supports no switch,
+   nor one that the new explanation does not align to at least ``ground_check_min_alignment`` (correlations
+   near zero are noise).
    The same samples then place the explanation along the pitch / height ridge (``ground_ridge``): the
    features leave that direction loosely held where much of what they see is of unknown depth, and a calm
    camera's fits slide along it, to one side; the height is moved (with the pitch that keeps the far
@@ -244,6 +247,10 @@ class HomographyConfig:
     ground_check_min_shift_px: float = 1.5  # explanations that put those samples less than this far apart (RMS,
     # processing px: about the band's finer blur) are not told apart by the ground: the features' support decides
     ground_check_max_samples: int = 6000  # more are thinned evenly (the cost is per sample and candidate)
+    ground_check_blind_correlation: float = 0.9  # a side of the nearer ground whose reference texture, moved by
+    # the pixels between two explanations, still correlates with itself this much cannot tell them apart (lane
+    # lines along a forward move: junction-d's 3x tx shake, 0.92-0.98 over 10-30 px; boulevard-e's height step,
+    # 0.72 and 0.86 over 3.4 px): in a switch's check it neither supports nor refuses (HomographyEstimator._sides_blind)
     ground_check_min_alignment: float = 0.5  # the ground is seen under an explanation where its alignment reaches
     # this (whole ground and each side it is judged on): a switch needs it under the new explanation, and a move
     # along the ridge (below) under the fit; under a truck that no box masks the correlations are 0.0-0.4, noise
@@ -820,7 +827,8 @@ class HomographyEstimator:
                 new_align, held_align = self._ground_alignments(ref, frame, band, np.stack([d, self._last_d]))
                 # (a switch needs the ground's support: a failed frame costs a gap, a wrong switch an episode)
                 if not self._ground_prefers(new_align, held_align, every_side=False,
-                                            least=cfg.ground_check_min_alignment):
+                                            least=cfg.ground_check_min_alignment,
+                                            blind=self._sides_blind(ref, d, self._last_d)):
                     self.unsupported_switches += 1
                     return HomographyEstimate.failed("unsupported_switch", n_matches, n_in), None
         if cfg.ground_ridge and len(ref.ground_values) >= cfg.ground_check_min_samples:
@@ -1064,7 +1072,8 @@ class HomographyEstimator:
         return out
 
     @staticmethod
-    def _ground_prefers(scores: np.ndarray, over: np.ndarray, every_side: bool = True, least: float = -1.0) -> bool:
+    def _ground_prefers(scores: np.ndarray, over: np.ndarray, every_side: bool = True, least: float = -1.0,
+                        blind: np.ndarray | None = None) -> bool:
         """Whether the near ground aligns better under one explanation than under another.
 
         Args:
@@ -1076,6 +1085,9 @@ class HomographyEstimator:
                 texture, or something covers it under both: it cannot refuse a switch that the whole ground
                 and the other side support, and it cannot support one).
             least: ``scores`` must reach this on every column compared (the ground is seen under it).
+            blind: (2,) with ``every_side`` False, the sides whose road looks the same under both explanations
+                (:meth:`_sides_blind`: lane lines along the displacement): they neither support nor refuse
+                the switch, and where every side seen is blind the whole ground decides alone.
 
         True when ``scores`` is higher on every column seen under both. The nearer ground is what tells a
         translation from a rotation (the farther half moves alike under the two); both sides must agree, so a
@@ -1084,12 +1096,49 @@ class HomographyEstimator:
         bottom of the image) aligns under neither explanation; one of them may come out higher over the whole
         ground by chance, but not on both sides, and a switch waits for a frame that shows the road."""
         seen = np.isfinite(scores) & np.isfinite(over)
+        only_blind = False
         if not every_side:
             with np.errstate(invalid="ignore"):
                 seen[1:] &= np.fmax(scores, over)[1:] >= least
-        if not (seen.all() if every_side else seen[0] and seen[1:].any()):
+            if blind is not None:
+                blind = np.asarray(blind, bool) & seen[1:]
+                seen[1:] &= ~blind
+                only_blind = bool(blind.any()) and not seen[1:].any()
+        if not (seen.all() if every_side else seen[0] and (seen[1:].any() or only_blind)):
             return False
         return bool(np.all(scores[seen] > over[seen]) and np.all(scores[seen] >= least))
+
+    def _sides_blind(self, ref: _Reference, d: np.ndarray, other: np.ndarray) -> np.ndarray:
+        """(2,) whether each side of the reference's nearer ground (left, right) looks the same under the
+        offsets ``d`` and ``other`` (6,; rad, m): its band-passed samples correlate with the reference's own
+        band-passed image displaced by the pixels between where the two put them at
+        ``ground_check_blind_correlation`` or more. Road texture that runs along the displacement (lane lines
+        under a forward move) correlates with itself however far it slides, so that side cannot tell the two
+        apart; NaN correlations (too few samples inside the image) are not blind."""
+        cfg = self.config
+        band = self._band_pass(ref.frame.gray)
+        if band is None or not len(ref.ground_values):
+            return np.zeros(2, bool)
+        ds = np.stack([np.zeros(6), np.asarray(d, np.float64), np.asarray(other, np.float64)])
+        p = _project(_camera_rotations(ds, ref.T), ds[:, 3:], ref.ground_rays, ref.ground_inv_depth, ref.K)
+        p = (p + 0.5) * ref.frame.scale - 0.5  # processing pixels
+        moved = p[0] + (p[2] - p[1])  # where the reference's texture comes to lie, read under d
+        hp, wp = band[0].shape
+        with np.errstate(invalid="ignore"):
+            inside = (np.isfinite(moved).all(axis=1) & (moved[:, 0] >= 0) & (moved[:, 0] <= wp - 1)
+                      & (moved[:, 1] >= 0) & (moved[:, 1] <= hp - 1))
+        moved = np.where(inside[:, None], moved, 0.0)
+        values = self._band_at(band, moved[:, 0], moved[:, 1])
+        out = np.zeros(2, bool)
+        for side in (0, 1):
+            group = inside & (ref.ground_side == side)
+            if group.sum() < cfg.ground_check_min_samples / 4:
+                continue
+            a = ref.ground_values[group] - ref.ground_values[group].mean()
+            b = values[group] - values[group].mean()
+            norm = math.sqrt(float((a * a).sum() * (b * b).sum()))
+            out[side] = norm > 0 and float((a * b).sum()) / norm >= cfg.ground_check_blind_correlation
+        return out
 
     def _ground_candidates(self, ref: _Reference) -> np.ndarray:
         """(M, 6) offsets from the held explanation: each confused pair's translation moved by every
