@@ -684,3 +684,9 @@ def test_the_backward_lk_pass_on_the_surviving_tracks_keeps_every_track_a_full_p
     np.testing.assert_array_equal(ok, full_ok)
     np.testing.assert_array_equal(p1, q1)
     np.testing.assert_array_equal(fb[ok], full_fb[ok])
+
+
+@pytest.mark.parametrize("value", [0.0, -0.5, 1.5])
+def test_a_blind_correlation_outside_0_1_is_refused(value):
+    with pytest.raises(ValueError, match="ground_check_blind_correlation"):
+        HomographyConfig(ground_check_blind_correlation=value)

@@ -249,8 +249,8 @@ class HomographyConfig:
     ground_check_max_samples: int = 6000  # more are thinned evenly (the cost is per sample and candidate)
     ground_check_blind_correlation: float = 0.9  # a side of the nearer ground whose reference texture, moved by
     # the pixels between two explanations, still correlates with itself this much cannot tell them apart (lane
-    # lines along a forward move: junction-d's 3x tx shake, 0.92-0.98 over 10-30 px; boulevard-e's height step,
-    # 0.72 and 0.86 over 3.4 px): in a switch's check it neither supports nor refuses (HomographyEstimator._sides_blind)
+    # lines along a forward move slide along themselves; textured road decorrelates within a few pixels): in a
+    # switch's check it neither supports nor refuses (HomographyEstimator._sides_blind)
     ground_check_min_alignment: float = 0.5  # the ground is seen under an explanation where its alignment reaches
     # this (whole ground and each side it is judged on): a switch needs it under the new explanation, and a move
     # along the ridge (below) under the fit; under a truck that no box masks the correlations are 0.0-0.4, noise
@@ -312,6 +312,8 @@ class HomographyConfig:
         if self.lk_iterations < 1 or self.lk_epsilon_px <= 0:
             raise ValueError(f"lk_iterations must be at least 1 and lk_epsilon_px positive, got "
                              f"{self.lk_iterations} and {self.lk_epsilon_px}")
+        if not 0.0 < self.ground_check_blind_correlation <= 1.0:
+            raise ValueError(f"ground_check_blind_correlation must be in (0, 1], got {self.ground_check_blind_correlation}")
         if self.ground_ridge_max_samples < 1:
             raise ValueError(f"ground_ridge_max_samples must be at least 1, got {self.ground_ridge_max_samples}")
 
