@@ -11,7 +11,9 @@ resumes every saved case with the :class:`~reco_monitor.tracking.TrackerConfig` 
 values: ``burst_must_swing=false``, ``swing_fraction=0.4``): the state covers every frame, so only the trackers
 run (about a second a log instead of half a minute), and prints the matrix's tables, written to
 OUT/score_<fields>/ as ``reco-monitor accuracy`` writes them. With the fields a replay uses, the scores equal
-the whole replay's (checked on 106 logs of seed 1213 against ``reco-monitor accuracy``). The figures are in
+the whole replay's (checked on 106 logs of seed 1213 against ``reco-monitor accuracy``). A case saved under
+other estimator settings (a new ``HomographyConfig`` field changes the state's fingerprint) is replayed
+again with this checkout's estimator, about 12 s a log; ``score`` says how many. The figures are in
 reco_monitor/RESULTS.md, "A shake swings both ways".
 """
 import json
@@ -91,19 +93,24 @@ def score(seed: int, out: Path, patterns: list[str], fields: list[str]) -> None:
 
     tracker = TrackerConfig(**{k: json.loads(v) for k, v in (f.split("=", 1) for f in fields)})
     model = load_replay_model(None, threads=1)
-    runs, start = [], time.perf_counter()
+    runs, start, stale = [], time.perf_counter(), 0
     for case in _cases(seed, patterns):
         run_dir = _run_dir(out, case)
         state = load_replay_state(run_dir / PARTIAL_DIR / STATE_FILE)
         if state is None:
             continue
         log = Path((run_dir / "log.txt").read_text())
+        saved_under = state.fingerprint
         result = monitor_log(open_log(log), model, _options(tracker), precomputed=load_partial(run_dir), state=state)
+        stale += state.fingerprint != saved_under  # saved under other estimator settings: replayed again
         segment = result.current(result.cameras[0]) if result.cameras else None
         runs.append(MatrixRun(case, "fused", result.episodes_frame(), 0.0,
                               dict(segment.tolerances) if segment is not None else {}))
     matrix = score_matrix(runs)
     print(f"{len(runs)} saved replays re-scored in {time.perf_counter() - start:.0f} s, tracker {fields or 'defaults'}")
+    if stale:
+        print(f"{stale} of them were saved under other estimator settings (a HomographyConfig or FusionConfig of "
+              "another checkout): their estimators ran again with this checkout's, about 12 s a log")
     print(format_matrix(matrix))
     write_matrix(matrix, out / ("score_" + ("_".join(f.replace("=", "-") for f in fields) or "defaults")))
 
