@@ -602,3 +602,17 @@ def test_axes_left_unmeasured_after_the_reference_window_are_named_with_when_the
     assert DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0), tolerances).unmeasured_axes() == []
     strict = DriftTracker.fit(t, near, far, TrackerConfig(reference_s=10.0, min_measured_share=0.7), tolerances)
     assert strict.unmeasured_axes() == ["ty_m"]
+
+
+def test_the_ground_displacement_basis_refuses_bad_inputs_and_is_empty_without_visible_ground():
+    K, T, size = typical_pole()
+    with pytest.raises(ValueError, match="range_m"):
+        ground_displacement_basis(K, T, size, range_m=0.0)
+    with pytest.raises(ValueError, match="must be"):
+        ground_displacement_basis(K[:2], T, size)
+    # a camera looking up at the sky sees no ground: an empty basis, and the tracker judges each axis alone
+    up = nominal_extrinsic(6.0, math.radians(-30.0)).numpy()
+    empty = ground_displacement_basis(K, up, size)
+    assert empty.shape == (0, 2, 6)
+    assert DriftTracker(TrackerConfig(), tolerances_from_geometry(K, T, size), displacement_basis=empty
+                        )._ground_projection is None
