@@ -1050,16 +1050,36 @@ class HomographyEstimator:
         if band is None or frame.mask is None or len(ref.ground_values) < need:
             return out
         need = need / stride  # the thinned samples stand for stride times as many
-        p = _project(_camera_rotations(ds, ref.T), ds[:, 3:], ref.ground_rays[::stride],
-                     ref.ground_inv_depth[::stride], ref.K)
-        p = (p + 0.5) * frame.scale - 0.5  # (M, S, 2) processing pixels
-        hp, wp = band[0].shape
-        with np.errstate(invalid="ignore"):
-            valid = (np.isfinite(p).all(axis=2) & (p[..., 0] >= 0) & (p[..., 0] <= wp - 1)
-                     & (p[..., 1] >= 0) & (p[..., 1] <= hp - 1))
+        p = self._ground_sample_pixels(ref, ds, frame.scale, stride)
+        valid = self._inside_band(p, band)
         p = np.where(valid[..., None], p, 0.0).astype(np.float32)
         valid &= frame.mask[np.rint(p[..., 1]).astype(np.int64), np.rint(p[..., 0]).astype(np.int64)] > 0
         cur = self._band_at(band, p[..., 0], p[..., 1])
+        return self._side_correlations(values, cur, valid, side, need)
+
+    @staticmethod
+    def _ground_sample_pixels(ref: _Reference, ds: np.ndarray, scale: float, stride: int = 1) -> np.ndarray:
+        """(M, S, 2) processing pixels where each offset ``ds[m]`` (M, 6; rad, m) puts the reference's
+        near-ground samples (every ``stride``-th), at processing ``scale``."""
+        p = _project(_camera_rotations(ds, ref.T), ds[:, 3:], ref.ground_rays[::stride],
+                     ref.ground_inv_depth[::stride], ref.K)
+        return (p + 0.5) * scale - 0.5
+
+    @staticmethod
+    def _inside_band(p: np.ndarray, band: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """(...,) which processing pixels ``p`` (..., 2) are finite and inside the band-passed image."""
+        hp, wp = band[0].shape
+        with np.errstate(invalid="ignore"):
+            return (np.isfinite(p).all(axis=-1) & (p[..., 0] >= 0) & (p[..., 0] <= wp - 1)
+                    & (p[..., 1] >= 0) & (p[..., 1] <= hp - 1))
+
+    @staticmethod
+    def _side_correlations(values: np.ndarray, cur: np.ndarray, valid: np.ndarray, side: np.ndarray,
+                           need: float) -> np.ndarray:
+        """(M, 3) zero-mean normalised correlations of the samples' ``values`` (S,) with ``cur`` (M, S) over the
+        ``valid`` (M, S) ones: all of them, then the nearer half's left and right (``side`` (S,) 0 / 1); NaN
+        where fewer than ``need`` (a quarter of it for a side) are valid."""
+        out = np.full((len(cur), 3), np.nan)
         groups = [np.ones(len(values), bool), side == 0, side == 1]
         for k, (group, least) in enumerate(zip(groups, [need, need / 4, need / 4])):
             v = valid & group[None, :]
@@ -1122,25 +1142,15 @@ class HomographyEstimator:
         if band is None or not len(ref.ground_values):
             return np.zeros(2, bool)
         ds = np.stack([np.zeros(6), np.asarray(d, np.float64), np.asarray(other, np.float64)])
-        p = _project(_camera_rotations(ds, ref.T), ds[:, 3:], ref.ground_rays, ref.ground_inv_depth, ref.K)
-        p = (p + 0.5) * ref.frame.scale - 0.5  # processing pixels
-        moved = p[0] + (p[2] - p[1])  # where the reference's texture comes to lie, read under d
-        hp, wp = band[0].shape
+        p = self._ground_sample_pixels(ref, ds, ref.frame.scale)
+        moved = (p[0] + (p[2] - p[1]))[None]  # (1, S, 2) where the reference's texture comes to lie, read under d
+        valid = self._inside_band(moved, band)
+        moved = np.where(valid[..., None], moved, 0.0)
+        cur = self._band_at(band, moved[..., 0], moved[..., 1])
+        sides = self._side_correlations(ref.ground_values, cur, valid, ref.ground_side,
+                                        cfg.ground_check_min_samples)[0, 1:]
         with np.errstate(invalid="ignore"):
-            inside = (np.isfinite(moved).all(axis=1) & (moved[:, 0] >= 0) & (moved[:, 0] <= wp - 1)
-                      & (moved[:, 1] >= 0) & (moved[:, 1] <= hp - 1))
-        moved = np.where(inside[:, None], moved, 0.0)
-        values = self._band_at(band, moved[:, 0], moved[:, 1])
-        out = np.zeros(2, bool)
-        for side in (0, 1):
-            group = inside & (ref.ground_side == side)
-            if group.sum() < cfg.ground_check_min_samples / 4:
-                continue
-            a = ref.ground_values[group] - ref.ground_values[group].mean()
-            b = values[group] - values[group].mean()
-            norm = math.sqrt(float((a * a).sum() * (b * b).sum()))
-            out[side] = norm > 0 and float((a * b).sum()) / norm >= cfg.ground_check_blind_correlation
-        return out
+            return sides >= cfg.ground_check_blind_correlation
 
     def _ground_candidates(self, ref: _Reference) -> np.ndarray:
         """(M, 6) offsets from the held explanation: each confused pair's translation moved by every
