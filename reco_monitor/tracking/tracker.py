@@ -683,25 +683,27 @@ class DriftTracker:
             return False
         keep = times >= first - 1e-9
         times = times[keep]
-        values = self._review.array()[keep, burst.channel]
+        review = self._review.array()[keep]
+        values = review[:, burst.channel]
         after_change = transition_residual(times, values)[0]
         if self._burst_amplitude(burst, times, after_change) <= burst.threshold:
             return True
         if c.burst_must_move_ground and self._ground_projection is not None:
-            seen = self._as_ground_motion(burst, keep, times)
+            seen = self._as_ground_motion(burst, review, times)
             if self._burst_amplitude(burst, times, transition_residual(times, seen)[0]) <= burst.threshold:
                 return True
         # (one excursion after the best transition was also tried: with two components, a shake of twice the
         # tolerance whose second swing is half its first was explained away; reco_monitor/RESULTS.md)
         return c.burst_must_swing and self._is_one_excursion(burst, times, values)
 
-    def _as_ground_motion(self, burst: Burst, keep: np.ndarray, times: np.ndarray) -> np.ndarray:
-        """The review window's joint motion of the burst's region (six axes) as the burst's axis would have to
-        move to displace the working-range ground the same way (least squares on the ground displacement):
-        the axis's own values plus the other axes' changes from their rest before the burst, weighted by how
-        much of their ground motion looks like this axis's. NaN where the axis itself has no value."""
+    def _as_ground_motion(self, burst: Burst, review: np.ndarray, times: np.ndarray) -> np.ndarray:
+        """The joint motion of the burst's region (six axes) in ``review`` (n, 18: the review window's filtered
+        values at ``times``) as the burst's axis would have to move to displace the working-range ground the
+        same way (least squares on the ground displacement): the axis's own values plus the other axes' changes
+        from their rest before the burst, weighted by how much of their ground motion looks like this axis's.
+        NaN where the axis itself has no value."""
         region, axis = divmod(burst.channel, _NA)
-        values = self._review.array()[keep, region * _NA:(region + 1) * _NA]
+        values = review[:, region * _NA:(region + 1) * _NA]
         before = times < burst.start_s - 1e-9
         rest = nanmedian_columns(values[before] if before.any() else values)[0]
         change = np.nan_to_num(values - rest, nan=0.0)
