@@ -72,27 +72,16 @@ def tolerances_from_geometry(
         raise ValueError(f"displacement_m and range_m must be positive, got {displacement_m}, {range_m}")
     K_t = torch.as_tensor(np.asarray(K, dtype=np.float64))
     T_t = torch.as_tensor(np.asarray(T_nominal, dtype=np.float64))
-    step = 0.5  # m, cell spacing
-    xs = torch.arange(max(step / 2, range_m - 30.0), range_m + 30.0 + 1e-9, step, dtype=torch.float64)
     if half_width_m <= 0:
         raise ValueError(f"half_width_m must be positive, got {half_width_m}")
-    ys = torch.arange(-half_width_m + step / 2, half_width_m, step, dtype=torch.float64)
-    gx, gy = torch.meshgrid(xs, ys, indexing="ij")
-    rng = torch.sqrt(gx**2 + gy**2)
-    near_point = (gx - range_m).abs() <= 2.5
-    deltas = {"deg": math.radians(0.1), "m": 0.02}
+    xs, ys, gx, gy = _ground_grid(range_m, half_width_m, 0.5)
     out: dict[str, float] = {}
     for a, axis in enumerate(AXES):
-        unit = AXIS_UNITS[axis]
-        delta = deltas[unit]
+        delta = _step(AXIS_UNITS[axis])
         offset = torch.zeros(6, dtype=torch.float64)
         offset[a] = delta
         field_m = ground_displacement(K_t, apply_offset(T_t, offset), T_t, xs, ys, image_size)
-        visible = torch.isfinite(field_m)
-        pick = visible & near_point
-        if not bool(pick.any()) and bool(visible.any()):
-            dist = torch.where(visible, (rng - range_m).abs(), torch.full_like(rng, math.inf))
-            pick = visible & (dist <= dist[visible].min() + 2.5)
+        pick = _working_range(gx, gy, torch.isfinite(field_m), range_m, 2.5)
         if bool(pick.any()):
             per_rad_or_m = float(torch.quantile(field_m[pick], 0.9)) / delta
         else:
@@ -150,9 +139,7 @@ def ground_displacement_basis(
     T_t = torch.as_tensor(np.asarray(T_nominal, dtype=np.float64))
     if K_t.shape != (3, 3) or T_t.shape != (4, 4):
         raise ValueError(f"K must be (3, 3) and T_nominal (4, 4), got {tuple(K_t.shape)} and {tuple(T_t.shape)}")
-    xs = torch.arange(max(cell_m / 2, range_m - 30.0), range_m + 30.0 + 1e-9, cell_m, dtype=torch.float64)
-    ys = torch.arange(-half_width_m + cell_m / 2, half_width_m, cell_m, dtype=torch.float64)
-    gx, gy = torch.meshgrid(xs, ys, indexing="ij")
+    _, _, gx, gy = _ground_grid(range_m, half_width_m, cell_m)
     ground = torch.stack([gx, gy, torch.zeros_like(gx)], dim=-1).reshape(-1, 3)
 
     def seen_as(T_a):  # ground points read with the nominal pose from an image taken at T_a, and validity
@@ -167,19 +154,47 @@ def ground_displacement_basis(
     visible = seen_as(T_t)[1]
     columns = []
     for a, axis in enumerate(AXES):
-        delta = math.radians(0.1) if axis in ROTATION_AXES else 0.02
+        unit = AXIS_UNITS[axis]
         offset = torch.zeros(6, dtype=torch.float64)
-        offset[a] = delta
+        offset[a] = _step(unit)
         plus, ok_plus = seen_as(apply_offset(T_t, offset))
         minus, ok_minus = seen_as(apply_offset(T_t, -offset))
         visible &= ok_plus & ok_minus
-        per_unit = 0.1 if axis in ROTATION_AXES else 0.02  # the step in display units (degrees / metres)
-        columns.append((plus - minus) / (2 * per_unit))
+        columns.append((plus - minus) / (2 * _STEP_DISPLAY[unit]))
     basis = torch.stack(columns, dim=-1)  # (N, 2, 6)
-    dist = (gx.reshape(-1) - range_m).abs()
-    if not bool(visible.any()):
-        return np.zeros((0, 2, 6))
-    pick = visible & (dist <= band_m)
-    if not bool(pick.any()):
+    pick = _working_range(gx.reshape(-1), gy.reshape(-1), visible, range_m, band_m)
+    return basis[pick].numpy() if bool(pick.any()) else np.zeros((0, 2, 6))
+
+
+#: The small offset (display units: degrees, metres) by which the ground's motion is measured per axis.
+_STEP_DISPLAY = {"deg": 0.1, "m": 0.02}
+
+
+def _step(unit: str) -> float:
+    """:data:`_STEP_DISPLAY` of ``unit`` in library units (radians, metres)."""
+    return math.radians(_STEP_DISPLAY[unit]) if unit == "deg" else _STEP_DISPLAY[unit]
+
+
+def _ground_grid(range_m: float, half_width_m: float, cell_m: float):
+    """Ground cell centres from 30 m before to 30 m beyond ``range_m`` ahead (ego x, not behind the camera)
+    and ``half_width_m`` to either side: ``xs`` (H,), ``ys`` (W,) and their (H, W) meshgrids, metres."""
+    import torch
+
+    xs = torch.arange(max(cell_m / 2, range_m - 30.0), range_m + 30.0 + 1e-9, cell_m, dtype=torch.float64)
+    ys = torch.arange(-half_width_m + cell_m / 2, half_width_m, cell_m, dtype=torch.float64)
+    gx, gy = torch.meshgrid(xs, ys, indexing="ij")
+    return xs, ys, gx, gy
+
+
+def _working_range(gx, gy, visible, range_m: float, band_m: float):
+    """Which ground cells (at ``gx``, ``gy``, any equal shapes) the working range is read on: the visible ones
+    within ``band_m`` of ``range_m`` ahead, or where none is, the visible ones within ``band_m`` of the range
+    nearest to it (none where nothing is visible)."""
+    import torch
+
+    pick = visible & ((gx - range_m).abs() <= band_m)
+    if not bool(pick.any()) and bool(visible.any()):
+        rng = torch.sqrt(gx**2 + gy**2)
+        dist = torch.where(visible, (rng - range_m).abs(), torch.full_like(rng, math.inf))
         pick = visible & (dist <= dist[visible].min() + band_m)
-    return basis[pick].numpy()
+    return pick
