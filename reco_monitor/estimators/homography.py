@@ -93,10 +93,8 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-import torch
 
-from reco import geometry
-from reco.geometry_np import offset_to_rotation
+from reco.geometry_np import apply_offset, offset_to_display, offset_to_rotation, relative_offset
 
 __all__ = [
     "HomographyConfig",
@@ -371,17 +369,32 @@ def _on_static_structure(frame: "_Frame", p1: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- small numpy geometry
 
 
+def _rotation_with_derivatives(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """(4, 3, 3): ``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (``offset_to_rotation``) and its derivatives by roll, pitch
+    and yaw, float64, written out entry by entry: one small array per call instead of a dozen (an estimator's
+    inner loop makes several thousand of them a minute of log)."""
+    cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
+    spsr, spcr = sp * sr, sp * cr
+    return np.array([
+        [[cy * cp, cy * spsr - sy * cr, cy * spcr + sy * sr],
+         [sy * cp, sy * spsr + cy * cr, sy * spcr - cy * sr],
+         [-sp, cp * sr, cp * cr]],
+        [[0.0, cy * spcr + sy * sr, -cy * spsr + sy * cr],
+         [0.0, sy * spcr - cy * sr, -sy * spsr - cy * cr],
+         [0.0, cp * cr, -cp * sr]],
+        [[-cy * sp, cy * cp * sr, cy * cp * cr],
+         [-sy * sp, sy * cp * sr, sy * cp * cr],
+         [-cp, -spsr, -spcr]],
+        [[-sy * cp, -sy * spsr - cy * cr, -sy * spcr + cy * sr],
+         [cy * cp, cy * spsr - sy * cr, cy * spcr + sy * sr],
+         [0.0, 0.0, 0.0]],
+    ])
+
+
 def _rot_xyz_derivatives(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """(3, 3, 3): the derivatives of ``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (``offset_to_rotation``) by roll, pitch
     and yaw (the first index), float64."""
-    cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-    drx = np.array([[0.0, 0.0, 0.0], [0.0, -sr, -cr], [0.0, cr, -sr]])
-    dry = np.array([[-sp, 0.0, cp], [0.0, 0.0, 0.0], [-cp, 0.0, -sp]])
-    drz = np.array([[-sy, -cy, 0.0], [cy, -sy, 0.0], [0.0, 0.0, 0.0]])
-    return np.stack([rz @ ry @ drx, rz @ dry @ rx, drz @ ry @ rx])
+    return _rotation_with_derivatives(roll, pitch, yaw)[1:]
 
 
 def _rot_xyz_derivatives_batch(angles: np.ndarray) -> np.ndarray:
@@ -406,7 +419,7 @@ def _rot_xyz_derivatives_batch(angles: np.ndarray) -> np.ndarray:
 def _camera_rotations(d: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
     """(M, 3, 3) ``R_d C_R^T`` (rows: ego -> moved camera, applied to row vectors) of offsets ``d`` (M, 6)."""
     if len(d) == 1:
-        return (offset_to_rotation(d[0]) @ T_ref[:3, :3].T)[None]
+        return (_rotation_with_derivatives(float(d[0, 0]), float(d[0, 1]), float(d[0, 2]))[0] @ T_ref[:3, :3].T)[None]
     return offset_to_rotation(d) @ T_ref[:3, :3].T
 
 
@@ -440,6 +453,9 @@ def _project_with_jacobian(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarra
                            T_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_project` of offsets ``d`` (M, 6) as pixels (M, N, 2), and the Jacobian (M, N, 2, 6) by the
     offset (per radian, per metre); NaN behind the camera."""
+    if len(d) == 1 and inv_depth.ndim == 1:
+        pix, jac, _, _ = _project_one_with_jacobian(d[0], rays, inv_depth, K, T_ref)
+        return pix[None], jac[None]
     a = _camera_rotations(d, T_ref) @ K.T  # (M, 3, 3)
     w = inv_depth if inv_depth.ndim == 2 else np.broadcast_to(inv_depth[None, :], (len(d), len(rays)))
     v = rays[None, :, :] - w[:, :, None] * d[:, None, 3:]
@@ -458,6 +474,29 @@ def _project_with_jacobian(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarra
     pix = uvw[..., :2] / z[..., None]
     jac = (d_uvw[:, :, :2, :] - pix[..., None] * d_uvw[:, :, 2:3, :]) / z[..., None, None]  # (M, N, 2, 6)
     return pix, jac
+
+
+def _project_one_with_jacobian(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, K: np.ndarray,
+                               T_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_project_with_jacobian` of one offset ``d`` (6,) at inverse depths ``inv_depth`` (N,) 1/m, as
+    pixels (N, 2) and Jacobian (N, 2, 6), with what a Gauss-Newton step reuses: ``a`` (3, 3), the moved
+    camera's ``R_d C_R^T K^T`` (a feature's homogeneous pixel is ``(ray - w t) a``), and each feature's
+    homogeneous depth ``z`` (N,) (NaN behind the camera). The fit's inner loop: the rotation and its three
+    derivatives go through one matrix product with the rays."""
+    rd = _rotation_with_derivatives(float(d[0]), float(d[1]), float(d[2])) @ (T_ref[:3, :3].T @ K.T)  # (4, 3, 3)
+    a = rd[0]
+    v = rays - inv_depth[:, None] * d[3:]  # (N, 3)
+    # columns: uvw, then d uvw / d roll, pitch, yaw (d uvw_j / d angle_k = (v dR_k C K^T)_j)
+    full = v @ rd.transpose(1, 0, 2).reshape(3, 12)  # (N, 12)
+    n = len(v)
+    d_uvw = np.empty((n, 3, 6))
+    d_uvw[:, :, :3] = full[:, 3:].reshape(n, 3, 3).transpose(0, 2, 1)
+    d_uvw[:, :, 3:] = -inv_depth[:, None, None] * a.T[None]  # d uvw_j / d t_l = -w (R_d C K^T)_lj
+    z = full[:, 2]
+    z = np.where(z > 1e-9, z, np.nan)  # behind the camera: NaN pixels and Jacobian
+    pix = full[:, :2] / z[:, None]
+    jac = (d_uvw[:, :2, :] - pix[:, :, None] * d_uvw[:, 2:3, :]) / z[:, None, None]  # (N, 2, 6)
+    return pix, jac, a, z
 
 
 def _euler(r: np.ndarray) -> np.ndarray:
@@ -805,7 +844,7 @@ class HomographyEstimator:
         if spread.min() < cfg.min_spread_frac:
             return HomographyEstimate.failed("degenerate", n_matches, n_in), None
 
-        # Final fit on the final inlier set; report relative to the reference via reco.geometry (signs).
+        # Final fit on the final inlier set; report relative to the reference via reco.geometry_np (signs).
         d, cov, ok = self._gauss_newton(d, rays[use], inv_depth[use], p_cur[use], K, ref.T, huber, hold=hold,
                                         weights=None if weights is None else weights[use])
         if not ok or not np.all(np.isfinite(d)):
@@ -993,10 +1032,8 @@ class HomographyEstimator:
 
     @staticmethod
     def _relative_to_reference(ref: _Reference, d: np.ndarray) -> np.ndarray:
-        """(6,) the offset ``d`` (library units) as reported: relative to the reference (``reco.geometry``), deg / m."""
-        T_ref = torch.from_numpy(ref.T)
-        T_est = geometry.apply_offset(T_ref, torch.from_numpy(d))
-        return geometry.offset_to_display(geometry.relative_offset(T_ref, T_est)).numpy().copy()
+        """(6,) the offset ``d`` (library units) as reported: relative to the reference (``reco.geometry_np``, the same conventions as ``reco.geometry``), deg / m."""
+        return offset_to_display(relative_offset(ref.T, apply_offset(ref.T, d)))
 
     def _along_ground_ridge(self, ref: _Reference, frame: _Frame, band: tuple | None, d: np.ndarray) -> np.ndarray:
         """The offset ``d`` (6,; rad, m) moved along the pitch / height ridge to where the reference's near ground
@@ -1809,8 +1846,7 @@ class HomographyEstimator:
         angles = _euler(r_d)
         return angles if np.all(np.isfinite(angles)) else None
 
-    def _eliminate_far_depths(self, d, far, rays, inv_depth, pred, jac, p_cur, K, T_ref, w, s2, info, grad,
-                              floor):
+    def _eliminate_far_depths(self, d, far, a, z, pred, jac, p_cur, inv_depth, w, s2, info, grad, floor):
         """One Gauss-Newton step's normal equations with the inverse depths ``inv_depth[far]`` (1/m, >= 0) of
         the features ``far`` (indices) eliminated (Schur complement), under a prior about ``floor`` (F,) (the
         least inverse depth each may take: 0 for a feature at infinity, the ground's for one that may stand on
@@ -1820,15 +1856,12 @@ class HomographyEstimator:
         at its floor whose best depth under the current offset is beyond it stays there and keeps its full
         constraint (it cannot be beyond).
 
-        ``pred``, ``jac``: (N, 2), (N, 2, 6) the current pixels and Jacobian; ``w`` (N,) the robust weights;
+        ``a`` (3, 3), ``z`` (N,), ``pred``, ``jac``: (N, 2), (N, 2, 6) the current projection
+        (:func:`_project_one_with_jacobian`) of the features at ``inv_depth`` (N,); ``w`` (N,) the robust weights;
         ``s2`` the residual scale; ``info`` (6, 6), ``grad`` (6,) the full normal equations. Returns the
         reduced ``(info, grad)`` and the terms :meth:`_far_depth_step` turns an offset step into depth steps."""
-        rot = _camera_rotations(np.asarray(d, np.float64)[None, :], T_ref)[0]
-        a = rot @ K.T
         d_uvw = -(d[3:] @ a)  # d uvw / d inverse depth: the same for every feature (uvw = (ray - w t) a)
-        uvw = (rays[far] - inv_depth[far, None] * d[None, 3:]) @ a
-        z = uvw[:, 2]
-        g = (d_uvw[None, :2] - pred[far] * d_uvw[2]) / z[:, None]  # (F, 2) d pixel / d inverse depth
+        g = (d_uvw[None, :2] - pred[far] * d_uvw[2]) / z[far, None]  # (F, 2) d pixel / d inverse depth
         wf = w[far]
         r = pred[far] - p_cur[far]
         lam = np.where(floor > 0, self.config.far_ground_prior_m, self.config.far_depth_prior_m) ** 2
@@ -1884,7 +1917,7 @@ class HomographyEstimator:
         inv_depth = inv_depth.astype(np.float64) if len(far) else np.asarray(inv_depth, np.float64)
         info = None
         for _ in range(self.config.gn_iterations):
-            pred, jac = self.predict_pixels_with_jacobian(d, rays, inv_depth, K, T_ref)
+            pred, jac, a, z = _project_one_with_jacobian(d, rays, inv_depth, K, T_ref)
             r = (pred - p_cur).ravel()
             if not np.all(np.isfinite(r)):
                 return d, np.full((6, 6), np.inf), False
@@ -1904,8 +1937,8 @@ class HomographyEstimator:
                 grad = grad + hold_info @ (d - prior_mean_hold)
             far_terms = None
             if len(far):
-                info, grad, far_terms = self._eliminate_far_depths(d, far, rays, inv_depth, pred, jac, p_cur, K,
-                                                                   T_ref, w, s2, info, grad, floor)
+                info, grad, far_terms = self._eliminate_far_depths(d, far, a, z, pred, jac, p_cur, inv_depth, w,
+                                                                   s2, info, grad, floor)
             try:
                 delta = -np.linalg.solve(info + hold_info, grad)
             except np.linalg.LinAlgError:
