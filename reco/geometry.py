@@ -39,6 +39,7 @@ __all__ = [
     "project",
     "backproject_to_ground",
     "ground_displacement",
+    "ground_displacement_vectors",
     "bev_cell_centers",
     "bev_range",
     "soft_gate",
@@ -316,7 +317,7 @@ def bev_range(xs: torch.Tensor, ys: torch.Tensor) -> torch.Tensor:
     return torch.sqrt(xs[:, None] ** 2 + ys[None, :] ** 2)
 
 
-def ground_displacement(
+def ground_displacement_vectors(
     K: torch.Tensor,
     T_a: torch.Tensor,
     T_b: torch.Tensor,
@@ -324,10 +325,11 @@ def ground_displacement(
     ys: torch.Tensor,
     image_size: tuple[int, int] | None = None,
 ) -> torch.Tensor:
-    """Ground displacement field in metres between the pose that took an image and the pose that reads it.
+    """Signed ground displacement in metres between the pose that took an image and the pose that reads it.
 
     For each ground cell centre ``X = (xs[i], ys[j], 0)``: project through ``K @ T_a`` to pixel ``p``,
-    intersect the ray of ``p`` under ``T_b`` with z = 0 to get ``X'``, and report ``|X'_xy - X_xy|``.
+    intersect the ray of ``p`` under ``T_b`` with z = 0 to get ``X'``, and report ``X'_xy - X_xy`` (ego x, y).
+    :func:`ground_displacement` is its length.
 
     Args:
         K: (..., 3, 3) intrinsics.
@@ -337,7 +339,8 @@ def ground_displacement(
         image_size: optional ``(width, height)`` in pixels; cells that fall outside the image are NaN.
 
     Returns:
-        (..., H, W) metres, NaN where the cell is behind the camera, outside the image, or its ray misses the ground.
+        (..., H, W, 2) metres, NaN where the cell is behind the camera, outside the image, or its ray misses the
+        ground.
     """
     _check_last_dims("K", K, (3, 3))
     _check_last_dims("T_a", T_a, (4, 4))
@@ -354,9 +357,41 @@ def ground_displacement(
         width, height = image_size
         u, v = pixels[..., 0], pixels[..., 1]
         valid = valid & (u >= 0) & (u < width) & (v >= 0) & (v < height)
-    disp = torch.linalg.vector_norm(ground[..., :2] - grid[..., :2], dim=-1)
-    disp = torch.where(valid, disp, torch.full_like(disp, float("nan")))
-    return disp.reshape(*disp.shape[:-1], xs.shape[0], ys.shape[0])
+    disp = ground[..., :2] - grid[..., :2]
+    disp = torch.where(valid[..., None], disp, torch.full_like(disp, float("nan")))
+    return disp.reshape(*disp.shape[:-2], xs.shape[0], ys.shape[0], 2)
+
+
+def ground_displacement(
+    K: torch.Tensor,
+    T_a: torch.Tensor,
+    T_b: torch.Tensor,
+    xs: torch.Tensor,
+    ys: torch.Tensor,
+    image_size: tuple[int, int] | None = None,
+) -> torch.Tensor:
+    """Ground displacement field in metres between the pose that took an image and the pose that reads it.
+
+    For each ground cell centre ``X = (xs[i], ys[j], 0)``: project through ``K @ T_a`` to pixel ``p``,
+    intersect the ray of ``p`` under ``T_b`` with z = 0 to get ``X'``, and report ``|X'_xy - X_xy|`` (the length
+    of :func:`ground_displacement_vectors`).
+
+    Args:
+        K: (..., 3, 3) intrinsics.
+        T_a: (..., 4, 4) pose that took the image (ego->camera).
+        T_b: (..., 4, 4) pose used to interpret it.
+        xs: (H,) cell centres along ego x, metres.  ys: (W,) along ego y.
+        image_size: optional ``(width, height)`` in pixels; cells that fall outside the image are NaN.
+
+    Returns:
+        (..., H, W) metres, NaN where the cell is behind the camera, outside the image, or its ray misses the ground.
+    """
+    vectors = ground_displacement_vectors(K, T_a, T_b, xs, ys, image_size)
+    valid = torch.isfinite(vectors).all(dim=-1)
+    # the length of the finite vectors only: a NaN cell must not give NaN gradients to the others
+    safe = torch.where(valid[..., None], vectors, torch.zeros_like(vectors))
+    disp = torch.linalg.vector_norm(safe, dim=-1)
+    return torch.where(valid, disp, torch.full_like(disp, float("nan")))
 
 
 # ----------------------------------------------------------------------------- range gates

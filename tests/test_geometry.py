@@ -71,6 +71,25 @@ def test_height_change_shifts_range_by_range_times_dz_over_h():
         assert d == pytest.approx(r * dz / 6.0, rel=0.02)
 
 
+def test_signed_displacement_points_where_the_ground_seems_to_move():
+    """A camera turned left reads the road ahead as lying to the right; one raised reads it as nearer (an image
+    from higher up looks down more steeply on each point); ``ground_displacement`` is the vectors' length."""
+    T = pole(6.0)
+    xs, ys = torch.tensor([20.0, 50.0], dtype=torch.float64), torch.tensor([0.0], dtype=torch.float64)
+    yawed = g.ground_displacement_vectors(K, g.apply_offset(T, offset(yaw=0.5 * DEG)), T, xs, ys)[:, 0]
+    assert torch.all(yawed[:, 1] < 0) and torch.allclose(yawed[:, 1], -xs * 0.5 * DEG, rtol=1e-3)
+    assert yawed[:, 0].abs().max() < 0.05 * yawed[:, 1].abs().min()
+    raised = g.ground_displacement_vectors(K, g.apply_offset(T, offset(tz=0.05)), T, xs, ys)[:, 0]
+    assert torch.allclose(raised[:, 0], -xs * 0.05 / 6.0, rtol=0.02) and raised[:, 1].abs().max() < 1e-9
+    moved = g.apply_offset(T, offset(pitch=0.2 * DEG, ty=0.3))
+    grid_x, grid_y = g.bev_cell_centers((-10.0, 140.0), (-20.0, 20.0), 5.0, dtype=torch.float64)
+    vectors = g.ground_displacement_vectors(K, moved, T, grid_x, grid_y, image_size=(1920, 1080))
+    lengths = g.ground_displacement(K, moved, T, grid_x, grid_y, image_size=(1920, 1080))
+    assert vectors.shape == (*lengths.shape, 2)
+    assert torch.equal(torch.isfinite(vectors).all(dim=-1), torch.isfinite(lengths))
+    assert torch.allclose(torch.linalg.vector_norm(vectors, dim=-1).nan_to_num(-1.0), lengths.nan_to_num(-1.0))
+
+
 def test_displacement_is_zero_for_identical_poses_and_nan_where_invisible():
     T = pole()
     xs, ys = g.bev_cell_centers((-10.0, 140.0), (-20.0, 20.0), 5.0, dtype=torch.float64)

@@ -130,7 +130,7 @@ def ground_displacement_basis(
     """
     import torch
 
-    from reco.geometry import apply_offset, backproject_to_ground, project
+    from reco.geometry import apply_offset, ground_displacement_vectors
 
     if range_m <= 0 or half_width_m <= 0 or band_m <= 0 or cell_m <= 0:
         raise ValueError(f"range_m, half_width_m, band_m and cell_m must be positive, got "
@@ -139,27 +139,19 @@ def ground_displacement_basis(
     T_t = torch.as_tensor(np.asarray(T_nominal, dtype=np.float64))
     if K_t.shape != (3, 3) or T_t.shape != (4, 4):
         raise ValueError(f"K must be (3, 3) and T_nominal (4, 4), got {tuple(K_t.shape)} and {tuple(T_t.shape)}")
-    _, _, gx, gy = _ground_grid(range_m, half_width_m, cell_m)
-    ground = torch.stack([gx, gy, torch.zeros_like(gx)], dim=-1).reshape(-1, 3)
+    xs, ys, gx, gy = _ground_grid(range_m, half_width_m, cell_m)
 
-    def seen_as(T_a):  # ground points read with the nominal pose from an image taken at T_a, and validity
-        pixels, depth = project(ground, K_t, T_a)
-        points, hits = backproject_to_ground(pixels, K_t, T_t)
-        ok = hits & (depth > 0)
-        if image_size is not None:
-            width, height = image_size
-            ok &= (pixels[:, 0] >= 0) & (pixels[:, 0] < width) & (pixels[:, 1] >= 0) & (pixels[:, 1] < height)
-        return points[:, :2], ok
+    def seen_moved(T_a):  # (N, 2): the ground's displacement read with the nominal pose from an image taken at T_a
+        return ground_displacement_vectors(K_t, T_a, T_t, xs, ys, image_size).reshape(-1, 2)
 
-    visible = seen_as(T_t)[1]
+    visible = torch.isfinite(seen_moved(T_t)).all(dim=-1)
     columns = []
     for a, axis in enumerate(AXES):
         unit = AXIS_UNITS[axis]
         offset = torch.zeros(6, dtype=torch.float64)
         offset[a] = _step(unit)
-        plus, ok_plus = seen_as(apply_offset(T_t, offset))
-        minus, ok_minus = seen_as(apply_offset(T_t, -offset))
-        visible &= ok_plus & ok_minus
+        plus, minus = seen_moved(apply_offset(T_t, offset)), seen_moved(apply_offset(T_t, -offset))
+        visible &= torch.isfinite(plus).all(dim=-1) & torch.isfinite(minus).all(dim=-1)
         columns.append((plus - minus) / (2 * _STEP_DISPLAY[unit]))
     basis = torch.stack(columns, dim=-1)  # (N, 2, 6)
     pick = _working_range(gx.reshape(-1), gy.reshape(-1), visible, range_m, band_m)
