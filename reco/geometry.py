@@ -373,15 +373,8 @@ def ground_displacement(
     """Ground displacement field in metres between the pose that took an image and the pose that reads it.
 
     For each ground cell centre ``X = (xs[i], ys[j], 0)``: project through ``K @ T_a`` to pixel ``p``,
-    intersect the ray of ``p`` under ``T_b`` with z = 0 to get ``X'``, and report ``|X'_xy - X_xy|`` (the length
-    of :func:`ground_displacement_vectors`).
-
-    Args:
-        K: (..., 3, 3) intrinsics.
-        T_a: (..., 4, 4) pose that took the image (ego->camera).
-        T_b: (..., 4, 4) pose used to interpret it.
-        xs: (H,) cell centres along ego x, metres.  ys: (W,) along ego y.
-        image_size: optional ``(width, height)`` in pixels; cells that fall outside the image are NaN.
+    intersect the ray of ``p`` under ``T_b`` with z = 0 to get ``X'``, and report ``|X'_xy - X_xy|``: the length
+    of :func:`ground_displacement_vectors`, which takes the same arguments.
 
     Returns:
         (..., H, W) metres, NaN where the cell is behind the camera, outside the image, or its ray misses the ground.

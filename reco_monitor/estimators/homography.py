@@ -1032,7 +1032,8 @@ class HomographyEstimator:
 
     @staticmethod
     def _relative_to_reference(ref: _Reference, d: np.ndarray) -> np.ndarray:
-        """(6,) the offset ``d`` (library units) as reported: relative to the reference (``reco.geometry_np``, the same conventions as ``reco.geometry``), deg / m."""
+        """(6,) the offset ``d`` (library units) as reported: relative to the reference, deg / m
+        (``reco.geometry_np``, the conventions of ``reco.geometry``)."""
         return offset_to_display(relative_offset(ref.T, apply_offset(ref.T, d)))
 
     def _along_ground_ridge(self, ref: _Reference, frame: _Frame, band: tuple | None, d: np.ndarray) -> np.ndarray:
