@@ -18,7 +18,6 @@ __all__ = [
     "rotation_to_euler",
     "camera_center",
     "apply_offset",
-    "relative_offset",
     "offset_to_display",
     "offset_from_display",
     "project",
@@ -92,15 +91,6 @@ def apply_offset(T, offset) -> np.ndarray:
     out[..., :3, 3] = -(rot_t @ center[..., None])[..., 0]
     out[..., 3, 3] = 1.0
     return out
-
-
-def relative_offset(T_from, T_to) -> np.ndarray:
-    """(..., 6) the offset (radians / metres) that moves extrinsics ``T_from`` (..., 4, 4) to ``T_to`` (broadcast):
-    ``apply_offset(T_from, relative_offset(T_from, T_to)) == T_to``."""
-    T_from, T_to = np.asarray(T_from, np.float64), np.asarray(T_to, np.float64)
-    r_d = np.swapaxes(T_to[..., :3, :3], -1, -2) @ T_from[..., :3, :3]  # (camera -> ego of to) @ (ego -> camera of from)
-    translation = camera_center(T_to) - camera_center(T_from)
-    return np.concatenate(np.broadcast_arrays(rotation_to_euler(r_d), translation), axis=-1)
 
 
 _TO_DISPLAY = np.array([180.0 / math.pi] * 3 + [1.0] * 3)

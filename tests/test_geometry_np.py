@@ -48,16 +48,6 @@ def test_apply_offset_and_camera_center_equal_torch(pose, d):
     np.testing.assert_allclose(gn.camera_center(T), g.camera_center(torch.from_numpy(T)).numpy(), rtol=0, atol=1e-12)
 
 
-@settings(max_examples=200, deadline=None)
-@given(poses, offsets)
-def test_relative_offset_equals_torch_and_undoes_apply_offset(pose, d):
-    T = pole(pose)
-    moved = gn.apply_offset(T, d)
-    expected = g.relative_offset(torch.from_numpy(T), torch.from_numpy(moved)).numpy()
-    np.testing.assert_allclose(gn.relative_offset(T, moved), expected, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(gn.apply_offset(T, gn.relative_offset(T, moved)), moved, rtol=0, atol=1e-12)
-
-
 def test_apply_offset_broadcasts_like_torch():
     rng = np.random.default_rng(0)
     T = pole((6.0, 12.0, 0.1, 0.0))

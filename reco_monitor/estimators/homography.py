@@ -94,7 +94,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from reco.geometry_np import apply_offset, offset_to_display, offset_to_rotation, relative_offset
+from reco.geometry_np import offset_to_display, offset_to_rotation
 
 __all__ = [
     "HomographyConfig",
@@ -369,16 +369,20 @@ def _on_static_structure(frame: "_Frame", p1: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- small numpy geometry
 
 
-def _rotation_with_derivatives(roll: float, pitch: float, yaw: float) -> np.ndarray:
+def _rotation_with_derivatives(roll: float, pitch: float, yaw: float, derivatives: bool = True) -> np.ndarray:
     """(4, 3, 3): ``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (``offset_to_rotation``) and its derivatives by roll, pitch
     and yaw, float64, written out entry by entry: one small array per call instead of a dozen (an estimator's
-    inner loop makes several thousand of them a minute of log)."""
+    inner loop makes several thousand of them a minute of log). ``derivatives`` False: (1, 3, 3), the rotation
+    alone."""
     cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
     spsr, spcr = sp * sr, sp * cr
+    rotation = [[cy * cp, cy * spsr - sy * cr, cy * spcr + sy * sr],
+                [sy * cp, sy * spsr + cy * cr, sy * spcr - cy * sr],
+                [-sp, cp * sr, cp * cr]]
+    if not derivatives:
+        return np.array([rotation])
     return np.array([
-        [[cy * cp, cy * spsr - sy * cr, cy * spcr + sy * sr],
-         [sy * cp, sy * spsr + cy * cr, sy * spcr - cy * sr],
-         [-sp, cp * sr, cp * cr]],
+        rotation,
         [[0.0, cy * spcr + sy * sr, -cy * spsr + sy * cr],
          [0.0, sy * spcr - cy * sr, -sy * spsr - cy * cr],
          [0.0, cp * cr, -cp * sr]],
@@ -391,14 +395,10 @@ def _rotation_with_derivatives(roll: float, pitch: float, yaw: float) -> np.ndar
     ])
 
 
-def _rot_xyz_derivatives(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """(3, 3, 3): the derivatives of ``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (``offset_to_rotation``) by roll, pitch
-    and yaw (the first index), float64."""
-    return _rotation_with_derivatives(roll, pitch, yaw)[1:]
-
-
 def _rot_xyz_derivatives_batch(angles: np.ndarray) -> np.ndarray:
-    """(M, 3, 3, 3): :func:`_rot_xyz_derivatives` of each row of ``angles`` (M, 3) ``[roll, pitch, yaw]`` radians."""
+    """(M, 3, 3, 3): the derivatives of ``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (``offset_to_rotation``) by roll, pitch
+    and yaw (the second index) of each row of ``angles`` (M, 3) ``[roll, pitch, yaw]`` radians, float64
+    (one offset: :func:`_rotation_with_derivatives`)."""
     cr, sr = np.cos(angles[:, 0]), np.sin(angles[:, 0])
     cp, sp = np.cos(angles[:, 1]), np.sin(angles[:, 1])
     cy, sy = np.cos(angles[:, 2]), np.sin(angles[:, 2])
@@ -419,7 +419,7 @@ def _rot_xyz_derivatives_batch(angles: np.ndarray) -> np.ndarray:
 def _camera_rotations(d: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
     """(M, 3, 3) ``R_d C_R^T`` (rows: ego -> moved camera, applied to row vectors) of offsets ``d`` (M, 6)."""
     if len(d) == 1:
-        return (_rotation_with_derivatives(float(d[0, 0]), float(d[0, 1]), float(d[0, 2]))[0] @ T_ref[:3, :3].T)[None]
+        return _rotation_with_derivatives(float(d[0, 0]), float(d[0, 1]), float(d[0, 2]), derivatives=False) @ T_ref[:3, :3].T
     return offset_to_rotation(d) @ T_ref[:3, :3].T
 
 
@@ -453,8 +453,8 @@ def _project_with_jacobian(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarra
                            T_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_project` of offsets ``d`` (M, 6) as pixels (M, N, 2), and the Jacobian (M, N, 2, 6) by the
     offset (per radian, per metre); NaN behind the camera."""
-    if len(d) == 1 and inv_depth.ndim == 1:
-        pix, jac, _, _ = _project_one_with_jacobian(d[0], rays, inv_depth, K, T_ref)
+    if len(d) == 1:
+        pix, jac, _, _ = _project_one_with_jacobian(d[0], rays, np.reshape(inv_depth, -1), K, T_ref)
         return pix[None], jac[None]
     a = _camera_rotations(d, T_ref) @ K.T  # (M, 3, 3)
     w = inv_depth if inv_depth.ndim == 2 else np.broadcast_to(inv_depth[None, :], (len(d), len(rays)))
@@ -464,8 +464,7 @@ def _project_with_jacobian(d: np.ndarray, rays: np.ndarray, inv_depth: np.ndarra
     # the Jacobian comes out (M, N, 2, 6) without a transpose.
     m, n = v.shape[:2]
     d_uvw = np.empty((m, n, 3, 6))
-    derivatives = (_rot_xyz_derivatives(*d[0, :3])[None] if m == 1 else _rot_xyz_derivatives_batch(d[:, :3]))
-    b = derivatives @ (T_ref[:3, :3].T @ K.T)  # (M, 3 k, 3 i, 3 j)
+    b = _rot_xyz_derivatives_batch(d[:, :3]) @ (T_ref[:3, :3].T @ K.T)  # (M, 3 k, 3 i, 3 j)
     # sum_i v_i b_kij as one matrix product per offset: (N, 3 i) @ (3 i, 3 j x 3 k)
     d_uvw[..., :3] = (v @ b.transpose(0, 2, 3, 1).reshape(m, 3, 9)).reshape(m, n, 3, 3)
     d_uvw[..., 3:] = -w[:, :, None, None] * a.transpose(0, 2, 1)[:, None, :, :]
@@ -844,12 +843,13 @@ class HomographyEstimator:
         if spread.min() < cfg.min_spread_frac:
             return HomographyEstimate.failed("degenerate", n_matches, n_in), None
 
-        # Final fit on the final inlier set; report relative to the reference via reco.geometry_np (signs).
+        # Final fit on the final inlier set. The fit's offset is already the project's offset from the reference
+        # pose (predict_pixels moves the camera as reco.geometry.apply_offset does), reported in deg / m.
         d, cov, ok = self._gauss_newton(d, rays[use], inv_depth[use], p_cur[use], K, ref.T, huber, hold=hold,
                                         weights=None if weights is None else weights[use])
         if not ok or not np.all(np.isfinite(d)):
             return HomographyEstimate.failed("degenerate", n_matches, n_in), None
-        offset = self._relative_to_reference(ref, d)
+        offset = offset_to_display(d)
         scale = np.array([_DEG] * 3 + [1.0] * 3)
         sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None)) * scale
         sigma = np.maximum(sigma, np.asarray(cfg.sigma_floor, np.float64))
@@ -879,7 +879,7 @@ class HomographyEstimator:
             moved = self._along_ground_ridge(ref, frame, band, d)
             if moved is not d:
                 d = moved
-                offset = self._relative_to_reference(ref, d)
+                offset = offset_to_display(d)
                 offset[unobservable] = np.nan
 
         if cfg.track_from_previous and kind == "lk" and (from_tracks or self._agrees_with_last(offset)):
@@ -1029,12 +1029,6 @@ class HomographyEstimator:
         with np.errstate(invalid="ignore"):
             dist2 = ((p[1:] - p[:1]) ** 2).sum(axis=2)
         return np.sqrt(np.nanmean(dist2, axis=1)) * ref.frame.scale
-
-    @staticmethod
-    def _relative_to_reference(ref: _Reference, d: np.ndarray) -> np.ndarray:
-        """(6,) the offset ``d`` (library units) as reported: relative to the reference, deg / m
-        (``reco.geometry_np``, the conventions of ``reco.geometry``)."""
-        return offset_to_display(relative_offset(ref.T, apply_offset(ref.T, d)))
 
     def _along_ground_ridge(self, ref: _Reference, frame: _Frame, band: tuple | None, d: np.ndarray) -> np.ndarray:
         """The offset ``d`` (6,; rad, m) moved along the pitch / height ridge to where the reference's near ground
