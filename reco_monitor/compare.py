@@ -217,11 +217,12 @@ def _labelled(scenarios: Iterable[ScenarioSpec]) -> list[tuple[str, Scenario]]:
 
 def cached_log(scenario: Scenario, label: str, logs_dir: Path, progress: Callable | None) -> Path:
     """The simulated log of ``scenario`` in ``logs_dir``, simulated once and kept under a hash of the scenario
-    (its text, seed and the tool's version)."""
+    (its text, seed, the tool's version and the renderer's)."""
+    from reco.data.synthetic import RENDERER_VERSION
     from reco_monitor import __version__
     from reco_monitor.simulate import simulate
 
-    key = hashlib.sha1(f"{__version__}\n{scenario.seed}\n{scenario.text}".encode()).hexdigest()[:12]
+    key = hashlib.sha1(f"{__version__}\n{RENDERER_VERSION}\n{scenario.seed}\n{scenario.text}".encode()).hexdigest()[:12]
     safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in label)
     path = logs_dir / f"{safe}-{key}.mcap"
     if not path.exists():

@@ -78,7 +78,7 @@ Semantics (all deterministic for a given file):
 
 * Frame ``i`` is at ``t_s = i / fps`` for ``0 <= t_s < duration_s``; its log time is ``start_utc + t_s``.
 * An ``[appearance]`` whose values are all defaults (brightness 1, 6500 K, dry, not dusk, no sun angle) renders
-  exactly today's images (byte for byte); ``Scenario.start_utc`` / ``start_ns`` and
+  exactly the plain renderer's images (byte for byte); ``Scenario.start_utc`` / ``start_ns`` and
   ``CameraScenario.appearance`` (None for today's look) carry the values.
 * Perturbations add up per axis. Values are in display units (deg, m) until converted with
   :meth:`CameraTimeline.offset_rad_m`.

@@ -222,6 +222,8 @@ def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], enco
            jpeg_quality: int, image_format: str, republish_every: int | None, chunk_duration_s: float,
            progress: Callable[[int, int], None] | None, transform_chain: str = "direct",
            lens_worlds: dict | None = None) -> int:
+    from reco.data.synthetic import RENDERER_VERSION
+
     n = len(times_ns)
     with LogWriter(part, encoding=encoding, compression=compression, chunk_duration_s=chunk_duration_s) as writer:
         writer.add_metadata("scenario", {"toml": scenario.text, "name": scenario.name, "source": scenario.source,
@@ -229,7 +231,8 @@ def _write(scenario: Scenario, part: Path, cams: list, times_ns: list[int], enco
         writer.add_metadata("episodes", {cam.name: json.dumps([e.to_dict() for e in cam.episodes()])
                                          for cam in scenario.cameras})
         writer.add_metadata("reco-monitor", {
-            "generator": "reco-monitor simulate", "version": __version__, "encoding": encoding,
+            "generator": "reco-monitor simulate", "version": __version__, "renderer": str(RENDERER_VERSION),
+            "encoding": encoding,
             "image_format": image_format, "jpeg_quality": str(int(jpeg_quality)), "fps": repr(float(scenario.fps)),
             "image_size": f"{scenario.image_size[0]}x{scenario.image_size[1]}",
             "republish_every_frames": "none" if republish_every is None else str(republish_every),

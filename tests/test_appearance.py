@@ -16,10 +16,11 @@ from reco_monitor.scenario import ScenarioError, list_presets, load_preset, pars
 from reco_monitor.simulate import BASE_TIME_NS, simulate
 
 OFFSET = np.array([0.002, -0.001, 0.003, 0.05, 0.0, -0.02])
-#: sha256 of frames rendered before appearance existed (main at 94212d6): the default must not move a byte.
+#: sha256 of frames of the plain renderer (no appearance; RENDERER_VERSION 2, anti-aliased polygons): the
+#: default appearance must render them to the byte.
 GOLDEN = {
-    ("intersection-a", 0.0): "3639ab0a8282923ff401c72ab0f27a822de5b2f3b23d1bba95c4413ba12cc585",
-    ("intersection-a", 2.5): "e6eb5c10b3ac4299ee49c4146a38c16d435309adb6adc3e13d23d74cf9c169e1",
+    ("intersection-a", 0.0): "35177103dd3f952149def42d9b72a4355fce76a6e714eeee15af7a34563072f2",
+    ("intersection-a", 2.5): "e00cee48858158915b8599b45fb89feaea97d24f73edc43b1302554948cb8cfd",
 }
 
 SMALL = """
@@ -207,6 +208,11 @@ def _hidden(eye: np.ndarray, point: np.ndarray, boxes) -> bool:
     return False
 
 
+#: where the ground is sampled off a wall: inside the shadow of every building (8-22 m tall under the site's
+#: 40 deg sun) and a few pixels clear of the wall's anti-aliased edge pixels even 80 m away
+OFF_WALL_M = 5.0
+
+
 def test_cast_shadows_darken_the_ground_on_the_anti_sun_side_of_buildings():
     site = SITES["intersection-a"]
     sun = dict(sun_elevation_deg=site.sun_elevation_deg, sun_azimuth_deg=site.sun_azimuth_deg)  # same face shading
@@ -222,7 +228,7 @@ def test_cast_shadows_darken_the_ground_on_the_anti_sun_side_of_buildings():
         depth, length, _ = building.size_wlh
         for side, direction in (("shadow", away), ("sunny", -away)):
             support = abs(direction[0]) * length / 2 + abs(direction[1]) * depth / 2
-            ground = building.center[:2] + direction * (support + 1.5)  # 1.5 m off the wall, where the shadow starts
+            ground = building.center[:2] + direction * (support + OFF_WALL_M)
             if _hidden(cam.center, np.array([*ground, 0.0]), buildings):
                 continue  # behind a building as the camera sees it
             pc = cam.to_cam(np.array([[*ground, 0.0]]))
@@ -233,7 +239,6 @@ def test_cast_shadows_darken_the_ground_on_the_anti_sun_side_of_buildings():
                 patch = (slice(v - 1, v + 2), slice(u - 1, u + 2))
                 ratios[side].append(_luma(shadowed[patch]).mean() / max(1.0, _luma(plain[patch]).mean()))
     assert len(ratios["shadow"]) >= 2 and len(ratios["sunny"]) >= 1, ratios
-    # measured: shadow 1.0 (a vehicle there), 0.44, 0.72, 0.72, 0.62; sunny 1.0, 0.95, 0.90, 1.0
     assert np.median(ratios["shadow"]) < 0.75 and min(ratios["shadow"]) < 0.5, ratios
     assert np.median(ratios["sunny"]) > 0.9, ratios
 

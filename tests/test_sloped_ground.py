@@ -25,12 +25,13 @@ from reco.model.config import DataConfig
 
 OFFSET = np.array([0.002, -0.001, 0.003, 0.05, 0.0, -0.02])
 
-#: Frames rendered by the renderer of before sloped ground (main at 86a803d): 160x90, seed 3, t = 1.5 s, OFFSET,
+#: Frames of flat sites as the renderer drew them before sloped ground (main at 86a803d), redrawn under
+#: RENDERER_VERSION 2 (anti-aliased polygons; the boxes unchanged): 160x90, seed 3, t = 1.5 s, OFFSET,
 #: per bundled flat site, intersection-a under sun, wet and dusk, and random_site(default_rng(5), "r5"); and
 #: render_synthetic_frames(DataConfig(sites="bundled"), 12, (96, 54), seed=3). Made on one machine: another's
 #: floating point may round a few pixels the other way, so frames are compared within that, not by hash (a
 #: renderer change moves far more).
-REFERENCE = Path(__file__).parent / "data" / "flat_renders_86a803d.npz"
+REFERENCE = Path(__file__).parent / "data" / "flat_renders_r2.npz"  # RENDERER_VERSION 2
 #: sha256 of repr(random_site(default_rng(5), "r5")) on main at 86a803d (the repr seeds a site's world).
 GOLDEN_RANDOM_REPR = "4f13c5fda29dd99711763651c183ae3e82ac409c2a12337b12dba5e95fd0c365"
 

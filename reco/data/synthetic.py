@@ -48,12 +48,17 @@ __all__ = [
     "site_with_overrides",
     "random_site",
     "SyntheticWorld",
+    "RENDERER_VERSION",
     "Appearance",
     "APPEARANCE_RANGES",
     "intrinsics_for",
 ]
 
 FULL_SIZE = (1920, 1080)
+#: Changes whenever the same scenario renders other pixels (simulated logs are cached under it). 2: polygons
+#: (vehicles, buildings, their windows) have anti-aliased edges, as a lens and a pixel's area give a real
+#: camera's; filled pixel-or-nothing they jump a whole pixel at a time as the camera moves.
+RENDERER_VERSION = 2
 _LANE_WIDTH_M = 3.5
 _TEXTURE_CELL_M = 0.06
 _TEXTURE_X_M = (-5.0, 160.0)
@@ -729,12 +734,42 @@ class _Camera:
 _SUBPIXEL_BITS = 4
 
 
-def _fill(img: np.ndarray, pix: np.ndarray, color) -> None:
+def _fixed_point(pix: np.ndarray) -> np.ndarray:
+    """Pixel coordinates (..., 2) as OpenCV's fixed-point polygon vertices (``_SUBPIXEL_BITS`` fraction bits)."""
     scaled = pix * (1 << _SUBPIXEL_BITS)
     if np.abs(scaled).max() > (1 << 26):  # far outside the image (near-plane clipped): keep int32 safe
         scaled = np.clip(scaled, -(1 << 26), 1 << 26)
-    pts = np.round(scaled).astype(np.int32)
-    cv2.fillConvexPoly(img, pts, color, lineType=cv2.LINE_8, shift=_SUBPIXEL_BITS)
+    return np.round(scaled).astype(np.int32)
+
+
+def _fill(img: np.ndarray, pix: np.ndarray, color, antialias: bool = False) -> None:
+    """Fill the convex polygon ``pix`` (K, 2) pixels; ``antialias``: its edge pixels take their covered share."""
+    if antialias and img.dtype != np.uint8:
+        _fill_polygons(img, _fixed_point(pix)[None], color)
+        return
+    cv2.fillConvexPoly(img, _fixed_point(pix), color, lineType=cv2.LINE_AA if antialias else cv2.LINE_8,
+                       shift=_SUBPIXEL_BITS)
+
+
+def _fill_polygons(img: np.ndarray, polygons: np.ndarray, color) -> None:
+    """Fill the polygons (P, K, 2) fixed-point vertices with anti-aliased edges, on uint8 or float32 images
+    (OpenCV anti-aliases only 8-bit images: a float one is blended through an 8-bit coverage mask)."""
+    if img.dtype == np.uint8:
+        cv2.fillPoly(img, list(polygons), color, lineType=cv2.LINE_AA, shift=_SUBPIXEL_BITS)
+        return
+    height, width = img.shape[:2]
+    lo = np.floor(polygons.reshape(-1, 2).min(axis=0) / (1 << _SUBPIXEL_BITS)).astype(int) - 1
+    hi = np.ceil(polygons.reshape(-1, 2).max(axis=0) / (1 << _SUBPIXEL_BITS)).astype(int) + 2
+    x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+    x1, y1 = min(int(hi[0]), width), min(int(hi[1]), height)
+    if x1 <= x0 or y1 <= y0:
+        return
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    shift = np.array([x0, y0], np.int32) << _SUBPIXEL_BITS
+    cv2.fillPoly(mask, list(polygons - shift), 255, lineType=cv2.LINE_AA, shift=_SUBPIXEL_BITS)
+    alpha = mask.astype(np.float32)[..., None] * np.float32(1.0 / 255.0)
+    roi = img[y0:y1, x0:x1]
+    roi += alpha * (np.asarray(color, np.float32)[: img.shape[2]] - roi)
 
 
 def _glow(img: np.ndarray, u: float, v: float, radius: float, color) -> None:
@@ -812,7 +847,8 @@ class SyntheticWorld:
         image_size: ``(width, height)`` pixels of the rendered images.
         seed: traffic seed; frames are deterministic in (site, seed, time).
         camera: camera name written into the samples.
-        appearance: light and weather (:class:`Appearance`); None or the default: today's images, byte for byte.
+        appearance: light and weather (:class:`Appearance`); None or the default: the plain renderer's images,
+            byte for byte.
         ground_cast: how a sloped site's pixels find the surface (:class:`reco.data.ground.GroundCast`); flat
             sites never use it (the plane's homography, as always).
     """
@@ -1055,7 +1091,7 @@ class SyntheticWorld:
                     continue
             pix = cam.pix(poly_cam)
             color = tuple(float(min(255.0, ch)) for ch in colors[i, j])
-            _fill(image, pix, color)
+            _fill(image, pix, color, antialias=True)
             _fill(id_buffer, pix, cuboids[i].object_index + 1)
             if cuboids[i].windows and j != 0:
                 self._draw_windows(image, cam, quads[i, j], color)
@@ -1078,8 +1114,7 @@ class SyntheticWorld:
         if not in_front.any():
             return
         pix = cam.pix(windows_cam[in_front].reshape(-1, 3)).reshape(-1, 4, 2)
-        pts = np.round(pix * (1 << _SUBPIXEL_BITS)).astype(np.int32)
-        cv2.fillPoly(image, list(pts), tuple(0.35 * c for c in wall_color), lineType=cv2.LINE_8, shift=_SUBPIXEL_BITS)
+        _fill_polygons(image, _fixed_point(pix), tuple(0.35 * c for c in wall_color))
 
     def _noise_at(self, time_s: float) -> np.ndarray:
         height, width = self.image_size[1], self.image_size[0]
