@@ -5,6 +5,7 @@
     python tests/bench_homography.py compare A.npz B.npz
     python tests/bench_homography.py levels CALLS.npz ONSET_S [FIELD=VALUE ...]
     python tests/bench_homography.py rendered SITE AXIS AMOUNT [FIELD=VALUE ...]
+    python tests/bench_homography.py steps AXIS AMOUNT [FIELD=VALUE ...]
 
 ``record`` replays LOG with the default (fused) estimator and keeps every call the replay makes to a
 HomographyEstimator (set_reference / update_reference / estimate, with its image, K, T and boxes), up to
@@ -22,7 +23,10 @@ remaining misses come from"). ``rendered`` needs no log: it renders 12 s of a bu
 480x272 (traffic seed 11) with the accuracy matrix's per-frame pose noise and a step of AMOUNT (deg / m) on
 AXIS at 5 s, reads it with the homography given the ground-truth 2D boxes (no detector), and prints the
 step's reading per axis and the correlation of the per-frame errors of pitch and tz, and of tx and tz,
-before the step.
+before the step. ``steps`` does the same on the five bundled sites x traffic seeds 21-24 (14 s each, a step
+of AMOUNT on AXIS at 6 s; two processes) and prints, per log and averaged, each axis's per-frame error sd
+before the step, the step's reading on its axis and the others' (medians from 1.5 s after it, minus those
+before it), and the RMS of both over the 20 logs (reco_monitor/RESULTS.md, "Eleventh stop").
 """
 import shutil
 import sys
@@ -141,6 +145,24 @@ def _overrides(fields: list[str]) -> dict:
     return overrides
 
 
+def _read_rendered(world, est, rng, noise, step, n_frames: int, onset: int, fps: float = 10.0):
+    """``n_frames`` frames of ``world`` at ``fps``, each moved by ``noise`` (6,) times a normal draw of ``rng``
+    (none on frame 0) plus ``step`` (6,) from frame ``onset`` on (library units), read by ``est`` against
+    frame 0: (frame indices (N,), readings (N, 6) NaN where not ok, truths (N, 6)), display units."""
+    rows = []
+    for i in range(n_frames):
+        offset = (rng.normal(0.0, 1.0, 6) * noise if i else np.zeros(6)) + (step if i >= onset else 0.0)
+        sample = world.render(i / fps, offset)
+        if i == 0:
+            est.set_reference(sample.image, sample.K, sample.T_nominal, sample.boxes_2d)
+            continue
+        result = est.estimate(sample.image, sample.K, sample.T_nominal, sample.boxes_2d)
+        read = np.asarray(result.offset, np.float64) if result.status == "ok" else np.full(6, np.nan)
+        rows.append((i, read, np.r_[np.degrees(offset[:3]), offset[3:]]))
+    return (np.array([i for i, _, _ in rows]), np.array([r for _, r, _ in rows]),
+            np.array([t for _, _, t in rows]))
+
+
 def rendered(site: str, axis: str, amount: float, fields: list[str]) -> None:
     import math
 
@@ -159,26 +181,65 @@ def rendered(site: str, axis: str, amount: float, fields: list[str]) -> None:
     step = np.zeros(6)
     a = AXES.index(axis)
     step[a] = math.radians(amount) if a < 3 else amount
-    est, errors = H.HomographyEstimator(config), []
-    fps, onset = 10.0, 50
-    for i in range(120):
-        offset = (rng.normal(0.0, 1.0, 6) * noise if i else np.zeros(6)) + (step if i >= onset else 0.0)
-        sample = world.render(i / fps, offset)
-        if i == 0:
-            est.set_reference(sample.image, sample.K, sample.T_nominal, sample.boxes_2d)
-            continue
-        result = est.estimate(sample.image, sample.K, sample.T_nominal, sample.boxes_2d)
-        truth = np.r_[np.degrees(offset[:3]), offset[3:]]
-        ok = result is not None and result.status == "ok"
-        errors.append((i, np.asarray(result.offset, np.float64) - truth if ok else np.full(6, np.nan)))
-    frames = np.array([i for i, _ in errors])
-    e = np.array([x for _, x in errors])
+    onset = 50
+    frames, read, truth = _read_rendered(world, H.HomographyEstimator(config), rng, noise, step, 120, onset)
+    e = read - truth
     before, after = e[frames < onset - 2], e[frames > onset + 10]
     change = np.nanmedian(after, axis=0) - np.nanmedian(before, axis=0) + np.r_[np.degrees(step[:3]), step[3:]]
     fin = np.isfinite(before).all(axis=1)
     corr = np.corrcoef(before[fin].T)
     print(f"{site}, {axis} {amount:+g} read as", " ".join(f"{n}={c:+.3f}" for n, c in zip(AXES, change)),
           f"| errors before it: corr(pitch, tz) {corr[1, 5]:+.2f}, corr(tx, tz) {corr[3, 5]:+.2f}, {fin.sum()} frames")
+
+
+def _rendered_step(args) -> tuple:
+    """One log of ``steps``: (site, traffic seed, per-axis error sd before the step, per-axis change read)."""
+    import math
+
+    import cv2
+
+    from reco.data.synthetic import SyntheticWorld
+    from reco.geometry import AXES
+    from reco.geometry_np import offset_from_display
+    from reco_monitor.accuracy import MatrixConfig
+
+    site, traffic_seed, axis, amount, fields = args
+    cv2.setNumThreads(1)
+    world = SyntheticWorld(site, seed=traffic_seed)
+    rng = np.random.default_rng(traffic_seed + 100)
+    noise = offset_from_display(MatrixConfig().noise_sigma_by_axis())
+    step = np.zeros(6)
+    a = AXES.index(axis)
+    step[a] = math.radians(amount) if a < 3 else amount
+    est = H.HomographyEstimator(H.HomographyConfig(**_overrides(fields)))
+    onset = 60
+    index, read, truth = _read_rendered(world, est, rng, noise, step, 140, onset)
+    before, after = index < onset - 1, index > onset + 15
+    sd = np.nanstd((read - truth)[before], axis=0)
+    change = np.nanmedian(read[after], axis=0) - np.nanmedian(read[before], axis=0)
+    return site, traffic_seed, sd, change
+
+
+def steps(axis: str, amount: float, fields: list[str]) -> None:
+    from concurrent.futures import ProcessPoolExecutor
+
+    from reco.data.synthetic import SITES
+    from reco.geometry import AXES
+
+    jobs = [(site, seed, axis, amount, fields) for site in SITES for seed in (21, 22, 23, 24)]
+    with ProcessPoolExecutor(2) as pool:
+        results = list(pool.map(_rendered_step, jobs))
+    a = AXES.index(axis)
+    for site, seed, sd, change in results:
+        others = " ".join(f"{n}={c:+.3f}" for j, (n, c) in enumerate(zip(AXES, change)) if j != a)
+        print(f"{site:15s} {seed}  sd " + " ".join(f"{v:.4f}" for v in sd) + f" | {axis} {change[a]:+.3f}  {others}")
+    sds = np.array([r[2] for r in results])
+    changes = np.array([r[3] for r in results])
+    leaks = np.sqrt(np.mean(np.delete(changes, a, axis=1) ** 2, axis=0))
+    print(f"mean per-frame error sd ({', '.join(AXES)}): " + " ".join(f"{v:.4f}" for v in sds.mean(axis=0)))
+    print(f"{axis} {amount:+g} read with RMS error {np.sqrt(np.mean((changes[:, a] - amount) ** 2)):.4f}; RMS on the "
+          "other axes " + " ".join(f"{n}={v:.4f}" for n, v in zip([n for j, n in enumerate(AXES) if j != a], leaks)),
+          fields or "")
 
 
 def compare(a_path: str, b_path: str) -> None:
@@ -204,5 +265,7 @@ if __name__ == "__main__":
         levels(rest[0], float(rest[1]), rest[2:])
     elif command == "rendered":
         rendered(rest[0], rest[1], float(rest[2]), rest[3:])
+    elif command == "steps":
+        steps(rest[0], float(rest[1]), rest[2:])
     else:
         print(__doc__)
