@@ -37,11 +37,18 @@ def tiny(steps: int, **train_values):
 
 
 def as_dair_stores_it(cache: FrameCache, count: int) -> FrameCache:
-    """The first ``count`` frames of ``cache`` with truncation as DAIR-V2X-I keeps it: an integer state, which
-    the loader reads as 1.0 for any truncated object (the fraction itself is not in the files)."""
+    """The first ``count`` frames of ``cache`` as DAIR-V2X-I keeps them: truncation an integer state, which the
+    loader reads as 1.0 for any truncated object (the fraction itself is not in the files), and the yaw wrapped
+    into [-pi, pi) (the same box; a yaw 2 pi away rounds otherwise in the float32 losses, and the rounding
+    flipped a discrete choice of the training at step 12 of 50, after which the two runs part)."""
     n = slice(0, count)
     truncation = [(t > 0).astype(np.float64) for t in cache.truncation[n]]
-    return FrameCache(cache.images[n], cache.K[n], cache.T_true[n], cache.boxes_3d[n], cache.classes[n],
+    boxes_3d = []
+    for boxes in cache.boxes_3d[n]:
+        boxes = np.array(boxes, np.float64)
+        boxes[:, 6] = (boxes[:, 6] + np.pi) % (2.0 * np.pi) - np.pi
+        boxes_3d.append(boxes)
+    return FrameCache(cache.images[n], cache.K[n], cache.T_true[n], boxes_3d, cache.classes[n],
                       cache.boxes_2d[n], truncation, cache.occlusion[n], cache.T_site[n])
 
 
