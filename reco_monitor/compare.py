@@ -222,7 +222,8 @@ def cached_log(scenario: Scenario, label: str, logs_dir: Path, progress: Callabl
     from reco_monitor import __version__
     from reco_monitor.simulate import simulate
 
-    key = hashlib.sha1(f"{__version__}\n{RENDERER_VERSION}\n{scenario.seed}\n{scenario.text}".encode()).hexdigest()[:12]
+    text = f"{__version__}\n{RENDERER_VERSION}\n{scenario.seed}\n{scenario.text}"
+    key = hashlib.sha1(text.encode()).hexdigest()[:12]
     safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in label)
     path = logs_dir / f"{safe}-{key}.mcap"
     if not path.exists():
