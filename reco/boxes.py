@@ -4,10 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["box_corners", "BOX_EDGES"]
+__all__ = ["box_corners", "wrap_angle", "BOX_EDGES"]
 
 #: Edges of a box as corner index pairs (bottom 0-3, top 4-7, see :func:`box_corners`).
 BOX_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
+
+
+def wrap_angle(angle_rad) -> np.ndarray:
+    """Angles (any shape, radians) wrapped into [-pi, pi): a box's yaw as the data sets' files hold it."""
+    return (np.asarray(angle_rad) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:

@@ -145,10 +145,19 @@ def _overrides(fields: list[str]) -> dict:
     return overrides
 
 
-def _read_rendered(world, est, rng, noise, step, n_frames: int, onset: int, fps: float = 10.0):
-    """``n_frames`` frames of ``world`` at ``fps``, each moved by ``noise`` (6,) times a normal draw of ``rng``
-    (none on frame 0) plus ``step`` (6,) from frame ``onset`` on (library units), read by ``est`` against
-    frame 0: (frame indices (N,), readings (N, 6) NaN where not ok, truths (N, 6)), display units."""
+def _read_rendered(world, est, rng, axis: str, amount: float, n_frames: int, onset: int, fps: float = 10.0):
+    """``n_frames`` frames of ``world`` at ``fps``, each moved by the accuracy matrix's per-frame vibration (a
+    normal draw of ``rng``; none on frame 0) plus a step of ``amount`` (deg / m) on ``axis`` from frame
+    ``onset`` on, read by ``est`` against frame 0: (frame indices (N,), readings (N, 6) NaN where not ok,
+    truths (N, 6)), display units."""
+    from reco.geometry import AXES
+    from reco.geometry_np import offset_from_display
+    from reco_monitor.accuracy import MatrixConfig
+
+    noise = offset_from_display(MatrixConfig().noise_sigma_by_axis())  # library units
+    display_step = np.zeros(6)
+    display_step[AXES.index(axis)] = amount
+    step = offset_from_display(display_step)
     rows = []
     for i in range(n_frames):
         offset = (rng.normal(0.0, 1.0, 6) * noise if i else np.zeros(6)) + (step if i >= onset else 0.0)
@@ -164,28 +173,21 @@ def _read_rendered(world, est, rng, noise, step, n_frames: int, onset: int, fps:
 
 
 def rendered(site: str, axis: str, amount: float, fields: list[str]) -> None:
-    import math
-
     import cv2
 
     from reco.data.synthetic import SyntheticWorld
     from reco.geometry import AXES
-    from reco.geometry_np import offset_from_display
-    from reco_monitor.accuracy import MatrixConfig
 
     cv2.setNumThreads(1)
     config = H.HomographyConfig(**_overrides(fields))
     world = SyntheticWorld(site, seed=11)
-    rng = np.random.default_rng(3)
-    noise = offset_from_display(MatrixConfig().noise_sigma_by_axis())  # the matrix's per-frame vibration, library units
-    step = np.zeros(6)
-    a = AXES.index(axis)
-    step[a] = math.radians(amount) if a < 3 else amount
     onset = 50
-    frames, read, truth = _read_rendered(world, H.HomographyEstimator(config), rng, noise, step, 120, onset)
+    frames, read, truth = _read_rendered(world, H.HomographyEstimator(config), np.random.default_rng(3), axis,
+                                         amount, 120, onset)
     e = read - truth
     before, after = e[frames < onset - 2], e[frames > onset + 10]
-    change = np.nanmedian(after, axis=0) - np.nanmedian(before, axis=0) + np.r_[np.degrees(step[:3]), step[3:]]
+    change = np.nanmedian(after, axis=0) - np.nanmedian(before, axis=0)
+    change[AXES.index(axis)] += amount
     fin = np.isfinite(before).all(axis=1)
     corr = np.corrcoef(before[fin].T)
     print(f"{site}, {axis} {amount:+g} read as", " ".join(f"{n}={c:+.3f}" for n, c in zip(AXES, change)),
@@ -194,26 +196,17 @@ def rendered(site: str, axis: str, amount: float, fields: list[str]) -> None:
 
 def _rendered_step(args) -> tuple:
     """One log of ``steps``: (site, traffic seed, per-axis error sd before the step, per-axis change read)."""
-    import math
-
     import cv2
 
     from reco.data.synthetic import SyntheticWorld
-    from reco.geometry import AXES
-    from reco.geometry_np import offset_from_display
-    from reco_monitor.accuracy import MatrixConfig
 
     site, traffic_seed, axis, amount, fields = args
     cv2.setNumThreads(1)
     world = SyntheticWorld(site, seed=traffic_seed)
-    rng = np.random.default_rng(traffic_seed + 100)
-    noise = offset_from_display(MatrixConfig().noise_sigma_by_axis())
-    step = np.zeros(6)
-    a = AXES.index(axis)
-    step[a] = math.radians(amount) if a < 3 else amount
     est = H.HomographyEstimator(H.HomographyConfig(**_overrides(fields)))
     onset = 60
-    index, read, truth = _read_rendered(world, est, rng, noise, step, 140, onset)
+    index, read, truth = _read_rendered(world, est, np.random.default_rng(traffic_seed + 100), axis, amount, 140,
+                                        onset)
     before, after = index < onset - 1, index > onset + 15
     sd = np.nanstd((read - truth)[before], axis=0)
     change = np.nanmedian(read[after], axis=0) - np.nanmedian(read[before], axis=0)

@@ -15,6 +15,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from reco.boxes import wrap_angle
 from reco.cli import main
 from reco.data.export import export_frames, split_counts
 from reco.data.loader import StepBatchSampler, open_source
@@ -46,7 +47,7 @@ def as_dair_stores_it(cache: FrameCache, count: int) -> FrameCache:
     boxes_3d = []
     for boxes in cache.boxes_3d[n]:
         boxes = np.array(boxes, np.float64)
-        boxes[:, 6] = (boxes[:, 6] + np.pi) % (2.0 * np.pi) - np.pi
+        boxes[:, 6] = wrap_angle(boxes[:, 6])
         boxes_3d.append(boxes)
     return FrameCache(cache.images[n], cache.K[n], cache.T_true[n], boxes_3d, cache.classes[n],
                       cache.boxes_2d[n], truncation, cache.occlusion[n], cache.T_site[n])

@@ -59,6 +59,7 @@ from typing import Iterator
 
 import numpy as np
 
+from reco.boxes import wrap_angle
 from reco.data.errors import DatasetError, as_array, get_key, load_json, read_image_rgb, read_lines
 from reco.lenses import Lens, LensError, lens_from_calibration, undistort_image, undistort_normalised
 from reco.sample import Sample
@@ -109,11 +110,6 @@ _LABEL_KEYS: dict[str, tuple[str, str]] = {
 #: Label sources: ``label/camera`` (timed to the image, default) or ``label/virtuallidar``.
 LABEL_SOURCES: tuple[str, ...] = tuple(_LABEL_KEYS)
 _TIMESTAMP_KEY = "image_timestamp"  # microseconds, as a string or number
-
-
-def _wrap_angle(angle_rad: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(angle_rad) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def _number(value, path: Path, field: str) -> float:
@@ -248,7 +244,7 @@ def transform_boxes_planar(boxes_3d: np.ndarray, E: np.ndarray) -> np.ndarray:
     """Apply a planar rigid transform ``E`` (4, 4) (rotation about z only) to boxes (N, 7) ``x, y, z, w, h, l, yaw``."""
     out = np.array(boxes_3d, dtype=np.float64).reshape(-1, 7)
     out[:, :3] = out[:, :3] @ E[:3, :3].T + E[:3, 3]
-    out[:, 6] = _wrap_angle(out[:, 6] + math.atan2(E[1, 0], E[0, 0]))
+    out[:, 6] = wrap_angle(out[:, 6] + math.atan2(E[1, 0], E[0, 0]))
     return out
 
 

@@ -57,6 +57,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from reco.boxes import wrap_angle
 from reco.data.rope3d import tilt_rotation
 from reco.data.training import FrameCache
 from reco.sample import CLASSES
@@ -92,10 +93,6 @@ ROPE3D_SUBDIR = "training"
 #: Image encodings: (file extension, OpenCV encoder parameters).
 _JPEG = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, 95])  # the data sets' own encoding
 _PNG = (".png", [])
-
-
-def _wrap_angle(angle_rad):
-    return (np.asarray(angle_rad) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def frame_ids(count: int) -> list[str]:
@@ -156,7 +153,7 @@ def rope3d_ry(yaw_ego: np.ndarray, T_ego_to_cam: np.ndarray) -> np.ndarray:
 
 def _observation_angles(ry: np.ndarray, centres_cam: np.ndarray) -> np.ndarray:
     """(N,) KITTI ``alpha = ry - atan2(x, z)`` of camera-frame points (N, 3), wrapped to [-pi, pi)."""
-    return _wrap_angle(ry - np.arctan2(centres_cam[:, 0], centres_cam[:, 2]))
+    return wrap_angle(ry - np.arctan2(centres_cam[:, 0], centres_cam[:, 2]))
 
 
 def dair_truncated_state(truncation: np.ndarray, boxes_2d: np.ndarray, image_size: tuple[int, int],
@@ -234,7 +231,7 @@ def _dair_labels(objects: dict[str, np.ndarray], T: np.ndarray, image_size: tupl
             "type": DAIR_TYPE_NAMES[cls], "truncated_state": int(state), "occluded_state": int(occluded),
             "alpha": float(a), "2d_box": dict(zip(("xmin", "ymin", "xmax", "ymax"), map(float, box_2d))),
             "3d_dimensions": {"h": h, "w": w, "l": l}, "3d_location": {"x": x, "y": y, "z": z},
-            "rotation": float(_wrap_angle(yaw)),
+            "rotation": float(wrap_angle(yaw)),
         })
     return rows
 
