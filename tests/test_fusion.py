@@ -78,7 +78,7 @@ def test_a_reco_that_reads_a_height_step_as_pitch_does_not_move_the_homography_s
         hom = rng.normal(0, 0.002, 6) + (0.1 if step else 0.0) * np.eye(6)[PITCH]
         out.append((t, feed(camera, t, reco, hom)[PITCH], hom[PITCH]))
     after = np.array([(f, h) for t, f, h in out if t >= 17.0])
-    np.testing.assert_allclose(after[:, 0], after[:, 1] - np.median([h for t, _, h in out if t < 10]), atol=0.01)
+    np.testing.assert_allclose(after[:, 0], after[:, 1], atol=0.01)  # the homography's, as it measured it
 
 
 def test_where_reco_is_as_good_as_the_homography_it_is_averaged_in():
@@ -88,7 +88,7 @@ def test_where_reco_is_as_good_as_the_homography_it_is_averaged_in():
         t = 0.1 * i
         reco, hom = rng.normal(0, 0.005, 6), rng.normal(0, 0.005, 6)
         fused = feed(camera, t, reco, hom)
-        diff.append(abs(fused[PITCH] - (hom[PITCH] - camera.hom.level[PITCH])))
+        diff.append(abs(fused[PITCH] - hom[PITCH]))
     assert np.median(diff[-50:]) > 1e-4  # not the homography's value alone
 
 
@@ -111,8 +111,34 @@ def test_a_shake_reco_does_not_follow_is_the_homography_s_alone():
     camera = fused_camera()
     for i in range(150):
         feed(camera, 0.1 * i, rng.normal(0, 0.005, 6), rng.normal(0, 0.005, 6))
-    level = camera.hom.level[0]
     shake = np.zeros(6)
     shake[0] = -0.9
     fused = feed(camera, 15.0, rng.normal(0, 0.005, 6), shake)
-    assert fused[0] == pytest.approx(-0.9 - level, abs=0.01)
+    assert fused[0] == pytest.approx(-0.9, abs=0.01)
+
+
+def test_the_reference_window_s_frames_are_the_homography_s_as_measured():
+    """The tracker's reference is the median of the window's fused frames. Each made relative to the running
+    median of the homography (where it stood when the frame came) put that reference off the window's true
+    median by the early medians' wander; as measured, the frames' median is the homography's."""
+    rng = np.random.default_rng(4)
+    camera, fused, hom = fused_camera(reference_s=5.0), [], []
+    for i in range(50):  # the window: vibration the homography follows, RECO too noisy to be averaged in
+        h = rng.normal(0, 0.03, 6) + 0.02
+        fused.append(feed(camera, 0.1 * i, h + 1.0 + rng.normal(0, 0.3, 6), h))  # RECO: the pose, a bias, noise
+        hom.append(h)
+    np.testing.assert_allclose(np.median(fused, axis=0), np.median(hom, axis=0), atol=1e-12)
+    # RECO's level is on the homography's zero: after the window, RECO alone (the homography lost for 30 s
+    # and more) reads from the same zero
+    for i in range(320):
+        last = feed(camera, 5.0 + 0.1 * i, np.full(6, 0.1 + 1.0), np.full(6, np.nan), hom_ok=False)
+    assert np.abs(last - 0.1).max() < 0.2  # RECO's median over 50 frames: 1-sigma about 0.05
+
+
+def test_without_homography_as_measured_each_is_relative_to_its_own_median():
+    from reco_monitor.estimators import FusedEstimator, FusionConfig
+
+    camera = FusedEstimator(np.eye(3), np.eye(4), 5.0, config=FusionConfig(homography_as_measured=False))
+    for i in range(60):
+        last = feed(camera, 0.1 * i, np.full(6, 1.0), np.full(6, 0.3))
+    np.testing.assert_allclose(last, 0.0, atol=1e-12)

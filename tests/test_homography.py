@@ -693,3 +693,32 @@ def test_the_backward_lk_pass_on_the_surviving_tracks_keeps_every_track_a_full_p
 def test_a_blind_correlation_outside_0_1_is_refused(value):
     with pytest.raises(ValueError, match="ground_check_blind_correlation"):
         HomographyConfig(ground_check_blind_correlation=value)
+
+
+def test_the_aperture_whitening_keeps_a_corner_s_strong_direction_and_damps_an_edge_s_along_it():
+    """A corner pins both directions of its track (whitening about the identity); a point on a vertical edge
+    pins only the horizontal one: its vertical residual keeps sqrt(aperture_min_ratio) of its weight."""
+    gray = np.zeros((120, 160), np.uint8)
+    gray[:, 80:] = 200  # a vertical edge at x = 80
+    gray[20:50, 20:50] = 200  # a square: a corner at (20, 20)
+    est = HomographyEstimator(HomographyConfig(aperture_weights=True, aperture_min_ratio=0.01))
+    frame = hmod._Frame(np.zeros((0, 2)), None, 10.0, 1.0, (160, 120), gray, None)
+    w = est._aperture_whitening(frame, np.array([[79.5, 90.0], [20.0, 20.0]]))
+    np.testing.assert_allclose(w[0], [[1.0, 0.0], [0.0, 0.1]], atol=1e-6)  # across the edge, along it
+    np.testing.assert_allclose(w[1], np.eye(2), atol=0.35)
+    assert np.linalg.eigvalsh(w[1]).min() > 0.6
+    assert HomographyEstimator()._aperture_whitening(frame, np.array([[79.5, 90.0]])) is None  # off by default
+
+
+def test_whitening_by_the_identity_is_the_unweighted_fit():
+    world, est, ref = world_and_estimator("intersection-b")
+    _, rad = offset(pitch=0.3, tz=0.1)
+    r = est._reference
+    rays, w0 = r.corner_rays, r.corner_inv_depth
+    p = est.predict_pixels(rad, rays, w0, r.K, r.T) + np.random.default_rng(0).normal(0, 0.2, (len(rays), 2))
+    ok = np.isfinite(p).all(axis=1)
+    plain = est._gauss_newton(np.zeros(6), rays[ok], w0[ok], p[ok], r.K, r.T, 0.75)
+    eye = est._gauss_newton(np.zeros(6), rays[ok], w0[ok], p[ok], r.K, r.T, 0.75,
+                            whitening=np.repeat(np.eye(2)[None], ok.sum(), axis=0))
+    np.testing.assert_allclose(eye[0], plain[0], atol=1e-12)
+    np.testing.assert_allclose(eye[1], plain[1], rtol=1e-9)

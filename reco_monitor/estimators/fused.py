@@ -1,8 +1,10 @@
 """RECO's offsets fused with a reference-frame homography, per axis and region, by their uncertainties.
 
 :func:`fuse` is inverse-variance fusion of independent per-axis estimates. :class:`FusedEstimator` applies it
-to one camera: RECO made relative (minus its level: the median over the reference window, the running median
-before the window has passed) and the homography made relative the same way. The homography's 1-sigma is
+to one camera: the homography's offsets as measured (from its reference frame's pose) and RECO's made relative
+to them (minus its level: the median of RECO minus the homography over the reference window, the running
+median before the window has passed); with ``FusionConfig.homography_as_measured`` off, each minus its own
+median over the window. The homography's 1-sigma is
 its reported one times the per-axis ``FusionConfig.homography_sigma_scale``. RECO's 1-sigma is measured from
 its disagreement with the homography: ``r`` = 1.4826 median ``|RECO - homography|`` (a robust RMS about zero,
 both relative) over the last ``disagreement_frames`` frames that both estimated, or over the last
@@ -103,6 +105,13 @@ class FusionConfig:
     gate_k: float = 3.0
     #: Frames needed in a channel before a measured level, noise or disagreement 1-sigma is used.
     min_noise_samples: int = 10
+    #: The homography's offsets stand as measured, from its reference frame's pose, and RECO's level is its
+    #: median offset from them over the reference window. Otherwise both are made relative to their own
+    #: median over the window, which is a running median until the window ends: the frames of the window
+    #: are then offset by where that median stood when each came, and the tracker's reference, their median,
+    #: by about 0.005 deg of pitch under the accuracy matrix's vibration, which a change at the tolerance
+    #: cannot spare.
+    homography_as_measured: bool = True
 
 
 def finite_medians(a: np.ndarray) -> np.ndarray:
@@ -185,6 +194,8 @@ class FusedEstimator:
         cfg = self.config
         self.reco = _ReferenceStats(12, reference_s, cfg.min_noise_samples)
         self.hom = _ReferenceStats(6, reference_s, cfg.min_noise_samples)
+        # RECO's offset from the homography (near and far), for RECO's level (homography_as_measured)
+        self.reco_from_hom = _ReferenceStats(12, reference_s, cfg.min_noise_samples)
         self._reco_level = None if reco_level is None else np.asarray(reco_level, np.float64).reshape(12)
         self._hom_level = None if hom_level is None else np.asarray(hom_level, np.float64).reshape(6)
         self.disagreement: deque = deque(maxlen=cfg.disagreement_frames)  # (t_s, (12,) RECO - homography, relative)
@@ -232,8 +243,20 @@ class FusedEstimator:
             self.hom.push(t, hom_offset)
         else:
             hom_offset, hom_sigma_reported = np.full(6, np.nan), np.full(6, np.inf)
-        reco_level = self.reco.level if self._reco_level is None else self._reco_level
-        hom_level = self.hom.level if self._hom_level is None else self._hom_level
+        if self._reco_level is not None:  # a baseline's: both fixed
+            reco_level = self._reco_level
+            hom_level = self._hom_level if self._hom_level is not None else (
+                np.zeros(6) if cfg.homography_as_measured else self.hom.level)
+        elif cfg.homography_as_measured:
+            hom_now = np.tile(np.asarray(hom_offset, np.float64), 2)
+            self.reco_from_hom.push(t, reco - hom_now)
+            # RECO on the homography's zero where both have measured; its own median where the homography
+            # has not (a camera without texture: RECO alone, relative to its own start)
+            reco_level = np.where(np.isfinite(self.reco_from_hom.level), self.reco_from_hom.level, self.reco.level)
+            hom_level = np.zeros(6) if self._hom_level is None else self._hom_level
+        else:
+            reco_level = self.reco.level
+            hom_level = self.hom.level if self._hom_level is None else self._hom_level
         reco_rel = reco - reco_level
         hom_rel = np.tile(np.asarray(hom_offset, np.float64) - hom_level, 2)
         hom_sigma = np.tile(np.asarray(cfg.homography_sigma_scale) * np.asarray(hom_sigma_reported, np.float64), 2)

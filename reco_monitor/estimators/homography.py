@@ -142,6 +142,13 @@ class HomographyConfig:
     lk_fb_max_px: float = 0.25  # forward-backward error allowed, processing pixels
     lk_iterations: int = 30  # LK iterations per corner and level, at most ...
     lk_epsilon_px: float = 0.01  # ... ending once a step moves the track less than this (processing pixels)
+    aperture_weights: bool = False  # a corner's track residual weighed by its LK window's structure tensor in
+    # the fits: a corner on an edge (a pole, a wall's side, a lane line) pins its track across the edge only, and
+    # along it LK ends where noise and the edge's ends put it. Measured (reco_monitor/RESULTS.md, "Twelfth
+    # stop"): it halves the per-frame error of yaw, tx and ty but splits boulevard-e's pitch steps into pitch
+    # and height (the along-edge pixels of its walls' vertical edges, seeded by the held explanation, were
+    # what held the pitch / height ridge), so it is off
+    aperture_min_ratio: float = 0.01  # ... the weak direction's information relative to the strong one's, at least
     track_from_previous: bool = True  # after an ok frame, seed LK with its homography and skip the descriptors
     track_min_agreement: float = 0.95  # ... while the share of tracks within the RANSAC threshold of that
     # homography stays at least this fraction of what it was when the descriptors gave it (a height step moves
@@ -545,6 +552,9 @@ class _Reference:
     corner_rays: np.ndarray  # (M, 3)
     corner_inv_depth: np.ndarray  # (M,)
     corner_support: np.ndarray  # (M,)
+    # (M, 2, 2) per corner the square root of its structure tensor scaled to 1 along its strongest direction
+    # (the residual's whitening, aperture_weights), or None
+    corner_whitening: np.ndarray | None = None
     updates: int = 0
     # the static near ground's band-passed grey values (S,) and their rays (S, 3) and inverse depths (S,)
     # (ground_check); empty without a grey image
@@ -652,7 +662,8 @@ class HomographyEstimator:
         corners = self._corners(frame)
         c_rays, c_inv = self.ground_rays(corners, K, T)
         self._reference = _Reference(frame, K, T, rays, inv_depth, np.zeros(len(rays), np.int64),
-                                     corners, c_rays, c_inv, np.zeros(len(corners), np.int64))
+                                     corners, c_rays, c_inv, np.zeros(len(corners), np.int64),
+                                     corner_whitening=self._aperture_whitening(frame, corners))
         if self.config.ground_check:
             self._sample_ground(self._reference)
         self._previous_H = None
@@ -689,6 +700,8 @@ class HomographyEstimator:
                 if keep.sum() >= need:
                     ref.corners, ref.corner_rays = ref.corners[keep], ref.corner_rays[keep]
                     ref.corner_inv_depth, ref.corner_support = ref.corner_inv_depth[keep], ref.corner_support[keep]
+                    if ref.corner_whitening is not None:
+                        ref.corner_whitening = ref.corner_whitening[keep]
             else:
                 keep = ref.support >= self.config.min_support_fraction * ref.updates
                 if keep.sum() >= need:
@@ -783,6 +796,7 @@ class HomographyEstimator:
             return HomographyEstimate.failed("degenerate", n_matches), None
 
         kind = "desc"
+        whitening = None  # the descriptors' keypoints are matched, not tracked: no LK window to weigh by
         if not from_tracks:
             rays, inv_depth = ref.rays_ego[ref_idx], ref.inv_depth[ref_idx]
             p_ref_used = p_ref
@@ -792,6 +806,7 @@ class HomographyEstimator:
             ref_idx, p_cur = tracks
             rays, inv_depth = ref.corner_rays[ref_idx], ref.corner_inv_depth[ref_idx]
             p_ref_used = ref.corners[ref_idx]
+            whitening = None if ref.corner_whitening is None else ref.corner_whitening[ref_idx]
             use = close_to_seed if close_to_seed is not None else self._close_to_seed(ref, ref_idx, p_cur, H, None, thr)
             if reacquired_agree is not None:
                 use = use | reacquired_agree
@@ -812,7 +827,8 @@ class HomographyEstimator:
         hold = None
         if cfg.hold_on_tracks and from_tracks and kind == "lk" and self._last_d is not None and reacquired is None:
             hold = (self._last_d.copy(), np.array([math.radians(cfg.hold_prior_deg)] * 3 + [cfg.hold_prior_m] * 3))
-        held_fit, keep = self._held_on_tracks(hold, rays, inv_depth, p_cur, use, K, ref.T, huber, inl_thr, gain)
+        held_fit, keep = self._held_on_tracks(hold, rays, inv_depth, p_cur, use, K, ref.T, huber, inl_thr, gain,
+                                              whitening)
         best = held_fit if keep else None
         band = None  # the frame band-passed for ground_check, where a search or a switch needs it
         if best is None:
@@ -825,7 +841,7 @@ class HomographyEstimator:
                 def align(ds):
                     return self._ground_alignments(ref, frame, band, ds)
             best, failure = self._search(seed, use, rays, inv_depth, p_cur, p_ref_used, K, ref.T, huber, inl_thr,
-                                         gain, thr, held_fit, extra, align)
+                                         gain, thr, held_fit, extra, align, whitening)
             if best is not None:
                 self._held_share = best[3] / len(p_cur)
             if best is not held_fit:
@@ -846,7 +862,8 @@ class HomographyEstimator:
         # Final fit on the final inlier set. The fit's offset is already the project's offset from the reference
         # pose (predict_pixels moves the camera as reco.geometry.apply_offset does), reported in deg / m.
         d, cov, ok = self._gauss_newton(d, rays[use], inv_depth[use], p_cur[use], K, ref.T, huber, hold=hold,
-                                        weights=None if weights is None else weights[use])
+                                        weights=None if weights is None else weights[use],
+                                        whitening=None if whitening is None else whitening[use])
         if not ok or not np.all(np.isfinite(d)):
             return HomographyEstimate.failed("degenerate", n_matches, n_in), None
         offset = offset_to_display(d)
@@ -1226,21 +1243,22 @@ class HomographyEstimator:
             ok &= self._backward_errors(warped, frame, dst, p1, ok, 0) < cfg.lk_fb_max_px
         return corners[fin][ok], (p1[ok].astype(np.float64) + 0.5) / s - 0.5
 
-    def _held_on_tracks(self, hold, rays, inv_depth, p_cur, use, K, T_ref, huber, inl_thr, gain):
+    def _held_on_tracks(self, hold, rays, inv_depth, p_cur, use, K, T_ref, huber, inl_thr, gain, whitening=None):
         """The held explanation refined alone under its prior ``hold`` (see :meth:`_gauss_newton`; None: not
         tried): (the fit or None, whether to keep it without a search). It is kept while it explains
         ``hold_keep_share`` of the share of the tracks it explained when the full search chose it: the camera
         has not moved in a way the images show."""
         if hold is None or self._held_share is None:
             return None, False
-        fit = self._refine(hold[0].copy(), rays, inv_depth, p_cur, use, K, T_ref, huber, inl_thr, gain, hold=hold)
+        fit = self._refine(hold[0].copy(), rays, inv_depth, p_cur, use, K, T_ref, huber, inl_thr, gain, hold=hold,
+                           whitening=whitening)
         if isinstance(fit, str):
             return None, False
         self.last_hypotheses.append(("held on tracks", fit[3], fit[0].copy()))
         return fit, fit[3] >= self.config.hold_keep_share * self._held_share * len(p_cur)
 
     def _search(self, seed, use, rays, inv_depth, p_cur, p_ref_used, K, T_ref, huber, inl_thr, gain, thr,
-                held_fit=None, extra_starts=(), align=None):
+                held_fit=None, extra_starts=(), align=None, whitening=None):
         """The full search of one frame's explanation: the hypotheses (rotation seed, near ground, held) refined
         and judged by their support, the line search between the two best, the pair search where they
         disagree; ``held_fit`` (:meth:`_held_on_tracks`'s) is judged among them as the held explanation;
@@ -1248,7 +1266,8 @@ class HomographyEstimator:
         ``align``: offset -> how well it aligns the reference's near ground with the frame (``ground_check``):
         among hypotheses that disagree (beyond ``track_seed_deg`` / ``track_seed_m``) the best aligned wins,
         not the best supported: features of unknown depth (far structure, walls, poles) cannot tell a
-        sideways move from a yaw, the road near the camera can.
+        sideways move from a yaw, the road near the camera can. ``whitening``: (N, 2, 2) or None, the fits'
+        per-feature residual whitening (:meth:`_aperture_whitening`).
         (best fit or None, the failure status when None)."""
         cfg = self.config
         starts = [("seed", np.concatenate([seed, np.zeros(3)]), use)]
@@ -1284,7 +1303,7 @@ class HomographyEstimator:
         fits = []
         for name, d0, use0 in starts:
             fit = self._refine(d0, rays, inv_depth, p_cur, use0, K, T_ref, huber, inl_thr,
-                               gain, hold_rotation_first=name.startswith("ground"))
+                               gain, hold_rotation_first=name.startswith("ground"), whitening=whitening)
             if isinstance(fit, str):
                 if name == "seed":
                     failure = fit
@@ -1303,7 +1322,7 @@ class HomographyEstimator:
                 x = line[int(np.argmax(scores))]
                 if scores.max() > ranked[0][1][3]:
                     fit = self._refine(x, rays, inv_depth, p_cur, np.ones(len(p_cur), bool) & np.isfinite(p_cur[:, 0]),
-                                       K, T_ref, huber, inl_thr, gain)
+                                       K, T_ref, huber, inl_thr, gain, whitening=whitening)
                     if not isinstance(fit, str):
                         fits.append(("line", fit))
         for name, fit in fits:
@@ -1322,7 +1341,7 @@ class HomographyEstimator:
                     steps = tuple(m for m in steps if m <= cfg.pair_search_tracked_m)
                 x = self._pair_search(best[0], rays, inv_depth, p_cur, K, T_ref, inl_thr, best[3], steps)
                 if x is not None:
-                    fit = self._polish(x, rays, inv_depth, p_cur, K, T_ref, huber, inl_thr)
+                    fit = self._polish(x, rays, inv_depth, p_cur, K, T_ref, huber, inl_thr, whitening)
                     if not isinstance(fit, str):
                         self.last_hypotheses.append(("pairs", fit[3], fit[0].copy()))
                         if fit[3] > best[3]:
@@ -1342,19 +1361,21 @@ class HomographyEstimator:
         return best, failure
 
     def _refine(self, d, rays, inv_depth_ground, p_cur, use, K, T_ref, huber, inl_thr, gain,
-                hold_rotation_first: bool = False, hold: tuple[np.ndarray, np.ndarray] | None = None):
+                hold_rotation_first: bool = False, hold: tuple[np.ndarray, np.ndarray] | None = None,
+                whitening: np.ndarray | None = None):
         """Rounds of (robust fit, free depths, inlier re-selection) from ``d`` on the features ``use``:
         (offset, inliers, inverse depths, support) or the failure status. ``support``: features (of all the
         candidates) that the offset explains within ``inl_thr`` with a physical depth (on the reference ray, no
         farther than the ground): the count every hypothesis of one frame is judged by. ``hold``: the prior of
-        :meth:`_gauss_newton` on every round."""
+        :meth:`_gauss_newton` on every round, and ``whitening`` its per-feature whitening (N, 2, 2)."""
         cfg = self.config
         inv_depth = inv_depth_ground
         for _round in range(cfg.rounds + int(hold_rotation_first)):
             weights = self._depth_weights(inv_depth, inv_depth_ground)
             d, cov, ok = self._gauss_newton(d, rays[use], inv_depth[use], p_cur[use], K, T_ref, huber,
                                             hold_rotation_first and _round == 0, hold,
-                                            None if weights is None else weights[use])
+                                            None if weights is None else weights[use],
+                                            None if whitening is None else whitening[use])
             if not ok:
                 return "degenerate"
             if cfg.free_depth:
@@ -1423,7 +1444,7 @@ class HomographyEstimator:
                 x[rows, ri] += self._compensating_rotations(d, x[rows], ri, rays, w0, K, T_ref, keep)
         return x
 
-    def _polish(self, d, rays, w0, p_cur, K, T_ref, huber, thr):
+    def _polish(self, d, rays, w0, p_cur, K, T_ref, huber, thr, whitening=None):
         """One robust fit from ``d`` on the features it explains, each at the depth :meth:`_support` gives it
         (the ground's or its freed one): (offset, inliers, inverse depths, support) or a failure status."""
         cfg = self.config
@@ -1437,7 +1458,8 @@ class HomographyEstimator:
         use = np.minimum(np.nan_to_num(np.where(q1 > q0, r1, r0), nan=np.inf), np.inf) < thr
         if use.sum() < cfg.min_inliers:
             return "too_few_inliers"
-        x, cov, ok = self._gauss_newton(d, rays[use], w[use], p_cur[use], K, T_ref, huber)
+        x, cov, ok = self._gauss_newton(d, rays[use], w[use], p_cur[use], K, T_ref, huber,
+                                        whitening=None if whitening is None else whitening[use])
         if not ok:
             return "degenerate"
         return x, use, w, self._support(x, rays, w0, p_cur, K, T_ref, thr)
@@ -1664,6 +1686,33 @@ class HomographyEstimator:
             return np.zeros((0, 2))
         return (pts.reshape(-1, 2).astype(np.float64) + 0.5) / frame.scale - 0.5
 
+    def _aperture_whitening(self, frame: _Frame, corners: np.ndarray) -> np.ndarray | None:
+        """(M, 2, 2) per corner (input pixels (M, 2)) the whitening of its track residual: the square root of the
+        structure tensor of its LK window in ``frame``'s grey image, scaled to 1 along the strongest direction and
+        to ``sqrt(max(ratio, aperture_min_ratio))`` along the weakest (ratio: weakest over strongest eigenvalue).
+        LK's error covariance is the noise over that tensor, so this weighs each direction of a track by what the
+        window tells about it. None when ``aperture_weights`` is off or there is no grey image."""
+        cfg = self.config
+        if not cfg.aperture_weights or frame.gray is None or len(corners) == 0:
+            return None
+        g = frame.gray.astype(np.float32)
+        gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+        win = (cfg.lk_window_px, cfg.lk_window_px)
+        sums = [cv2.boxFilter(a, cv2.CV_32F, win, normalize=False) for a in (gx * gx, gx * gy, gy * gy)]
+        h, w = g.shape
+        p = np.rint((corners + 0.5) * frame.scale - 0.5).astype(np.int64)
+        col, row = np.clip(p[:, 0], 0, w - 1), np.clip(p[:, 1], 0, h - 1)
+        tensor = np.empty((len(corners), 2, 2))
+        tensor[:, 0, 0] = sums[0][row, col]
+        tensor[:, 0, 1] = tensor[:, 1, 0] = sums[1][row, col]
+        tensor[:, 1, 1] = sums[2][row, col]
+        values, vectors = np.linalg.eigh(tensor)  # ascending
+        strongest = np.maximum(values[:, 1], 1e-12)
+        scale = np.stack([np.sqrt(np.clip(values[:, 0] / strongest, cfg.aperture_min_ratio, 1.0)),
+                          np.ones(len(corners))], axis=1)
+        return np.einsum("nij,nj,nkj->nik", vectors, scale, vectors)
+
     def _track(self, ref: _Reference, frame: _Frame, H: np.ndarray, seeds: np.ndarray | None = None,
                both: bool = False, levels: int | None = None) -> tuple[np.ndarray, np.ndarray] | None:
         """LK tracks of the reference corners into ``frame`` seeded by ``H`` (or at ``seeds`` (M, 2), input pixels
@@ -1841,7 +1890,8 @@ class HomographyEstimator:
         angles = _euler(r_d)
         return angles if np.all(np.isfinite(angles)) else None
 
-    def _eliminate_far_depths(self, d, far, a, z, pred, jac, p_cur, inv_depth, w, s2, info, grad, floor):
+    def _eliminate_far_depths(self, d, far, a, z, pred, jac, p_cur, inv_depth, w, s2, info, grad, floor,
+                              whitening=None):
         """One Gauss-Newton step's normal equations with the inverse depths ``inv_depth[far]`` (1/m, >= 0) of
         the features ``far`` (indices) eliminated (Schur complement), under a prior about ``floor`` (F,) (the
         least inverse depth each may take: 0 for a feature at infinity, the ground's for one that may stand on
@@ -1854,14 +1904,20 @@ class HomographyEstimator:
         ``a`` (3, 3), ``z`` (N,), ``pred``, ``jac``: (N, 2), (N, 2, 6) the current projection
         (:func:`_project_one_with_jacobian`) of the features at ``inv_depth`` (N,); ``w`` (N,) the robust weights;
         ``s2`` the residual scale; ``info`` (6, 6), ``grad`` (6,) the full normal equations. Returns the
-        reduced ``(info, grad)`` and the terms :meth:`_far_depth_step` turns an offset step into depth steps."""
+        reduced ``(info, grad)`` and the terms :meth:`_far_depth_step` turns an offset step into depth steps.
+        ``whitening`` (N, 2, 2) or None: the fit's per-feature residual whitening, applied here alike."""
         d_uvw = -(d[3:] @ a)  # d uvw / d inverse depth: the same for every feature (uvw = (ray - w t) a)
         g = (d_uvw[None, :2] - pred[far] * d_uvw[2]) / z[far, None]  # (F, 2) d pixel / d inverse depth
         wf = w[far]
         r = pred[far] - p_cur[far]
+        jac_far = jac[far]
+        if whitening is not None:
+            wh = whitening[far]
+            g, r = np.matmul(wh, g[:, :, None])[:, :, 0], np.matmul(wh, r[:, :, None])[:, :, 0]
+            jac_far = np.matmul(wh, jac_far)
         lam = np.where(floor > 0, self.config.far_ground_prior_m, self.config.far_depth_prior_m) ** 2
         gg = wf * (g * g).sum(axis=1) / s2 + lam
-        jg = (g[:, None, :] @ jac[far])[:, 0, :] * (wf / s2)[:, None]  # (F, 6)
+        jg = (g[:, None, :] @ jac_far)[:, 0, :] * (wf / s2)[:, None]  # (F, 6)
         gr = wf * (g * r).sum(axis=1) / s2 + lam * (inv_depth[far] - floor)
         best = inv_depth[far] - gr / gg
         free = np.isfinite(best) & np.isfinite(gg) & ((best > floor) | (inv_depth[far] > floor))
@@ -1879,13 +1935,14 @@ class HomographyEstimator:
 
     def _gauss_newton(self, d0: np.ndarray, rays: np.ndarray, inv_depth: np.ndarray, p_cur: np.ndarray,
                       K: np.ndarray, T_ref: np.ndarray, huber: float, hold_rotation: bool = False,
-                      hold: tuple[np.ndarray, np.ndarray] | None = None, weights: np.ndarray | None = None
-                      ) -> tuple[np.ndarray, np.ndarray, bool]:
+                      hold: tuple[np.ndarray, np.ndarray] | None = None, weights: np.ndarray | None = None,
+                      whitening: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
         """Robust Gauss-Newton over the 6 offsets (IRLS, Huber); returns the offset, its covariance and success.
         ``hold_rotation``: the rotation stays at ``d0``'s (only the translation is fitted). ``hold``: (offset (6,),
         1-sigma (6,), rad and m) a prior towards the held explanation; the covariance returned leaves it out (it
         is what the images say, not what the prior adds). ``weights`` (N,): each feature's weight beside
-        Huber's (:meth:`_depth_weights`). With ``far_depth_joint`` the features given at infinity (inverse depth
+        Huber's (:meth:`_depth_weights`). ``whitening`` (N, 2, 2): each feature's residual and Jacobian are
+        multiplied by it before Huber's weight is taken (:meth:`_aperture_whitening`). With ``far_depth_joint`` the features given at infinity (inverse depth
         0), and those given a ground depth beyond ``far_ground_joint_m``, have their inverse depth solved with the
         offset (:meth:`_eliminate_far_depths`), at least the one given."""
         n = len(rays)
@@ -1913,10 +1970,15 @@ class HomographyEstimator:
         info = None
         for _ in range(self.config.gn_iterations):
             pred, jac, a, z = _project_one_with_jacobian(d, rays, inv_depth, K, T_ref)
-            r = (pred - p_cur).ravel()
+            r2 = pred - p_cur
+            jac_fit = jac
+            if whitening is not None:
+                r2 = np.matmul(whitening, r2[:, :, None])[:, :, 0]
+                jac_fit = np.matmul(whitening, jac)
+            r = r2.ravel()
             if not np.all(np.isfinite(r)):
                 return d, np.full((6, 6), np.inf), False
-            J = jac.reshape(2 * n, 6)  # rows u0, v0, u1, ... as r
+            J = jac_fit.reshape(2 * n, 6)  # rows u0, v0, u1, ... as r
             e = np.hypot(r[0::2], r[1::2])
             w = np.where(e <= huber, 1.0, huber / np.maximum(e, 1e-12))
             if weights is not None:
@@ -1933,7 +1995,7 @@ class HomographyEstimator:
             far_terms = None
             if len(far):
                 info, grad, far_terms = self._eliminate_far_depths(d, far, a, z, pred, jac, p_cur, inv_depth, w,
-                                                                   s2, info, grad, floor)
+                                                                   s2, info, grad, floor, whitening)
             try:
                 delta = -np.linalg.solve(info + hold_info, grad)
             except np.linalg.LinAlgError:
