@@ -190,8 +190,9 @@ class HomographyConfig:
     inlier_threshold_px: float = 1.0  # residual (processing pixels) under the 6-DoF model to count as an inlier
     huber_px: float = 0.75  # Huber scale of the Gauss-Newton loss, processing pixels
     gn_iterations: int = 8  # Gauss-Newton (IRLS) iterations per round, at most ...
-    gn_step_rad: float = 1e-6  # ... ending once a step moves every rotation less than this (5.7e-5 deg) ...
-    gn_step_m: float = 1e-4  # ... and every translation less than this (0.1 mm; both far below the noise)
+    gn_step_rad: float = 1e-5  # ... ending once a step moves every rotation less than this (5.7e-4 deg) ...
+    gn_step_m: float = 1e-3  # ... and every translation less than this (1 mm; both a tenth or less of one
+    # frame's noise: 1e-6 rad and 0.1 mm cost 15-30 % more of the estimator's CPU for the same levels)
     far_range_m: float = 250.0  # ground intersections farther than this are treated as points at infinity
     free_depth: bool = True  # features off the ground (building faces, poles) get their own depth when that fits
     free_depth_gain_px: float = 0.3  # ... only if it lowers their residual by this much (processing px)
