@@ -6,6 +6,7 @@
     python tests/bench_homography.py levels CALLS.npz ONSET_S [FIELD=VALUE ...]
     python tests/bench_homography.py rendered SITE AXIS AMOUNT [FIELD=VALUE ...]
     python tests/bench_homography.py steps AXIS AMOUNT [FIELD=VALUE ...]
+    python tests/bench_homography.py truth CALLS.npz RUN_DIR [FIELD=VALUE ...]
 
 ``record`` replays LOG with the default (fused) estimator and keeps every call the replay makes to a
 HomographyEstimator (set_reference / update_reference / estimate, with its image, K, T and boxes), up to
@@ -26,7 +27,11 @@ step's reading per axis and the correlation of the per-frame errors of pitch and
 before the step. ``steps`` does the same on the five bundled sites x traffic seeds 21-24 (14 s each, a step
 of AMOUNT on AXIS at 6 s; two processes) and prints, per log and averaged, each axis's per-frame error sd
 before the step, the step's reading on its axis and the others' (medians from 1.5 s after it, minus those
-before it), and the RMS of both over the 20 logs (reco_monitor/RESULTS.md, "Eleventh stop").
+before it), and the RMS of both over the 20 logs (reco_monitor/RESULTS.md, "Eleventh stop"). ``truth`` plays
+the calls recorded from a simulated log (``record``) against the truth of that log's replay (RUN_DIR: a folder
+with its partial results, as ``tests/accuracy_rescore.py record`` keeps them under OUT/runs/<case>) and prints
+per axis the error of the change's reading (the median of the last 6 s minus that of the first 4 s, against
+the truth's) and the per-frame error's sd over the first 4 s (reco_monitor/RESULTS.md, "Twelfth stop").
 """
 import shutil
 import sys
@@ -235,6 +240,37 @@ def steps(axis: str, amount: float, fields: list[str]) -> None:
           fields or "")
 
 
+def truth(calls_path: str, run_dir: str, fields: list[str]) -> None:
+    import pandas as pd
+
+    from reco.geometry import AXES
+    from reco_monitor.outputs import PARTIAL_DIR
+
+    offsets = []
+    for name, call, args in _recorded_calls(calls_path, H.HomographyConfig(**_overrides(fields))):
+        try:
+            result = call(*args)
+        except ValueError:
+            result = None
+        if name == "estimate":
+            ok = result is not None and result.status == "ok"
+            offsets.append(np.asarray(result.offset, np.float64) if ok else np.full(6, np.nan))
+    parts = sorted((Path(run_dir) / PARTIAL_DIR).glob("*.parquet"))
+    if not parts:
+        raise SystemExit(f"{run_dir}: no partial results ({PARTIAL_DIR}/*.parquet)")
+    rows = pd.concat([pd.read_parquet(p, columns=["t_s", "truth"]) for p in parts])
+    n = min(len(offsets), len(rows))
+    est, t = np.array(offsets)[:n], rows["t_s"].to_numpy()[:n]
+    true = np.stack(rows["truth"].to_numpy()[:n])
+    error = est - (true - true[0])  # the homography measures from its reference frame, the first
+    before, after = t < 4.0, t > t.max() - 6.0
+    change = (np.nanmedian(est[after], axis=0) - np.nanmedian(est[before], axis=0)
+              - (np.median(true[after], axis=0) - np.median(true[before], axis=0)))
+    sd = np.nanstd(error[before] - np.nanmedian(error[before], axis=0), axis=0)
+    print("change read minus true:", " ".join(f"{a}={c:+.4f}" for a, c in zip(AXES, change)),
+          "| per-frame error sd:", " ".join(f"{v:.4f}" for v in sd), "|", _overrides(fields) or "defaults")
+
+
 def compare(a_path: str, b_path: str) -> None:
     a, b = np.load(a_path), np.load(b_path)
     differ = int((a["statuses"] != b["statuses"]).sum())
@@ -260,5 +296,7 @@ if __name__ == "__main__":
         rendered(rest[0], rest[1], float(rest[2]), rest[3:])
     elif command == "steps":
         steps(rest[0], float(rest[1]), rest[2:])
+    elif command == "truth":
+        truth(rest[0], rest[1], rest[2:])
     else:
         print(__doc__)
