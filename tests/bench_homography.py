@@ -117,17 +117,27 @@ def play(calls_path: str, out: str | None = None, fields: list[str] = ()) -> Non
         np.savez(out, statuses=np.array(statuses), offsets=np.array(offsets), sigmas=np.array(sigmas))
 
 
+def _played_offsets(calls_path: str, fields: list[str]) -> np.ndarray:
+    """(N, 6) the offset of each recorded ``estimate`` call played again (display units; NaN where not ok),
+    by estimators configured with the :class:`HomographyConfig` fields; a call that raises ValueError (a
+    reference without texture) is skipped as the replay skips it."""
+    offsets = []
+    for name, call, args in _recorded_calls(calls_path, H.HomographyConfig(**_overrides(fields))):
+        try:
+            result = call(*args)
+        except ValueError:
+            result = None
+        if name == "estimate":
+            ok = result is not None and result.status == "ok"
+            offsets.append(np.asarray(result.offset, np.float64) if ok else np.full(6, np.nan))
+    return np.array(offsets).reshape(-1, 6)
+
+
 def levels(calls_path: str, onset_s: float, fields: list[str], fps: float = 10.0) -> None:
     from reco.geometry import AXES
 
     overrides = _overrides(fields)
-    offsets = []
-    for name, call, args in _recorded_calls(calls_path, H.HomographyConfig(**overrides)):
-        result = call(*args)
-        if name == "estimate":
-            ok = result is not None and result.status == "ok"
-            offsets.append(np.asarray(result.offset, np.float64) if ok else np.full(6, np.nan))
-    o = np.array(offsets).reshape(-1, 6)
+    o = _played_offsets(calls_path, fields)
     t = (np.arange(len(o)) + 1) / fps  # the first frame is the reference
     before, after = o[t < onset_s - 0.5], o[t > onset_s + 2.0]
     if not len(before) or not len(after):
@@ -246,21 +256,13 @@ def truth(calls_path: str, run_dir: str, fields: list[str]) -> None:
     from reco.geometry import AXES
     from reco_monitor.outputs import PARTIAL_DIR
 
-    offsets = []
-    for name, call, args in _recorded_calls(calls_path, H.HomographyConfig(**_overrides(fields))):
-        try:
-            result = call(*args)
-        except ValueError:
-            result = None
-        if name == "estimate":
-            ok = result is not None and result.status == "ok"
-            offsets.append(np.asarray(result.offset, np.float64) if ok else np.full(6, np.nan))
+    offsets = _played_offsets(calls_path, fields)
     parts = sorted((Path(run_dir) / PARTIAL_DIR).glob("*.parquet"))
     if not parts:
         raise SystemExit(f"{run_dir}: no partial results ({PARTIAL_DIR}/*.parquet)")
     rows = pd.concat([pd.read_parquet(p, columns=["t_s", "truth"]) for p in parts])
     n = min(len(offsets), len(rows))
-    est, t = np.array(offsets)[:n], rows["t_s"].to_numpy()[:n]
+    est, t = offsets[:n], rows["t_s"].to_numpy()[:n]
     true = np.stack(rows["truth"].to_numpy()[:n])
     error = est - (true - true[0])  # the homography measures from its reference frame, the first
     before, after = t < 4.0, t > t.max() - 6.0

@@ -239,24 +239,23 @@ class FusedEstimator:
             self.first_t = t
         reco = np.concatenate([np.asarray(reco_near, np.float64), np.asarray(reco_far, np.float64)])
         self.reco.push(t, reco)
-        if hom_sigma_reported is not None:
-            self.hom.push(t, hom_offset)
-        else:
+        if hom_sigma_reported is None:
             hom_offset, hom_sigma_reported = np.full(6, np.nan), np.full(6, np.inf)
-        if self._reco_level is not None:  # a baseline's: both fixed
+        elif not cfg.homography_as_measured:
+            self.hom.push(t, hom_offset)
+        if self._hom_level is not None:  # a baseline's
+            hom_level = self._hom_level
+        else:
+            hom_level = np.zeros(6) if cfg.homography_as_measured else self.hom.level
+        if self._reco_level is not None:  # a baseline's
             reco_level = self._reco_level
-            hom_level = self._hom_level if self._hom_level is not None else (
-                np.zeros(6) if cfg.homography_as_measured else self.hom.level)
         elif cfg.homography_as_measured:
-            hom_now = np.tile(np.asarray(hom_offset, np.float64), 2)
-            self.reco_from_hom.push(t, reco - hom_now)
+            self.reco_from_hom.push(t, reco - np.tile(np.asarray(hom_offset, np.float64), 2))
             # RECO on the homography's zero where both have measured; its own median where the homography
             # has not (a camera without texture: RECO alone, relative to its own start)
             reco_level = np.where(np.isfinite(self.reco_from_hom.level), self.reco_from_hom.level, self.reco.level)
-            hom_level = np.zeros(6) if self._hom_level is None else self._hom_level
         else:
             reco_level = self.reco.level
-            hom_level = self.hom.level if self._hom_level is None else self._hom_level
         reco_rel = reco - reco_level
         hom_rel = np.tile(np.asarray(hom_offset, np.float64) - hom_level, 2)
         hom_sigma = np.tile(np.asarray(cfg.homography_sigma_scale) * np.asarray(hom_sigma_reported, np.float64), 2)

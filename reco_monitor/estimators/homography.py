@@ -1891,7 +1891,7 @@ class HomographyEstimator:
         angles = _euler(r_d)
         return angles if np.all(np.isfinite(angles)) else None
 
-    def _eliminate_far_depths(self, d, far, a, z, pred, jac, p_cur, inv_depth, w, s2, info, grad, floor,
+    def _eliminate_far_depths(self, d, far, a, z, pred, jac, residual, inv_depth, w, s2, info, grad, floor,
                               whitening=None):
         """One Gauss-Newton step's normal equations with the inverse depths ``inv_depth[far]`` (1/m, >= 0) of
         the features ``far`` (indices) eliminated (Schur complement), under a prior about ``floor`` (F,) (the
@@ -1902,20 +1902,19 @@ class HomographyEstimator:
         at its floor whose best depth under the current offset is beyond it stays there and keeps its full
         constraint (it cannot be beyond).
 
-        ``a`` (3, 3), ``z`` (N,), ``pred``, ``jac``: (N, 2), (N, 2, 6) the current projection
-        (:func:`_project_one_with_jacobian`) of the features at ``inv_depth`` (N,); ``w`` (N,) the robust weights;
-        ``s2`` the residual scale; ``info`` (6, 6), ``grad`` (6,) the full normal equations. Returns the
-        reduced ``(info, grad)`` and the terms :meth:`_far_depth_step` turns an offset step into depth steps.
-        ``whitening`` (N, 2, 2) or None: the fit's per-feature residual whitening, applied here alike."""
+        ``a`` (3, 3), ``z`` (N,), ``pred`` (N, 2): the current projection (:func:`_project_one_with_jacobian`) of
+        the features at ``inv_depth`` (N,); ``jac`` (N, 2, 6) and ``residual`` (N, 2) its Jacobian and residual as
+        the fit weighs them (whitened by ``whitening`` (N, 2, 2), which turns the depth's derivative alike, or
+        None); ``w`` (N,) the robust weights; ``s2`` the residual scale; ``info`` (6, 6), ``grad`` (6,) the full
+        normal equations. Returns the reduced ``(info, grad)`` and the terms :meth:`_far_depth_step` turns an
+        offset step into depth steps."""
         d_uvw = -(d[3:] @ a)  # d uvw / d inverse depth: the same for every feature (uvw = (ray - w t) a)
         g = (d_uvw[None, :2] - pred[far] * d_uvw[2]) / z[far, None]  # (F, 2) d pixel / d inverse depth
-        wf = w[far]
-        r = pred[far] - p_cur[far]
-        jac_far = jac[far]
         if whitening is not None:
-            wh = whitening[far]
-            g, r = np.matmul(wh, g[:, :, None])[:, :, 0], np.matmul(wh, r[:, :, None])[:, :, 0]
-            jac_far = np.matmul(wh, jac_far)
+            g = np.matmul(whitening[far], g[:, :, None])[:, :, 0]
+        wf = w[far]
+        r = residual[far]
+        jac_far = jac[far]
         lam = np.where(floor > 0, self.config.far_ground_prior_m, self.config.far_depth_prior_m) ** 2
         gg = wf * (g * g).sum(axis=1) / s2 + lam
         jg = (g[:, None, :] @ jac_far)[:, 0, :] * (wf / s2)[:, None]  # (F, 6)
@@ -1943,9 +1942,10 @@ class HomographyEstimator:
         1-sigma (6,), rad and m) a prior towards the held explanation; the covariance returned leaves it out (it
         is what the images say, not what the prior adds). ``weights`` (N,): each feature's weight beside
         Huber's (:meth:`_depth_weights`). ``whitening`` (N, 2, 2): each feature's residual and Jacobian are
-        multiplied by it before Huber's weight is taken (:meth:`_aperture_whitening`). With ``far_depth_joint`` the features given at infinity (inverse depth
-        0), and those given a ground depth beyond ``far_ground_joint_m``, have their inverse depth solved with the
-        offset (:meth:`_eliminate_far_depths`), at least the one given."""
+        multiplied by it before Huber's weight is taken (:meth:`_aperture_whitening`). With ``far_depth_joint``
+        the features given at infinity (inverse depth 0), and those given a ground depth beyond
+        ``far_ground_joint_m``, have their inverse depth solved with the offset (:meth:`_eliminate_far_depths`),
+        at least the one given."""
         n = len(rays)
         if n < 6:
             return d0, np.full((6, 6), np.inf), False
@@ -1995,7 +1995,7 @@ class HomographyEstimator:
                 grad = grad + hold_info @ (d - prior_mean_hold)
             far_terms = None
             if len(far):
-                info, grad, far_terms = self._eliminate_far_depths(d, far, a, z, pred, jac, p_cur, inv_depth, w,
+                info, grad, far_terms = self._eliminate_far_depths(d, far, a, z, pred, jac_fit, r2, inv_depth, w,
                                                                    s2, info, grad, floor, whitening)
             try:
                 delta = -np.linalg.solve(info + hold_info, grad)
